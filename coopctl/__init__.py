@@ -1,0 +1,22 @@
+"""coopctl: cooperative manipulation with hybrid impedance control, in JAX.
+
+The closed loop of AzizZadeh, Menhaj & Talebi (Automatika 2019) as pure, jittable,
+differentiable functions; see docs/model.md for the model.
+"""
+
+from coopctl.dynamics import Arms, ArmTargets, Body, ObjectState
+from coopctl.environment import Material
+from coopctl.errors import ConfigError
+from coopctl.hic import Gains
+from coopctl.noise import Power
+from coopctl.rollout import Config, Log, Params, State, Trajectory, init, run, simulate, step
+from coopctl.scenario import Scenario, default_gains, load_scenario
+from coopctl.schedule import Phase, Plan
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Arms", "ArmTargets", "Body", "Config", "ConfigError", "Gains", "Log", "Material",
+    "ObjectState", "Params", "Phase", "Plan", "Power", "Scenario", "State", "Trajectory",
+    "default_gains", "init", "load_scenario", "run", "simulate", "step", "__version__",
+]

@@ -1,0 +1,143 @@
+"""The plant: a rigid object held by N task-space impedances (paper eqs. 5, 7, 13-14).
+
+World frame throughout. The object state is taken at its centre of mass. Arm i applies
+`h_i = h_i^d + h~_i - M_i (a_i - a_i^d) - D_i (nu_i - nu_i^d) - K_i e_i` about its grasp
+point; since `a_i` depends on the object acceleration `a_o`, both are solved together:
+`H a_o = sum_i T_i^T [h_i^d + h~_i - M_i (b_i - a_i^d) - D_i (..) - K_i e_i]
+         - T_t^T h_e + w_g + h~_o - c_o`, with `H = M_o + sum_i T_i^T M_i T_i`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from coopctl import grasp, quat
+
+
+class Body(NamedTuple):
+    """A rigid object: mass (kg), inertia (3, 3) about the COM in {O}, grasp and tool frames in {O}."""
+
+    mass: jax.Array  # ()
+    inertia: jax.Array  # (3, 3)
+    grasp_pos: jax.Array  # (N, 3) m, from the COM
+    grasp_quat: jax.Array  # (N, 4)
+    tool_pos: jax.Array  # (3,) m, from the COM
+    tool_quat: jax.Array  # (4,)
+
+
+class Arms(NamedTuple):
+    """Arm impedances (N, 6, 6), block-diagonal (linear, angular), given in each grasp frame {X_i}."""
+
+    M: jax.Array
+    D: jax.Array
+    K: jax.Array
+
+
+class ObjectState(NamedTuple):
+    """Object pose and twist: COM position (3,) m, orientation (4,), twist (v, omega) (6,) world."""
+
+    pos: jax.Array
+    quat: jax.Array
+    twist: jax.Array
+
+
+class ArmTargets(NamedTuple):
+    """What each arm is told (paper eq. 24): pose, twist, acceleration and wrench, world frame."""
+
+    pos: jax.Array  # (N, 3)
+    quat: jax.Array  # (N, 4)
+    twist: jax.Array  # (N, 6)
+    accel: jax.Array  # (N, 6)
+    wrench: jax.Array  # (N, 6)
+
+
+def _blockdiag(a, b):
+    """blockdiag(a, b) of two (..., 3, 3) blocks."""
+    z = jnp.zeros_like(a)
+    return jnp.concatenate(
+        [jnp.concatenate([a, z], -1), jnp.concatenate([z, b], -1)], -2
+    )
+
+
+def to_world(mat, q):
+    """A (..., 6, 6) matrix given in a frame with orientation q, expressed in the world frame."""
+    r = quat.to_matrix(q)
+    rb = _blockdiag(r, r)
+    return rb @ mat @ jnp.swapaxes(rb, -1, -2)
+
+
+def mass_matrix(body, q):
+    """M_o = diag(m I, R J R^T) (6, 6) at the COM, world frame."""
+    r = quat.to_matrix(q)
+    eye = jnp.eye(3, dtype=body.inertia.dtype)
+    return _blockdiag(body.mass * eye, r @ body.inertia @ r.T)
+
+
+def bias(body, q, omega):
+    """c_o = (0, omega x (R J R^T omega)): gyroscopic wrench (6,)."""
+    r = quat.to_matrix(q)
+    jw = r @ (body.inertia @ (r.T @ omega))
+    return jnp.concatenate([jnp.zeros_like(omega), jnp.cross(omega, jw)])
+
+
+def gravity_wrench(body, gravity):
+    """w_g = (m g, 0) at the COM."""
+    return jnp.concatenate([body.mass * gravity, jnp.zeros_like(gravity)])
+
+
+def arm_targets(body, ref, accel, wrench):
+    """Arm references from a reference object state, its acceleration (6,) and arm wrenches (N, 6)."""
+    p, q, nu, r = grasp.frames(ref.pos, ref.quat, ref.twist, body.grasp_pos, body.grasp_quat)
+    a = grasp.accel_at(r, accel, ref.twist[3:])
+    return ArmTargets(p, q, nu, a, wrench)
+
+
+def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=None):
+    """Solve the object and arm impedances together.
+
+    Args:
+      body: the plant's `Body`; arms: `Arms`; gravity: (3,) m/s^2.
+      state: `ObjectState`; targets: `ArmTargets`.
+      h_env: (6,) wrench the tool exerts on the environment, about the tool point, world.
+      h_obj: (6,) object-model disturbance h~_o at the COM; h_arm: (N, 6) arm errors h~_i.
+    Returns:
+      (a_o (6,) at the COM, h (N, 6) arm wrenches about the grasp points), world frame.
+    """
+    q, nu = state.quat, state.twist
+    omega = nu[3:]
+    p_i, q_i, nu_i, r = grasp.frames(state.pos, q, nu, body.grasp_pos, body.grasp_quat)
+    r_t = quat.rotate(q, body.tool_pos)
+    b = grasp.accel_at(r, jnp.zeros_like(nu), omega)  # (omega x (omega x r_i), 0)
+    e = jnp.concatenate([p_i - targets.pos, quat.error(q_i, targets.quat)], -1)
+    mw, dw, kw = (to_world(x, q_i) for x in arms)
+    mv = lambda m, v: jnp.einsum("...ij,...j->...i", m, v)
+    known = (
+        targets.wrench
+        - mv(mw, b - targets.accel)
+        - mv(dw, nu_i - targets.twist)
+        - mv(kw, e)
+    )
+    if h_arm is not None:
+        known = known + h_arm
+    tmap = grasp.twist_map(r)  # (N, 6, 6)
+    hmat = mass_matrix(body, q) + jnp.sum(jnp.swapaxes(tmap, -1, -2) @ mw @ tmap, 0)
+    rhs = (
+        jnp.sum(grasp.wrench_to_origin(r, known), 0)
+        - grasp.wrench_to_origin(r_t, h_env)
+        + gravity_wrench(body, gravity)
+        - bias(body, q, omega)
+    )
+    if h_obj is not None:
+        rhs = rhs + h_obj
+    a_o = jnp.linalg.solve(hmat, rhs)
+    h = known - mv(mw, grasp.twist_at(r, a_o))
+    return a_o, h
+
+
+def integrate(state, accel, dt):
+    """Semi-implicit Euler: nu += dt a; p += dt v; q = normalize(exp(dt omega / 2) q)."""
+    nu = state.twist + dt * accel
+    return ObjectState(state.pos + dt * nu[:3], quat.integrate(state.quat, nu[3:], dt), nu)
