@@ -1,0 +1,71 @@
+"""Summary numbers of a logged run (host side, NumPy): force tracking, depth response, internal wrench."""
+
+from __future__ import annotations
+
+import numpy as np
+
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+
+
+def depth_response(t, y, target, band=0.02):
+    """(settling time s, overshoot m, value at 1.5 s) of a depth step toward `target`.
+
+    Settling time is the first time after which |y - target| stays within band * |target|.
+    """
+    err = np.abs(y - target)
+    outside = np.nonzero(err > band * abs(target))[0]
+    if len(outside) == 0:
+        settle = float(t[0])
+    elif outside[-1] + 1 < len(t):
+        settle = float(t[outside[-1] + 1])
+    else:
+        settle = float("nan")
+    over = float(np.max(y) - target) if target >= 0 else float(target - np.min(y))
+    i15 = np.searchsorted(t, 1.5)
+    at15 = float(y[i15]) if i15 < len(t) else float("nan")
+    return settle, max(over, 0.0), at15
+
+
+def summary(traj, selection, depth) -> dict:
+    """Summary of a `Trajectory` (arrays, time first): a flat dict of floats, SI units.
+
+    selection (6,): 1 motion axis, 0 force axis; depth: desired tool y in {C} (m).
+    """
+    tr = {k: np.asarray(v, np.float64) for k, v in traj._asdict().items()}
+    t = tr["t"]
+    sel = np.asarray(selection) > 0.5
+    ferr = tr["wrench_des_c"] - tr["wrench_env_c"]
+    out = {}
+    force_axes = [i for i in range(6) if not sel[i]]
+    for i in force_axes:
+        out[f"rms_force_error_{AXES[i]}"] = float(np.sqrt(np.mean(ferr[:, i] ** 2)))
+    if force_axes:
+        out["rms_force_error"] = float(np.sqrt(np.mean(ferr[:, force_axes] ** 2)))
+    y = tr["tool_pos_c"][:, 1]
+    settle, over, at15 = depth_response(t, y, depth)
+    out["rms_depth_error"] = float(np.sqrt(np.mean((y - depth) ** 2)))
+    out["depth_at_1.5s"] = at15
+    out["depth_settling_time"] = settle
+    out["depth_overshoot"] = over
+    out["max_internal_force"] = float(np.max(tr["internal_force"]))
+    out["max_internal_torque"] = float(np.max(tr["internal_torque"]))
+    xz = tr["tool_pos_c"][:, [0, 2]]
+    out["path_length_xz"] = float(np.sum(np.linalg.norm(np.diff(xz, axis=0), axis=1)))
+    out["phase_switches"] = int(np.count_nonzero(np.diff(tr["phase"])))
+    out["finite"] = bool(all(np.all(np.isfinite(v)) for v in tr.values()))
+    return out
+
+
+UNITS = {
+    "rms_force_error": ("N", 1.0), "rms_depth_error": ("mm", 1e3), "depth_at_1.5s": ("mm", 1e3),
+    "depth_settling_time": ("s", 1.0), "depth_overshoot": ("mm", 1e3),
+    "max_internal_force": ("N", 1.0), "max_internal_torque": ("N m", 1.0),
+    "path_length_xz": ("m", 1.0), "phase_switches": ("", 1.0), "finite": ("", 1.0),
+}
+
+
+def unit(name: str):
+    """(unit label, scale) for printing a summary entry."""
+    if name.startswith("rms_force_error"):
+        return UNITS["rms_force_error"]
+    return UNITS.get(name, ("", 1.0))
