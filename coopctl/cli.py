@@ -116,5 +116,227 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
         sys.exit(1)
 
 
+def _weights(w):
+    import numpy as np
+
+    return np.broadcast_to(np.asarray(w, float), (6,))
+
+
+def _write_csv(path, header, rows):
+    import csv
+    import io
+
+    from coopctl import files
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    with files.atomic(path, "w") as f:
+        f.write(buf.getvalue())
+
+
+@main.command()
+@click.argument("scenario", default="peel_off")
+@click.option("--grid", "grid_spec", help="Grid: 'D.y=50:400:8:log,K.y=100:400:8' (lo:hi:points[:log|lin]).")
+@click.option("--random", "n_random", type=int, help="N random gain sets over the --range boxes.")
+@click.option("--lhs", "n_lhs", type=int, help="N Latin-hypercube gain sets over the --range boxes.")
+@click.option("--range", "range_specs", multiple=True,
+              help="For --random/--lhs: 'D.x=30:300:log' (lo:hi[:log|lin]); default every acting gain over [x/3, 3x], log.")
+@click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Gains TOML for the gains not swept.")
+@click.option("--seeds", type=click.IntRange(min=1), default=4, show_default=True, help="Noise seeds per gain set (shared).")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the design and the noise.")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds (default: the scenario's).")
+@click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
+@click.option("--w-motion", type=click.FloatRange(min=0), default=1e3, show_default=True, help="Motion-error weight, N/m.")
+@click.option("--alpha", type=click.FloatRange(min=0, max=1, min_open=True), default=0.1, show_default=True, help="CVaR level.")
+@click.option("--chunk", type=click.IntRange(min=1), default=256, show_default=True, help="Gain sets per batch.")
+@click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/sweep].")
+@click.option("--resume", is_flag=True, help="Reuse the finished chunks in --out.")
+@_guard
+def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, seed, duration, no_noise,
+          w_motion, alpha, chunk, out, resume):
+    """Run many target-impedance gain sets at once and rank them by the tuning objective."""
+    import jax
+    import numpy as np
+
+    from coopctl import files, gainfile, hic, loss, plots as figs, rollout, scenario as scn, sweep as sw
+
+    modes = [(m, v) for m, v in (("grid", grid_spec), ("random", n_random), ("lhs", n_lhs)) if v is not None]
+    if len(modes) != 1:
+        raise ConfigError([("sweep", "--grid/--random/--lhs", "expected exactly one of them")])
+    mode, arg = modes[0]
+    sc = scn.load_scenario(scenario)
+    base = gainfile.load_gains(init_file) if init_file else sc.gains
+    if mode == "grid":
+        if range_specs:
+            raise ConfigError([("sweep", "--range", "goes with --random or --lhs; a grid carries its own ranges")])
+        ranges = sw.parse(grid_spec, "--grid", grid=True)
+        gain_sets = sw.design(base, ranges, "grid")
+    else:
+        if arg < 1:
+            raise ConfigError([(f"--{mode}", f"--{mode}", f"expected a positive number of gain sets, got {arg}")])
+        ranges = (sw.parse(",".join(range_specs), "--range", grid=False) if range_specs
+                  else sw.default_ranges(base, sc.params.plan.selection))
+        gain_sets = sw.design(base, ranges, mode, arg, seed)
+    n = rollout.n_steps_of(sc, duration)
+    out = Path(out or Path("runs") / sc.name / "sweep")
+    keys = jax.random.split(jax.random.key(seed), seeds)
+    b = len(gain_sets)
+    chunk = min(chunk, b)
+    n_chunks = -(-b // chunk)
+    err.print(f"{b:,} gain sets x {seeds} seeds x {n:,} steps = {b * seeds * n:,.0f} sample-steps in {n_chunks} chunk(s)")
+    parts = []
+    with _progress() as bar:
+        task = bar.add_task("sweep", total=b, info="compiling")
+        for c in range(n_chunks):
+            sl = gain_sets[c * chunk:(c + 1) * chunk]
+            path = out / "chunks" / f"chunk_{c:05d}.npz"
+            if resume and path.is_file():
+                with np.load(path) as z:
+                    if z["gains"].shape == sl.shape and np.array_equal(z["gains"], sl):
+                        parts.append(loss.Metrics(*(z[f] for f in loss.Metrics._fields)))
+                        bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks} (resumed)")
+                        continue
+            pad = np.concatenate([sl, np.repeat(sl[-1:], chunk - len(sl), 0)])  # one compiled shape
+            m = loss.metrics(sc, hic.Gains(*np.moveaxis(pad, 1, 0)), keys, duration=duration,
+                             weights=_weights(w_motion), noise=not no_noise)
+            m = loss.Metrics(*(np.asarray(x)[: len(sl)] for x in m))
+            files.save_npz(path, {"gains": sl, **m._asdict()})
+            parts.append(m)
+            bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks}")
+    m = loss.Metrics(*(np.concatenate(x) for x in zip(*parts)))
+    stats = sw.rows(m, alpha)
+    header, body = sw.table(gain_sets, stats)
+    _write_csv(out / "results.csv", header, body)
+    i_best = sw.best(gain_sets, stats)
+    written = [out / "results.csv"]
+    written += figs.sweep_figures(gain_sets, [r.objective_mean for r in stats], ranges, out, grid=mode == "grid")
+    n_div = sum(r.diverged > 0 for r in stats)
+    summary = {"scenario": sc.source, "mode": mode, "gain_sets": b, "seeds": seeds, "seed": seed,
+               "duration": n * sc.config.dt, "noise": not no_noise, "w_motion": w_motion, "alpha": alpha,
+               "ranges": [r._asdict() for r in ranges], "diverged_gain_sets": n_div, "best_index": i_best}
+    if i_best is not None:
+        g = gain_sets[i_best]
+        gainfile.save_gains(hic.Gains(*g), out / "best_gains.toml",
+                            meta={"source": "coopctl sweep", "scenario": sc.name, "objective_mean": stats[i_best].objective_mean})
+        written.append(out / "best_gains.toml")
+        summary["best"] = stats[i_best]._asdict()
+    files.save_json(out / "summary.json", summary)
+    order = sorted(range(b), key=lambda i: (stats[i].diverged > 0, np.nan_to_num(stats[i].objective_mean, nan=np.inf)))
+    t = Table(title=f"sweep of {sc.name}: best of {b} gain sets ({seeds} seeds, {n * sc.config.dt:g} s)")
+    for col in ("#", *[r.name for r in ranges][:6], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged"):
+        t.add_column(col, justify="right")
+    for i in order[:10]:
+        r = stats[i]
+        vals = [f"{gain_sets[i][sw._index(x.name)]:.4g}" for x in ranges][:6]
+        t.add_row(str(i), *vals, f"{r.objective_mean:.4g}", f"{r.objective_std:.3g}", f"{r.objective_cvar:.4g}",
+                  f"{r.rms_force_error:.4g}", f"{1e3 * r.rms_depth_error:.3g}", f"{r.diverged}/{r.seeds}")
+    console.print(t)
+    if n_div:
+        err.print(f"[yellow]{n_div} gain set(s) had diverged seeds: flagged in results.csv, left out of the statistics[/]")
+    err.print(f"wrote {len(written) + 1} files in {out}/")
+
+
+@main.command()
+@click.argument("scenario", required=False)
+@click.option("--recipe", type=click.Path(dir_okay=False), help="Tuning recipe TOML ([tune] table); options override it.")
+@click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Starting gains TOML (default: the scenario's).")
+@click.option("--steps", type=click.IntRange(min=1), help="Optimiser steps [100].")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam step on log-gains [0.05].")
+@click.option("--clip", type=click.FloatRange(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
+@click.option("--seeds", type=click.IntRange(min=1), help="Training seeds [16].")
+@click.option("--eval-seeds", type=click.IntRange(min=1), help="Fresh seeds for the final check [64].")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds [20].")
+@click.option("--grad", type=click.Choice(["reverse", "forward", "truncated"]), help="Gradient mode [reverse].")
+@click.option("--window", type=click.IntRange(min=1), help="Truncated mode: steps between gradient stops [1000].")
+@click.option("--alpha", type=click.FloatRange(min=0, max=1, max_open=True), help="CVaR level (0: the mean) [0].")
+@click.option("--w-motion", type=click.FloatRange(min=0), help="Motion-error weight, N/m [1000].")
+@click.option("--seed", type=click.IntRange(min=0), help="Seed of the training seeds [0].")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), help="Steps between checkpoints [5].")
+@click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/tune].")
+@click.option("--resume", is_flag=True, help="Continue from the checkpoint in --out.")
+@_guard
+def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, duration, grad, window, alpha,
+         w_motion, seed, checkpoint_every, out, resume):
+    """Tune M_t, D_t, K_t by gradient descent (optax Adam) on the force-tracking objective."""
+    import jax
+    import numpy as np
+
+    from coopctl import files, gainfile, loss, plots as figs, rollout, scenario as scn, tune as tn
+
+    opts = tn.recipe_defaults()
+    if recipe:
+        opts.update(tn.load_recipe(recipe))
+    given = dict(scenario=scenario, steps=steps, lr=lr, clip=clip, seeds=seeds, eval_seeds=eval_seeds,
+                 duration=duration, grad=grad, window=window, alpha=alpha, w_motion=w_motion, seed=seed,
+                 checkpoint_every=checkpoint_every)
+    opts.update({k: v for k, v in given.items() if v is not None})
+    sc = scn.load_scenario(opts["scenario"])
+    start_gains = gainfile.load_gains(init_file) if init_file else sc.gains
+    sel = sc.params.plan.selection
+    tn.check_start(start_gains, sel, init_file or sc.source)
+    n = rollout.n_steps_of(sc, opts["duration"])
+    out = Path(out or Path("runs") / sc.name / "tune")
+    key = jax.random.key(opts["seed"])
+    keys = jax.random.split(key, opts["seeds"])
+    fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), opts["eval_seeds"])
+    weights = _weights(opts["w_motion"])
+    settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
+                           segment=opts["segment"] or None, window=opts["window"])
+    problem = tn.Problem(sc, keys, weights, settings)
+    theta0 = tn.encode(rollout.cast(start_gains), sel)
+    opt = tn.optimizer(opts["lr"], opts["clip"])
+    meta = {k: (v if not isinstance(v, list) else tuple(v)) for k, v in opts.items()} | {
+        "init": repr(np.stack(start_gains).tolist()), "scenario_file": sc.source}
+    ckpt = out / "checkpoint.npz"
+    theta, opt_state, history, start = theta0, None, [], 0
+    if resume:
+        if not ckpt.is_file():
+            raise ConfigError([(str(ckpt), "--resume", "no checkpoint to resume from")])
+        start, theta, opt_state, history = tn.load_checkpoint(ckpt, theta0, opt, meta)
+        err.print(f"resuming at step {start} of {opts['steps']}")
+    every = opts["checkpoint_every"]
+    total = opts["steps"]
+    with _progress() as bar:
+        task = bar.add_task(f"tune ({opts['grad']})", total=total, completed=start, info="compiling")
+
+        def report(rec, th, st):
+            history.append(rec)
+            bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  |g| = {rec.grad_norm:.3g}")
+            if (rec.step + 1) % every == 0 or rec.step + 1 == total:
+                tn.save_checkpoint(ckpt, rec.step + 1, th, st, history, meta)
+
+        theta, opt_state, _ = tn.run(problem, theta, total, opt, opt_state=opt_state, start=start, callback=report)
+    tuned = jax.tree.map(np.asarray, tn.decode(theta, sel, rollout.cast(sc.gains)))
+    err.print("evaluating on the training seeds and on fresh ones")
+    ev = lambda g, k: float(loss.objective(sc, g, k, duration=opts["duration"], weights=weights, alpha=opts["alpha"] or None))
+    start_g = jax.tree.map(np.asarray, tn.decode(theta0, sel, rollout.cast(sc.gains)))
+    report_ = {
+        "train_before": ev(start_g, keys), "train_after": ev(tuned, keys),
+        "fresh_before": ev(start_g, fresh), "fresh_after": ev(tuned, fresh),
+        "steps": total, "settings": {k: v for k, v in opts.items()},
+        "gains_before": {k: np.asarray(v).tolist() for k, v in start_g._asdict().items()},
+        "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
+    }
+    gainfile.save_gains(tuned, out / "gains.toml", meta={"source": "coopctl tune", "scenario": sc.name,
+                                                         "objective_train": report_["train_after"],
+                                                         "objective_fresh": report_["fresh_after"]})
+    _write_csv(out / "history.csv", ["step", "loss", "grad_norm", *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]],
+               [[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history])
+    files.save_json(out / "report.json", report_)
+    before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
+    after = rollout.simulate(sc, tuned, fresh[0], duration=opts["duration"])
+    figs.tuning_figures(history, before, after, out)
+    t = Table(title=f"tune {sc.name}: {total} steps, {opts['seeds']} training seeds, {opts['duration']:g} s")
+    for c in ("objective J", "start", "tuned", "change"):
+        t.add_column(c, justify="right")
+    for name, a, b in (("training seeds", report_["train_before"], report_["train_after"]),
+                       (f"{opts['eval_seeds']} fresh seeds", report_["fresh_before"], report_["fresh_after"])):
+        t.add_row(name, f"{a:.4g}", f"{b:.4g}", f"{100 * (b - a) / a:+.1f}%")
+    console.print(t)
+    err.print(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png in {out}/")
+
+
 if __name__ == "__main__":
     main()

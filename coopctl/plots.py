@@ -96,3 +96,85 @@ def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
     plt.close(fig)
     written.append(outdir / "overview.png")
     return written
+
+
+def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path]:
+    """Objective against each swept gain, and a heat map for a 2-D grid."""
+    plt = _plt()
+    from coopctl.sweep import _index
+
+    outdir = Path(outdir)
+    obj = np.asarray(objective)
+    ok = np.isfinite(obj)
+    n = len(ranges)
+    cols = min(n, 3)
+    rows = (n + cols - 1) // cols
+    fig, axs = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    for ax, r in zip(axs.flat, ranges):
+        gi, ai = _index(r.name)
+        x = gain_sets[:, gi, ai]
+        ax.scatter(x[ok], obj[ok], s=6, alpha=0.5)
+        if (~ok).any():
+            ax.scatter(x[~ok], np.full((~ok).sum(), np.nanmax(obj) if ok.any() else 1.0), s=10, marker="x",
+                       color="r", label="diverged")
+            ax.legend(fontsize=7)
+        ax.set(xlabel=r.name, ylabel="objective J", xscale="log" if r.log else "linear")
+        ax.grid(alpha=0.3)
+    for ax in list(axs.flat)[n:]:
+        ax.set_visible(False)
+    fig.suptitle("objective (mean over seeds) against each swept gain")
+    fig.tight_layout()
+    written = [outdir / "objective_vs_gains.png"]
+    save(fig, written[0])
+    plt.close(fig)
+    if grid and n == 2:
+        (r0, r1) = ranges
+        z = obj.reshape(r0.n, r1.n)
+        g0, a0 = _index(r0.name)
+        g1, a1 = _index(r1.name)
+        x0 = gain_sets[:, g0, a0].reshape(r0.n, r1.n)[:, 0]
+        x1 = gain_sets[:, g1, a1].reshape(r0.n, r1.n)[0, :]
+        fig, ax = plt.subplots(figsize=(6, 4.8))
+        mesh = ax.pcolormesh(x1, x0, z, shading="nearest", cmap="viridis")
+        fig.colorbar(mesh, ax=ax, label="objective J")
+        i = np.unravel_index(np.nanargmin(z), z.shape) if ok.any() else None
+        if i is not None:
+            ax.plot(x1[i[1]], x0[i[0]], "r*", ms=12, label="best")
+            ax.legend(fontsize=8)
+        ax.set(xlabel=r1.name, ylabel=r0.name, xscale="log" if r1.log else "linear",
+               yscale="log" if r0.log else "linear", title="objective over the grid")
+        written.append(outdir / "heatmap.png")
+        save(fig, written[-1])
+        plt.close(fig)
+    return written
+
+
+def tuning_figures(history, before, after, outdir) -> list[Path]:
+    """Loss curve, and force tracking in x and z before and after tuning (one fresh seed)."""
+    plt = _plt()
+    outdir = Path(outdir)
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.plot([r.step for r in history], [r.loss for r in history], marker=".")
+    ax.set(xlabel="step", ylabel="objective J (training seeds)", title="tuning loss")
+    ax.grid(alpha=0.3)
+    written = [outdir / "loss.png"]
+    save(fig, written[0])
+    plt.close(fig)
+    fig, axs = plt.subplots(2, 2, figsize=(12, 6), sharex=True)
+    for col, (name, tr) in enumerate((("before", before), ("after", after))):
+        t = np.asarray(tr.t)
+        hd, he = np.asarray(tr.wrench_des_c), np.asarray(tr.wrench_env_c)
+        for row, (i, axis) in enumerate(((0, "x"), (2, "z"))):
+            ax = axs[row, col]
+            ax.plot(t, hd[:, i], label=f"desired h^d_{axis}")
+            ax.plot(t, he[:, i], label=f"true h_e,{axis}", lw=0.8)
+            ax.set(title=f"{name} tuning: force {axis}", ylabel="N")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    for ax in axs[1]:
+        ax.set_xlabel("t (s)")
+    fig.tight_layout()
+    written.append(outdir / "force_before_after.png")
+    save(fig, written[-1])
+    plt.close(fig)
+    return written

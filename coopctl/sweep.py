@@ -1,0 +1,173 @@
+"""Gain sweeps: a grid, random or Latin-hypercube set of target impedances, all run at once.
+
+A range names one gain and one axis, `D.y=50:400:8:log` (grid: lo:hi:points[:log|lin]) or
+`K.rz=10:100:log` (random and LHS: lo:hi[:log|lin]). Axes are x y z rx ry rz in {C}.
+Gains not named keep the scenario's (or --init's) value.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from coopctl import hic, loss
+from coopctl.errors import ConfigError
+
+AXES = ("x", "y", "z", "rx", "ry", "rz")
+NAMES = tuple(f"{g}.{a}" for g in hic.Gains._fields for a in AXES)
+
+
+class Range(NamedTuple):
+    """One swept gain: name (`D.y`), bounds, grid points, log spacing."""
+
+    name: str
+    lo: float
+    hi: float
+    n: int
+    log: bool
+
+
+def parse(text: str, option: str, grid: bool) -> list[Range]:
+    """Parse `NAME=lo:hi[:n][:log|lin], ...`; ConfigError naming `option` on bad input."""
+    out, bad = [], []
+    for part in [p.strip() for p in text.split(",") if p.strip()]:
+        err = lambda m: bad.append((option, part, m))
+        if "=" not in part:
+            err("expected NAME=lo:hi" + (":points" if grid else "") + "[:log|lin], e.g. D.y=50:400" + (":8" if grid else "") + ":log")
+            continue
+        name, spec = (s.strip() for s in part.split("=", 1))
+        if name not in NAMES:
+            err(f"unknown gain {name!r}; expected M, D or K and an axis (x y z rx ry rz), e.g. D.y")
+            continue
+        fields = spec.split(":")
+        log = False
+        if fields and fields[-1] in ("log", "lin"):
+            log = fields.pop() == "log"
+        want = 3 if grid else 2
+        if len(fields) != want:
+            err(f"expected {'lo:hi:points' if grid else 'lo:hi'}[:log|lin], got {spec!r}")
+            continue
+        try:
+            lo, hi = float(fields[0]), float(fields[1])
+            n = int(fields[2]) if grid else 0
+        except ValueError:
+            err(f"expected numbers, got {spec!r}")
+            continue
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            err("expected finite bounds")
+        elif not lo < hi:
+            err(f"empty or inverted range: lo ({lo}) must be below hi ({hi})")
+        elif grid and n < 2:
+            err(f"expected at least 2 grid points, got {n}")
+        elif log and lo <= 0:
+            err(f"a log range needs positive bounds, got lo = {lo}")
+        elif name[0] in "MD" and lo <= 0:
+            err(f"{name[0]}_t must stay positive, got lo = {lo}")
+        elif name[0] == "K" and lo < 0:
+            err(f"K_t must stay >= 0, got lo = {lo}")
+        elif any(r.name == name for r in out):
+            err(f"{name} is given twice")
+        else:
+            out.append(Range(name, lo, hi, n, log))
+    if bad:
+        raise ConfigError(bad)
+    if not out:
+        raise ConfigError([(option, option, "expected at least one NAME=range")])
+    return out
+
+
+def default_ranges(gains: hic.Gains, selection, factor: float = 3.0) -> list[Range]:
+    """Every gain that acts (M, D on every axis; K on motion axes), from value/factor to value*factor, log."""
+    sel = np.asarray(selection) > 0.5
+    out = []
+    for g, vals in zip(hic.Gains._fields, gains):
+        for i, a in enumerate(AXES):
+            v = float(np.asarray(vals)[i])
+            if g == "K" and not sel[i]:
+                continue
+            if v > 0:
+                out.append(Range(f"{g}.{a}", v / factor, v * factor, 0, True))
+    return out
+
+
+def _index(name: str) -> tuple[int, int]:
+    g, a = name.split(".")
+    return hic.Gains._fields.index(g), AXES.index(a)
+
+
+def _scale(r: Range, u):
+    """Map u in [0, 1] onto the range."""
+    if r.log:
+        return np.exp(np.log(r.lo) + u * (np.log(r.hi) - np.log(r.lo)))
+    return r.lo + u * (r.hi - r.lo)
+
+
+def design(base: hic.Gains, ranges: list[Range], mode: str, n: int = 0, seed: int = 0) -> np.ndarray:
+    """Gain sets (B, 3, 6) (M, D, K rows) for `grid`, `random` or `lhs` over the ranges."""
+    rng = np.random.default_rng(seed)
+    if mode == "grid":
+        axes = [_scale(r, np.linspace(0, 1, r.n)) for r in ranges]
+        pts = np.array(list(itertools.product(*axes)))
+    elif mode == "random":
+        if n < 1:
+            raise ConfigError([("--random", "--random", f"expected a positive number of gain sets, got {n}")])
+        pts = np.stack([_scale(r, rng.random(n)) for r in ranges], 1)
+    elif mode == "lhs":
+        if n < 1:
+            raise ConfigError([("--lhs", "--lhs", f"expected a positive number of gain sets, got {n}")])
+        u = (np.stack([rng.permutation(n) for _ in ranges], 1) + rng.random((n, len(ranges)))) / n
+        pts = np.stack([_scale(r, u[:, j]) for j, r in enumerate(ranges)], 1)
+    else:
+        raise ValueError(mode)
+    out = np.broadcast_to(np.stack([np.asarray(g, np.float64) for g in base]), (len(pts), 3, 6)).copy()
+    for j, r in enumerate(ranges):
+        gi, ai = _index(r.name)
+        out[:, gi, ai] = pts[:, j]
+    return out
+
+
+class Row(NamedTuple):
+    """Statistics of one gain set over its seeds (diverged seeds left out)."""
+
+    objective_mean: float
+    objective_std: float
+    objective_cvar: float
+    rms_force_error: float
+    rms_depth_error: float
+    max_internal_force: float
+    diverged: int
+    seeds: int
+
+
+def rows(m: loss.Metrics, alpha: float = 0.1) -> list[Row]:
+    """Per gain set statistics from Metrics of shape (B, S)."""
+    m = loss.Metrics(*(np.asarray(x) for x in m))
+    out = []
+    for b in range(m.objective.shape[0]):
+        ok = ~m.diverged[b]
+        j = m.objective[b][ok]
+        if ok.any():
+            k = max(1, math.ceil(alpha * len(j)))
+            stats = (float(j.mean()), float(j.std()), float(np.sort(j)[::-1][:k].mean()),
+                     float(m.rms_force[b][ok].mean()), float(m.rms_depth[b][ok].mean()),
+                     float(m.internal_max[b][ok].max()))
+        else:
+            stats = (math.nan,) * 6
+        out.append(Row(*stats, int((~ok).sum()), int(len(ok))))
+    return out
+
+
+def table(gain_sets: np.ndarray, stats: list[Row]) -> tuple[list[str], list[list]]:
+    """CSV header and rows: index, the 18 gains, then the statistics."""
+    header = ["index", *[n.replace(".", "_") for n in NAMES], *Row._fields]
+    body = [[i, *gain_sets[i].reshape(-1).tolist(), *stats[i]] for i in range(len(stats))]
+    return header, body
+
+
+def best(gain_sets: np.ndarray, stats: list[Row]) -> int | None:
+    """Index of the lowest mean objective among gain sets with no diverged seed."""
+    cand = [(r.objective_mean, i) for i, r in enumerate(stats) if r.diverged == 0 and math.isfinite(r.objective_mean)]
+    return min(cand)[1] if cand else None

@@ -1,0 +1,258 @@
+"""Gradient-based tuning of the target impedance (M_t, D_t, K_t) with optax.
+
+Parameterisation: `theta = (log M_t, log D_t, log K_t)`, so every gain stays positive. K_t
+only acts on motion axes; on force axes it is held at the starting value (its gradient is
+zero), and on motion axes it must start positive.
+
+Gradient modes (`grad`):
+- `reverse`: reverse mode through checkpointed segments of the scan (memory ~ sqrt(T) states);
+- `forward`: forward-mode sensitivities, one `jvp` per parameter (memory flat in T);
+- `truncated`: reverse mode with the gradient stopped every `window` steps (biased; it keeps
+  long horizons from exploding the gradient).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.flatten_util import ravel_pytree
+
+from coopctl import hic, loss, rollout
+from coopctl.errors import ConfigError
+
+
+class Theta(NamedTuple):
+    """Log-gains (6,) each."""
+
+    log_M: jax.Array
+    log_D: jax.Array
+    log_K: jax.Array
+
+
+def encode(gains: hic.Gains, selection) -> Theta:
+    """Log-gains; K_t on force axes (unused by the HIC) is encoded as 0."""
+    sel = jnp.asarray(selection) > 0.5
+    gains = hic.Gains(*(jnp.asarray(g) for g in gains))
+    return Theta(jnp.log(gains.M), jnp.log(gains.D), jnp.log(jnp.where(sel, gains.K, 1.0)))
+
+
+def decode(theta: Theta, selection, template: hic.Gains) -> hic.Gains:
+    """Gains from log-gains; K_t on force axes taken from `template`."""
+    sel = jnp.asarray(selection) > 0.5
+    return hic.Gains(jnp.exp(theta.log_M), jnp.exp(theta.log_D), jnp.where(sel, jnp.exp(theta.log_K), template.K))
+
+
+def check_start(gains: hic.Gains, selection, where="--init") -> None:
+    """Tuning needs M_t, D_t > 0 everywhere and K_t > 0 on motion axes."""
+    g = [np.asarray(x, float) for x in gains]
+    sel = np.asarray(selection) > 0.5
+    bad = []
+    if not (np.all(g[0] > 0) and np.all(g[1] > 0)):
+        bad.append((where, "gains.M/D", "expected every axis > 0 to take logarithms"))
+    if not np.all(g[2][sel] > 0):
+        bad.append((where, "gains.K", "expected K_t > 0 on every motion axis (log parameterisation)"))
+    if bad:
+        raise ConfigError(bad)
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """The static part of a tuning problem."""
+
+    duration: float | None = None
+    alpha: float | None = None
+    grad: str = "reverse"
+    segment: int | None = None  # checkpointed segment, steps (default ~sqrt(T))
+    window: int = 1000  # truncated mode: gradient stopped every `window` steps
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What is tuned: a scenario, training seeds `keys` (S,), motion weights, and `Settings`."""
+
+    scenario: object
+    keys: jax.Array
+    weights: object = None
+    settings: Settings = Settings()
+
+
+def objective_at(settings: Settings, scenario, keys, weights, theta: Theta):
+    """(J, per-seed Metrics) at log-gains theta."""
+    gains = decode(theta, scenario.params.plan.selection, rollout.cast(scenario.gains))
+    m = loss.metrics(scenario, gains, keys, duration=settings.duration, weights=weights,
+                     segment=settings.segment, window=settings.window if settings.grad == "truncated" else None)
+    return loss.reduce(m, settings.alpha), m
+
+
+def value_and_grad(problem: Problem, theta: Theta):
+    """(J, dJ/dtheta as a Theta, per-seed Metrics) with the problem's gradient mode."""
+    st = problem.settings
+    if st.grad not in loss.GRAD_MODES:
+        raise ConfigError([("tune", "grad", f"expected one of {list(loss.GRAD_MODES)}, got {st.grad!r}")])
+    w = loss.default_weights(problem.scenario) if problem.weights is None else problem.weights
+    w = rollout.cast(jnp.broadcast_to(jnp.asarray(w, float), (6,)))
+    return _value_and_grad(st, problem.scenario, problem.keys, w, theta)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _value_and_grad(settings: Settings, scenario, keys, weights, theta: Theta):
+    f = functools.partial(objective_at, settings, scenario, keys, weights)
+    if settings.grad == "forward":
+        flat, unravel = ravel_pytree(theta)
+        basis = jnp.eye(flat.size, dtype=flat.dtype)
+        jvp = lambda v: jax.jvp(lambda x: f(unravel(x)), (flat,), (v,), has_aux=True)
+        val, tangents, m = jax.vmap(jvp, out_axes=(None, 0, None))(basis)
+        return val, unravel(tangents), m
+    (val, m), g = jax.value_and_grad(f, has_aux=True)(theta)
+    return val, g, m
+
+
+def optimizer(lr: float = 0.05, clip: float = 1.0) -> optax.GradientTransformation:
+    """Adam on log-gains after clipping the gradient's global norm."""
+    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+
+
+class Record(NamedTuple):
+    """One tuning step: step index, objective before the update, gradient norm, gains."""
+
+    step: int
+    loss: float
+    grad_norm: float
+    gains: hic.Gains
+
+
+def run(problem: Problem, theta: Theta, steps: int, opt: optax.GradientTransformation, *,
+        opt_state=None, start: int = 0, callback: Callable[[Record, Theta, object], None] | None = None):
+    """Run `steps - start` optimiser steps from theta. A step whose gradient is not finite (a
+    diverged sample) leaves theta unchanged. Returns (theta, opt_state, [Record])."""
+    opt_state = opt.init(theta) if opt_state is None else opt_state
+    update = jax.jit(lambda g, s, t: _apply(opt, g, s, t))
+    sel, template = problem.scenario.params.plan.selection, rollout.cast(problem.scenario.gains)
+    history = []
+    for k in range(start, steps):
+        val, g, _ = value_and_grad(problem, theta)
+        gnorm = float(optax.global_norm(g))
+        rec = Record(k, float(val), gnorm, jax.tree.map(np.asarray, decode(theta, sel, template)))
+        if np.isfinite(gnorm) and np.isfinite(rec.loss):
+            theta, opt_state = update(g, opt_state, theta)
+        history.append(rec)
+        if callback is not None:
+            callback(rec, theta, opt_state)
+    return theta, opt_state, history
+
+
+def _apply(opt, g, state, theta):
+    updates, state = opt.update(g, state, theta)
+    return optax.apply_updates(theta, updates), state
+
+
+def save_checkpoint(path, step: int, theta: Theta, opt_state, history, meta: dict) -> None:
+    """Tuning state in one npz (atomic): theta, optimiser leaves, history, and a fingerprint."""
+    from coopctl.files import save_npz
+
+    leaves = jax.tree.leaves(opt_state)
+    arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays.update({f"theta_{k}": np.asarray(v) for k, v in theta._asdict().items()})
+    arrays["step"] = np.asarray(step)
+    arrays["hist_loss"] = np.asarray([r.loss for r in history])
+    arrays["hist_grad_norm"] = np.asarray([r.grad_norm for r in history])
+    arrays["hist_gains"] = np.asarray([np.stack(r.gains) for r in history]).reshape(len(history), 3, 6)
+    arrays["meta"] = np.asarray(repr(sorted(meta.items())))
+    save_npz(path, arrays)
+
+
+def load_checkpoint(path, theta_like: Theta, opt, meta: dict):
+    """(step, theta, opt_state, history) from `save_checkpoint`; refuses a different problem."""
+    path = Path(path)
+    with np.load(path) as z:
+        if str(z["meta"]) != repr(sorted(meta.items())):
+            raise ConfigError([(str(path), "checkpoint", "was written for other settings; rerun without --resume")])
+        theta = Theta(*(jnp.asarray(z[f"theta_{k}"]) for k in Theta._fields))
+        treedef = jax.tree.structure(opt.init(theta_like))
+        leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)]
+        opt_state = jax.tree.unflatten(treedef, leaves)
+        hist = [
+            Record(i, float(l), float(gn), hic.Gains(*g))
+            for i, (l, gn, g) in enumerate(zip(z["hist_loss"], z["hist_grad_norm"], z["hist_gains"]))
+        ]
+        return int(z["step"]), theta, opt_state, hist
+
+
+RECIPE = {  # field: (default, check)
+    "scenario": ("peel_off", "str"),
+    "duration": (20.0, "pos"),
+    "seeds": (16, "count"),
+    "eval_seeds": (64, "count"),
+    "steps": (100, "count"),
+    "lr": (0.05, "pos"),
+    "clip": (1.0, "pos"),
+    "grad": ("reverse", loss.GRAD_MODES),
+    "window": (1000, "count"),
+    "segment": (0, "nonneg_int"),
+    "seed": (0, "nonneg_int"),
+    "alpha": (0.0, "unit"),
+    "w_motion": (loss.W_MOTION, "weights"),
+    "checkpoint_every": (5, "count"),
+}
+
+
+def recipe_defaults() -> dict:
+    return {k: v for k, (v, _) in RECIPE.items()}
+
+
+def check_recipe(values: dict, where: str) -> dict:
+    """Validate tuning settings (from a recipe's [tune] table or the command line)."""
+    from coopctl.errors import Problems
+
+    pb = Problems(where)
+    out = {}
+    for key, v in values.items():
+        if key not in RECIPE:
+            pb.add(f"tune.{key}", f"unknown field; expected one of {sorted(RECIPE)}")
+            continue
+        kind = RECIPE[key][1]
+        num = isinstance(v, (int, float)) and not isinstance(v, bool)
+        ok = {
+            "str": isinstance(v, str) and bool(v),
+            "pos": num and math.isfinite(v) and v > 0,
+            "count": isinstance(v, int) and not isinstance(v, bool) and v >= 1,
+            "nonneg_int": isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+            "unit": num and 0 <= v < 1,
+            "weights": (num and math.isfinite(v) and v >= 0) or (
+                isinstance(v, list) and len(v) == 6 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                            and math.isfinite(x) and x >= 0 for x in v)),
+        }.get(kind, v in kind if isinstance(kind, tuple) else False)
+        if not ok:
+            expect = {
+                "str": "a non-empty string", "pos": "a positive number", "count": "a whole number >= 1",
+                "nonneg_int": "a whole number >= 0", "unit": "a number in [0, 1)",
+                "weights": "a number >= 0 or a list of 6 (N/m, N/rad)",
+            }.get(kind, f"one of {list(kind) if isinstance(kind, tuple) else kind}")
+            pb.add(f"tune.{key}", f"expected {expect}, got {v!r}")
+        out[key] = v
+    if pb:
+        raise pb.error()
+    return out
+
+
+def load_recipe(path) -> dict:
+    """A tuning recipe: TOML with a [tune] table of RECIPE fields (missing ones keep defaults)."""
+    from coopctl.scenario import read_toml
+
+    doc = read_toml(Path(path), "recipe")
+    extra = [k for k in doc if k != "tune"]
+    if extra or not isinstance(doc.get("tune"), dict):
+        raise ConfigError([(str(path), extra[0] if extra else "tune", "expected a single [tune] table")])
+    values = check_recipe(doc["tune"], str(path))
+    scen = values.get("scenario")
+    if scen and not Path(scen).is_absolute() and (Path(path).parent / scen).is_file():
+        values["scenario"] = str(Path(path).parent / scen)
+    return values
