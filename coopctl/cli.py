@@ -287,7 +287,8 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     problem = tn.Problem(sc, keys, weights, settings)
     theta0 = tn.encode(rollout.cast(start_gains), sel)
     opt = tn.optimizer(opts["lr"], opts["clip"])
-    meta = {k: (v if not isinstance(v, list) else tuple(v)) for k, v in opts.items()} | {
+    free = ("steps", "eval_seeds", "checkpoint_every")  # may change between a run and its resume
+    meta = {k: (v if not isinstance(v, list) else tuple(v)) for k, v in opts.items() if k not in free} | {
         "init": repr(np.stack(start_gains).tolist()), "scenario_file": sc.source}
     ckpt = out / "checkpoint.npz"
     theta, opt_state, history, start = theta0, None, [], 0

@@ -139,7 +139,7 @@ def run(problem: Problem, theta: Theta, steps: int, opt: optax.GradientTransform
     history = []
     for k in range(start, steps):
         val, g, _ = value_and_grad(problem, theta)
-        gnorm = float(optax.global_norm(g))
+        gnorm = float(jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(g))))
         rec = Record(k, float(val), gnorm, jax.tree.map(np.asarray, decode(theta, sel, template)))
         if np.isfinite(gnorm) and np.isfinite(rec.loss):
             theta, opt_state = update(g, opt_state, theta)

@@ -1,0 +1,105 @@
+"""Gradients of the objective (finite differences in float64, the three modes), tuning, resume."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import coopctl
+from coopctl import loss, rollout, tune
+
+DUR = 0.3  # 300 steps, noise on: long enough that every gain matters
+
+
+@pytest.fixture(scope="module")
+def f64():
+    with jax.enable_x64(True):
+        sc = coopctl.load_scenario("peel_off")
+        keys = jax.random.split(jax.random.key(5), 2)
+        theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
+        yield sc, keys, theta
+
+
+def grad_of(sc, keys, theta, **kw):
+    pb = tune.Problem(sc, keys, settings=tune.Settings(duration=DUR, **kw))
+    return tune.value_and_grad(pb, theta)
+
+
+def test_reverse_gradient_matches_central_differences(f64):
+    sc, keys, theta = f64
+    with jax.enable_x64(True):
+        val, g, _ = grad_of(sc, keys, theta)
+        flat, unravel = jax.flatten_util.ravel_pytree(theta)
+        gflat = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
+        f = jax.jit(lambda x: tune.objective_at(tune.Settings(duration=DUR), sc, keys, loss.default_weights(sc), unravel(x))[0])
+        np.testing.assert_allclose(f(flat), val, rtol=1e-12)
+        sel = np.asarray(sc.params.plan.selection) > 0.5
+        active = np.concatenate([np.ones(12, bool), sel])  # K on force axes is not a parameter
+
+        def central(i, h):
+            e = np.zeros_like(gflat)
+            e[i] = h
+            return (float(f(flat + e)) - float(f(flat - e))) / (2 * h)
+
+        fd = np.zeros_like(gflat)
+        for i in np.nonzero(active)[0]:  # Richardson-extrapolated central differences, O(h^4)
+            fd[i] = (4 * central(i, 1e-4) - central(i, 2e-4)) / 3
+        assert np.all(gflat[~active] == 0)
+        rel = np.abs(gflat[active] - fd[active]) / np.abs(fd[active])
+        assert rel.max() < 1e-4, (rel, gflat, fd)
+        assert np.abs(fd[active]).min() > 1e-5  # every gain matters on this horizon
+
+
+def test_gradient_modes_agree(f64):
+    sc, keys, theta = f64
+    with jax.enable_x64(True):
+        v_r, g_r, _ = grad_of(sc, keys, theta)
+        v_f, g_f, _ = grad_of(sc, keys, theta, grad="forward")
+        v_t, g_t, _ = grad_of(sc, keys, theta, grad="truncated", window=1000)  # window >= horizon: exact
+        v_s, g_s, _ = grad_of(sc, keys, theta, grad="truncated", window=50)
+        flat = lambda g: np.asarray(jax.flatten_util.ravel_pytree(g)[0])
+        np.testing.assert_allclose(v_f, v_r, rtol=1e-12)
+        np.testing.assert_allclose(flat(g_f), flat(g_r), rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(flat(g_t), flat(g_r), rtol=1e-10, atol=1e-12)
+        a, b = flat(g_s), flat(g_r)
+        assert not np.allclose(a, b)  # truncation changes the gradient ...
+        assert a @ b / np.linalg.norm(a) / np.linalg.norm(b) > 0.5  # ... but not its direction
+
+
+def test_diverged_samples_are_flagged_and_never_poison_the_mean(scenario):
+    g = rollout.cast(scenario.gains)
+    bad = g._replace(M=g.M.at[1].set(1e-4))  # depth axis far too light for dt
+    gains = jax.tree.map(lambda a, b: jnp.stack([a, b]), g, bad)
+    keys = jax.random.split(jax.random.key(0), 2)
+    m = loss.metrics(scenario, gains, keys, duration=0.2)
+    assert not m.diverged[0].any() and m.diverged[1].all()
+    assert np.all(np.isfinite(np.asarray(m.objective)))
+    j = loss.objective(scenario, gains, keys, duration=0.2)
+    assert np.isfinite(j[0]) and np.isnan(j[1])
+    # a gradient through a batch that mixes both stays finite
+    mix = lambda d: loss.reduce(loss.Metrics(*(x.reshape(-1) for x in loss.metrics(
+        scenario, gains._replace(D=gains.D * d), keys, duration=0.2))))
+    assert np.isfinite(float(jax.grad(mix)(1.0)))
+
+
+def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
+    keys = jax.random.split(jax.random.key(1), 2)
+    pb = tune.Problem(scenario, keys, settings=tune.Settings(duration=0.3))
+    theta0 = tune.encode(rollout.cast(scenario.gains), scenario.params.plan.selection)
+    opt = tune.optimizer(0.05, 1.0)
+    theta4, _, hist = tune.run(pb, theta0, 4, opt)
+    losses = [r.loss for r in hist]
+    assert losses[-1] < losses[0] and all(b < a for a, b in zip(losses, losses[1:]))
+    final = float(tune.value_and_grad(pb, theta4)[0])
+    assert final < losses[0]
+    # interrupted after 2 steps, resumed from the checkpoint
+    theta2, st2, hist2 = tune.run(pb, theta0, 2, opt)
+    ck = tmp_path / "ck.npz"
+    tune.save_checkpoint(ck, 2, theta2, st2, hist2, {"a": 1})
+    start, th, st, h = tune.load_checkpoint(ck, theta0, opt, {"a": 1})
+    assert start == 2 and len(h) == 2
+    theta_r, _, _ = tune.run(pb, th, 4, opt, opt_state=st, start=start)
+    for a, b in zip(theta_r, theta4):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(coopctl.ConfigError):
+        tune.load_checkpoint(ck, theta0, opt, {"a": 2})
