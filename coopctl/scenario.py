@@ -343,13 +343,38 @@ def check_gains(pb, gains, prefix="gains"):
             pb.add(f"{prefix}.{name}", f"expected every axis >= 0 (x y z rx ry rz), got {g.tolist()}")
 
 
+def _merged(path: Path, seen=()) -> dict:
+    """The TOML document, with `extends = "base.toml"` (a path beside it or a bundled name) merged
+    under it table by table; the base's relative `scene.mjcf` stays relative to the base."""
+    doc = read_toml(path, "scenario")
+    base_name = doc.pop("extends", None)
+    if base_name is None:
+        return doc
+    if not isinstance(base_name, str) or not base_name:
+        raise ConfigError([(str(path), "extends", f"expected the name or path of a scenario, got {base_name!r}")])
+    near = path.parent / base_name
+    base_path = near if near.is_file() else resolve(base_name)
+    if base_path.resolve() in seen or base_path.resolve() == path.resolve():
+        raise ConfigError([(str(path), "extends", f"{base_name!r} extends itself")])
+    base = _merged(base_path, seen + (path.resolve(),))
+    if isinstance(base.get("scene"), dict) and "mjcf" in base["scene"]:
+        base["scene"]["mjcf"] = str((base_path.parent / base["scene"]["mjcf"]).resolve())
+    for sec, table in doc.items():
+        if isinstance(table, dict) and isinstance(base.get(sec), dict):
+            base[sec] = {**base[sec], **table}
+        else:
+            base[sec] = table
+    return base
+
+
 def load_scenario(name_or_path) -> Scenario:
     """Load and validate a scenario TOML (a path, or a bundled name such as `peel_off`).
 
+    A scenario may start with `extends = "peel_off"` and give only the fields it changes.
     Raises `ConfigError` listing every problem, each naming the file and the field.
     """
     path = resolve(name_or_path)
-    doc = read_toml(path, "scenario")
+    doc = _merged(path)
     pb = Problems(str(path))
     v = _check_fields(pb, doc)
     if pb:

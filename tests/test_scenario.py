@@ -111,3 +111,19 @@ def test_unreadable_files(tmp_path):
     bad.write_text("")
     assert {"scene", "arms", "gains"} <= {k for _, k, _ in problems(bad)}
     assert "bundled" in problems(tmp_path / "nope.toml")[0][2]
+
+
+def test_extends_merges_tables_and_keeps_the_base_scene(tmp_path):
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "peel_off"\n[schedule]\nforce = 50.0\n')
+    sc = coopctl.load_scenario(child)
+    assert float(sc.params.plan.force) == 50.0
+    assert float(sc.params.plan.pass_length) == 2.0  # the base's
+    np.testing.assert_allclose(sc.params.plan.selection, [0, 1, 0, 1, 1, 1])
+    assert sc.n_arms == 3
+    loop = tmp_path / "loop.toml"
+    loop.write_text('extends = "loop.toml"\n')
+    assert "extends itself" in problems(loop)[0][2]
+    bad = tmp_path / "bad.toml"
+    bad.write_text('extends = "peel_off"\n[schedule]\nforce = -1.0\n')
+    assert any(k == "schedule.force" for _, k, _ in problems(bad))
