@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from coopctl import grasp, quat
+from coopctl import grasp, linalg, quat
 
 
 class Body(NamedTuple):
@@ -62,24 +62,24 @@ def _blockdiag(a, b):
     )
 
 
-def to_world(mat, q):
+def to_world(mat, q, ops=linalg.FUSED):
     """A (..., 6, 6) matrix given in a frame with orientation q, expressed in the world frame."""
     r = quat.to_matrix(q)
     rb = _blockdiag(r, r)
-    return rb @ mat @ jnp.swapaxes(rb, -1, -2)
+    return ops.mm(ops.mm(rb, mat), jnp.swapaxes(rb, -1, -2))
 
 
-def mass_matrix(body, q):
+def mass_matrix(body, q, ops=linalg.FUSED):
     """M_o = diag(m I, R J R^T) (6, 6) at the COM, world frame."""
     r = quat.to_matrix(q)
     eye = jnp.eye(3, dtype=body.inertia.dtype)
-    return _blockdiag(body.mass * eye, r @ body.inertia @ r.T)
+    return _blockdiag(body.mass * eye, ops.mm(ops.mm(r, body.inertia), r.T))
 
 
-def bias(body, q, omega):
+def bias(body, q, omega, ops=linalg.FUSED):
     """c_o = (0, omega x (R J R^T omega)): gyroscopic wrench (6,)."""
     r = quat.to_matrix(q)
-    jw = r @ (body.inertia @ (r.T @ omega))
+    jw = ops.mv(r, ops.mv(body.inertia, ops.mv(r.T, omega)))
     return jnp.concatenate([jnp.zeros_like(omega), jnp.cross(omega, jw)])
 
 
@@ -95,7 +95,7 @@ def arm_targets(body, ref, accel, wrench):
     return ArmTargets(p, q, nu, a, wrench)
 
 
-def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=None):
+def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=None, ops=linalg.FUSED):
     """Solve the object and arm impedances together.
 
     Args:
@@ -103,6 +103,7 @@ def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=N
       state: `ObjectState`; targets: `ArmTargets`.
       h_env: (6,) wrench the tool exerts on the environment, about the tool point, world.
       h_obj: (6,) object-model disturbance h~_o at the COM; h_arm: (N, 6) arm errors h~_i.
+      ops: `linalg.FUSED` (elementwise kernels) or `linalg.REFERENCE` (einsum and LAPACK).
     Returns:
       (a_o (6,) at the COM, h (N, 6) arm wrenches about the grasp points), world frame.
     """
@@ -112,8 +113,8 @@ def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=N
     r_t = quat.rotate(q, body.tool_pos)
     b = grasp.accel_at(r, jnp.zeros_like(nu), omega)  # (omega x (omega x r_i), 0)
     e = jnp.concatenate([p_i - targets.pos, quat.error(q_i, targets.quat)], -1)
-    mw, dw, kw = (to_world(x, q_i) for x in arms)
-    mv = lambda m, v: jnp.einsum("...ij,...j->...i", m, v)
+    mw, dw, kw = (to_world(x, q_i, ops) for x in arms)
+    mv = ops.mv
     known = (
         targets.wrench
         - mv(mw, b - targets.accel)
@@ -123,16 +124,16 @@ def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=N
     if h_arm is not None:
         known = known + h_arm
     tmap = grasp.twist_map(r)  # (N, 6, 6)
-    hmat = mass_matrix(body, q) + jnp.sum(jnp.swapaxes(tmap, -1, -2) @ mw @ tmap, 0)
+    hmat = mass_matrix(body, q, ops) + jnp.sum(ops.mm(ops.mm(jnp.swapaxes(tmap, -1, -2), mw), tmap), 0)
     rhs = (
         jnp.sum(grasp.wrench_to_origin(r, known), 0)
         - grasp.wrench_to_origin(r_t, h_env)
         + gravity_wrench(body, gravity)
-        - bias(body, q, omega)
+        - bias(body, q, omega, ops)
     )
     if h_obj is not None:
         rhs = rhs + h_obj
-    a_o = jnp.linalg.solve(hmat, rhs)
+    a_o = ops.solve6(hmat, rhs)
     h = known - mv(mw, grasp.twist_at(r, a_o))
     return a_o, h
 

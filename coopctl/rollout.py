@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from coopctl import allocation, dynamics, environment, grasp, hic, noise, quat, schedule
+from coopctl import allocation, dynamics, environment, grasp, hic, linalg, noise, quat, schedule
 from coopctl.errors import ConfigError
 
 FEEDBACK = ("measured", "reference")
@@ -32,6 +32,7 @@ class Config:
     schedule: str = "raster"
     feedback: str = "measured"
     noise: bool = True
+    impl: str = "fused"  # "fused" (elementwise kernels) or "reference" (einsum and LAPACK)
 
     @property
     def noise_hold(self) -> int:
@@ -105,6 +106,7 @@ def init(params):
 def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     """One closed-loop step: returns (next state, this step's `Log` row)."""
     n = params.plant.grasp_pos.shape[0]
+    ops = linalg.IMPLS[cfg.impl]
     dt = jnp.asarray(cfg.dt, params.gravity.dtype)
     meas = state.plant  # exact measurement
     # Environment on the true tool; the sensor reads it with noise.
@@ -127,20 +129,20 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     r_hat = quat.rotate(meas.quat, model.grasp_pos)
     r_t_hat = quat.rotate(meas.quat, model.tool_pos)
     h_obj_des = (
-        dynamics.mass_matrix(model, meas.quat) @ a_obj
-        + dynamics.bias(model, meas.quat, meas.twist[3:])
+        ops.mv(dynamics.mass_matrix(model, meas.quat, ops), a_obj)
+        + dynamics.bias(model, meas.quat, meas.twist[3:], ops)
         - dynamics.gravity_wrench(model, params.gravity)
         + grasp.wrench_to_origin(r_t_hat, h_meas)
     )
-    h_des = allocation.split(r_hat, h_obj_des)
+    h_des = allocation.split(r_hat, h_obj_des, ops)
     # Arm references from the reference object (eq. 24), then the plant.
     targets = dynamics.arm_targets(model, state.ref, a_obj, h_des)
     h_env = _to_world(params, h_env_c)
     a_plant, h_arm_out = dynamics.acceleration(
-        params.plant, params.arms, params.gravity, state.plant, targets, h_env, h_obj, h_arm
+        params.plant, params.arms, params.gravity, state.plant, targets, h_env, h_obj, h_arm, ops
     )
     r_true = quat.rotate(state.plant.quat, params.plant.grasp_pos)
-    f_int, t_int = allocation.internal_norms(r_true, h_arm_out)
+    f_int, t_int = allocation.internal_norms(r_true, h_arm_out, ops)
     plant = dynamics.integrate(state.plant, a_plant, dt)
     ref = dynamics.integrate(state.ref, a_obj, dt)
     new_pos_c = tool_in_surface(params, params.model, plant)[0]

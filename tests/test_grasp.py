@@ -46,3 +46,17 @@ def test_internal_wrench():
     np.testing.assert_allclose(allocation.internal(r2, squeeze), squeeze, atol=1e-5)
     f, t = allocation.internal_norms(r2, squeeze)
     np.testing.assert_allclose([f, t], [np.sqrt(50.0), 0.0], atol=1e-5)
+
+
+def test_fused_linear_algebra_matches_lapack():
+    from coopctl import linalg
+
+    for n in (2, 3, 6):
+        r = offsets(n)
+        h = jnp.asarray(rng.normal(size=(4, 6)))
+        gram = grasp.gram(r)
+        np.testing.assert_allclose(linalg.solve6(gram, h), jnp.linalg.solve(gram, h.T).T, rtol=2e-4, atol=1e-5)
+    a = jnp.asarray(rng.normal(size=(5, 3, 3)))
+    np.testing.assert_allclose(linalg.inv3(a) @ a, np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-4)
+    b = jnp.asarray(rng.normal(size=(5, 3, 3)))
+    np.testing.assert_allclose(linalg.mm(a, b), a @ b, rtol=1e-5, atol=1e-5)

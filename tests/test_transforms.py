@@ -51,3 +51,14 @@ def test_chunked_progress_and_log_every(scenario):
     assert thin.t.shape == (100,)
     np.testing.assert_allclose(thin.obj_pos, whole.obj_pos[::4], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(thin.t, whole.t[::4], atol=1e-6)
+
+
+def test_fused_kernels_match_the_reference_path(scenario):
+    import dataclasses
+
+    ref = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, impl="reference"))
+    a = coopctl.simulate(scenario, key=jax.random.key(2), duration=1.0)
+    b = coopctl.simulate(ref, key=jax.random.key(2), duration=1.0)
+    for name in ("obj_pos", "tool_pos_c", "obj_twist"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-4, atol=2e-5)
+    np.testing.assert_allclose(a.arm_wrench, b.arm_wrench, rtol=1e-3, atol=2e-3)
