@@ -50,7 +50,34 @@ def main(ctx, x64, debug):
         jax.config.update("jax_enable_x64", True)
 
 
+class _Lines:
+    """Progress as plain lines, for logs (no terminal): one per update, at most every 5 s."""
+
+    def __init__(self):
+        self.tasks = {}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, description, total, completed=0, info=""):
+        self.tasks[0] = dict(description=description, total=total, completed=completed, t0=time.perf_counter(), last=0.0)
+        return 0
+
+    def update(self, task, completed=None, advance=None, info=""):
+        t = self.tasks[task]
+        t["completed"] = completed if completed is not None else t["completed"] + (advance or 0)
+        now = time.perf_counter() - t["t0"]
+        if now - t["last"] >= 5.0 or t["completed"] >= t["total"]:
+            t["last"] = now
+            err.print(f"{t['description']}: {t['completed']}/{t['total']} {info} [{now:.0f} s]", highlight=False)
+
+
 def _progress():
+    if not err.is_terminal:
+        return _Lines()
     return Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
         TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=False,

@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from coopctl import allocation, dynamics, environment, grasp, hic, linalg, noise, quat, schedule
 from coopctl.errors import ConfigError
@@ -235,13 +236,30 @@ def n_steps_of(scenario, duration=None) -> int:
     return n
 
 
+def _check_gains(gains) -> None:
+    """Validate concrete gains at the API boundary (traced ones are the caller's business)."""
+    from coopctl.errors import Problems
+    from coopctl.scenario import check_gains
+
+    try:
+        concrete = [np.asarray(g, np.float64) for g in gains]
+    except jax.errors.TracerArrayConversionError:
+        return
+    if any(g.shape != (6,) for g in concrete):
+        raise ConfigError([("simulate", "gains", f"expected M, D, K of shape (6,), got {[g.shape for g in concrete]}")])
+    pb = Problems("simulate")
+    check_gains(pb, concrete)
+    if pb:
+        raise pb.error()
+
+
 def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_every=1, progress=None):
     """Run one closed-loop rollout of a scenario and log it.
 
     Args:
       scenario: a `Scenario` (see `load_scenario`).
       gains: `Gains` of (6,) diagonals in {C}; default the scenario's.
-      key: a JAX PRNG key for the noise; default `jax.random.key(0)`.
+      key: a JAX PRNG key (or an int seed) for the noise; default `jax.random.key(0)`.
       duration: seconds (default the scenario's); noise: False turns every noise source off.
       log_every: keep every k-th step; progress: optional callable(steps_done, n_steps),
         which makes the run go in jitted chunks and report between them.
@@ -253,8 +271,10 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
         raise ConfigError([("simulate", "log_every", f"expected a positive divisor of the step count {n}, got {log_every!r}")])
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
     params = cast(scenario.params)
-    gains = cast(hic.Gains(*(scenario.gains if gains is None else gains)))
-    key = jax.random.key(0) if key is None else key
+    gains = hic.Gains(*(scenario.gains if gains is None else gains))
+    _check_gains(gains)
+    gains = cast(gains)
+    key = jax.random.key(0) if key is None else jax.random.key(key) if isinstance(key, int) else key
     state = init(params)
     if progress is None:
         _, log = _run(cfg, params, gains, key, state, n, log_every)

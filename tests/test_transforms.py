@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import coopctl
 from coopctl import rollout
@@ -62,3 +63,16 @@ def test_fused_kernels_match_the_reference_path(scenario):
     for name in ("obj_pos", "tool_pos_c", "obj_twist"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-4, atol=2e-5)
     np.testing.assert_allclose(a.arm_wrench, b.arm_wrench, rtol=1e-3, atol=2e-3)
+
+
+def test_simulate_validates_its_arguments(scenario):
+    g = scenario.gains
+    with pytest.raises(coopctl.ConfigError, match="gains.D"):
+        coopctl.simulate(scenario, g._replace(D=-g.D), duration=0.01)
+    with pytest.raises(coopctl.ConfigError, match="duration"):
+        coopctl.simulate(scenario, duration=-1.0)
+    with pytest.raises(coopctl.ConfigError, match="log_every"):
+        coopctl.simulate(scenario, duration=0.01, log_every=3)
+    a = coopctl.simulate(scenario, key=7, duration=0.01)
+    b = coopctl.simulate(scenario, key=jax.random.key(7), duration=0.01)
+    np.testing.assert_array_equal(a.wrench_env_meas_c, b.wrench_env_meas_c)
