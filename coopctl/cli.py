@@ -252,11 +252,12 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     files.save_json(out / "summary.json", summary)
     order = sorted(range(b), key=lambda i: (stats[i].diverged > 0, np.nan_to_num(stats[i].objective_mean, nan=np.inf)))
     t = Table(title=f"sweep of {sc.name}: best of {b} gain sets ({seeds} seeds, {n * sc.config.dt:g} s)")
-    for col in ("#", *[r.name for r in ranges][:6], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged"):
+    shown = ranges if len(ranges) <= 3 else []  # more gains than that: see results.csv
+    for col in ("#", *[r.name for r in shown], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged"):
         t.add_column(col, justify="right")
     for i in order[:10]:
         r = stats[i]
-        vals = [f"{gain_sets[i][sw._index(x.name)]:.4g}" for x in ranges][:6]
+        vals = [f"{gain_sets[i][sw._index(x.name)]:.4g}" for x in shown]
         t.add_row(str(i), *vals, f"{r.objective_mean:.4g}", f"{r.objective_std:.3g}", f"{r.objective_cvar:.4g}",
                   f"{r.rms_force_error:.4g}", f"{1e3 * r.rms_depth_error:.3g}", f"{r.diverged}/{r.seeds}")
     console.print(t)

@@ -119,11 +119,12 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
                        color="r", label="diverged")
             ax.legend(fontsize=7)
         ax.set(xlabel=r.name, ylabel="objective J", xscale="log" if r.log else "linear")
+        ax.xaxis.set_minor_formatter(plt.NullFormatter())
         ax.grid(alpha=0.3)
     for ax in list(axs.flat)[n:]:
         ax.set_visible(False)
     fig.suptitle("objective (mean over seeds) against each swept gain")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     written = [outdir / "objective_vs_gains.png"]
     save(fig, written[0])
     plt.close(fig)
