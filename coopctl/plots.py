@@ -55,9 +55,9 @@ def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
         lambda ax: ax.plot(t, 1e3 * (p[:, 1] - depth)))
     for axis, i, nums in (("x", 0, ("09", "10")), ("z", 2, ("11", "12"))):
         def track(ax, i=i, axis=axis):
-            ax.plot(t, hm[:, i], color="0.8", lw=0.5, label=f"measured h_e,{axis}")
-            ax.plot(t, hd[:, i], label=f"desired h^d_{axis}")
-            ax.plot(t, he[:, i], label=f"true h_e,{axis}")
+            ax.plot(t, hm[:, i], color="0.85", lw=0.4, label=f"measured h_e,{axis}")
+            ax.plot(t, he[:, i], color="tab:orange", lw=0.6, alpha=0.8, label=f"true h_e,{axis}")
+            ax.plot(t, hd[:, i], color="k", lw=1.4, label=f"desired h^d_{axis}")
 
         one(f"fig{nums[0]}_force_{axis}.png", f"Fig. {int(nums[0])}: force tracking in {axis}", "force (N)", track)
         one(f"fig{nums[1]}_force_error_{axis}.png", f"Fig. {int(nums[1])}: force error in {axis}",

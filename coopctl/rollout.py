@@ -283,7 +283,7 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
         parts, done = [], 0
         while done < n:
             m = min(chunk, n - done)
-            state, part = _run(cfg, params, gains, key, state, m, log_every)
+            state, part = jax.block_until_ready(_run(cfg, params, gains, key, state, m, log_every))
             parts.append(part)
             done += m
             progress(done, n)
