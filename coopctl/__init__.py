@@ -7,16 +7,22 @@ differentiable functions; see docs/model.md for the model.
 from coopctl.dynamics import Arms, ArmTargets, Body, ObjectState
 from coopctl.environment import Material
 from coopctl.errors import ConfigError
+from coopctl.gainfile import load_gains, save_gains
 from coopctl.hic import Gains
+from coopctl.loss import Metrics, objective
 from coopctl.noise import Power
 from coopctl.rollout import Config, Log, Params, State, Trajectory, init, run, simulate, step
 from coopctl.scenario import Scenario, default_gains, load_scenario
 from coopctl.schedule import Phase, Plan
+from coopctl.tune import Theta
+
+from coopctl import loss, sweep, tune  # noqa: E402  (submodules as attributes)
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Arms", "ArmTargets", "Body", "Config", "ConfigError", "Gains", "Log", "Material",
-    "ObjectState", "Params", "Phase", "Plan", "Power", "Scenario", "State", "Trajectory",
-    "default_gains", "init", "load_scenario", "run", "simulate", "step", "__version__",
+    "Arms", "ArmTargets", "Body", "Config", "ConfigError", "Gains", "Log", "Material", "Metrics",
+    "ObjectState", "Params", "Phase", "Plan", "Power", "Scenario", "State", "Theta", "Trajectory",
+    "default_gains", "init", "load_gains", "load_scenario", "objective", "run", "save_gains",
+    "simulate", "step", "__version__",
 ]
