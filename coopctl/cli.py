@@ -367,5 +367,211 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     err.print(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png in {out}/")
 
 
+def _distributed(coordinator, num_processes, process_id):
+    """Join a `jax.distributed` run (before any JAX computation); on CPU, collectives go through gloo."""
+    given = [x is not None for x in (coordinator, num_processes, process_id)]
+    if not any(given):
+        return
+    if not all(given):
+        raise ConfigError([("montecarlo", "--coordinator/--num-processes/--process-id", "give all three or none")])
+    if not 0 <= process_id < num_processes:
+        raise ConfigError([("montecarlo", "--process-id", f"expected 0 <= id < {num_processes}, got {process_id}")])
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id)
+
+
+def _gain_sets(files_):
+    """[(label, Gains)] from --gains files (labels: file stems, made unique)."""
+    from coopctl import gainfile
+
+    out = []
+    for f in files_:
+        label = Path(f).stem
+        while label in [x for x, _ in out]:
+            label += "'"
+        out.append((label, gainfile.load_gains(f)))
+    return out
+
+
+@main.command()
+@click.argument("scenario", required=False)
+@click.option("--study", "study_file", required=True, type=click.Path(dir_okay=False), help="Study TOML (see tuning/).")
+@click.option("--samples", type=click.IntRange(min=1), help="Samples (default: the study's).")
+@click.option("--gains", "gains_files", multiple=True, type=click.Path(dir_okay=False),
+              help="Gains TOML; repeat to compare gain sets on the same samples (default: the scenario's).")
+@click.option("--chunk", type=click.IntRange(min=1), help="Samples per batch (default: the study's); each chunk is saved.")
+@click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/montecarlo].")
+@click.option("--resume", is_flag=True, help="Keep the finished chunks in --out and run the rest.")
+@click.option("--worst", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Re-run the K worst samples (by J) with full logs: worst/sample_I.npz and figures.")
+@click.option("--coordinator", help="jax.distributed: host:port of process 0 (with --num-processes, --process-id).")
+@click.option("--num-processes", type=click.IntRange(min=1), help="jax.distributed: number of processes.")
+@click.option("--process-id", type=click.IntRange(min=0), help="jax.distributed: this process's rank.")
+@_guard
+def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, worst, coordinator, num_processes,
+               process_id):
+    """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
+    _distributed(coordinator, num_processes, process_id)
+    import dataclasses
+    import hashlib
+    import json
+
+    import jax
+    import numpy as np
+
+    from coopctl import files, hic, loss, montecarlo as mc, plots as figs, rollout, scenario as scn, study
+
+    sc = scn.load_scenario(scenario or study.scenario_of(study_file))
+    st = study.load(study_file, sc.n_arms)
+    st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk)
+    rollout.n_steps_of(sc, st.duration)
+    sets = _gain_sets(gains_files) or [("scenario", sc.gains)]
+    labels = [x for x, _ in sets]
+    gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in sets]) for f in hic.Gains._fields))
+    lead = jax.process_index() == 0
+    out = Path(out or Path("runs") / sc.name / "montecarlo")
+    sha = lambda p: hashlib.sha256(Path(p).read_bytes()).hexdigest()
+    meta = {"study": {k: v for k, v in st._asdict().items() if k not in ("source",)}, "study_file": sha(study_file),
+            "scenario": sc.source, "scenario_file": sha(sc.source), "gains": {l: np.stack(g).tolist() for l, g in sets},
+            "dtype": str(rollout.float_dtype())}
+    meta = json.loads(json.dumps(meta, default=list))
+    n, c = st.samples, min(st.chunk, st.samples)
+    n_chunks = -(-n // c)
+    chunks = out / "chunks"
+    if resume:
+        try:
+            old = json.loads((out / "meta.json").read_text())
+        except (OSError, ValueError):
+            raise ConfigError([(str(out / "meta.json"), "--resume", "no readable study in --out to resume")]) from None
+        if old != meta:
+            diff = sorted(k for k in meta if old.get(k) != meta[k])
+            raise ConfigError([(str(out / "meta.json"), "--resume", f"the study in --out differs from this one in {diff}")])
+    elif lead:
+        for f in chunks.glob("chunk_*.npz") if chunks.is_dir() else ():
+            f.unlink()
+        files.save_json(out / "meta.json", meta)
+    if lead:  # temporary files of a killed run
+        for f in chunks.glob(".chunk_*.tmp") if chunks.is_dir() else ():
+            f.unlink()
+    steps = rollout.n_steps_of(sc, st.duration)
+    if lead:
+        err.print(f"{n:,} samples x {len(sets)} gain set(s) x {steps:,} steps in {n_chunks} chunk(s) of {c}, "
+                  f"on {jax.device_count()} device(s), {jax.process_count()} process(es)")
+    t0 = time.perf_counter()
+    with (_progress() if lead else _Quiet()) as bar:
+        task = bar.add_task("montecarlo", total=n, info="compiling")
+        todo = []
+        vals, mets = [None] * n_chunks, [None] * n_chunks
+        for k in range(n_chunks):
+            idx = np.arange(k * c, min(n, (k + 1) * c))
+            path = chunks / f"chunk_{k:05d}.npz"
+            if resume and path.is_file():
+                with np.load(path) as z:
+                    if np.array_equal(z["index"], idx):
+                        vals[k] = {d.name: z[f"v_{d.name}"] for d in st.draws}
+                        mets[k] = loss.Metrics(*(z[f"m_{f}"] for f in loss.Metrics._fields))
+                        bar.update(task, advance=len(idx), info="resumed")
+                        continue
+            todo.append((k, idx))
+        group = jax.device_count()  # one chunk a device per call
+        done = 0
+        for start in range(0, len(todo), group):
+            part = todo[start:start + group]
+            for (k, idx), (v, m) in zip(part, mc.run_blocks(sc, st._replace(chunk=c), gains, [x for _, x in part])):
+                m = loss.Metrics(*m)
+                if lead:
+                    files.save_npz(chunks / f"chunk_{k:05d}.npz", {"index": idx, **{f"v_{a}": b for a, b in v.items()},
+                                                                   **{f"m_{a}": b for a, b in m._asdict().items()}})
+                vals[k], mets[k] = v, m
+                done += len(idx)
+            rate = done * steps * len(sets) / (time.perf_counter() - t0)
+            bar.update(task, advance=sum(len(x) for _, x in part),
+                       info=f"chunk {part[-1][0] + 1}/{n_chunks}, {rate:.3g} sample-steps/s")
+    if not lead:
+        return
+    names = study.columns(st.draws, sc.n_arms)
+    table = (np.concatenate([np.concatenate([v[d.name].reshape(len(v[d.name]), -1) for d in st.draws], 1) for v in vals])
+             if st.draws else np.zeros((n, 0)))
+    met = loss.Metrics(*(np.concatenate(x) for x in zip(*mets)))  # leaves (S, G)
+    by = {l: loss.Metrics(*(x[:, j] for x in met)) for j, l in enumerate(labels)}
+    per = {l: {"metrics": mc.metric_stats(m), "failures": mc.failures(m, st.limits)} for l, m in by.items()}
+    base = labels[0]
+    summary = {"samples": n, "study": str(study_file), "scenario": sc.source, "gains": labels, "limits": st.limits,
+               "metrics": per[base]["metrics"], "failures": per[base]["failures"],
+               "sensitivity": mc.sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}
+    if len(labels) > 1:
+        summary["by_gains"] = per
+        summary["paired"] = {f"{l} - {base}": mc.paired(by[base], by[l], st.limits) for l in labels[1:]}
+    files.save_json(out / "summary.json", summary)
+    suffix = (lambda l: "") if len(labels) == 1 else (lambda l: f"@{l}")
+    header = ["index", *names, *[f"{f}{suffix(l)}" for l in labels for f in loss.Metrics._fields]]
+    idx_all = np.arange(n)
+    cols = [idx_all[:, None], table] + [np.stack([np.asarray(getattr(by[l], f), np.float64) for f in loss.Metrics._fields], 1)
+                                        for l in labels]
+    rows = np.concatenate(cols, 1)
+    int_cols = {0} | {len(names) + 1 + j * 5 + 4 for j in range(len(labels))}
+    _write_csv(out / "samples.csv", header,
+               ([int(x) if i in int_cols else repr(float(x)) for i, x in enumerate(r)] for r in rows))
+    written = ["samples.csv", "summary.json"]
+    written += [p.name for p in figs.montecarlo_figures(by, st.limits, summary["sensitivity"], out)]
+    _print_study(per, labels, summary.get("paired", {}), st.limits)
+    if worst:
+        j_all = np.where(np.asarray(by[base].diverged, bool), np.inf, np.asarray(by[base].objective))
+        for i in np.argsort(-np.nan_to_num(j_all, nan=np.inf), kind="stable")[:worst]:
+            params, key, _ = mc.sample_params(sc, st, int(i))
+            one = dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, noise=st.noise))
+            g = hic.Gains(*(np.asarray(x[0]) for x in gains))
+            traj = rollout.simulate(one, g, key, duration=st.duration, noise=st.noise)
+            files.save_npz(out / "worst" / f"sample_{i}.npz", traj._asdict())
+            figs.figures(traj, float(sc.params.plan.pos[1]), out / "worst" / f"sample_{i}")
+            written.append(f"worst/sample_{i}.npz")
+    div = int(np.sum(by[base].diverged))
+    if div:
+        err.print(f"[yellow]{div} sample(s) diverged: counted as failures, left out of the metric statistics[/]")
+    err.print(f"{n:,} samples in {time.perf_counter() - t0:.1f} s; wrote {', '.join(written[:4])}"
+              f"{' ...' if len(written) > 4 else ''} in {out}/")
+
+
+class _Quiet(_Lines):
+    """No progress (the processes of a distributed run other than the first)."""
+
+    def update(self, task, completed=None, advance=None, info=""):
+        pass
+
+
+def _print_study(per, labels, paired, limits):
+    from coopctl import plots as figs
+
+    for l in labels:
+        t = Table(title=f"metrics{'' if len(labels) == 1 else f' ({l})'}, samples that did not diverge")
+        for col in ("metric", "mean", "95% CI of mean", "std", "q05", "q50", "q95"):
+            t.add_column(col, justify="right")
+        for name, d in per[l]["metrics"].items():
+            u, s = figs.MC_UNITS[name]
+            f = lambda x: f"{x * s:.4g}"
+            t.add_row(u, f(d["mean"]), f"[{f(d['mean_ci95'][0])}, {f(d['mean_ci95'][1])}]", f(d["std"]),
+                      f(d["q05"]), f(d["q50"]), f(d["q95"]))
+        console.print(t)
+        t = Table(title="failures (Wilson 95% interval)")
+        for col in ("kind", "limit", "count", "rate", "95% CI"):
+            t.add_column(col, justify="right")
+        for kind, d in per[l]["failures"].items():
+            t.add_row(kind, f"{limits[kind]:g}" if kind in limits else "-", f"{d['count']}/{d['n']}", f"{d['p']:.4g}",
+                      f"[{d['ci95'][0]:.4g}, {d['ci95'][1]:.4g}]")
+        console.print(t)
+    for name, d in paired.items():
+        t = Table(title=f"paired differences {name} (same samples)")
+        for col in ("metric", "mean diff", "95% CI", "fraction better"):
+            t.add_column(col, justify="right")
+        for m in ("objective", "rms_force", "rms_depth", "internal_max"):
+            u, s = figs.MC_UNITS[m]
+            x = d[m]
+            t.add_row(u, f"{x['mean'] * s:+.4g}", f"[{x['mean_ci95'][0] * s:+.4g}, {x['mean_ci95'][1] * s:+.4g}]",
+                      f"{x['p_better']:.3f}")
+        console.print(t)
+
+
 if __name__ == "__main__":
     main()

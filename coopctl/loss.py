@@ -64,18 +64,19 @@ def motion_error(plan, pos_c, quat_c):
     return jnp.concatenate([pos_c - plan.pos, quat.error(quat_c, plan.quat)], -1)
 
 
-def add(acc: Acc, plan, weights, row: rollout.Log) -> Acc:
-    """Add one logged step to the sums."""
+def add(acc: Acc, plan, weights, row: rollout.Log, on=True) -> Acc:
+    """Add one logged step to the sums (unless `on` is false: a step inside the settling time)."""
     sel = plan.selection > 0.5
     ferr = jnp.where(sel, 0.0, row.wrench_des_c - row.wrench_env_c)
     e = motion_error(plan, row.tool_pos_c, row.tool_quat_c)
     merr = jnp.where(sel, weights * e, 0.0)
+    w = jnp.asarray(on, acc.force_sq.dtype)
     return Acc(
-        acc.force_sq + jnp.sum(ferr * ferr),
-        acc.motion_sq + jnp.sum(merr * merr),
-        acc.depth_sq + e[1] * e[1],
-        jnp.maximum(acc.internal_max, row.internal_force),
-        acc.steps + 1,
+        acc.force_sq + w * jnp.sum(ferr * ferr),
+        acc.motion_sq + w * jnp.sum(merr * merr),
+        acc.depth_sq + w * (e[1] * e[1]),
+        jnp.where(on, jnp.maximum(acc.internal_max, row.internal_force), acc.internal_max),
+        acc.steps + jnp.asarray(on, jnp.int32),
         acc.diverged,
     )
 
@@ -106,12 +107,12 @@ def _bad(state: rollout.State, params) -> jax.Array:
     return ~finite | far | fast
 
 
-def guarded_step(cfg, params, gains, weights, key, carry):
-    """One step that adds to the sums and freezes a diverged sample."""
+def guarded_step(cfg, params, gains, weights, key, carry, skip=0):
+    """One step that adds to the sums (from step `skip` on) and freezes a diverged sample."""
     s, acc = carry
     s2, row = rollout.step(cfg, params, gains, s, key)
     dead = acc.diverged | _bad(s2, params)
-    acc2 = add(acc, params.plan, weights, row)
+    acc2 = add(acc, params.plan, weights, row, True if not skip else s.step >= skip)
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(dead, b, a), new, old)
     return keep(s2, s), keep(acc2, acc)._replace(diverged=dead)
 
@@ -123,9 +124,11 @@ def _segment_length(n: int) -> int:
     return min(divisors, key=lambda d: abs(d - root)) if divisors else max(1, round(root))
 
 
-def evaluate(cfg, params, gains, key, n_steps: int, weights, *, segment: int | None = None, window: int | None = None):
+def evaluate(cfg, params, gains, key, n_steps: int, weights, *, segment: int | None = None, window: int | None = None,
+             skip: int = 0):
     """Metrics of one rollout of `n_steps` from the initial state, without storing it.
 
+    The first `skip` steps (a settling time) run but are not counted in the metrics.
     The scan runs in checkpointed segments of `segment` steps (default ~sqrt(n_steps)), so a
     reverse-mode gradient keeps one state per segment plus one segment's residuals. With
     `window`, the gradient is stopped at the first segment start of every `window` steps
@@ -136,7 +139,7 @@ def evaluate(cfg, params, gains, key, n_steps: int, weights, *, segment: int | N
     carry = (state, zeros(params.gravity.dtype))
 
     def body(c, _):
-        return guarded_step(cfg, params, gains, weights, key, c), None
+        return guarded_step(cfg, params, gains, weights, key, c, skip), None
 
     def block(c, start, length):
         if window:

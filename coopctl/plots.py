@@ -179,3 +179,56 @@ def tuning_figures(history, before, after, outdir) -> list[Path]:
     save(fig, written[-1])
     plt.close(fig)
     return written
+
+
+MC_UNITS = {"objective": ("J", 1.0), "rms_force": ("RMS force error (N)", 1.0),
+            "rms_depth": ("RMS depth error (mm)", 1e3), "internal_max": ("max internal force (N)", 1.0)}
+
+
+def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir) -> list[Path]:
+    """Histogram and empirical CDF of each metric (one line per gain set, limits dashed), and a
+    heat map of Spearman correlations (drawn parameter against metric, first gain set).
+
+    metrics: {label: `loss.Metrics` of (S,)}; sens: {metric: {column: rho}}.
+    """
+    plt = _plt()
+    outdir = Path(outdir)
+    names = list(MC_UNITS)
+    fig, axs = plt.subplots(2, len(names), figsize=(4.0 * len(names), 6.4), squeeze=False)
+    for j, name in enumerate(names):
+        label_, scale = MC_UNITS[name]
+        for label, m in metrics.items():
+            x = np.asarray(getattr(m, name))[~np.asarray(m.diverged, bool)] * scale
+            x = x[np.isfinite(x)]
+            if not x.size:
+                continue
+            axs[0, j].hist(x, bins=min(60, max(10, int(np.sqrt(x.size)))), alpha=0.5, label=label)
+            axs[1, j].plot(np.sort(x), np.arange(1, x.size + 1) / x.size, label=label)
+        for ax in axs[:, j]:
+            if name in limits:
+                ax.axvline(limits[name] * scale, color="r", ls="--", lw=1, label="limit")
+            ax.grid(alpha=0.3)
+        axs[0, j].set(xlabel=label_, ylabel="samples")
+        axs[1, j].set(xlabel=label_, ylabel="fraction <= x", ylim=(0, 1))
+    axs[0, 0].legend(fontsize=7)
+    fig.suptitle("Monte Carlo study: distribution of each metric (diverged samples left out)")
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    written = [outdir / "metrics.png"]
+    save(fig, written[0])
+    plt.close(fig)
+    cols = list(next(iter(sens.values()), {}))  # the study's order
+    if cols:
+        z = np.array([[sens[m].get(c, np.nan) for m in names] for c in cols])
+        fig, ax = plt.subplots(figsize=(1.6 * len(names) + 3, 0.28 * len(cols) + 1.6))
+        im = ax.imshow(np.nan_to_num(z), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
+        for (r, c), v in np.ndenumerate(z):
+            ax.text(c, r, "-" if np.isnan(v) else f"{v:+.2f}", ha="center", va="center", fontsize=7)
+        ax.set_xticks(range(len(names)), names, fontsize=8)
+        ax.set_yticks(range(len(cols)), cols, fontsize=7)
+        fig.colorbar(im, ax=ax, label="Spearman rank correlation")
+        ax.set_title("sensitivity: drawn parameter against metric")
+        fig.tight_layout()
+        written.append(outdir / "sensitivity.png")
+        save(fig, written[-1])
+        plt.close(fig)
+    return written

@@ -54,6 +54,8 @@ class Params(NamedTuple):
     noise: noise.Power
     plan: schedule.Plan
     init: dynamics.ObjectState
+    sensor_bias: jax.Array  # (6,) constant wrench-sensor bias, {C}, N and N m
+    meas_offset: jax.Array  # (3,) measured point from the plant COM, {O}, m (a COM error)
 
 
 class State(NamedTuple):
@@ -98,10 +100,19 @@ def _to_world(params, h_c):
     return jnp.concatenate([quat.rotate(qc, h_c[:3]), quat.rotate(qc, h_c[3:])])
 
 
+def measure(params, plant):
+    """The controller's measurement of the object: the plant's state at `meas_offset` from its COM."""
+    o = quat.rotate(plant.quat, params.meas_offset)
+    omega = plant.twist[3:]
+    v = plant.twist[:3] + jnp.cross(omega, o)
+    return dynamics.ObjectState(plant.pos + o, plant.quat, jnp.concatenate([v, omega]))
+
+
 def init(params):
-    """Initial loop state: plant and reference at the initial object state, phase 0."""
-    pos_c = tool_in_surface(params, params.model, params.init)[0]
-    return State(params.init, params.init, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32))
+    """Initial loop state: the plant at the initial state, the reference at its measurement, phase 0."""
+    ref = measure(params, params.init)
+    pos_c = tool_in_surface(params, params.model, ref)[0]
+    return State(params.init, ref, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32))
 
 
 def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
@@ -109,7 +120,7 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     n = params.plant.grasp_pos.shape[0]
     ops = linalg.IMPLS[cfg.impl]
     dt = jnp.asarray(cfg.dt, params.gravity.dtype)
-    meas = state.plant  # exact measurement
+    meas = measure(params, state.plant)  # exact, at the point the model takes for the COM
     # Environment on the true tool; the sensor reads it with noise.
     tpos, tquat, ttwist, _ = tool_in_surface(params, params.plant, state.plant)
     h_env_c = environment.wrench(cfg.environment, params.material, tpos, ttwist[:3])
@@ -117,7 +128,7 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
         n_s, h_obj, h_arm = noise.sample(key, state.step, cfg.noise_hold, cfg.noise_sample_time, params.noise, n)
     else:
         n_s, h_obj, h_arm = jnp.zeros(6, dt.dtype), None, None
-    h_meas_c = h_env_c + n_s
+    h_meas_c = h_env_c + n_s + params.sensor_bias
     h_meas = _to_world(params, h_meas_c)
     # HIC on the measured (or reference) tool state, with the controller's model of the tool.
     src = meas if cfg.feedback == "measured" else state.ref
@@ -146,7 +157,7 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     f_int, t_int = allocation.internal_norms(r_true, h_arm_out, ops)
     plant = dynamics.integrate(state.plant, a_plant, dt)
     ref = dynamics.integrate(state.ref, a_obj, dt)
-    new_pos_c = tool_in_surface(params, params.model, plant)[0]
+    new_pos_c = tool_in_surface(params, params.model, measure(params, plant))[0]
     phase = schedule.advance(cfg.schedule, plan, state.phase, new_pos_c, dt)
     log = Log(
         tpos, tquat, ttwist, h_env_c, h_meas_c, state.phase.hd, h_arm_out, f_int, t_int,

@@ -444,7 +444,7 @@ def load_scenario(name_or_path) -> Scenario:
     )
     params = rollout.Params(
         plant, model, arms, geo["gravity"], geo["surface_pos"], geo["surface_quat"],
-        material, power, plan, init,
+        material, power, plan, init, np.zeros(6), np.zeros(3),
     )
     cfg = rollout.Config(
         dt=dt, noise_sample_time=nz["sample_time"], environment=env["model"],

@@ -1,0 +1,335 @@
+"""Monte Carlo studies: perturbations, statistics against closed forms, devices, processes, resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from coopctl import hic, montecarlo as mc, quat, rollout, study
+from coopctl.cli import main
+from coopctl.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+F, D_X, A_F, DEPTH = 100.0, 100.0, 1e5, 0.01  # the paper's scene: force, D_t,x, A_f, depth
+
+
+def _study(tmp_path, text, name="study.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+SHORT = """
+[study]
+samples = 6
+duration = 0.2
+chunk = 3
+[limits]
+rms_force = 20.0
+[perturb]
+mass_scale = { dist = "lognormal", median = 1.0, sigma = 0.2 }
+com_offset = { dist = "normal", mean = 0.0, std = 0.02 }
+grasp_rot_error = { dist = "normal", mean = 0.0, std = 0.01 }
+sensor_bias = { dist = "normal", mean = 0.0, std = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1] }
+"""
+
+
+def _csv(path):
+    with open(path) as f:
+        return list(csv.reader(f))
+
+
+def _cli(args, env=None, **kw):
+    """Run the CLI in a fresh interpreter (its own device count)."""
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "coopctl", *args], env=e, capture_output=True, text=True, **kw)
+
+
+# ------------------------------------------------------------------------------- perturbations
+
+
+def test_perturbations_apply_to_the_plant_only_unless_told(scenario):
+    p = rollout.cast(scenario.params)
+    draws = study.parse({"perturb": {"mass_scale": {"dist": "constant", "value": 1.5},
+                                     "inertia_scale": {"dist": "constant", "value": 2.0, "apply": "both"},
+                                     "grasp_pos_error": {"dist": "constant", "value": 0.01, "apply": "model"}}}, 3).draws
+    vals = {"mass_scale": 1.5, "inertia_scale": 2.0, "grasp_pos_error": np.full((3, 3), 0.01)}
+    q = mc.perturb(p, vals, draws)
+    assert float(q.plant.mass) == pytest.approx(15.0) and float(q.model.mass) == pytest.approx(10.0)
+    np.testing.assert_allclose(q.plant.inertia, 2 * p.plant.inertia)
+    np.testing.assert_allclose(q.model.inertia, 2 * p.model.inertia)
+    np.testing.assert_allclose(q.plant.grasp_pos, p.plant.grasp_pos)
+    np.testing.assert_allclose(q.model.grasp_pos, p.model.grasp_pos + 0.01)
+
+
+def test_com_offset_moves_the_mass_not_the_body(scenario):
+    """Grasp and tool points stay where they are in the world; the controller still measures the
+    point it takes for the COM, so the initial measured tool pose is the nominal one."""
+    p = rollout.cast(jax.tree.map(np.asarray, scenario.params))
+    draws = study.parse({"perturb": {"com_offset": {"dist": "constant", "value": [0.1, -0.05, 0.02]}}}, 3).draws
+    q = mc.perturb(p, {"com_offset": np.array([0.1, -0.05, 0.02])}, draws)
+    world = lambda params, body: params.init.pos + quat.rotate(params.init.quat, body.tool_pos)
+    np.testing.assert_allclose(world(q, q.plant), world(p, p.plant), atol=1e-6)
+    assert np.linalg.norm(q.init.pos - p.init.pos) > 0.05
+    m = rollout.measure(q, q.init)
+    np.testing.assert_allclose(m.pos, p.init.pos, atol=1e-6)
+    s0 = rollout.init(q)
+    np.testing.assert_allclose(s0.ref.pos, p.init.pos, atol=1e-6)
+
+
+def test_draws_do_not_depend_on_chunking_or_other_parameters(scenario):
+    one = study.parse({"perturb": {"mass_scale": {"dist": "uniform", "low": 0.5, "high": 1.5}}}, 3).draws
+    two = study.parse({"perturb": {"mass_scale": {"dist": "uniform", "low": 0.5, "high": 1.5},
+                                   "A_f_scale": {"dist": "uniform", "low": 0.5, "high": 1.5}}}, 3).draws
+    f = lambda draws, i: study.draw(draws, mc.sample_keys(0, i)[0], 3, np.float32)["mass_scale"]
+    a = [float(f(one, i)) for i in range(5)]
+    assert a == [float(f(two, i)) for i in range(5)]
+    assert len(set(a)) == 5 and all(0.5 <= x <= 1.5 for x in a)
+
+
+def test_distributions_have_their_moments():
+    spec = {"a": {"dist": "normal", "mean": 2.0, "std": 0.5}, "b": {"dist": "lognormal", "median": 3.0, "sigma": 0.2},
+            "c": {"dist": "truncnormal", "mean": 0.0, "std": 1.0, "low": -1.0, "high": 2.0},
+            "d": {"dist": "uniform", "low": -1.0, "high": 3.0}}
+    names = {"a": "com_offset", "b": "mass_scale", "c": "init_pos_error", "d": "sensor_bias"}
+    st = study.parse({"perturb": {names[k]: v for k, v in spec.items()}}, 3)
+    keys = jax.vmap(lambda i: mc.sample_keys(7, i)[0])(np.arange(20000))
+    v = jax.vmap(lambda k: study.draw(st.draws, k, 3, np.float32))(keys)
+    a, b, c, d = (np.asarray(v[names[k]]).ravel() for k in "abcd")
+    assert abs(a.mean() - 2.0) < 0.01 and abs(a.std() - 0.5) < 0.01
+    assert abs(np.median(b) - 3.0) < 0.02 and abs(np.log(b).std() - 0.2) < 0.005
+    from scipy import stats
+
+    assert c.min() >= -1.0 and c.max() <= 2.0
+    assert abs(c.mean() - stats.truncnorm(-1.0, 2.0).mean()) < 0.01
+    assert d.min() >= -1.0 and d.max() <= 3.0 and abs(d.mean() - 1.0) < 0.03
+
+
+# ------------------------------------------------------------------------------- closed forms
+
+
+def test_cutting_coefficient_changes_the_steady_force_error_as_the_formula_says(scenario):
+    """Noise off: after settling, the x force error is F D_t / (D_t + s A_f d) (MODEL.md); the RMS
+    over the two force axes (z is idle) is that over sqrt 2. Statistics match the per-sample values."""
+    st = study.parse({"study": {"duration": 6.0, "settle": 4.0, "noise": False},
+                      "perturb": {"A_f_scale": {"dist": "uniform", "low": 0.5, "high": 1.5}}}, 3)
+    v, m = mc.run_chunk(scenario, st, scenario.gains, np.arange(4))
+    s = v["A_f_scale"]
+    expect = F * D_X / (D_X + s * A_F * DEPTH) / np.sqrt(2)
+    np.testing.assert_allclose(m.rms_force[:, 0], expect, rtol=3e-3)
+    assert np.ptp(expect) > 1.0  # the draws really spread the error
+    one = jax.tree.map(lambda x: x[:, 0], m)
+    d = mc.metric_stats(one)["rms_force"]
+    assert d["mean"] == pytest.approx(float(np.mean(expect)), rel=3e-3)
+    assert d["q50"] == pytest.approx(float(np.median(m.rms_force[:, 0].astype(np.float64))), rel=1e-12)
+
+
+def test_heavier_plant_tracks_force_worse(scenario):
+    """+50 % object mass in the plant alone: uncompensated weight on the z force axis."""
+    heavy = study.parse({"study": {"duration": 2.0, "noise": False},
+                         "perturb": {"mass_scale": {"dist": "constant", "value": 1.5}}}, 3)
+    nominal = study.parse({"study": {"duration": 2.0, "noise": False}}, 3)
+    f_heavy = mc.run_chunk(scenario, heavy, scenario.gains, np.arange(1))[1].rms_force[0, 0]
+    f_nom = mc.run_chunk(scenario, nominal, scenario.gains, np.arange(1))[1].rms_force[0, 0]
+    assert f_heavy > 1.3 * f_nom
+
+
+def test_no_perturbation_is_the_batched_objective(scenario):
+    st = study.parse({"study": {"duration": 0.3}}, 3)
+    m = mc.run_chunk(scenario, st, scenario.gains, np.arange(3))[1]
+    keys = jax.vmap(lambda i: mc.sample_keys(0, i)[1])(np.arange(3))
+    ref = coopctl_metrics(scenario, keys)
+    np.testing.assert_allclose(m.objective[:, 0], ref.objective, rtol=1e-5)  # another batch shape: ulps
+
+
+def coopctl_metrics(scenario, keys):
+    from coopctl import loss
+
+    return loss.metrics(scenario, scenario.gains, keys, duration=0.3)
+
+
+def test_wilson_interval_solves_the_score_equation_and_covers():
+    z = mc.Z95
+    for k, n in ((3, 10), (0, 25), (25, 25), (417, 1000)):
+        lo, hi = mc.wilson(k, n)
+        p = k / n
+        for b in (lo, hi):
+            if 0 < b < 1:
+                assert (p - b) ** 2 == pytest.approx(z * z * b * (1 - b) / n, rel=1e-9)
+        assert lo <= p <= hi
+    assert mc.wilson(0, 25)[0] == 0.0 and mc.wilson(25, 25)[1] == 1.0
+    rng = np.random.default_rng(0)
+    n, p = 200, 0.07
+    ks = rng.binomial(n, p, size=4000)
+    cover = np.mean([lo <= p <= hi for lo, hi in (mc.wilson(int(k), n) for k in ks)])
+    assert 0.93 < cover < 0.97
+
+
+def test_failures_count_diverged_samples_and_keep_them_out_of_the_statistics():
+    from coopctl import loss
+
+    m = loss.Metrics(np.array([1.0, 2.0, np.nan, 4.0]), np.array([10.0, 30.0, np.nan, 50.0]),
+                     np.zeros(4), np.zeros(4), np.array([False, False, True, False]))
+    f = mc.failures(m, {"rms_force": 40.0})
+    assert f["diverged"]["count"] == 1 and f["rms_force"]["count"] == 2 and f["any"]["count"] == 2
+    s = mc.metric_stats(m)["rms_force"]
+    assert s["n"] == 3 and s["mean"] == pytest.approx(30.0) and s["std"] == pytest.approx(20.0)
+
+
+# ------------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("text, field", [
+    ('[perturb]\nmass_scael = { dist = "uniform", low = 0.9, high = 1.1 }', "perturb.mass_scael"),
+    ('[perturb]\ncom_offset = { dist = "normal", mean = 0.0, std = -0.1 }', "perturb.com_offset.std"),
+    ('[perturb]\nA_f_scale = { dist = "uniform", low = 1.2, high = 1.2 }', "perturb.A_f_scale.low"),
+    ('[perturb]\nmass_scale = { dist = "normal", mean = 1.0, std = 0.1 }', "perturb.mass_scale"),
+    ('[perturb]\nmass_scale = { dist = "uniform", low = 0.0, high = 1.1 }', "perturb.mass_scale"),
+    ('[perturb]\nmass_scale = { dist = "beta", a = 1 }', "perturb.mass_scale.dist"),
+    ('[perturb]\nsensor_bias = { dist = "normal", mean = 0.0, std = [1.0, 2.0] }', "perturb.sensor_bias.std"),
+    ('[perturb]\narm_M_scale = { dist = "uniform", low = 0.9, high = 1.1, apply = "model" }', "perturb.arm_M_scale.apply"),
+    ("[study]\nsamples = 0", "study.samples"),
+    ("[study]\nchunk = 0", "study.chunk"),
+    ("[study]\nduration = 1.0\nsettle = 2.0", "study.settle"),
+    ("[limits]\nrms_forse = 1.0", "limits.rms_forse"),
+    ("[limits]\nrms_force = -1.0", "limits.rms_force"),
+    ("[stuff]\na = 1", "stuff"),
+    ("[study\nsamples = 3", "study"),
+])
+def test_bad_study_names_the_field(tmp_path, text, field):
+    path = _study(tmp_path, text)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(out)])
+    assert r.exit_code == 2, r.output
+    assert field in r.output and "Traceback" not in r.output
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("opt", ["--samples", "--chunk"])
+def test_zero_samples_or_chunk_is_refused(tmp_path, opt):
+    path = _study(tmp_path, SHORT)
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), opt, "0", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and opt in r.output
+
+
+def test_study_for_another_arm_count_is_refused():
+    with pytest.raises(ConfigError, match="perturb.arm_K_scale.low"):
+        study.parse({"perturb": {"arm_K_scale": {"dist": "uniform", "low": [0.5] * 3, "high": [2.0] * 3}}}, 4)
+
+
+# ------------------------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def one_device(tmp_path_factory):
+    """The short study on this process (one CPU device), with the same gains twice."""
+    tmp = tmp_path_factory.mktemp("mc")
+    path = _study(tmp, SHORT)
+    gains = tmp / "data_gains.toml"
+    from coopctl import gainfile, load_scenario
+
+    gainfile.save_gains(load_scenario("peel_off").gains, gains)
+    out = tmp / "one"
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    out2 = tmp / "paired"
+    r2 = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(out2),
+                                   "--gains", str(gains), "--gains", str(gains)])
+    assert r2.exit_code == 0, r2.output
+    return tmp, path, out, out2, r.output
+
+
+def test_cli_writes_the_table_summary_and_figures(one_device):
+    tmp, _, out, _, output = one_device
+    rows = _csv(out / "samples.csv")
+    assert len(rows) == 7 and rows[0][:3] == ["index", "mass_scale", "com_offset.x"]
+    s = json.loads((out / "summary.json").read_text())
+    j = np.array([float(r[rows[0].index("objective")]) for r in rows[1:]])
+    assert s["metrics"]["objective"]["mean"] == pytest.approx(j.mean(), rel=1e-12)
+    f = s["failures"]["rms_force"]
+    k = sum(float(r[rows[0].index("rms_force")]) > 20.0 for r in rows[1:])
+    assert f["count"] == k and f["n"] == 6 and f["ci95"] == pytest.approx(list(mc.wilson(k, 6)))
+    assert set(s["sensitivity"]["rms_force"]) >= {"mass_scale", "com_offset.z", "sensor_bias.tz"}
+    for fig in ("metrics.png", "sensitivity.png"):
+        assert (out / fig).stat().st_size > 10_000
+    assert "failures" in output and "rms_force" in output
+
+
+def test_same_gains_twice_pair_to_zero(one_device):
+    _, _, one, paired, _ = one_device
+    s = json.loads((paired / "summary.json").read_text())
+    d = s["paired"]["data_gains' - data_gains"]
+    assert d["objective"]["mean"] == 0.0 and d["failures"]["any"]["only_b"] == 0
+    a, b = _csv(one / "samples.csv"), _csv(paired / "samples.csv")
+    col = b[0].index("objective@data_gains")
+    assert [r[col] for r in b[1:]] == [r[a[0].index("objective")] for r in a[1:]]
+
+
+def test_four_devices_give_the_same_table(one_device):
+    tmp, path, out, _, _ = one_device
+    out4 = tmp / "four"
+    r = _cli(["montecarlo", "--study", str(path), "--out", str(out4)],
+             env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "on 4 device(s), 1 process(es)" in " ".join(r.stderr.split())
+    assert _csv(out4 / "samples.csv") == _csv(out / "samples.csv")
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_same_table(one_device):
+    """jax.distributed on localhost: 2 processes x 2 CPU devices; process 0 writes the files."""
+    tmp, path, out, _, _ = one_device
+    outd = tmp / "dist"
+    port = _free_port()
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-m", "coopctl", "montecarlo", "--study", str(path), "--out", str(outd),
+                               "--coordinator", f"localhost:{port}", "--num-processes", "2", "--process-id", str(i)],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    res = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), res
+    assert "on 4 device(s), 2 process(es)" in " ".join(res[0][1].split())
+    assert _csv(outd / "samples.csv") == _csv(out / "samples.csv")
+
+
+def test_resume_after_kill_matches(tmp_path):
+    text = SHORT.replace("samples = 6", "samples = 8").replace("duration = 0.2", "duration = 2.0").replace("chunk = 3", "chunk = 2")
+    path = _study(tmp_path, text)
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(whole)])
+    assert r.exit_code == 0, r.output
+    p = subprocess.Popen([sys.executable, "-m", "coopctl", "montecarlo", "--study", str(path), "--out", str(cut)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = cut / "chunks" / "chunk_00000.npz"
+    t0 = time.time()
+    while not first.exists() and p.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = sorted(f.name for f in (cut / "chunks").glob("*.npz"))
+    assert "chunk_00000.npz" in done and not (cut / "samples.csv").exists()
+    for f in done:  # every chunk under its final name is whole
+        with np.load(cut / "chunks" / f) as z:
+            assert len(z["index"]) == 2
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(cut), "--resume"])
+    assert r.exit_code == 0, r.output
+    assert _csv(cut / "samples.csv") == _csv(whole / "samples.csv")
+    other = _study(tmp_path, text.replace("sigma = 0.2", "sigma = 0.3"), "other.toml")
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(other), "--out", str(cut), "--resume"])
+    assert r.exit_code == 2 and "differs" in r.output
