@@ -20,7 +20,7 @@ def split(r, h_o, ops=linalg.FUSED):
 
 def net(r, h):
     """G h = sum_i T(r_i)^T h_i: the net wrench (6,) at the origin of arm wrenches h (N, 6)."""
-    return jnp.sum(grasp.wrench_to_origin(r, h), -2)
+    return linalg.total(grasp.wrench_to_origin(r, h), -2)
 
 
 def internal(r, h, ops=linalg.FUSED):

@@ -113,20 +113,22 @@ def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=N
     r_t = quat.rotate(q, body.tool_pos)
     b = grasp.accel_at(r, jnp.zeros_like(nu), omega)  # (omega x (omega x r_i), 0)
     e = jnp.concatenate([p_i - targets.pos, quat.error(q_i, targets.quat)], -1)
-    mw, dw, kw = (to_world(x, q_i, ops) for x in arms)
-    mv = ops.mv
-    known = (
-        targets.wrench
-        - mv(mw, b - targets.accel)
-        - mv(dw, nu_i - targets.twist)
-        - mv(kw, e)
-    )
+    if ops is linalg.REFERENCE:  # full 6x6 world-frame impedances
+        mw, dw, kw = (to_world(x, q_i, ops) for x in arms)
+        apply_m = lambda x: ops.mv(mw, x)
+        known = targets.wrench - apply_m(b - targets.accel) - ops.mv(dw, nu_i - targets.twist) - ops.mv(kw, e)
+        tmap = grasp.twist_map(r)  # (N, 6, 6)
+        arm_h = linalg.total(ops.mm(ops.mm(jnp.swapaxes(tmap, -1, -2), mw), tmap), 0)
+    else:  # diagonal impedances in the grasp frames: rotations and 3x3 blocks only
+        dm, dd, dk = (jnp.diagonal(x, axis1=-2, axis2=-1) for x in arms)
+        apply_m = lambda x: _apply_diag(dm, q_i, x)
+        known = targets.wrench - apply_m(b - targets.accel) - _apply_diag(dd, q_i, nu_i - targets.twist) - _apply_diag(dk, q_i, e)
+        arm_h = _arm_inertia(dm, q_i, r, ops)
     if h_arm is not None:
         known = known + h_arm
-    tmap = grasp.twist_map(r)  # (N, 6, 6)
-    hmat = mass_matrix(body, q, ops) + jnp.sum(ops.mm(ops.mm(jnp.swapaxes(tmap, -1, -2), mw), tmap), 0)
+    hmat = mass_matrix(body, q, ops) + arm_h
     rhs = (
-        jnp.sum(grasp.wrench_to_origin(r, known), 0)
+        linalg.total(grasp.wrench_to_origin(r, known), 0)
         - grasp.wrench_to_origin(r_t, h_env)
         + gravity_wrench(body, gravity)
         - bias(body, q, omega, ops)
@@ -134,8 +136,29 @@ def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=N
     if h_obj is not None:
         rhs = rhs + h_obj
     a_o = ops.solve6(hmat, rhs)
-    h = known - mv(mw, grasp.twist_at(r, a_o))
+    h = known - apply_m(grasp.twist_at(r, a_o))
     return a_o, h
+
+
+def _apply_diag(d, q, x):
+    """(R D R^T) x for diagonal D = diag(d) (..., 6) given in frames q (..., 4), x (..., 6) world."""
+    qc = quat.conj(q)
+    lin = quat.rotate(q, d[..., :3] * quat.rotate(qc, x[..., :3]))
+    ang = quat.rotate(q, d[..., 3:] * quat.rotate(qc, x[..., 3:]))
+    return jnp.concatenate([lin, ang], -1)
+
+
+def _arm_inertia(d, q, r, ops):
+    """sum_i T(r_i)^T M_i T(r_i) (6, 6) for diagonal M_i in frames q_i: [[A, -A S], [S A, B - S A S]]."""
+    rot = quat.to_matrix(q)  # (N, 3, 3)
+    rt = jnp.swapaxes(rot, -1, -2)
+    a = ops.mm(rot * d[..., None, :3], rt)
+    bb = ops.mm(rot * d[..., None, 3:], rt)
+    sk = quat.skew(r)
+    sa = ops.mm(sk, a)
+    top = jnp.concatenate([a, -ops.mm(a, sk)], -1)
+    bot = jnp.concatenate([sa, bb - ops.mm(sa, sk)], -1)
+    return linalg.total(jnp.concatenate([top, bot], -2), 0)
 
 
 def integrate(state, accel, dt):

@@ -9,14 +9,30 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def total(x, axis=-1, keepdims=False):
+    """Sum over a short axis, unrolled: XLA fuses additions, while a reduction op over a tiny
+    axis of a batched array runs an order of magnitude slower on the CPU."""
+    x = jnp.moveaxis(x, axis, -1)
+    out = x[..., 0]
+    for j in range(1, x.shape[-1]):
+        out = out + x[..., j]
+    return jnp.expand_dims(out, axis) if keepdims else out
+
+
 def mv(a, v):
-    """a @ v for (..., m, n) and (..., n)."""
-    return jnp.sum(a * v[..., None, :], -1)
+    """a @ v for (..., m, n) and (..., n), the sum over n unrolled (no reduction op)."""
+    out = a[..., :, 0] * v[..., None, 0]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, j] * v[..., None, j]
+    return out
 
 
 def mm(a, b):
-    """a @ b for (..., m, k) and (..., k, n)."""
-    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], -2)
+    """a @ b for (..., m, k) and (..., k, n), the sum over k unrolled."""
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, j, None] * b[..., None, j, :]
+    return out
 
 
 def inv3(a):

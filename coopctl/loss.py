@@ -22,7 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from coopctl import hic, quat, rollout
+from coopctl import hic, linalg, quat, rollout
 
 BOUND_POS = 100.0
 BOUND_SPEED = 100.0
@@ -72,8 +72,8 @@ def add(acc: Acc, plan, weights, row: rollout.Log, on=True) -> Acc:
     merr = jnp.where(sel, weights * e, 0.0)
     w = jnp.asarray(on, acc.force_sq.dtype)
     return Acc(
-        acc.force_sq + w * jnp.sum(ferr * ferr),
-        acc.motion_sq + w * jnp.sum(merr * merr),
+        acc.force_sq + w * linalg.total(ferr * ferr),
+        acc.motion_sq + w * linalg.total(merr * merr),
         acc.depth_sq + w * (e[1] * e[1]),
         jnp.where(on, jnp.maximum(acc.internal_max, row.internal_force), acc.internal_max),
         acc.steps + jnp.asarray(on, jnp.int32),
@@ -101,9 +101,10 @@ def finish(acc: Acc, plan) -> Metrics:
 def _bad(state: rollout.State, params) -> jax.Array:
     """Non-finite, or outside the documented bounds."""
     leaves = jax.tree.leaves((state.plant, state.ref))
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
-    far = jnp.max(jnp.abs(state.plant.pos - params.init.pos)) > BOUND_POS
-    fast = jnp.max(jnp.abs(state.plant.twist)) > BOUND_SPEED
+    finite = jnp.isfinite(sum(linalg.total(0.0 * x) for x in leaves))  # 0 x is NaN where x is not finite
+    largest = lambda x: functools.reduce(jnp.maximum, [jnp.abs(x[i]) for i in range(x.shape[0])])
+    far = largest(state.plant.pos - params.init.pos) > BOUND_POS
+    fast = largest(state.plant.twist) > BOUND_SPEED
     return ~finite | far | fast
 
 
@@ -114,7 +115,8 @@ def guarded_step(cfg, params, gains, weights, key, carry, skip=0):
     dead = acc.diverged | _bad(s2, params)
     acc2 = add(acc, params.plan, weights, row, True if not skip else s.step >= skip)
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(dead, b, a), new, old)
-    return keep(s2, s), keep(acc2, acc)._replace(diverged=dead)
+    # The step count advances regardless, so that it stays one number for the whole batch.
+    return keep(s2, s)._replace(step=s2.step), keep(acc2, acc)._replace(diverged=dead)
 
 
 def _segment_length(n: int) -> int:

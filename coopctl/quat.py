@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from coopctl import linalg
+
 EPS_SPEED = 1e-6  # MODEL.md: |v|_eps = sqrt(v.v + eps^2)
 
 
@@ -21,14 +23,14 @@ def skew(r):
 
 def safe_norm(v, axis=-1):
     """Euclidean norm that is 0 with a zero gradient at v = 0."""
-    s = jnp.sum(v * v, axis=axis)
+    s = linalg.total(v * v, axis)
     pos = s > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
 def eps_norm(v, axis=-1, eps=EPS_SPEED):
     """|v|_eps = sqrt(v.v + eps^2): a speed that is differentiable at rest."""
-    return jnp.sqrt(jnp.sum(v * v, axis=axis) + eps * eps)
+    return jnp.sqrt(linalg.total(v * v, axis) + eps * eps)
 
 
 def mul(a, b):
@@ -53,7 +55,7 @@ def conj(q):
 
 def normalize(q):
     """q / |q|."""
-    return q / jnp.sqrt(jnp.sum(q * q, axis=-1, keepdims=True))
+    return q / jnp.sqrt(linalg.total(q * q, -1, keepdims=True))
 
 
 def to_matrix(q):
@@ -79,7 +81,7 @@ def rotate(q, v):
 
 def exp(phi):
     """exp(phi / 2) = (cos |phi|/2, sin(|phi|/2) phi/|phi|): the rotation by vector phi."""
-    th2 = jnp.sum(phi * phi, axis=-1, keepdims=True)
+    th2 = linalg.total(phi * phi, -1, keepdims=True)
     small = th2 < 1e-8
     th = jnp.sqrt(jnp.where(small, 1.0, th2))
     c = jnp.where(small, 1.0 - th2 / 8.0, jnp.cos(th / 2))

@@ -59,12 +59,14 @@ class Params(NamedTuple):
 
 
 class State(NamedTuple):
-    """Loop state: the plant, the controller's reference object, the schedule, the step count."""
+    """Loop state: the plant, the controller's reference object, the schedule, the step count,
+    and the noise sample being held (n_s (6,), h~_o (6,), h~_i (N, 6); see `noise.sample`)."""
 
     plant: dynamics.ObjectState
     ref: dynamics.ObjectState
     phase: schedule.Phase
     step: jax.Array
+    noise: tuple
 
 
 class Log(NamedTuple):
@@ -112,7 +114,10 @@ def init(params):
     """Initial loop state: the plant at the initial state, the reference at its measurement, phase 0."""
     ref = measure(params, params.init)
     pos_c = tool_in_surface(params, params.model, ref)[0]
-    return State(params.init, ref, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32))
+    n = params.plant.grasp_pos.shape[0]
+    z = jnp.zeros((6,), params.gravity.dtype)
+    held = (z, z, jnp.zeros((n, 6), z.dtype))
+    return State(params.init, ref, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32), held)
 
 
 def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
@@ -125,9 +130,15 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     tpos, tquat, ttwist, _ = tool_in_surface(params, params.plant, state.plant)
     h_env_c = environment.wrench(cfg.environment, params.material, tpos, ttwist[:3])
     if cfg.noise:
-        n_s, h_obj, h_arm = noise.sample(key, state.step, cfg.noise_hold, cfg.noise_sample_time, params.noise, n)
+        # A fresh sample every `noise_hold` steps, else the held one. The step count is the same for
+        # every sample of a batch (not batched under vmap), so this stays a real branch.
+        draw = lambda: tuple(x.astype(dt.dtype) for x in noise.sample(
+            key, state.step, cfg.noise_hold, cfg.noise_sample_time, params.noise, n))
+        held = jax.lax.cond(state.step % cfg.noise_hold == 0, draw, lambda: state.noise)
+        n_s, h_obj, h_arm = held
     else:
         n_s, h_obj, h_arm = jnp.zeros(6, dt.dtype), None, None
+        held = state.noise
     h_meas_c = h_env_c + n_s + params.sensor_bias
     h_meas = _to_world(params, h_meas_c)
     # HIC on the measured (or reference) tool state, with the controller's model of the tool.
@@ -163,7 +174,7 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
         tpos, tquat, ttwist, h_env_c, h_meas_c, state.phase.hd, h_arm_out, f_int, t_int,
         state.plant.pos, state.plant.quat, state.plant.twist, state.phase.phase,
     )
-    return State(plant, ref, phase, state.step + 1), log
+    return State(plant, ref, phase, state.step + 1, held), log
 
 
 def run(cfg: Config, params: Params, gains: hic.Gains, key, state: State, n_steps: int, log_every: int = 1):

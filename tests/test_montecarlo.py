@@ -170,6 +170,11 @@ def test_wilson_interval_solves_the_score_equation_and_covers():
                 assert (p - b) ** 2 == pytest.approx(z * z * b * (1 - b) / n, rel=1e-9)
         assert lo <= p <= hi
     assert mc.wilson(0, 25)[0] == 0.0 and mc.wilson(25, 25)[1] == 1.0
+    from scipy import stats
+
+    for k, n in ((3, 10), (0, 25), (417, 1000), (9999, 10000)):  # scipy's own Wilson interval
+        ci = stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
+        assert mc.wilson(k, n) == pytest.approx((ci.low, ci.high), abs=1e-12)
     rng = np.random.default_rng(0)
     n, p = 200, 0.07
     ks = rng.binomial(n, p, size=4000)
@@ -271,10 +276,12 @@ def test_same_gains_twice_pair_to_zero(one_device):
     _, _, one, paired, _ = one_device
     s = json.loads((paired / "summary.json").read_text())
     d = s["paired"]["data_gains' - data_gains"]
-    assert d["objective"]["mean"] == 0.0 and d["failures"]["any"]["only_b"] == 0
+    assert abs(d["objective"]["mean"]) < 1e-4 and d["failures"]["any"]["only_b"] == 0  # seeds differing would give ~10
     a, b = _csv(one / "samples.csv"), _csv(paired / "samples.csv")
     col = b[0].index("objective@data_gains")
-    assert [r[col] for r in b[1:]] == [r[a[0].index("objective")] for r in a[1:]]
+    # the same samples as the run with one gain set (another batch shape: equal to float32 rounding)
+    np.testing.assert_allclose([float(r[col]) for r in b[1:]], [float(r[a[0].index("objective")]) for r in a[1:]], rtol=1e-5)
+    assert [r[1:4] for r in b[1:]] == [r[1:4] for r in a[1:]]  # identical draws
 
 
 def test_four_devices_give_the_same_table(one_device):

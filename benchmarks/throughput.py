@@ -1,0 +1,143 @@
+"""Forward and gradient throughput of the batched closed loop, against NumPy in the same run.
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python benchmarks/throughput.py  # CPU, both cores
+    python benchmarks/throughput.py --batches 16384,65536,262144 --grad-batches 4096,16384 \
+        --steps 1000 --numpy-batch 0 --out benchmarks/results/throughput_gpu.json   # GPU
+
+Forward: `loss.metrics` (the objective accumulated along the scan, nothing stored) for B
+different gain sets (so the batch is real work), one noise seed each. Gradient: the tuning
+objective's value and gradient over B seeds (`tune.value_and_grad`) in each mode. NumPy: the
+same noise-free step vectorised over the batch (benchmarks/numpy_step.py), float64 as a user
+would write it. Times are the second call (the first is reported as compile + run). Peak
+memory is the device's peak (GPU) or the process's peak RSS (CPU, cumulative).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import coopctl  # noqa: E402
+from coopctl import hic, loss, rollout, tune  # noqa: E402
+
+
+def _peak():
+    d = jax.devices()[0]
+    stats = d.memory_stats() if d.platform == "gpu" else None
+    if stats:
+        return stats.get("peak_bytes_in_use", 0)
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _timed(f, *a):
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*a))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*a))
+    return first, time.perf_counter() - t0
+
+
+def gains_batch(sc, b, seed=0):
+    g = np.stack([np.asarray(x) for x in sc.gains])
+    return np.repeat(g[None], b, 0) * np.exp(np.random.default_rng(seed).normal(0, 0.1, (b, 3, 6)))
+
+
+def _shard(x):
+    """Split the batch (leading axis) over every device (e.g. the CPU's cores, with
+    XLA_FLAGS=--xla_force_host_platform_device_count=2)."""
+    if jax.device_count() == 1:
+        return x
+    mesh = jax.sharding.Mesh(np.array(jax.devices()), ("b",))
+    return jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("b")))
+
+
+def forward(sc, b, steps, noise):
+    g = _shard(rollout.cast(hic.Gains(*np.moveaxis(gains_batch(sc, b), 1, 0))))
+    keys = _shard(jax.random.split(jax.random.key(0), b))
+    cfg = sc.config.__class__(**{**sc.config.__dict__, "noise": noise})
+    params = rollout.cast(sc.params)
+    w = loss.default_weights(sc)
+    f = jax.jit(lambda g, k: jax.vmap(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)(g, k))
+    return _timed(f, g, keys)
+
+
+def gradient(sc, b, steps, mode):
+    keys = jax.random.split(jax.random.key(0), b)
+    settings = tune.Settings(duration=steps * sc.config.dt, grad=mode, window=max(1, steps // 4))
+    problem = tune.Problem(sc, keys, settings=settings)
+    theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
+    return _timed(lambda th: tune.value_and_grad(problem, th)[:2], theta)
+
+
+def numpy_rate(sc, b, steps):
+    from numpy_step import Loop
+
+    loop = Loop(sc, np.moveaxis(gains_batch(sc, b), 1, 0))
+    loop.step()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        loop.step()
+    return b * steps / (time.perf_counter() - t0)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="peel_off")
+    ap.add_argument("--batches", default="256,1024,4096")
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--grad-batches", default="256")
+    ap.add_argument("--grad-steps", type=int, default=1000)
+    ap.add_argument("--grad-modes", default="reverse,truncated,forward")
+    ap.add_argument("--noise-off", action="store_true", help="Also time the forward pass with noise off.")
+    ap.add_argument("--numpy-batch", type=int, default=4096, help="0: no NumPy baseline.")
+    ap.add_argument("--numpy-steps", type=int, default=100)
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    sc = coopctl.load_scenario(a.scenario)
+    dev = jax.devices()[0]
+    info = {"device": getattr(dev, "device_kind", dev.platform), "platform": dev.platform, "jax": jax.__version__,
+            "devices": jax.device_count(), "cpu": platform.processor() or platform.machine(), "command": " ".join(sys.argv),
+            "dtype": str(rollout.float_dtype())}
+    print(json.dumps(info), flush=True)
+    rows = []
+
+    def report(kind, b, steps, first, run):
+        r = dict(kind=kind, batch=b, steps=steps, compile_s=round(first - run, 2), run_s=round(run, 4),
+                 rate=b * steps / run, peak_bytes=_peak())
+        rows.append(r)
+        print(f"{kind:24s} B={b:>8,} T={steps:>6,}  compile {r['compile_s']:7.1f} s  run {run:8.3f} s  "
+              f"{r['rate']:10.3g} sample-steps/s  peak {r['peak_bytes'] / 2**20:9.0f} MiB", flush=True)
+
+    if a.numpy_batch:
+        rate = numpy_rate(sc, a.numpy_batch, a.numpy_steps)
+        rows.append(dict(kind="numpy float64, noise off", batch=a.numpy_batch, steps=a.numpy_steps, rate=rate))
+        print(f"{'numpy float64, noise off':24s} B={a.numpy_batch:>8,} T={a.numpy_steps:>6,}  {rate:10.3g} sample-steps/s", flush=True)
+    for b in [int(x) for x in a.batches.split(",") if x]:
+        for noise in ([True, False] if a.noise_off else [True]):
+            report(f"forward, noise {'on' if noise else 'off'}", b, a.steps, *forward(sc, b, a.steps, noise))
+    for b in [int(x) for x in a.grad_batches.split(",") if x]:
+        for mode in a.grad_modes.split(","):
+            report(f"gradient {mode}", b, a.grad_steps, *gradient(sc, b, a.grad_steps, mode))
+    np_rows = [r for r in rows if r["kind"].startswith("numpy")]
+    if np_rows:
+        for r in rows:
+            if r["kind"].startswith("forward") and r["batch"] == np_rows[0]["batch"]:
+                print(f"ratio {r['kind']} / numpy at B = {r['batch']}: {r['rate'] / np_rows[0]['rate']:.1f}x")
+    if a.out:
+        Path(a.out).write_text(json.dumps({"info": info, "rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
