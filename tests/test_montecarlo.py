@@ -247,7 +247,7 @@ def one_device(tmp_path_factory):
 
     gainfile.save_gains(load_scenario("peel_off").gains, gains)
     out = tmp / "one"
-    r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(out)])
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(out), "--worst", "1"])
     assert r.exit_code == 0, r.output
     out2 = tmp / "paired"
     r2 = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(out2),
@@ -270,6 +270,19 @@ def test_cli_writes_the_table_summary_and_figures(one_device):
     for fig in ("metrics.png", "sensitivity.png"):
         assert (out / fig).stat().st_size > 10_000
     assert "failures" in output and "rms_force" in output
+
+
+def test_worst_sample_is_rerun_with_its_recorded_numbers(one_device):
+    """--worst re-simulates the sample with the largest J, logged: its force error is the recorded one."""
+    _, _, out, _, _ = one_device
+    rows = _csv(out / "samples.csv")
+    j = [float(r[rows[0].index("objective")]) for r in rows[1:]]
+    i = int(np.argmax(j))
+    with np.load(out / "worst" / f"sample_{i}.npz") as z:
+        err = (z["wrench_des_c"] - z["wrench_env_c"])[:, [0, 2]]  # the force axes x, z
+    rms = float(np.sqrt(np.mean(err.astype(np.float64) ** 2)))
+    assert rms == pytest.approx(float(rows[i + 1][rows[0].index("rms_force")]), rel=1e-4)
+    assert (out / "worst" / f"sample_{i}" / "overview.png").is_file()
 
 
 def test_same_gains_twice_pair_to_zero(one_device):
