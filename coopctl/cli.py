@@ -36,6 +36,28 @@ def _guard(fn):
     return wrapper
 
 
+def _backend_option(fn):
+    """`--backend analytic|mjx` on a command: overrides the scenario's `sim.backend`."""
+
+    @click.option("--backend", type=click.Choice(["analytic", "mjx"]),
+                  help="Physics of the plant: the analytic solve or mujoco.mjx [default: the scenario's].")
+    @functools.wraps(fn)
+    def wrapper(*args, backend=None, **kwargs):
+        click.get_current_context().obj["backend"] = backend
+        return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def _load(name):
+    """Load a scenario and apply --backend."""
+    from coopctl import scenario as scn
+
+    sc = scn.load_scenario(name)
+    backend = click.get_current_context().obj.get("backend")
+    return scn.with_backend(sc, backend) if backend and backend != sc.config.backend else sc
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--x64", is_flag=True, help="Compute in float64 (JAX x64) instead of float32.")
 @click.option("--debug", is_flag=True, help="Show tracebacks for bad input.")
@@ -85,6 +107,7 @@ def _progress():
 
 
 @main.command()
+@_backend_option
 @click.argument("scenario", default="peel_off")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds (default: the scenario's).")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Noise seed.")
@@ -101,7 +124,7 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
 
     from coopctl import files, gainfile, metrics, plots as figs, rollout, scenario as scn
 
-    sc = scn.load_scenario(scenario)
+    sc = _load(scenario)
     gains = gainfile.load_gains(gains_file) if gains_file else None
     n = rollout.n_steps_of(sc, duration)
     if n % log_every:
@@ -164,6 +187,7 @@ def _write_csv(path, header, rows):
 
 
 @main.command()
+@_backend_option
 @click.argument("scenario", default="peel_off")
 @click.option("--grid", "grid_spec", help="Grid: 'D.y=50:400:8:log,K.y=100:400:8' (lo:hi:points[:log|lin]).")
 @click.option("--random", "n_random", type=int, help="N random gain sets over the --range boxes.")
@@ -193,7 +217,7 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     if len(modes) != 1:
         raise ConfigError([("sweep", "--grid/--random/--lhs", "expected exactly one of them")])
     mode, arg = modes[0]
-    sc = scn.load_scenario(scenario)
+    sc = _load(scenario)
     base = gainfile.load_gains(init_file) if init_file else sc.gains
     if mode == "grid":
         if range_specs:
@@ -267,6 +291,7 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
 
 
 @main.command()
+@_backend_option
 @click.argument("scenario", required=False)
 @click.option("--recipe", type=click.Path(dir_okay=False), help="Tuning recipe TOML ([tune] table); options override it.")
 @click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Starting gains TOML (default: the scenario's).")
@@ -300,7 +325,7 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
                  duration=duration, grad=grad, window=window, alpha=alpha, w_motion=w_motion, seed=seed,
                  checkpoint_every=checkpoint_every)
     opts.update({k: v for k, v in given.items() if v is not None})
-    sc = scn.load_scenario(opts["scenario"])
+    sc = _load(opts["scenario"])
     start_gains = gainfile.load_gains(init_file) if init_file else sc.gains
     sel = sc.params.plan.selection
     tn.check_start(start_gains, sel, init_file or sc.source)
@@ -396,6 +421,7 @@ def _gain_sets(files_):
 
 
 @main.command()
+@_backend_option
 @click.argument("scenario", required=False)
 @click.option("--study", "study_file", required=True, type=click.Path(dir_okay=False), help="Study TOML (see tuning/).")
 @click.option("--samples", type=click.IntRange(min=1), help="Samples (default: the study's).")
@@ -423,8 +449,14 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
 
     from coopctl import files, hic, loss, montecarlo as mc, plots as figs, rollout, scenario as scn, study
 
-    sc = scn.load_scenario(scenario or study.scenario_of(study_file))
+    sc = _load(scenario or study.scenario_of(study_file))
     st = study.load(study_file, sc.n_arms)
+    if sc.config.backend == "mjx":
+        fixed = {"mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale"}
+        bad = [d.name for d in st.draws if d.name in fixed]
+        if bad:
+            raise ConfigError([(st.source, f"perturb.{bad[0]}", "the mjx backend builds its bodies from the scene once; "
+                                "perturb masses, inertias and grasp geometry with --backend analytic")])
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk)
     rollout.n_steps_of(sc, st.duration)
     sets = _gain_sets(gains_files) or [("scenario", sc.gains)]

@@ -21,6 +21,7 @@ from coopctl import allocation, dynamics, environment, grasp, hic, linalg, noise
 from coopctl.errors import ConfigError
 
 FEEDBACK = ("measured", "reference")
+BACKENDS = ("analytic", "mjx")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +35,7 @@ class Config:
     feedback: str = "measured"
     noise: bool = True
     impl: str = "fused"  # "fused" (elementwise kernels) or "reference" (einsum and LAPACK)
+    backend: str = "analytic"  # "analytic" (the solve of `dynamics`) or "mjx" (mujoco.mjx steps the plant)
 
     @property
     def noise_hold(self) -> int:
@@ -56,6 +58,7 @@ class Params(NamedTuple):
     init: dynamics.ObjectState
     sensor_bias: jax.Array  # (6,) constant wrench-sensor bias, {C}, N and N m
     meas_offset: jax.Array  # (3,) measured point from the plant COM, {O}, m (a COM error)
+    mjx: object = None  # the plant as an `mjx.Model` (backend "mjx" only; built from `plant` at load)
 
 
 class State(NamedTuple):
@@ -161,12 +164,18 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     # Arm references from the reference object (eq. 24), then the plant.
     targets = dynamics.arm_targets(model, state.ref, a_obj, h_des)
     h_env = _to_world(params, h_env_c)
-    a_plant, h_arm_out = dynamics.acceleration(
-        params.plant, params.arms, params.gravity, state.plant, targets, h_env, h_obj, h_arm, ops
-    )
+    if cfg.backend == "mjx":
+        from coopctl import mjxplant
+
+        plant, a_plant, h_arm_out = mjxplant.step(
+            params.mjx, params.plant, params.arms, params.gravity, state.plant, targets, h_env, h_obj, h_arm, dt)
+    else:
+        a_plant, h_arm_out = dynamics.acceleration(
+            params.plant, params.arms, params.gravity, state.plant, targets, h_env, h_obj, h_arm, ops
+        )
+        plant = dynamics.integrate(state.plant, a_plant, dt)
     r_true = quat.rotate(state.plant.quat, params.plant.grasp_pos)
     f_int, t_int = allocation.internal_norms(r_true, h_arm_out, ops)
-    plant = dynamics.integrate(state.plant, a_plant, dt)
     ref = dynamics.integrate(state.ref, a_obj, dt)
     new_pos_c = tool_in_surface(params, params.model, measure(params, plant))[0]
     phase = schedule.advance(cfg.schedule, plan, state.phase, new_pos_c, dt)
@@ -239,6 +248,8 @@ def cast(tree, dtype=None):
         x = jnp.asarray(x)
         return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
 
+    if isinstance(tree, Params) and tree.mjx is not None:  # MJX keeps its own dtypes
+        return jax.tree.map(one, tree._replace(mjx=None))._replace(mjx=tree.mjx)
     return jax.tree.map(one, tree)
 
 

@@ -33,6 +33,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "dt": (1e-3, "pos"),
         "duration": (200.0, "pos"),
         "feedback": ("measured", rollout.FEEDBACK),
+        "backend": ("analytic", rollout.BACKENDS),
     },
     "arms": {name: (_REQ, "arm") for name in ("m", "J", "d", "delta", "k", "kappa")},
     "environment": {
@@ -451,10 +452,23 @@ def load_scenario(name_or_path) -> Scenario:
         schedule=sch["kind"], feedback=sim["feedback"],
     )
     to_np = lambda x: np.asarray(x, np.float64)
-    return Scenario(
+    sc = Scenario(
         jax.tree.map(to_np, params), hic.Gains(*map(to_np, gains)), cfg, float(sim["duration"]),
         name=path.stem, source=str(path), grasps=geo["grasps"],
     )
+    return with_backend(sc, sim["backend"]) if sim["backend"] != "analytic" else sc
+
+
+def with_backend(sc: Scenario, backend: str) -> Scenario:
+    """The scenario stepped by another physics backend ("analytic" or "mjx")."""
+    if backend not in rollout.BACKENDS:
+        raise ConfigError([(sc.source, "backend", f"expected one of {list(rollout.BACKENDS)}, got {backend!r}")])
+    params = sc.params._replace(mjx=None)
+    if backend == "mjx":
+        from coopctl import mjxplant
+
+        params = params._replace(mjx=mjxplant.build(params.plant, params.arms, params.gravity, sc.config.dt))
+    return dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, backend=backend))
 
 
 def default_gains(scenario: Scenario) -> hic.Gains:

@@ -1,0 +1,80 @@
+"""The MJX backend: the plant stepped by `mujoco.mjx` instead of the analytic solve.
+
+The object is a free body (frame at its COM, axes of {O}, full inertia). Each arm impedance's
+inertia `M_i` is a body welded at its grasp site (mass `m_i`, principal inertia `J_i` in the
+grasp frame), so the engine solves the object and the arm inertias together as `ℋ` does; the
+rest of each arm wrench (`h_i^d + h̃_i + M_i a_i^d − D_i (ν_i − ν_i^d) − K_i e_i`), the
+environment and `h̃_o` are applied as body wrenches (`xfrc_applied`), and the weight of the
+arm inertias is cancelled (the impedance model has none). What differs from the analytic plant:
+MuJoCo adds the gyroscopic term `ω × J_i ω` of the arm inertias (the impedance has none).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from coopctl import dynamics, grasp, quat
+from coopctl.errors import ConfigError
+
+
+def _xml(body, arms, gravity, dt) -> str:
+    j = np.asarray(body.inertia, np.float64)
+    full = " ".join(f"{x:.17g}" for x in (j[0, 0], j[1, 1], j[2, 2], j[0, 1], j[0, 2], j[1, 2]))
+    kids = []
+    for i, (p, q, mi) in enumerate(zip(np.asarray(body.grasp_pos), np.asarray(body.grasp_quat), np.asarray(arms.M))):
+        d = np.diag(mi)
+        if not np.allclose(d[:3], d[0]) or not np.allclose(mi, np.diag(d)):
+            raise ConfigError([("scenario", f"arms.m (arm {i})", "the mjx backend needs a diagonal M_i with one linear mass (a body has one mass)")])
+        kids.append(f'<body name="arm{i}" pos="{" ".join(f"{x:.17g}" for x in p)}" quat="{" ".join(f"{x:.17g}" for x in q)}">'
+                    f'<inertial pos="0 0 0" mass="{d[0]:.17g}" diaginertia="{d[3]:.17g} {d[4]:.17g} {d[5]:.17g}"/></body>')
+    g = " ".join(f"{x:.17g}" for x in np.asarray(gravity))
+    return (f'<mujoco><option timestep="{dt:.17g}" gravity="{g}" integrator="Euler"/><worldbody>'
+            f'<body name="object"><freejoint/><inertial pos="0 0 0" mass="{float(body.mass):.17g}" fullinertia="{full}"/>'
+            + "".join(kids) + "</body></worldbody></mujoco>")
+
+
+def build(body, arms, gravity, dt):
+    """An `mjx.Model` of the plant (NumPy inputs, at load time)."""
+    import mujoco
+    from mujoco import mjx
+
+    m = mujoco.MjModel.from_xml_string(_xml(body, arms, gravity, dt))
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
+    return mjx.put_model(m)
+
+
+def step(model, body, arms, gravity, state, targets, h_env, h_obj, h_arm, dt):
+    """One plant step in MJX: (next `ObjectState`, a_o (6,) at the COM, h (N, 6) arm wrenches), world."""
+    from mujoco import mjx
+
+    q, nu = state.quat, state.twist
+    omega = nu[3:]
+    p_i, q_i, nu_i, r = grasp.frames(state.pos, q, nu, body.grasp_pos, body.grasp_quat)
+    e = jnp.concatenate([p_i - targets.pos, quat.error(q_i, targets.quat)], -1)
+    dm, dd, dk = (jnp.diagonal(x, axis1=-2, axis2=-1) for x in arms)
+    ap = lambda d, x: dynamics._apply_diag(d, q_i, x)
+    b = grasp.accel_at(r, jnp.zeros_like(nu), omega)
+    explicit = targets.wrench + ap(dm, targets.accel) - ap(dd, nu_i - targets.twist) - ap(dk, e)
+    if h_arm is not None:
+        explicit = explicit + h_arm
+    r_t = quat.rotate(q, body.tool_pos)
+    w_obj = jnp.sum(grasp.wrench_to_origin(r, explicit), 0) - grasp.wrench_to_origin(r_t, h_env)
+    if h_obj is not None:
+        w_obj = w_obj + h_obj
+    n = r.shape[0]
+    lift = jnp.concatenate([-dm[:, :1] * gravity, jnp.zeros((n, 3), nu.dtype)], -1)  # cancel the arms' weight
+    xfrc = jnp.concatenate([jnp.zeros((1, 6), nu.dtype), w_obj[None], lift], 0)
+    data = mjx.make_data(model)
+    data = data.replace(qpos=jnp.concatenate([state.pos, q]).astype(data.qpos.dtype),
+                        qvel=jnp.concatenate([nu[:3], quat.rotate(quat.conj(q), omega)]).astype(data.qvel.dtype),
+                        xfrc_applied=xfrc.astype(data.xfrc_applied.dtype))
+    out = mjx.step(model, data)
+    dtype = nu.dtype
+    q2 = out.qpos[3:7].astype(dtype)
+    q2 = quat.normalize(q2)
+    twist = jnp.concatenate([out.qvel[:3].astype(dtype), quat.rotate(q2, out.qvel[3:6].astype(dtype))])
+    a_o = jnp.concatenate([out.qacc[:3].astype(dtype), quat.rotate(q, out.qacc[3:6].astype(dtype))])
+    known = explicit - ap(dm, b)
+    h = known - ap(dm, grasp.twist_at(r, a_o))
+    return dynamics.ObjectState(out.qpos[:3].astype(dtype), q2, twist), a_o, h
