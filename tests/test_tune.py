@@ -50,6 +50,7 @@ def test_reverse_gradient_matches_central_differences(f64):
         assert np.abs(fd[active]).min() > 1e-5  # every gain matters on this horizon
 
 
+@pytest.mark.slow  # 2+ min of compiles on 2 cores; reverse mode is checked against differences above
 def test_gradient_modes_agree(f64):
     sc, keys, theta = f64
     with jax.enable_x64(True):
