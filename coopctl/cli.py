@@ -157,7 +157,7 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     written = [out]
     if plots is not None:
         written += figs.figures(traj, float(sc.params.plan.pos[1]), plots)
-        files.save_json(plots / "summary.json", {"scenario": sc.source, "seed": seed, "noise": not no_noise,
+        files.save_json(plots / "summary.json", {"provenance": files.provenance(sc), "scenario": sc.source, "seed": seed, "noise": not no_noise,
                                                  "duration": n * dt, "metrics": summ})
         written.append(plots / "summary.json")
     err.print(f"{n:,} steps in {wall:.1f} s; wrote {out}" + (f" and {len(written) - 1} files in {plots}/" if plots else ""))
@@ -273,7 +273,7 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
                             meta={"source": "coopctl sweep", "scenario": sc.name, "objective_mean": stats[i_best].objective_mean})
         written.append(out / "best_gains.toml")
         summary["best"] = stats[i_best]._asdict()
-    files.save_json(out / "summary.json", summary)
+    files.save_json(out / "summary.json", summary | {"provenance": files.provenance(sc)})
     order = sorted(range(b), key=lambda i: (stats[i].diverged > 0, np.nan_to_num(stats[i].objective_mean, nan=np.inf)))
     t = Table(title=f"sweep of {sc.name}: best of {b} gain sets ({seeds} seeds, {n * sc.config.dt:g} s)")
     shown = ranges if len(ranges) <= 3 else []  # more gains than that: see results.csv
@@ -378,7 +378,7 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
                                                          "objective_fresh": report_["fresh_after"]})
     _write_csv(out / "history.csv", ["step", "loss", "grad_norm", *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]],
                [[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history])
-    files.save_json(out / "report.json", report_)
+    files.save_json(out / "report.json", report_ | {"provenance": files.provenance(sc)})
     before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
     after = rollout.simulate(sc, tuned, fresh[0], duration=opts["duration"])
     figs.tuning_figures(history, before, after, out)
@@ -536,7 +536,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     if len(labels) > 1:
         summary["by_gains"] = per
         summary["paired"] = {f"{l} - {base}": mc.paired(by[base], by[l], st.limits) for l in labels[1:]}
-    files.save_json(out / "summary.json", summary)
+    files.save_json(out / "summary.json", summary | {"provenance": files.provenance(sc), "seed": st.seed})
     suffix = (lambda l: "") if len(labels) == 1 else (lambda l: f"@{l}")
     header = ["index", *names, *[f"{f}{suffix(l)}" for l in labels for f in loss.Metrics._fields]]
     idx_all = np.arange(n)

@@ -46,3 +46,30 @@ def save_json(path, obj) -> None:
     with atomic(path, "w") as f:
         json.dump(obj, f, indent=2, sort_keys=True)
         f.write("\n")
+
+
+def provenance(scenario=None) -> dict:
+    """Where a result came from: versions, device, command line, and the scenario file's SHA-256."""
+    import hashlib
+    import platform
+    import sys
+    import time
+
+    import jax
+    import mujoco
+
+    import coopctl
+
+    dev = jax.devices()[0]
+    out = {"coopctl": coopctl.__version__, "jax": jax.__version__, "mujoco": mujoco.__version__,
+           "python": platform.python_version(), "device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
+           "devices": jax.device_count(), "processes": jax.process_count(), "command": sys.argv,
+           "x64": bool(jax.config.jax_enable_x64), "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    if scenario is not None:
+        out["scenario"] = scenario.source
+        out["backend"] = scenario.config.backend
+        try:
+            out["scenario_sha256"] = hashlib.sha256(Path(scenario.source).read_bytes()).hexdigest()
+        except OSError:
+            out["scenario_sha256"] = None
+    return out

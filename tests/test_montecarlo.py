@@ -270,6 +270,8 @@ def test_cli_writes_the_table_summary_and_figures(one_device):
     for fig in ("metrics.png", "sensitivity.png"):
         assert (out / fig).stat().st_size > 10_000
     assert "failures" in output and "rms_force" in output
+    prov = s["provenance"]
+    assert len(prov["scenario_sha256"]) == 64 and prov["backend"] == "analytic" and prov["jax"] == jax.__version__
 
 
 def test_worst_sample_is_rerun_with_its_recorded_numbers(one_device):
