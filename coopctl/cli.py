@@ -441,7 +441,6 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
     _distributed(coordinator, num_processes, process_id)
     import dataclasses
-    import hashlib
     import json
 
     import jax
@@ -458,15 +457,14 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             raise ConfigError([(st.source, f"perturb.{bad[0]}", "the mjx backend builds its bodies from the scene once; "
                                 "perturb masses, inertias and grasp geometry with --backend analytic")])
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk)
-    rollout.n_steps_of(sc, st.duration)
+    steps = rollout.n_steps_of(sc, st.duration)
     sets = _gain_sets(gains_files) or [("scenario", sc.gains)]
     labels = [x for x, _ in sets]
     gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in sets]) for f in hic.Gains._fields))
     lead = jax.process_index() == 0
     out = Path(out or Path("runs") / sc.name / "montecarlo")
-    sha = lambda p: hashlib.sha256(Path(p).read_bytes()).hexdigest()
-    meta = {"study": {k: v for k, v in st._asdict().items() if k not in ("source",)}, "study_file": sha(study_file),
-            "scenario": sc.source, "scenario_file": sha(sc.source), "gains": {l: np.stack(g).tolist() for l, g in sets},
+    meta = {"study": {k: v for k, v in st._asdict().items() if k not in ("source",)}, "study_file": files.sha256(study_file),
+            "scenario": sc.source, "scenario_file": files.sha256(sc.source), "gains": {l: np.stack(g).tolist() for l, g in sets},
             "dtype": str(rollout.float_dtype())}
     meta = json.loads(json.dumps(meta, default=list))
     n, c = st.samples, min(st.chunk, st.samples)
@@ -487,7 +485,6 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     if lead:  # temporary files of a killed run
         for f in chunks.glob(".chunk_*.tmp") if chunks.is_dir() else ():
             f.unlink()
-    steps = rollout.n_steps_of(sc, st.duration)
     if lead:
         err.print(f"{n:,} samples x {len(sets)} gain set(s) x {steps:,} steps in {n_chunks} chunk(s) of {c}, "
                   f"on {jax.device_count()} device(s), {jax.process_count()} process(es)")

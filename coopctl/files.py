@@ -48,9 +48,15 @@ def save_json(path, obj) -> None:
         f.write("\n")
 
 
+def sha256(path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def provenance(scenario=None) -> dict:
     """Where a result came from: versions, device, command line, and the scenario file's SHA-256."""
-    import hashlib
     import platform
     import sys
     import time
@@ -69,7 +75,7 @@ def provenance(scenario=None) -> dict:
         out["scenario"] = scenario.source
         out["backend"] = scenario.config.backend
         try:
-            out["scenario_sha256"] = hashlib.sha256(Path(scenario.source).read_bytes()).hexdigest()
+            out["scenario_sha256"] = sha256(scenario.source)
         except OSError:
             out["scenario_sha256"] = None
     return out

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import dynamics, grasp, quat
+from coopctl import dynamics, grasp, linalg, quat
 from coopctl.errors import ConfigError
 
 
@@ -59,7 +59,7 @@ def step(model, body, arms, gravity, state, targets, h_env, h_obj, h_arm, dt):
     if h_arm is not None:
         explicit = explicit + h_arm
     r_t = quat.rotate(q, body.tool_pos)
-    w_obj = jnp.sum(grasp.wrench_to_origin(r, explicit), 0) - grasp.wrench_to_origin(r_t, h_env)
+    w_obj = linalg.total(grasp.wrench_to_origin(r, explicit), 0) - grasp.wrench_to_origin(r_t, h_env)
     if h_obj is not None:
         w_obj = w_obj + h_obj
     n = r.shape[0]

@@ -113,12 +113,12 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
     w = rollout.cast(jnp.full((6,), st.w_motion))
     m = mesh()
     n_dev, b = m.devices.size, st.chunk
+    sharding = jax.sharding.NamedSharding(m, jax.sharding.PartitionSpec("samples"))
     results = []
     for start in range(0, len(blocks), n_dev):
         group = list(blocks[start:start + n_dev])
         group += [group[-1]] * (n_dev - len(group))
         pad = np.concatenate([np.concatenate([x, np.repeat(x[-1:], b - len(x))]) for x in group]).astype(np.int32)
-        sharding = jax.sharding.NamedSharding(m, jax.sharding.PartitionSpec("samples"))
         arr = jax.make_array_from_callback(pad.shape, sharding, lambda s: pad[s])
         out = _chunk(cfg, st.draws, n_steps, skip, params, g, w, np.int32(st.seed), arr)
         if jax.process_count() > 1:

@@ -24,6 +24,13 @@ def save(fig, path: Path) -> None:
         fig.savefig(f, format="png", dpi=110, bbox_inches="tight")
 
 
+def _emit(fig, path: Path, written: list) -> None:
+    """Save a figure, close it, and add its path to `written`."""
+    save(fig, path)
+    _plt().close(fig)
+    written.append(path)
+
+
 def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
     """Write fig07..fig14 and overview.png for a `Trajectory`; returns the paths."""
     plt = _plt()
@@ -40,9 +47,7 @@ def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="best", fontsize=8)
-        save(fig, outdir / name)
-        plt.close(fig)
-        written.append(outdir / name)
+        _emit(fig, outdir / name, written)
 
     z = t <= zoom
 
@@ -92,9 +97,7 @@ def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
     for ax in axs.flat:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    save(fig, outdir / "overview.png")
-    plt.close(fig)
-    written.append(outdir / "overview.png")
+    _emit(fig, outdir / "overview.png", written)
     return written
 
 
@@ -125,9 +128,8 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
         ax.set_visible(False)
     fig.suptitle("objective (mean over seeds) against each swept gain")
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    written = [outdir / "objective_vs_gains.png"]
-    save(fig, written[0])
-    plt.close(fig)
+    written = []
+    _emit(fig, outdir / "objective_vs_gains.png", written)
     if grid and n == 2:
         (r0, r1) = ranges
         z = obj.reshape(r0.n, r1.n)
@@ -144,9 +146,7 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
             ax.legend(fontsize=8)
         ax.set(xlabel=r1.name, ylabel=r0.name, xscale="log" if r1.log else "linear",
                yscale="log" if r0.log else "linear", title="objective over the grid")
-        written.append(outdir / "heatmap.png")
-        save(fig, written[-1])
-        plt.close(fig)
+        _emit(fig, outdir / "heatmap.png", written)
     return written
 
 
@@ -158,9 +158,8 @@ def tuning_figures(history, before, after, outdir) -> list[Path]:
     ax.plot([r.step for r in history], [r.loss for r in history], marker=".")
     ax.set(xlabel="step", ylabel="objective J (training seeds)", title="tuning loss")
     ax.grid(alpha=0.3)
-    written = [outdir / "loss.png"]
-    save(fig, written[0])
-    plt.close(fig)
+    written = []
+    _emit(fig, outdir / "loss.png", written)
     fig, axs = plt.subplots(2, 2, figsize=(12, 6), sharex=True)
     for col, (name, tr) in enumerate((("before", before), ("after", after))):
         t = np.asarray(tr.t)
@@ -175,9 +174,7 @@ def tuning_figures(history, before, after, outdir) -> list[Path]:
     for ax in axs[1]:
         ax.set_xlabel("t (s)")
     fig.tight_layout()
-    written.append(outdir / "force_before_after.png")
-    save(fig, written[-1])
-    plt.close(fig)
+    _emit(fig, outdir / "force_before_after.png", written)
     return written
 
 
@@ -213,9 +210,8 @@ def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir) -> list[
     axs[0, 0].legend(fontsize=7)
     fig.suptitle("Monte Carlo study: distribution of each metric (diverged samples left out)")
     fig.tight_layout(rect=(0, 0, 1, 0.96))
-    written = [outdir / "metrics.png"]
-    save(fig, written[0])
-    plt.close(fig)
+    written = []
+    _emit(fig, outdir / "metrics.png", written)
     cols = list(next(iter(sens.values()), {}))  # the study's order
     if cols:
         z = np.array([[sens[m].get(c, np.nan) for m in names] for c in cols])
@@ -228,7 +224,5 @@ def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir) -> list[
         fig.colorbar(im, ax=ax, label="Spearman rank correlation")
         ax.set_title("sensitivity: drawn parameter against metric")
         fig.tight_layout()
-        written.append(outdir / "sensitivity.png")
-        save(fig, written[-1])
-        plt.close(fig)
+        _emit(fig, outdir / "sensitivity.png", written)
     return written
