@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import coopctl  # noqa: E402
-from coopctl import hic, loss, rollout, tune  # noqa: E402
+from coopctl import hic, kernel, loss, rollout, tune  # noqa: E402
 
 
 def _peak():
@@ -63,14 +63,39 @@ def _shard(x):
     return jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("b")))
 
 
-def forward(sc, b, steps, noise):
+def forward(sc, b, steps, noise, impl="vmap", block=128):
+    """impl: "vmap" (`loss.evaluate` under vmap), "xla" or "pallas" (`kernel.metrics` on `kernel.Const`)."""
     g = _shard(rollout.cast(hic.Gains(*np.moveaxis(gains_batch(sc, b), 1, 0))))
     keys = _shard(jax.random.split(jax.random.key(0), b))
     cfg = sc.config.__class__(**{**sc.config.__dict__, "noise": noise})
     params = rollout.cast(sc.params)
     w = loss.default_weights(sc)
-    f = jax.jit(lambda g, k: jax.vmap(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)(g, k))
+    if impl == "vmap":
+        f = jax.jit(lambda g, k: jax.vmap(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)(g, k))
+    else:
+        const = kernel.Const(params, w)  # the scene compiled in as constants
+        f = jax.jit(lambda g, k: kernel.metrics(cfg, const, g, k, n_steps=steps, impl=impl, block=block).objective)
     return _timed(f, g, keys)
+
+
+def gradient_soa(sc, b, steps, compile_only=False):
+    """Value and reverse-mode gradient of the mean objective over B seeds through `kernel.metrics`
+    (holds and segments of holds rematerialised). compile_only: XLA's memory estimate, no run."""
+    keys = jax.random.split(jax.random.key(0), b)
+    params = rollout.cast(sc.params)
+    w = loss.default_weights(sc)
+    g0 = rollout.cast(hic.Gains(*sc.gains))
+
+    def value(g):
+        gb = hic.Gains(*(jnp.broadcast_to(x, (b, 6)) for x in g))
+        return jnp.mean(kernel.metrics(sc.config, params, gb, keys, w, steps, checkpoint=True).objective)
+
+    f = jax.jit(jax.value_and_grad(value))
+    if compile_only:
+        t0 = time.perf_counter()
+        m = f.lower(g0).compile().memory_analysis()
+        return time.perf_counter() - t0, m
+    return _timed(f, g0)
 
 
 def gradient(sc, b, steps, mode):
@@ -101,6 +126,12 @@ def main():
     ap.add_argument("--grad-steps", type=int, default=1000)
     ap.add_argument("--grad-modes", default="reverse,truncated,forward")
     ap.add_argument("--noise-off", action="store_true", help="Also time the forward pass with noise off.")
+    ap.add_argument("--impls", default="vmap,xla", help="forward implementations: vmap (loss.evaluate under vmap), "
+                    "xla and pallas (kernel.metrics)")
+    ap.add_argument("--block", type=int, default=128, help="samples per Pallas program")
+    ap.add_argument("--soa-grad-batches", default="", help="batches for the gradient through kernel.metrics")
+    ap.add_argument("--soa-grad-memory", default="", help="B:T pairs: compile the kernel.metrics gradient, print "
+                    "XLA's memory estimate, do not run")
     ap.add_argument("--numpy-batch", type=int, default=4096, help="0: no NumPy baseline.")
     ap.add_argument("--numpy-steps", type=int, default=100)
     ap.add_argument("--out")
@@ -125,15 +156,27 @@ def main():
         rows.append(dict(kind="numpy float64, noise off", batch=a.numpy_batch, steps=a.numpy_steps, rate=rate))
         print(f"{'numpy float64, noise off':24s} B={a.numpy_batch:>8,} T={a.numpy_steps:>6,}  {rate:10.3g} sample-steps/s", flush=True)
     for b in [int(x) for x in a.batches.split(",") if x]:
-        for noise in ([True, False] if a.noise_off else [True]):
-            report(f"forward, noise {'on' if noise else 'off'}", b, a.steps, *forward(sc, b, a.steps, noise))
+        for impl in a.impls.split(","):
+            for noise in ([True, False] if a.noise_off else [True]):
+                report(f"forward {impl}, noise {'on' if noise else 'off'}", b, a.steps,
+                       *forward(sc, b, a.steps, noise, impl, a.block))
+    for b in [int(x) for x in a.soa_grad_batches.split(",") if x]:
+        report("gradient xla (kernel)", b, a.grad_steps, *gradient_soa(sc, b, a.grad_steps))
+    for pair in [x for x in a.soa_grad_memory.split(",") if x]:
+        b, t = (int(v) for v in pair.split(":"))
+        secs, m = gradient_soa(sc, b, t, compile_only=True)
+        est = dict(batch=b, steps=t, kind="gradient xla (kernel), memory estimate", compile_s=round(secs, 1),
+                   temp_bytes=getattr(m, "temp_size_in_bytes", None), argument_bytes=getattr(m, "argument_size_in_bytes", None),
+                   output_bytes=getattr(m, "output_size_in_bytes", None))
+        rows.append(est)
+        print(json.dumps(est), flush=True)
     for b in [int(x) for x in a.grad_batches.split(",") if x]:
         for mode in a.grad_modes.split(","):
             report(f"gradient {mode}", b, a.grad_steps, *gradient(sc, b, a.grad_steps, mode))
     np_rows = [r for r in rows if r["kind"].startswith("numpy")]
     if np_rows:
         for r in rows:
-            if r["kind"].startswith("forward") and r["batch"] == np_rows[0]["batch"]:
+            if r["kind"].startswith("forward") and r["batch"] == np_rows[0]["batch"] and "rate" in r:
                 print(f"ratio {r['kind']} / numpy at B = {r['batch']}: {r['rate'] / np_rows[0]['rate']:.1f}x")
     if a.out:
         Path(a.out).write_text(json.dumps({"info": info, "rows": rows}, indent=2) + "\n")

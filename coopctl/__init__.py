@@ -16,7 +16,7 @@ from coopctl.scenario import Scenario, default_gains, load_scenario
 from coopctl.schedule import Phase, Plan
 from coopctl.tune import Theta
 
-from coopctl import loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
+from coopctl import kernel, loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
 
 __version__ = "0.1.0"
 

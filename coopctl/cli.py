@@ -251,14 +251,15 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
                         continue
             pad = np.concatenate([sl, np.repeat(sl[-1:], chunk - len(sl), 0)])  # one compiled shape
             m = loss.metrics(sc, hic.Gains(*np.moveaxis(pad, 1, 0)), keys, duration=duration,
-                             weights=_weights(w_motion), noise=not no_noise)
+                             weights=_weights(w_motion), noise=not no_noise, fast=True)
             m = loss.Metrics(*(np.asarray(x)[: len(sl)] for x in m))
             files.save_npz(path, {"gains": sl, **m._asdict()})
             parts.append(m)
             bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks}")
     m = loss.Metrics(*(np.concatenate(x) for x in zip(*parts)))
     stats = sw.rows(m, alpha)
-    header, body = sw.table(gain_sets, stats)
+    stable = hic.stability(hic.Gains(*np.moveaxis(gain_sets, 1, 0)), sc.params.plan.selection, sc.config.dt)
+    header, body = sw.table(gain_sets, stats, stable)
     _write_csv(out / "results.csv", header, body)
     i_best = sw.best(gain_sets, stats)
     written = [out / "results.csv"]
@@ -266,7 +267,9 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     n_div = sum(r.diverged > 0 for r in stats)
     summary = {"scenario": sc.source, "mode": mode, "gain_sets": b, "seeds": seeds, "seed": seed,
                "duration": n * sc.config.dt, "noise": not no_noise, "w_motion": w_motion, "alpha": alpha,
-               "ranges": [r._asdict() for r in ranges], "diverged_gain_sets": n_div, "best_index": i_best}
+               "ranges": [r._asdict() for r in ranges], "diverged_gain_sets": n_div, "best_index": i_best,
+               "not_hurwitz_gain_sets": int(np.sum(~np.asarray(stable.hurwitz))),
+               "discrete_unstable_gain_sets": int(np.sum(~np.asarray(stable.discrete)))}
     if i_best is not None:
         g = gain_sets[i_best]
         gainfile.save_gains(hic.Gains(*g), out / "best_gains.toml",
@@ -287,6 +290,10 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     console.print(t)
     if n_div:
         err.print(f"[yellow]{n_div} gain set(s) had diverged seeds: flagged in results.csv, left out of the statistics[/]")
+    for key, what in (("not_hurwitz_gain_sets", "outside the stable region of the target impedance (not Hurwitz)"),
+                      ("discrete_unstable_gain_sets", f"unstable when stepped at dt = {sc.config.dt:g} s (semi-implicit Euler)")):
+        if summary[key]:
+            err.print(f"[yellow]{summary[key]} gain set(s) {what}: hurwitz / discrete_stable columns of results.csv[/]")
     err.print(f"wrote {len(written) + 1} files in {out}/")
 
 
@@ -561,6 +568,88 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
         err.print(f"[yellow]{div} sample(s) diverged: counted as failures, left out of the metric statistics[/]")
     err.print(f"{n:,} samples in {time.perf_counter() - t0:.1f} s; wrote {', '.join(written[:4])}"
               f"{' ...' if len(written) > 4 else ''} in {out}/")
+
+
+@main.command()
+@click.argument("result", type=click.Path(exists=True))
+@click.option("--sample", "index", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Sample (montecarlo) or gain-set (sweep) index to re-run.")
+@click.option("--rtol", type=click.FloatRange(min=0), default=1e-5, show_default=True,
+              help="Largest relative difference accepted.")
+@_guard
+def reproduce(result, index, rtol):
+    """Re-run one recorded sample of a montecarlo or sweep folder and check it matches (exit 1 if not)."""
+    import csv
+    import json
+
+    import jax
+    import numpy as np
+
+    from coopctl import files, hic, loss, montecarlo as mc, scenario as scn, study, sweep as sw
+
+    out = Path(result)
+    out = out.parent if out.is_file() else out
+    where = str(out / "summary.json")
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        raise ConfigError([(where, "summary.json", "expected the folder of a montecarlo or sweep run")]) from None
+    prov = summary.get("provenance", {})
+    for key, path in (("scenario_sha256", prov.get("scenario")), ("scene_sha256", prov.get("scene"))):
+        if path and prov.get(key) and Path(path).is_file() and files.sha256(path) != prov[key]:
+            raise ConfigError([(path, key, "the file changed since the run (its SHA-256 differs from the recorded one)")])
+    sc = scn.load_scenario(summary["scenario"])
+    if prov.get("backend", "analytic") != sc.config.backend:
+        sc = scn.with_backend(sc, prov["backend"])
+
+    def read_row(path):
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        if index >= len(rows):
+            raise ConfigError([(str(path), "--sample", f"expected an index below {len(rows)}, got {index}")])
+        return rows[index]
+
+    if (out / "samples.csv").is_file() and "study" in summary:
+        meta = json.loads((out / "meta.json").read_text())
+        if files.sha256(summary["study"]) != meta["study_file"]:
+            raise ConfigError([(summary["study"], "study", "the study file changed since the run")])
+        st = study.load(summary["study"], sc.n_arms)
+        st = st._replace(samples=summary["samples"], chunk=1)
+        row = read_row(out / "samples.csv")
+        labels = summary["gains"]
+        g = hic.Gains(*(np.stack([np.asarray(meta["gains"][l], np.float64)[j] for l in labels]) for j in range(3)))
+        (_, m), = mc.run_blocks(sc, st, g, [np.array([index])])
+        suffix = "" if len(labels) == 1 else f"@{labels[0]}"
+        pairs = [(f, float(row[f + suffix]), float(np.asarray(getattr(m, f))[0, 0])) for f in loss.Metrics._fields]
+        what = f"sample {index} of the study {summary['study']}"
+    elif (out / "results.csv").is_file() and "mode" in summary:
+        row = read_row(out / "results.csv")
+        gains = np.array([float(row[n.replace(".", "_")]) for n in sw.NAMES]).reshape(3, 6)
+        keys = jax.random.split(jax.random.key(summary["seed"]), summary["seeds"])
+        m = loss.metrics(sc, hic.Gains(*(x[None] for x in gains)), keys, duration=summary["duration"],
+                         weights=summary["w_motion"], noise=summary["noise"], fast=True)
+        r = sw.rows(m, summary["alpha"])[0]
+        pairs = [(f, float(row[f]), float(getattr(r, f))) for f in sw.Row._fields]
+        what = f"gain set {index} of the sweep in {out}"
+    else:
+        raise ConfigError([(where, "summary.json", "expected a montecarlo folder (samples.csv) or a sweep folder (results.csv)")])
+    t = Table(title=f"reproduce: {what}")
+    for col in ("quantity", "recorded", "re-run", "relative difference"):
+        t.add_column(col, justify="right")
+    worst, same = 0.0, True
+    for name, a, b in pairs:
+        same &= (a == b) or (np.isnan(a) and np.isnan(b))
+        rel = 0.0 if a == b else abs(a - b) / max(abs(a), 1e-30)
+        worst = max(worst, rel if np.isfinite(rel) else np.inf)
+        t.add_row(name, repr(a), repr(b), f"{rel:.2e}")
+    console.print(t)
+    if same:
+        err.print("[green]reproduced bit for bit[/]")
+    elif worst <= rtol:
+        err.print(f"[green]reproduced within rtol {rtol:g}[/] (largest relative difference {worst:.2e})")
+    else:
+        err.print(f"[bold red]not reproduced:[/] largest relative difference {worst:.2e} > rtol {rtol:g}")
+        raise SystemExit(1)
 
 
 class _Quiet(_Lines):

@@ -56,7 +56,7 @@ def sha256(path) -> str:
 
 
 def provenance(scenario=None) -> dict:
-    """Where a result came from: versions, device, command line, and the scenario file's SHA-256."""
+    """Where a result came from: versions, device, command line, the scenario and scene (MJCF) files and their SHA-256."""
     import platform
     import sys
     import time
@@ -74,8 +74,10 @@ def provenance(scenario=None) -> dict:
     if scenario is not None:
         out["scenario"] = scenario.source
         out["backend"] = scenario.config.backend
-        try:
-            out["scenario_sha256"] = sha256(scenario.source)
-        except OSError:
-            out["scenario_sha256"] = None
+        out["scene"] = getattr(scenario, "scene", "")
+        for key, path in (("scenario_sha256", scenario.source), ("scene_sha256", out["scene"])):
+            try:
+                out[key] = sha256(path) if path else None
+            except OSError:
+                out[key] = None
     return out

@@ -44,3 +44,30 @@ def tool_to_object(a_tool, omega, r_t):
     alpha = a_tool[3:]
     lin = a_tool[:3] - jnp.cross(alpha, r_t) - jnp.cross(omega, jnp.cross(omega, r_t))
     return jnp.concatenate([lin, alpha])
+
+
+class Stability(NamedTuple):
+    """Per gain set: `hurwitz`, every motion axis `M s^2 + D s + K` Hurwitz (M, D, K > 0) and
+    every force axis `M, D > 0`; `discrete`, the target impedance of every axis stepped alone by
+    semi-implicit Euler at dt is asymptotically stable on motion axes and stable on force axes."""
+
+    hurwitz: jax.Array
+    discrete: jax.Array
+
+
+def stability(gains, selection, dt: float) -> Stability:
+    """`Stability` of gains with leaves (..., 6) in {C}; selection (6,) (1 motion, 0 force), dt s.
+
+    Semi-implicit Euler of `M a + D v + K x = 0`, with a = dt D/M and b = dt^2 K/M, has
+    characteristic polynomial `z^2 - (2 - a - b) z + (1 - a)`; by Jury's test its roots lie in
+    the unit disc iff `0 < a < 2` and `0 < b < 4 - 2a` (force axes: b = 0, the root z = 1 is the
+    free drift along the force direction, so only `0 < a < 2` is asked).
+    """
+    m, d, k = (jnp.asarray(x) for x in gains)
+    motion = jnp.asarray(selection) > 0.5
+    pos_k = jnp.where(motion, k > 0, True)
+    hurwitz = jnp.all((m > 0) & (d > 0) & pos_k, -1)
+    a = dt * d / m
+    b = jnp.where(motion, dt * dt * k / m, 0.0)
+    ok = (a > 0) & (a < 2) & jnp.where(motion, (b > 0) & (b < 4 - 2 * a), True)
+    return Stability(hurwitz, jnp.all(ok, -1))

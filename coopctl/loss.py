@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from coopctl import hic, linalg, quat, rollout
 
@@ -190,17 +191,41 @@ def _metrics(cfg, params, gains, keys, weights, n_steps, segment=None, window=No
     return over_seeds(gains, keys)
 
 
-def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, segment=None, window=None) -> Metrics:
+def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, segment=None, window=None,
+            fast=False) -> Metrics:
     """Per-sample `Metrics` of gains (leaves (6,) or (B, 6)) over seeds `keys` (S,): shape (S,) or (B, S).
 
-    Every gain set sees the same S seeds (common random numbers).
+    Every gain set sees the same S seeds (common random numbers). `fast`: run the elementwise
+    step of `coopctl.kernel` with the scene compiled in, where it applies (analytic backend,
+    diagonal arm impedances; not differentiable in reverse mode); equal to float32 rounding.
     """
     n = rollout.n_steps_of(scenario, duration)
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
     params = rollout.cast(scenario.params)
     gains = rollout.cast(hic.Gains(*gains))
     w = default_weights(scenario) if weights is None else rollout.cast(jnp.broadcast_to(jnp.asarray(weights, float), (6,)))
+    if fast and fast_applies(cfg, params):
+        from coopctl import kernel
+
+        b = gains.M.shape[:-1]
+        s = keys.shape[0]
+        flat = hic.Gains(*(jnp.repeat(jnp.reshape(x, (-1, 6)), s, 0) for x in gains))
+        ks = jnp.tile(keys, int(np.prod(b, dtype=int)))
+        m = kernel.metrics(cfg, kernel.Const(params, w), flat, ks, n_steps=n)
+        return Metrics(*(x.reshape(b + (s,)) for x in m))
     return _metrics(cfg, params, gains, keys, w, n, segment, window)
+
+
+def fast_applies(cfg, params) -> bool:
+    """Whether `coopctl.kernel` covers a configuration (analytic backend, diagonal arms)."""
+    from coopctl import kernel
+    from coopctl.errors import ConfigError
+
+    try:
+        kernel.check(cfg, params)
+    except ConfigError:
+        return False
+    return True
 
 
 def reduce(m: Metrics, alpha: float | None = None):

@@ -84,6 +84,7 @@ class Scenario:
     name: str = dataclasses.field(default="", metadata=dict(static=True))
     source: str = dataclasses.field(default="", metadata=dict(static=True))
     grasps: tuple = dataclasses.field(default=(), metadata=dict(static=True))
+    scene: str = dataclasses.field(default="", metadata=dict(static=True))  # the MJCF file
 
     @property
     def n_arms(self) -> int:
@@ -454,7 +455,7 @@ def load_scenario(name_or_path) -> Scenario:
     to_np = lambda x: np.asarray(x, np.float64)
     sc = Scenario(
         jax.tree.map(to_np, params), hic.Gains(*map(to_np, gains)), cfg, float(sim["duration"]),
-        name=path.stem, source=str(path), grasps=geo["grasps"],
+        name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(mjcf),
     )
     return with_backend(sc, sim["backend"]) if sim["backend"] != "analytic" else sc
 

@@ -160,10 +160,15 @@ def rows(m: loss.Metrics, alpha: float = 0.1) -> list[Row]:
     return out
 
 
-def table(gain_sets: np.ndarray, stats: list[Row]) -> tuple[list[str], list[list]]:
-    """CSV header and rows: index, the 18 gains, then the statistics."""
+def table(gain_sets: np.ndarray, stats: list[Row], stable=None) -> tuple[list[str], list[list]]:
+    """CSV header and rows: index, the 18 gains, the statistics, and (given `hic.Stability` of the
+    gain sets) the `hurwitz` and `discrete_stable` flags (1 or 0)."""
     header = ["index", *[n.replace(".", "_") for n in NAMES], *Row._fields]
-    body = [[i, *gain_sets[i].reshape(-1).tolist(), *stats[i]] for i in range(len(stats))]
+    flags = []
+    if stable is not None:
+        header += ["hurwitz", "discrete_stable"]
+        flags = np.stack([np.asarray(stable.hurwitz), np.asarray(stable.discrete)], -1).astype(int).tolist()
+    body = [[i, *gain_sets[i].reshape(-1).tolist(), *stats[i], *(flags[i] if flags else [])] for i in range(len(stats))]
     return header, body
 
 

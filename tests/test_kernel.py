@@ -1,0 +1,95 @@
+"""The struct-of-arrays fast path (`kernel`) against the reference path, and Pallas against XLA."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from coopctl import hic, kernel, loss, rollout
+from coopctl.errors import ConfigError
+
+
+def _batch(scenario, b, seed=0):
+    g = np.stack([np.asarray(x) for x in scenario.gains])
+    gb = np.repeat(g[None], b, 0) * np.exp(np.random.default_rng(seed).normal(0, 0.15, (b, 3, 6)))
+    return rollout.cast(hic.Gains(*np.moveaxis(gb, 1, 0))), jax.random.split(jax.random.key(seed), b)
+
+
+def _reference(cfg, params, gains, keys, n, w, skip=0, batched_params=False):
+    cfg = dataclasses.replace(cfg, impl="reference")
+    f = lambda p, g, k: loss.evaluate(cfg, p, g, k, n, w, skip=skip)
+    return jax.jit(jax.vmap(f, in_axes=(0 if batched_params else None, 0, 0)))(params, gains, keys)
+
+
+def _close(a, b, rtol):
+    for f in ("objective", "rms_force", "rms_depth", "internal_max"):
+        np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=rtol, err_msg=f)
+    np.testing.assert_array_equal(np.asarray(a.diverged), np.asarray(b.diverged))
+
+
+def test_fast_path_matches_reference_with_perturbed_plants(scenario):
+    """Per-sample plants (mass, grasp offsets, sensor bias, COM offset, arm noise) and gains, noise
+    on, a settling time, a horizon ending inside a noise hold: the metrics of the elementwise step
+    equal the 6x6/LAPACK path's to float32 rounding. Sample 1 (negative target mass) diverges:
+    flagged, its sums finite, the others untouched."""
+    b, n = 5, 305
+    gains, keys = _batch(scenario, b)
+    gains = gains._replace(M=gains.M.at[1].set(-gains.M[1]))
+    base = rollout.cast(scenario.params)
+    rng = np.random.default_rng(1)
+    rep = lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x))
+    params = jax.tree.map(rep, base._replace(mjx=None))
+    plant = params.plant._replace(
+        mass=params.plant.mass * jnp.asarray(rng.uniform(0.8, 1.3, b), jnp.float32),
+        grasp_pos=params.plant.grasp_pos + jnp.asarray(rng.normal(0, 0.01, (b, 3, 3)), jnp.float32))
+    params = params._replace(
+        plant=plant, sensor_bias=jnp.asarray(rng.normal(0, 2.0, (b, 6)), jnp.float32),
+        meas_offset=jnp.asarray(rng.normal(0, 0.01, (b, 3)), jnp.float32),
+        noise=params.noise._replace(arm=jnp.full((b,), 0.05, jnp.float32)))
+    w = loss.default_weights(scenario)
+    ref = _reference(scenario.config, params, gains, keys, n, w, skip=50, batched_params=True)
+    fast = kernel.metrics(scenario.config, params, gains, keys, w, n, skip=50)
+    assert np.asarray(fast.diverged).tolist() == [False, True, False, False, False]
+    assert np.all(np.isfinite(np.asarray(fast.objective)))
+    _close(fast, ref, 2e-4)
+    assert len(set(np.round(np.asarray(fast.rms_force), 3))) == b  # the samples really differ
+
+
+def test_pallas_kernel_and_constants_match_xla_path(scenario):
+    """The Pallas kernel (interpreted on the CPU) with the scene compiled in (`Const`, zeros folded
+    while tracing) against the XLA path with traced parameters: a batch that is not a multiple of
+    the block, a horizon that ends inside a noise hold."""
+    gains, keys = _batch(scenario, 5, seed=2)
+    params = rollout.cast(scenario.params)
+    w = loss.default_weights(scenario)
+    xla = kernel.metrics(scenario.config, params, gains, keys, w, 23)
+    pal = kernel.metrics(scenario.config, kernel.Const(params, w), gains, keys, n_steps=23, impl="pallas", block=4)
+    _close(pal, xla, 1e-4)
+    assert kernel.Const(params, w) == kernel.Const(params, w) and hash(kernel.Const(params, w))
+    assert kernel.Const(params, w) != kernel.Const(params, w * 2)
+
+
+def test_unsupported_configurations_are_refused(scenario):
+    params = rollout.cast(scenario.params)
+    full = params.arms.M.at[0, 0, 1].set(0.1)
+    with pytest.raises(ConfigError, match="diagonal"):
+        kernel.check(scenario.config, params._replace(arms=params.arms._replace(M=full)))
+    with pytest.raises(ConfigError, match="analytic"):
+        kernel.check(dataclasses.replace(scenario.config, backend="mjx"), params)
+    gains, keys = _batch(scenario, 2)
+    with pytest.raises(ValueError, match="impl"):
+        kernel.metrics(scenario.config, params, gains, keys, loss.default_weights(scenario), 5, impl="cuda")
+
+
+@pytest.mark.slow
+def test_other_models_match_reference(scenario):
+    """Wall contact, constant schedule, reference feedback, noise off."""
+    cfg = dataclasses.replace(scenario.config, environment="wall", schedule="constant", feedback="reference", noise=False)
+    params = rollout.cast(scenario.params)
+    params = params._replace(plan=params.plan._replace(wrench=jnp.asarray([-50.0, 0, 0, 0, 0, 0], jnp.float32)),
+                             material=params.material._replace(k_w=jnp.float32(2e4), c_w=jnp.float32(300.0), mu=jnp.float32(0.3)))
+    gains, keys = _batch(scenario, 3, seed=4)
+    w = loss.default_weights(scenario)
+    _close(kernel.metrics(cfg, params, gains, keys, w, 300), _reference(cfg, params, gains, keys, 300, w), 2e-4)
