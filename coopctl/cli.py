@@ -379,7 +379,10 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
         "steps": total, "settings": {k: v for k, v in opts.items()},
         "gains_before": {k: np.asarray(v).tolist() for k, v in start_g._asdict().items()},
         "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
+        "stability_after": _stability(tuned, sc),
     }
+    if not all(report_["stability_after"].values()):
+        err.print(f"[yellow]the tuned gains are outside the stable region: {report_['stability_after']}[/]")
     gainfile.save_gains(tuned, out / "gains.toml", meta={"source": "coopctl tune", "scenario": sc.name,
                                                          "objective_train": report_["train_after"],
                                                          "objective_fresh": report_["fresh_after"]})
@@ -536,6 +539,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     base = labels[0]
     summary = {"samples": n, "study": str(study_file), "scenario": sc.source, "gains": labels, "limits": st.limits,
                "metrics": per[base]["metrics"], "failures": per[base]["failures"],
+               "gain_stability": {l: _stability(g, sc) for l, g in sets},
                "sensitivity": mc.sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}
     if len(labels) > 1:
         summary["by_gains"] = per
@@ -650,6 +654,16 @@ def reproduce(result, index, rtol):
     else:
         err.print(f"[bold red]not reproduced:[/] largest relative difference {worst:.2e} > rtol {rtol:g}")
         raise SystemExit(1)
+
+
+def _stability(gains, sc) -> dict:
+    """`hic.stability` of one gain set as {hurwitz, discrete_stable} booleans."""
+    import numpy as np
+
+    from coopctl import hic
+
+    st = hic.stability(hic.Gains(*(np.asarray(x, np.float64) for x in gains)), sc.params.plan.selection, sc.config.dt)
+    return {"hurwitz": bool(st.hurwitz), "discrete_stable": bool(st.discrete)}
 
 
 class _Quiet(_Lines):

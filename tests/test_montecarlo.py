@@ -261,6 +261,7 @@ def test_cli_writes_the_table_summary_and_figures(one_device):
     rows = _csv(out / "samples.csv")
     assert len(rows) == 7 and rows[0][:3] == ["index", "mass_scale", "com_offset.x"]
     s = json.loads((out / "summary.json").read_text())
+    assert s["gain_stability"] == {"scenario": {"hurwitz": True, "discrete_stable": True}}
     j = np.array([float(r[rows[0].index("objective")]) for r in rows[1:]])
     assert s["metrics"]["objective"]["mean"] == pytest.approx(j.mean(), rel=1e-12)
     f = s["failures"]["rms_force"]

@@ -25,6 +25,7 @@ def test_sweep_row_of_default_gains_equals_a_single_simulate(tmp_path, scenario)
     assert res.exit_code == 0, res.output
     rows = read_csv(out / "results.csv")
     assert len(rows) == 2 and float(rows[0]["D_x"]) == 100.0 and float(rows[1]["D_x"]) == 200.0
+    assert [r["hurwitz"] + r["discrete_stable"] for r in rows] == ["11", "11"]
     key = jax.random.split(jax.random.key(0), 1)[0]
     tr = jax.tree.map(np.asarray, coopctl.simulate(scenario, key=key, duration=0.3))
     # the objective written out from the trajectory (MODEL.md, "Tuning objective")
@@ -103,6 +104,7 @@ def test_tune_cli_end_to_end_with_resume(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["train_after"] < rep["train_before"]
     assert {"fresh_before", "fresh_after"} <= set(rep)
+    assert rep["stability_after"] == {"hurwitz": True, "discrete_stable": True}
     g = gainfile.load_gains(out / "gains.toml")
     assert np.all(np.asarray(g.M) > 0)
     for f in ("loss.png", "force_before_after.png", "checkpoint.npz"):
