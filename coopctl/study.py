@@ -270,7 +270,10 @@ def load(path, n_arms: int) -> Study:
     path = Path(path)
     if not path.is_file():
         raise ConfigError([(str(path), "--study", "no such file")])
-    return parse(read_toml(path, "study"), n_arms, str(path))
+    doc = read_toml(path, "study")
+    if not doc:
+        raise ConfigError([(str(path), "study", "the file is empty; expected [study], [limits] and [perturb] tables")])
+    return parse(doc, n_arms, str(path))
 
 
 def scenario_of(path) -> str:

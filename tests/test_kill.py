@@ -1,0 +1,72 @@
+"""Long commands killed with SIGKILL mid-run leave only whole files, and `--resume` finishes
+them with the bits of an uninterrupted run."""
+
+import csv
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from coopctl.cli import main
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def _kill_when(args, ready, timeout=300):
+    """Start `coopctl ARGS` in a fresh interpreter and SIGKILL it as soon as `ready()` holds."""
+    p = subprocess.Popen([sys.executable, "-m", "coopctl", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not ready() and p.poll() is None and time.time() - t0 < timeout:
+        time.sleep(0.02)
+    finished = p.poll() is not None
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    return finished
+
+
+def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
+    common = ["sweep", "peel_off", "--random", "8", "--seeds", "1", "--duration", "20", "--chunk", "2"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    r = CliRunner().invoke(main, common + ["--out", str(whole)])
+    assert r.exit_code == 0, r.output
+    finished = _kill_when(common + ["--out", str(cut)], lambda: (cut / "chunks" / "chunk_00000.npz").exists())
+    assert not finished, "the sweep ended before it could be killed"
+    done = sorted((cut / "chunks").glob("chunk_*.npz"))
+    assert done and len(done) < 4 and not (cut / "results.csv").exists()
+    for f in done:  # whatever carries a final name is whole
+        with np.load(f) as z:
+            assert z["gains"].shape == (2, 3, 6) and z["objective"].shape == (2, 1)
+    r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
+    assert r.exit_code == 0, r.output
+    assert _rows(cut / "results.csv") == _rows(whole / "results.csv")
+
+
+@pytest.mark.slow
+def test_tune_killed_then_resumed_equals_uninterrupted(tmp_path):
+    common = ["tune", "peel_off", "--seeds", "2", "--eval-seeds", "2", "--duration", "0.5", "--steps", "6",
+              "--checkpoint-every", "1"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    r = CliRunner().invoke(main, common + ["--out", str(whole)])
+    assert r.exit_code == 0, r.output
+
+    def two_steps():
+        ck = cut / "checkpoint.npz"
+        try:
+            with np.load(ck) as z:
+                return int(z["step"]) >= 2
+        except (OSError, KeyError, ValueError):
+            return False
+
+    assert not _kill_when(common + ["--out", str(cut)], two_steps, timeout=600)
+    assert not (cut / "gains.toml").exists()
+    r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
+    assert r.exit_code == 0, r.output
+    assert _rows(cut / "history.csv") == _rows(whole / "history.csv")
+    assert (cut / "gains.toml").read_text() == (whole / "gains.toml").read_text()
