@@ -656,6 +656,79 @@ def reproduce(result, index, rtol):
         raise SystemExit(1)
 
 
+@main.command()
+@click.argument("run_file", metavar="RUN.npz", type=click.Path(dir_okay=False))
+@click.option("--scenario", help="Scenario of the run [default: the summary.json beside RUN.npz, else peel_off].")
+@click.option("--out", type=click.Path(), help="A folder of PNG frames, or FILE.mp4 (needs ffmpeg) [default: frames/ beside RUN.npz].")
+@click.option("--every", type=click.IntRange(min=1), help="Logged rows between frames [at most 300 frames].")
+@click.option("--fps", type=click.IntRange(min=1), default=30, show_default=True, help="Frames a second of the video.")
+@click.option("--width", type=click.IntRange(min=16, max=4096), default=640, show_default=True)
+@click.option("--height", type=click.IntRange(min=16, max=4096), default=360, show_default=True)
+@_guard
+def render(run_file, scenario, out, every, fps, width, height):
+    """Draw a logged run offscreen with MuJoCo (object, block, the tool's path so far): PNG frames,
+    a still of the final state (final.png), and a video where ffmpeg is on PATH."""
+    import json
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+
+    import numpy as np
+
+    from coopctl import render as rd, scenario as scn
+
+    run_path = Path(run_file)
+    try:
+        with np.load(run_path) as z:
+            keys = set(z.files)
+            rows = len(z["obj_pos"]) if "obj_pos" in keys else 0
+    except (OSError, ValueError) as e:
+        raise ConfigError([(str(run_path), "RUN.npz", f"cannot be read as a run of coopctl simulate: {e}")]) from None
+    missing = [k for k in ("obj_pos", "obj_quat", "tool_pos_c") if k not in keys]
+    if missing or rows < 1:
+        raise ConfigError([(str(run_path), missing[0] if missing else "obj_pos",
+                            "expected the trajectory of coopctl simulate (obj_pos, obj_quat, tool_pos_c), with rows")])
+    if scenario is None:
+        try:
+            scenario = json.loads((run_path.parent / "summary.json").read_text()).get("scenario", "peel_off")
+        except (OSError, ValueError):
+            scenario = "peel_off"
+    sc = scn.load_scenario(scenario)
+    video = out is not None and str(out).endswith(".mp4")
+    if video and not shutil.which("ffmpeg"):
+        raise ConfigError([("render", "--out", "writing .mp4 needs ffmpeg on PATH; give a folder to get PNG frames")])
+    frames = Path(tempfile.mkdtemp(prefix="frames_", dir=Path(out).parent)) if video else Path(out or run_path.parent / "frames")
+    every = every or max(1, -(-rows // 300))
+    spec = json.dumps({"run": str(run_path), "scene": sc.scene, "object": sc.body, "out": str(frames), "every": every,
+                       "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
+                       "surface_quat": np.asarray(sc.params.surface_quat).tolist()})
+    tried = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else list(rd.PLATFORMS)
+    err.print(f"rendering {len(range(0, rows, every)) + ((rows - 1) % every > 0)} frames of {run_path} ({sc.name})")
+    notes = []
+    for gl in tried:
+        p = subprocess.run([sys.executable, "-m", "coopctl.render", spec], env=dict(os.environ, MUJOCO_GL=gl),
+                           capture_output=True, text=True)
+        if p.returncode == rd.NO_GL:
+            notes.append(f"{gl}: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else 'no context'}")
+            continue
+        if p.returncode != 0:
+            raise ConfigError([("render", gl, f"rendering failed: {p.stderr.strip()[-500:]}")])
+        break
+    else:
+        raise ConfigError([("render", "OpenGL", "no headless OpenGL could be started (" + "; ".join(notes) + "): install "
+                            "EGL (libegl1) or OSMesa (libosmesa6), or set MUJOCO_GL")])
+    written = json.loads(p.stdout.strip().splitlines()[-1])
+    if video:
+        subprocess.run(["ffmpeg", "-y", "-loglevel", "error", "-framerate", str(fps), "-i", str(frames / "frame_%05d.png"),
+                        "-pix_fmt", "yuv420p", str(out)], check=True)
+        shutil.copy(frames / "final.png", Path(out).with_suffix(".png"))
+        shutil.rmtree(frames)
+        err.print(f"wrote {out} and {Path(out).with_suffix('.png')} (with {gl})")
+    else:
+        err.print(f"wrote {len(written) - 1} frames and final.png in {frames}/ (with {gl})")
+
+
 def _stability(gains, sc) -> dict:
     """`hic.stability` of one gain set as {hurwitz, discrete_stable} booleans."""
     import numpy as np

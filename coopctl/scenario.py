@@ -85,6 +85,7 @@ class Scenario:
     source: str = dataclasses.field(default="", metadata=dict(static=True))
     grasps: tuple = dataclasses.field(default=(), metadata=dict(static=True))
     scene: str = dataclasses.field(default="", metadata=dict(static=True))  # the MJCF file
+    body: str = dataclasses.field(default="", metadata=dict(static=True))  # the object's body in it
 
     @property
     def n_arms(self) -> int:
@@ -455,7 +456,7 @@ def load_scenario(name_or_path) -> Scenario:
     to_np = lambda x: np.asarray(x, np.float64)
     sc = Scenario(
         jax.tree.map(to_np, params), hic.Gains(*map(to_np, gains)), cfg, float(sim["duration"]),
-        name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(mjcf),
+        name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(mjcf), body=sc["object"],
     )
     return with_backend(sc, sim["backend"]) if sim["backend"] != "analytic" else sc
 
