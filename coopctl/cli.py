@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -19,7 +20,8 @@ console = Console()
 
 
 def _guard(fn):
-    """Bad input: one line per problem on stderr, exit status 2, no traceback (unless --debug)."""
+    """Bad input: one line per problem on stderr, exit status 2, no traceback (unless --debug);
+    Ctrl-C: a line saying how to resume, exit status 130."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -32,6 +34,12 @@ def _guard(fn):
             for f, field, msg in e.problems:
                 err.print(f"[bold red]error:[/] {f}: [bold]{field}[/]: {msg}", highlight=False)
             ctx.exit(2)
+        except KeyboardInterrupt:
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            err.print("[yellow]interrupted[/]: the chunks saved so far are whole; run the same command with --resume "
+                      "to go on (simulate, sweep, tune, montecarlo)")
+            ctx.exit(130)
 
     return wrapper
 
@@ -117,10 +125,14 @@ def _progress():
 @click.option("--out", type=click.Path(dir_okay=False), help="Trajectory npz [default: runs/SCENARIO/run.npz].")
 @click.option("--plots", type=click.Path(file_okay=False), help="Figure folder [default: beside --out].")
 @click.option("--no-plots", is_flag=True, help="Write no figures.")
+@click.option("--chunk-steps", type=click.IntRange(min=1), default=10_000, show_default=True,
+              help="Steps between saved chunks (OUT.chunks/), for --resume.")
+@click.option("--resume", is_flag=True, help="Go on from the chunks a killed run left beside --out.")
 @_guard
-def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plots, no_plots):
+def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plots, no_plots, chunk_steps, resume):
     """Run SCENARIO (a TOML path or a bundled name; default: the paper's peel_off, 200 s)."""
     import jax
+    import numpy as np
 
     from coopctl import files, gainfile, metrics, plots as figs, rollout, scenario as scn
 
@@ -133,18 +145,32 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     plots = None if no_plots else Path(plots or out.parent)
     dt = sc.config.dt
     t0 = time.perf_counter()
+    chunks = out.with_name(out.name + ".chunks")
+    meta = {"scenario": sc.source, "scenario_sha256": files.sha256(sc.source), "backend": sc.config.backend,
+            "gains": None if gains is None else [np.asarray(g).tolist() for g in gains], "seed": seed, "steps": n,
+            "noise": not no_noise, "log_every": log_every, "chunk_steps": chunk_steps, "dtype": str(rollout.float_dtype())}
+    start = _simulate_resume(chunks, meta, sc, resume)
     with _progress() as bar:
-        task = bar.add_task(f"simulate {sc.name}", total=n, info="compiling")
+        task = bar.add_task(f"simulate {sc.name}", total=n, info="compiling" if start is None else "resuming")
+        if start is not None:
+            bar.update(task, completed=start[0])
 
         def report(done, total):
             bar.update(task, completed=done, info=f"t = {done * dt:.1f} / {total * dt:.1f} s")
 
+        def save(done, state, part):
+            k = len(list(chunks.glob("chunk_*.npz")))
+            arrays = {f"log_{f}": np.asarray(v) for f, v in part._asdict().items()}
+            arrays |= {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
+            files.save_npz(chunks / f"chunk_{k:05d}.npz", arrays | {"done": np.asarray(done)})
+
         traj = rollout.simulate(
             sc, gains, jax.random.key(seed), duration=duration, noise=not no_noise,
-            log_every=log_every, progress=report,
+            log_every=log_every, progress=report, chunk_steps=chunk_steps, on_chunk=save, resume=start,
         )
     wall = time.perf_counter() - t0
     files.save_npz(out, traj._asdict())
+    shutil.rmtree(chunks, ignore_errors=True)
     summ = metrics.summary(traj, sc.params.plan.selection, float(sc.params.plan.pos[1]))
     table = Table(title=f"{sc.name}: {n * dt:g} s, seed {seed}, noise {'off' if no_noise else 'on'}")
     table.add_column("metric")
@@ -164,6 +190,42 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     if not summ["finite"]:
         err.print("[bold yellow]warning:[/] the run diverged (non-finite values in the trajectory)")
         sys.exit(1)
+
+
+def _simulate_resume(chunks: Path, meta: dict, sc, resume: bool):
+    """Start a chunked simulate: clear old chunks, or (resume) check them and return
+    (steps done, state, log parts) to go on from; None to start afresh."""
+    import json
+
+    import jax
+    import numpy as np
+
+    from coopctl import files, rollout
+
+    if not resume:
+        shutil.rmtree(chunks, ignore_errors=True)
+        files.save_json(chunks / "meta.json", meta)
+        return None
+    try:
+        old = json.loads((chunks / "meta.json").read_text())
+    except (OSError, ValueError):
+        raise ConfigError([(str(chunks), "--resume", "no chunks of an interrupted run beside --out")]) from None
+    if old != json.loads(json.dumps(meta)):
+        diff = sorted(k for k in meta if old.get(k) != json.loads(json.dumps(meta))[k])
+        raise ConfigError([(str(chunks / "meta.json"), "--resume", f"the interrupted run differs from this one in {diff}")])
+    for f in chunks.glob(".*.tmp"):
+        f.unlink()
+    paths = sorted(chunks.glob("chunk_*.npz"))
+    if not paths:
+        return None
+    treedef = jax.tree.structure(rollout.init(rollout.cast(sc.params)))
+    parts = []
+    for p in paths:
+        with np.load(p) as z:
+            parts.append(rollout.Log(*(jax.numpy.asarray(z[f"log_{f}"]) for f in rollout.Log._fields)))
+            done = int(z["done"])
+            leaves = [jax.numpy.asarray(z[f"state_{i}"]) for i in range(treedef.num_leaves)]
+    return done, jax.tree.unflatten(treedef, leaves), parts
 
 
 def _weights(w):
@@ -245,7 +307,8 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
             path = out / "chunks" / f"chunk_{c:05d}.npz"
             if resume and path.is_file():
                 with np.load(path) as z:
-                    if z["gains"].shape == sl.shape and np.array_equal(z["gains"], sl):
+                    if (z["gains"].shape == sl.shape and np.array_equal(z["gains"], sl)
+                            and all(f in z.files for f in loss.Metrics._fields)):
                         parts.append(loss.Metrics(*(z[f] for f in loss.Metrics._fields)))
                         bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks} (resumed)")
                         continue
@@ -268,6 +331,7 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     summary = {"scenario": sc.source, "mode": mode, "gain_sets": b, "seeds": seeds, "seed": seed,
                "duration": n * sc.config.dt, "noise": not no_noise, "w_motion": w_motion, "alpha": alpha,
                "ranges": [r._asdict() for r in ranges], "diverged_gain_sets": n_div, "best_index": i_best,
+               "faults": _faults(m),
                "not_hurwitz_gain_sets": int(np.sum(~np.asarray(stable.hurwitz))),
                "discrete_unstable_gain_sets": int(np.sum(~np.asarray(stable.discrete)))}
     if i_best is not None:
@@ -289,7 +353,9 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
                   f"{r.rms_force_error:.4g}", f"{1e3 * r.rms_depth_error:.3g}", f"{r.diverged}/{r.seeds}")
     console.print(t)
     if n_div:
-        err.print(f"[yellow]{n_div} gain set(s) had diverged seeds: flagged in results.csv, left out of the statistics[/]")
+        fl = summary["faults"]
+        err.print(f"[yellow]{n_div} gain set(s) had diverged seeds ({fl['diverged']} samples: {fl['nonfinite']} non-finite, "
+                  f"{fl['out_of_bounds']} out of bounds): flagged in results.csv, left out of the statistics[/]")
     for key, what in (("not_hurwitz_gain_sets", "outside the stable region of the target impedance (not Hurwitz)"),
                       ("discrete_unstable_gain_sets", f"unstable when stepped at dt = {sc.config.dt:g} s (semi-implicit Euler)")):
         if summary[key]:
@@ -508,7 +574,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             path = chunks / f"chunk_{k:05d}.npz"
             if resume and path.is_file():
                 with np.load(path) as z:
-                    if np.array_equal(z["index"], idx):
+                    if np.array_equal(z["index"], idx) and all(f"m_{f}" in z.files for f in loss.Metrics._fields):
                         vals[k] = {d.name: z[f"v_{d.name}"] for d in st.draws}
                         mets[k] = loss.Metrics(*(z[f"m_{f}"] for f in loss.Metrics._fields))
                         bar.update(task, advance=len(idx), info="resumed")
@@ -540,6 +606,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     summary = {"samples": n, "study": str(study_file), "scenario": sc.source, "gains": labels, "limits": st.limits,
                "metrics": per[base]["metrics"], "failures": per[base]["failures"],
                "gain_stability": {l: _stability(g, sc) for l, g in sets},
+               "faults": _faults(by[base]),
                "sensitivity": mc.sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}
     if len(labels) > 1:
         summary["by_gains"] = per
@@ -551,7 +618,9 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     cols = [idx_all[:, None], table] + [np.stack([np.asarray(getattr(by[l], f), np.float64) for f in loss.Metrics._fields], 1)
                                         for l in labels]
     rows = np.concatenate(cols, 1)
-    int_cols = {0} | {len(names) + 1 + j * 5 + 4 for j in range(len(labels))}
+    nf = len(loss.Metrics._fields)
+    flag_at = [loss.Metrics._fields.index(f) for f in ("diverged", "nonfinite")]
+    int_cols = {0} | {len(names) + 1 + j * nf + k for j in range(len(labels)) for k in flag_at}
     _write_csv(out / "samples.csv", header,
                ([int(x) if i in int_cols else repr(float(x)) for i, x in enumerate(r)] for r in rows))
     written = ["samples.csv", "summary.json"]
@@ -567,9 +636,10 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             files.save_npz(out / "worst" / f"sample_{i}.npz", traj._asdict())
             figs.figures(traj, float(sc.params.plan.pos[1]), out / "worst" / f"sample_{i}")
             written.append(f"worst/sample_{i}.npz")
-    div = int(np.sum(by[base].diverged))
-    if div:
-        err.print(f"[yellow]{div} sample(s) diverged: counted as failures, left out of the metric statistics[/]")
+    fl = summary["faults"]
+    if fl["diverged"]:
+        err.print(f"[yellow]{fl['diverged']} sample(s) diverged ({fl['nonfinite']} non-finite, {fl['out_of_bounds']} out of "
+                  "bounds): counted as failures, left out of the metric statistics[/]")
     err.print(f"{n:,} samples in {time.perf_counter() - t0:.1f} s; wrote {', '.join(written[:4])}"
               f"{' ...' if len(written) > 4 else ''} in {out}/")
 
@@ -727,6 +797,14 @@ def render(run_file, scenario, out, every, fps, width, height):
         err.print(f"wrote {out} and {Path(out).with_suffix('.png')} (with {gl})")
     else:
         err.print(f"wrote {len(written) - 1} frames and final.png in {frames}/ (with {gl})")
+
+
+def _faults(m) -> dict:
+    """Counts of diverged samples, split into non-finite and out-of-bounds ones."""
+    import numpy as np
+
+    div, nonfin = np.asarray(m.diverged, bool), np.asarray(m.nonfinite, bool)
+    return {"diverged": int(div.sum()), "nonfinite": int((div & nonfin).sum()), "out_of_bounds": int((div & ~nonfin).sum())}
 
 
 def _stability(gains, sc) -> dict:

@@ -258,7 +258,7 @@ def init(params: rollout.Params, batch_shape=()) -> State:
         _split(b(s.plant.pos)), _split(b(s.plant.quat)), _split(b(s.plant.twist)),
         _split(b(s.ref.pos)), _split(b(s.ref.quat)), _split(b(s.ref.twist)),
         b(s.phase.phase), b(s.phase.z_mark), _split(b(s.phase.hd)), b(s.step),
-        loss.Acc(z, z, z, z, b(jnp.zeros((), jnp.int32)), b(jnp.zeros((), bool))))
+        loss.Acc(z, z, z, z, b(jnp.zeros((), jnp.int32)), b(jnp.zeros((), bool)), b(jnp.zeros((), bool))))
 
 
 # -- the step ---------------------------------------------------------------------------------
@@ -450,7 +450,8 @@ def step(cfg: rollout.Config, p, gains, s: State, held, skip: int = 0):
         keep(phase2, s.phase), keep(z_mark2, s.z_mark), kt(hd2, s.hd), s.step + 1,
         loss.Acc(keep(a.force_sq + won * fsq, a.force_sq), keep(a.motion_sq + won * msq, a.motion_sq),
                  keep(a.depth_sq + won * e_true[1] * e_true[1], a.depth_sq), keep(internal, a.internal_max),
-                 keep(a.steps + (1 if on is None else jnp.where(on, 1, 0)), a.steps), dead))
+                 keep(a.steps + (1 if on is None else jnp.where(on, 1, 0)), a.steps), dead,
+                 a.nonfinite | (~a.diverged & ~finite)))
 
 
 def _advance(cfg, p, s, pos_c):
@@ -550,8 +551,9 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
 
 
 def _flag(s, dtype):
-    """The diverged flag as int32 (Pallas refs) or bool."""
-    return s._replace(acc=s.acc._replace(diverged=s.acc.diverged.astype(dtype)))
+    """The diverged and non-finite flags as int32 (Pallas refs) or bool."""
+    a = s.acc
+    return s._replace(acc=a._replace(diverged=a.diverged.astype(dtype), nonfinite=a.nonfinite.astype(dtype)))
 
 
 def rollout_state(cfg, p, gains, keys, s: State, n_steps: int, *, skip: int = 0, impl: str = "xla",

@@ -34,7 +34,8 @@ GRAD_MODES = ("reverse", "forward", "truncated")
 class Acc(NamedTuple):
     """Running sums over a rollout: squared force errors (force axes), squared weighted
     motion errors (motion axes), squared depth error (y of {C}), max internal force, the number
-    of steps summed, and whether the sample diverged."""
+    of steps summed, whether the sample diverged, and whether it did so by turning non-finite
+    (else it left the documented bounds)."""
 
     force_sq: jax.Array
     motion_sq: jax.Array
@@ -42,22 +43,26 @@ class Acc(NamedTuple):
     internal_max: jax.Array
     steps: jax.Array
     diverged: jax.Array
+    nonfinite: jax.Array
 
 
 class Metrics(NamedTuple):
     """Per-sample results: objective J, RMS force error (N), RMS depth error (m), max internal
-    force (N), diverged flag."""
+    force (N), diverged flag, and (of a diverged sample) whether its state turned non-finite;
+    `diverged & ~nonfinite` is a sample that left the documented bounds."""
 
     objective: jax.Array
     rms_force: jax.Array
     rms_depth: jax.Array
     internal_max: jax.Array
     diverged: jax.Array
+    nonfinite: jax.Array
 
 
 def zeros(dtype) -> Acc:
     z = jnp.zeros((), dtype)
-    return Acc(z, z, z, z, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
+    f = jnp.zeros((), bool)
+    return Acc(z, z, z, z, jnp.zeros((), jnp.int32), f, f)
 
 
 def motion_error(plan, pos_c, quat_c):
@@ -79,6 +84,7 @@ def add(acc: Acc, plan, weights, row: rollout.Log, on=True) -> Acc:
         jnp.where(on, jnp.maximum(acc.internal_max, row.internal_force), acc.internal_max),
         acc.steps + jnp.asarray(on, jnp.int32),
         acc.diverged,
+        acc.nonfinite,
     )
 
 
@@ -96,28 +102,30 @@ def finish(acc: Acc, plan) -> Metrics:
     n_motion = jnp.maximum(jnp.sum(sel), 1)
     rms_force = _sqrt(acc.force_sq / (n * n_force))
     j = rms_force + _sqrt(acc.motion_sq / (n * n_motion))
-    return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.diverged)
+    return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.diverged, acc.nonfinite)
 
 
-def _bad(state: rollout.State, params) -> jax.Array:
-    """Non-finite, or outside the documented bounds."""
+def _bad(state: rollout.State, params) -> tuple[jax.Array, jax.Array]:
+    """(non-finite, outside the documented bounds)."""
     leaves = jax.tree.leaves((state.plant, state.ref))
     finite = jnp.isfinite(sum(linalg.total(0.0 * x) for x in leaves))  # 0 x is NaN where x is not finite
     largest = lambda x: functools.reduce(jnp.maximum, [jnp.abs(x[i]) for i in range(x.shape[0])])
     far = largest(state.plant.pos - params.init.pos) > BOUND_POS
     fast = largest(state.plant.twist) > BOUND_SPEED
-    return ~finite | far | fast
+    return ~finite, far | fast
 
 
 def guarded_step(cfg, params, gains, weights, key, carry, skip=0):
     """One step that adds to the sums (from step `skip` on) and freezes a diverged sample."""
     s, acc = carry
     s2, row = rollout.step(cfg, params, gains, s, key)
-    dead = acc.diverged | _bad(s2, params)
+    nonfinite, out = _bad(s2, params)
+    dead = acc.diverged | nonfinite | out
     acc2 = add(acc, params.plan, weights, row, True if not skip else s.step >= skip)
     keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(dead, b, a), new, old)
     # The step count advances regardless, so that it stays one number for the whole batch.
-    return keep(s2, s)._replace(step=s2.step), keep(acc2, acc)._replace(diverged=dead)
+    return keep(s2, s)._replace(step=s2.step), keep(acc2, acc)._replace(
+        diverged=dead, nonfinite=acc.nonfinite | (~acc.diverged & nonfinite))
 
 
 def _segment_length(n: int) -> int:

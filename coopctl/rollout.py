@@ -286,7 +286,8 @@ def _check_gains(gains) -> None:
         raise pb.error()
 
 
-def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_every=1, progress=None):
+def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_every=1, progress=None,
+             chunk_steps=10_000, on_chunk=None, resume=None):
     """Run one closed-loop rollout of a scenario and log it.
 
     Args:
@@ -295,7 +296,9 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
       key: a JAX PRNG key (or an int seed) for the noise; default `jax.random.key(0)`.
       duration: seconds (default the scenario's); noise: False turns every noise source off.
       log_every: keep every k-th step; progress: optional callable(steps_done, n_steps),
-        which makes the run go in jitted chunks and report between them.
+        which makes the run go in jitted chunks of about `chunk_steps` and report between them.
+      on_chunk: optional callable(steps_done, state, log_part) after each chunk (chunked too);
+        resume: (steps_done, state, [log_part, ...]) from earlier chunks, to go on from there.
     Returns:
       a `Trajectory` with T = n_steps // log_every rows.
     """
@@ -309,17 +312,23 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
     gains = cast(gains)
     key = jax.random.key(0) if key is None else jax.random.key(key) if isinstance(key, int) else key
     state = init(params)
-    if progress is None:
+    if progress is None and on_chunk is None and resume is None:
         _, log = _run(cfg, params, gains, key, state, n, log_every)
     else:
-        chunk = max(log_every, (min(n, 10_000) // log_every) * log_every)
-        parts, done = [], 0
+        chunk = max(log_every, (min(n, chunk_steps) // log_every) * log_every)
+        done, parts = 0, []
+        if resume is not None:
+            done, state, parts = resume
+            parts = list(parts)
         while done < n:
             m = min(chunk, n - done)
             state, part = jax.block_until_ready(_run(cfg, params, gains, key, state, m, log_every))
             parts.append(part)
             done += m
-            progress(done, n)
+            if on_chunk is not None:
+                on_chunk(done, state, part)
+            if progress is not None:
+                progress(done, n)
         log = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
     rows = log.phase.shape[0]
     t = jnp.arange(rows, dtype=params.gravity.dtype) * (cfg.dt * log_every)

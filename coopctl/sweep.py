@@ -139,6 +139,7 @@ class Row(NamedTuple):
     rms_depth_error: float
     max_internal_force: float
     diverged: int
+    nonfinite: int
     seeds: int
 
 
@@ -156,7 +157,7 @@ def rows(m: loss.Metrics, alpha: float = 0.1) -> list[Row]:
                      float(m.internal_max[b][ok].max()))
         else:
             stats = (math.nan,) * 6
-        out.append(Row(*stats, int((~ok).sum()), int(len(ok))))
+        out.append(Row(*stats, int((~ok).sum()), int((~ok & m.nonfinite[b]).sum()), int(len(ok))))
     return out
 
 

@@ -27,6 +27,7 @@ def _close(a, b, rtol):
     for f in ("objective", "rms_force", "rms_depth", "internal_max"):
         np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=rtol, err_msg=f)
     np.testing.assert_array_equal(np.asarray(a.diverged), np.asarray(b.diverged))
+    np.testing.assert_array_equal(np.asarray(a.nonfinite), np.asarray(b.nonfinite))
 
 
 def test_fast_path_matches_reference_with_perturbed_plants(scenario):

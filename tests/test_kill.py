@@ -19,16 +19,18 @@ def _rows(path):
         return list(csv.reader(f))
 
 
-def _kill_when(args, ready, timeout=300):
-    """Start `coopctl ARGS` in a fresh interpreter and SIGKILL it as soon as `ready()` holds."""
-    p = subprocess.Popen([sys.executable, "-m", "coopctl", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+def _kill_when(args, ready, timeout=300, sig=signal.SIGKILL):
+    """Start `coopctl ARGS` in a fresh interpreter and send it `sig` as soon as `ready()` holds:
+    whether it had finished first (and, for SIGINT, its exit status and stderr)."""
+    p = subprocess.Popen([sys.executable, "-m", "coopctl", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True)
     t0 = time.time()
     while not ready() and p.poll() is None and time.time() - t0 < timeout:
         time.sleep(0.02)
     finished = p.poll() is not None
-    p.send_signal(signal.SIGKILL)
-    p.wait()
-    return finished
+    p.send_signal(sig)
+    _, stderr = p.communicate()
+    return finished if sig == signal.SIGKILL else (finished, p.returncode, stderr)
 
 
 def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
@@ -46,6 +48,27 @@ def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
     assert _rows(cut / "results.csv") == _rows(whole / "results.csv")
+
+
+def test_simulate_killed_then_resumed_equals_uninterrupted(tmp_path):
+    common = ["simulate", "peel_off", "--duration", "3", "--chunk-steps", "500", "--no-plots", "--log-every", "10"]
+    whole, cut = tmp_path / "whole.npz", tmp_path / "cut.npz"
+    r = CliRunner().invoke(main, common + ["--out", str(whole)])
+    assert r.exit_code == 0, r.output
+    chunks = tmp_path / "cut.npz.chunks"
+    finished, rc, stderr = _kill_when(common + ["--out", str(cut)], lambda: (chunks / "chunk_00001.npz").exists(),
+                                      sig=signal.SIGINT)  # Ctrl-C: a clean stop that says how to resume
+    assert not finished and rc == 130 and "--resume" in stderr and "Traceback" not in stderr
+    assert not cut.exists() and 2 <= len(list(chunks.glob("chunk_*.npz"))) < 6
+    r = CliRunner().invoke(main, common[:-2] + ["--log-every", "5", "--out", str(cut), "--resume"])
+    assert r.exit_code == 2 and "log_every" in r.output  # a different run is refused
+    r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
+    assert r.exit_code == 0, r.output
+    with np.load(whole) as a, np.load(cut) as b:
+        assert sorted(a.files) == sorted(b.files)
+        for f in a.files:
+            np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+    assert not chunks.exists()
 
 
 @pytest.mark.slow

@@ -104,3 +104,22 @@ def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(coopctl.ConfigError):
         tune.load_checkpoint(ck, theta0, opt, {"a": 2})
+
+
+def test_divergence_cause_is_recorded(scenario):
+    """A state that turns NaN is flagged non-finite; one thrown far away is out of bounds only."""
+    params = rollout.cast(scenario.params)
+    gains = rollout.cast(scenario.gains)
+    w = loss.default_weights(scenario)
+    s = rollout.init(params)
+    step = jax.jit(lambda c: loss.guarded_step(scenario.config, params, gains, w, jax.random.key(0), c))
+    nan = s._replace(plant=s.plant._replace(twist=s.plant.twist.at[0].set(jnp.nan)))
+    far = s._replace(plant=s.plant._replace(pos=s.plant.pos + 1e3))
+    _, a = step((nan, loss.zeros(params.gravity.dtype)))
+    _, b = step((far, loss.zeros(params.gravity.dtype)))
+    _, c = step((s, loss.zeros(params.gravity.dtype)))
+    assert bool(a.diverged) and bool(a.nonfinite)
+    assert bool(b.diverged) and not bool(b.nonfinite)
+    assert not bool(c.diverged) and not bool(c.nonfinite)
+    _, a2 = step((far, a))  # the cause is the first one: a sample stays non-finite
+    assert bool(a2.nonfinite)
