@@ -33,6 +33,7 @@ def _kill_when(args, ready, timeout=300, sig=signal.SIGKILL):
     return finished if sig == signal.SIGKILL else (finished, p.returncode, stderr)
 
 
+@pytest.mark.slow
 def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
     common = ["sweep", "peel_off", "--random", "8", "--seeds", "1", "--duration", "20", "--chunk", "2"]
     whole, cut = tmp_path / "whole", tmp_path / "cut"

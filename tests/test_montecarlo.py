@@ -316,6 +316,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_same_table(one_device):
     """jax.distributed on localhost: 2 processes x 2 CPU devices; process 0 writes the files."""
     tmp, path, out, _, _ = one_device
