@@ -184,6 +184,7 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     if plots is not None:
         written += figs.figures(traj, float(sc.params.plan.pos[1]), plots)
         files.save_json(plots / "summary.json", {"provenance": files.provenance(sc), "scenario": sc.source, "seed": seed, "noise": not no_noise,
+                                                 "gains": {f: np.asarray(v).tolist() for f, v in zip("MDK", gains if gains is not None else sc.gains)},
                                                  "duration": n * dt, "metrics": summ})
         written.append(plots / "summary.json")
     err.print(f"{n:,} steps in {wall:.1f} s; wrote {out}" + (f" and {len(written) - 1} files in {plots}/" if plots else ""))
@@ -210,8 +211,9 @@ def _simulate_resume(chunks: Path, meta: dict, sc, resume: bool):
         old = json.loads((chunks / "meta.json").read_text())
     except (OSError, ValueError):
         raise ConfigError([(str(chunks), "--resume", "no chunks of an interrupted run beside --out")]) from None
-    if old != json.loads(json.dumps(meta)):
-        diff = sorted(k for k in meta if old.get(k) != json.loads(json.dumps(meta))[k])
+    meta = json.loads(json.dumps(meta))  # as it reads back
+    if old != meta:
+        diff = sorted(k for k in meta if old.get(k) != meta[k])
         raise ConfigError([(str(chunks / "meta.json"), "--resume", f"the interrupted run differs from this one in {diff}")])
     for f in chunks.glob(".*.tmp"):
         f.unlink()
@@ -223,8 +225,9 @@ def _simulate_resume(chunks: Path, meta: dict, sc, resume: bool):
     for p in paths:
         with np.load(p) as z:
             parts.append(rollout.Log(*(jax.numpy.asarray(z[f"log_{f}"]) for f in rollout.Log._fields)))
-            done = int(z["done"])
-            leaves = [jax.numpy.asarray(z[f"state_{i}"]) for i in range(treedef.num_leaves)]
+    with np.load(paths[-1]) as z:  # the state after the last saved chunk
+        done = int(z["done"])
+        leaves = [jax.numpy.asarray(z[f"state_{i}"]) for i in range(treedef.num_leaves)]
     return done, jax.tree.unflatten(treedef, leaves), parts
 
 
@@ -344,13 +347,14 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     order = sorted(range(b), key=lambda i: (stats[i].diverged > 0, np.nan_to_num(stats[i].objective_mean, nan=np.inf)))
     t = Table(title=f"sweep of {sc.name}: best of {b} gain sets ({seeds} seeds, {n * sc.config.dt:g} s)")
     shown = ranges if len(ranges) <= 3 else []  # more gains than that: see results.csv
-    for col in ("#", *[r.name for r in shown], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged"):
+    for col in ("#", *[r.name for r in shown], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged", "stable"):
         t.add_column(col, justify="right")
     for i in order[:10]:
         r = stats[i]
         vals = [f"{gain_sets[i][sw._index(x.name)]:.4g}" for x in shown]
         t.add_row(str(i), *vals, f"{r.objective_mean:.4g}", f"{r.objective_std:.3g}", f"{r.objective_cvar:.4g}",
-                  f"{r.rms_force_error:.4g}", f"{1e3 * r.rms_depth_error:.3g}", f"{r.diverged}/{r.seeds}")
+                  f"{r.rms_force_error:.4g}", f"{1e3 * r.rms_depth_error:.3g}", f"{r.diverged}/{r.seeds}",
+                  "yes" if stable.discrete[i] and stable.hurwitz[i] else "no" if not stable.hurwitz[i] else "no (dt)")
     console.print(t)
     if n_div:
         fl = summary["faults"]
@@ -688,13 +692,16 @@ def reproduce(result, index, rtol):
         if files.sha256(summary["study"]) != meta["study_file"]:
             raise ConfigError([(summary["study"], "study", "the study file changed since the run")])
         st = study.load(summary["study"], sc.n_arms)
-        st = st._replace(samples=summary["samples"], chunk=1)
+        n, chunk = summary["samples"], min(meta["study"]["chunk"], summary["samples"])
+        st = st._replace(samples=n, chunk=chunk)
         row = read_row(out / "samples.csv")
         labels = summary["gains"]
         g = hic.Gains(*(np.stack([np.asarray(meta["gains"][l], np.float64)[j] for l in labels]) for j in range(3)))
-        (_, m), = mc.run_blocks(sc, st, g, [np.array([index])])
+        # The sample's whole block, as the run computed it: the same program, so the same bits.
+        start = index // chunk * chunk
+        (_, m), = mc.run_blocks(sc, st, g, [np.arange(start, min(n, start + chunk))])
         suffix = "" if len(labels) == 1 else f"@{labels[0]}"
-        pairs = [(f, float(row[f + suffix]), float(np.asarray(getattr(m, f))[0, 0])) for f in loss.Metrics._fields]
+        pairs = [(f, float(row[f + suffix]), float(np.asarray(getattr(m, f))[index - start, 0])) for f in loss.Metrics._fields]
         what = f"sample {index} of the study {summary['study']}"
     elif (out / "results.csv").is_file() and "mode" in summary:
         row = read_row(out / "results.csv")
@@ -774,7 +781,7 @@ def render(run_file, scenario, out, every, fps, width, height):
                        "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
                        "surface_quat": np.asarray(sc.params.surface_quat).tolist()})
     tried = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else list(rd.PLATFORMS)
-    err.print(f"rendering {len(range(0, rows, every)) + ((rows - 1) % every > 0)} frames of {run_path} ({sc.name})")
+    err.print(f"rendering {len(rd.frame_rows(rows, every))} frames of {run_path} ({sc.name})")
     notes = []
     for gl in tried:
         p = subprocess.run([sys.executable, "-m", "coopctl.render", spec], env=dict(os.environ, MUJOCO_GL=gl),

@@ -657,8 +657,6 @@ def metrics(cfg, params, gains, keys, weights=None, n_steps: int = 1, *, skip: i
         that keeps the state in registers for a noise hold of steps; GPU, or interpreted on CPU).
       checkpoint: rematerialise holds and segments of holds, for reverse-mode gradients.
     """
-    if impl not in IMPLS:
-        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint)
     if isinstance(params, Const):
         return _metrics_const(cfg, params, gains, keys, **opts)

@@ -26,6 +26,12 @@ def _rotate(q, v):
     return v + w * t + np.cross(u, t)
 
 
+def frame_rows(n: int, every: int) -> list[int]:
+    """Logged rows drawn: every `every`-th, and the last."""
+    rows = list(range(0, n, every))
+    return rows if rows[-1] == n - 1 else rows + [n - 1]
+
+
 def draw(scene_file: str, object_name: str, surface_pos, surface_quat, run: dict, out_dir: Path,
          every: int = 1, width: int = 640, height: int = 360) -> list[Path]:
     """PNG frames (every `every`-th logged row) and `final.png` of a run in `out_dir`.
@@ -52,9 +58,7 @@ def draw(scene_file: str, object_name: str, surface_pos, surface_quat, run: dict
     cam = mujoco.MjvCamera()
     cam.lookat[:] = 0.5 * (com[0] + np.asarray(surface_pos, float))  # between the object and {C}
     cam.distance, cam.azimuth, cam.elevation = 11.0, 55.0, -20.0
-    rows = list(range(0, len(com), every))
-    if rows[-1] != len(com) - 1:
-        rows.append(len(com) - 1)
+    rows = frame_rows(len(com), every)
     trail = np.linspace(0, len(com) - 1, min(len(com), 400)).astype(int)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []

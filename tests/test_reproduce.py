@@ -5,18 +5,9 @@ import csv
 from click.testing import CliRunner
 
 from coopctl.cli import main
+from test_montecarlo import SHORT
 
-STUDY = """
-[study]
-samples = 4
-duration = 0.1
-chunk = 2
-[limits]
-rms_force = 20.0
-[perturb]
-mass_scale = { dist = "lognormal", median = 1.0, sigma = 0.2 }
-sensor_bias = { dist = "normal", mean = 0.0, std = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1] }
-"""
+STUDY = SHORT.replace("samples = 6", "samples = 4").replace("duration = 0.2", "duration = 0.1").replace("chunk = 3", "chunk = 2")
 
 
 def _edit_csv(path, row, column, value):
@@ -36,13 +27,14 @@ def test_montecarlo_and_sweep_samples_reproduce(tmp_path):
     assert r.exit_code == 0, r.output
     r = run(main, ["reproduce", str(mc), "--sample", "3"])
     assert r.exit_code == 0, r.output
-    assert "reproduced" in r.output and "not reproduced" not in r.output
+    assert "reproduced bit for bit" in r.output  # the sample's block re-runs as the study ran it
     _edit_csv(mc / "samples.csv", 3, "rms_force", "1.0")
     r = run(main, ["reproduce", str(mc), "--sample", "3"])
     assert r.exit_code == 1 and "not reproduced" in r.output
     r = run(main, ["reproduce", str(mc), "--sample", "4"])
     assert r.exit_code == 2 and "--sample" in r.output
     study.write_text(STUDY.replace("sigma = 0.2", "sigma = 0.3"))
+    assert "sigma = 0.2" in STUDY
     r = run(main, ["reproduce", str(mc), "--sample", "0"])
     assert r.exit_code == 2 and "changed" in r.output
 
