@@ -45,10 +45,11 @@ def _guard(fn):
 
 
 def _backend_option(fn):
-    """`--backend analytic|mjx` on a command: overrides the scenario's `sim.backend`."""
+    """`--backend analytic|mjx|arms` on a command: overrides the scenario's `sim.backend`."""
 
-    @click.option("--backend", type=click.Choice(["analytic", "mjx"]),
-                  help="Physics of the plant: the analytic solve or mujoco.mjx [default: the scenario's].")
+    @click.option("--backend", type=click.Choice(["analytic", "mjx", "arms"]),
+                  help="Physics of the plant: the analytic solve, mujoco.mjx on the free body, or mujoco.mjx on "
+                       "the scene's articulated arms [default: the scenario's].")
     @functools.wraps(fn)
     def wrapper(*args, backend=None, **kwargs):
         click.get_current_context().obj["backend"] = backend
@@ -530,11 +531,11 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
 
     sc = _load(scenario or study.scenario_of(study_file))
     st = study.load(study_file, sc.n_arms)
-    if sc.config.backend == "mjx":
+    if sc.config.backend != "analytic":
         fixed = {"mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale"}
         bad = [d.name for d in st.draws if d.name in fixed]
         if bad:
-            raise ConfigError([(st.source, f"perturb.{bad[0]}", "the mjx backend builds its bodies from the scene once; "
+            raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.config.backend} backend builds its bodies from the scene once; "
                                 "perturb masses, inertias and grasp geometry with --backend analytic")])
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk)
     steps = rollout.n_steps_of(sc, st.duration)
@@ -743,7 +744,7 @@ def reproduce(result, index, rtol):
 @click.option("--height", type=click.IntRange(min=16, max=4096), default=360, show_default=True)
 @_guard
 def render(run_file, scenario, out, every, fps, width, height):
-    """Draw a logged run offscreen with MuJoCo (object, block, the tool's path so far): PNG frames,
+    """Draw a logged run offscreen with MuJoCo (object, arms where logged, block, the tool's path so far): PNG frames,
     a still of the final state (final.png), and a video where ffmpeg is on PATH."""
     import json
     import os
@@ -753,13 +754,14 @@ def render(run_file, scenario, out, every, fps, width, height):
 
     import numpy as np
 
-    from coopctl import render as rd, scenario as scn
+    from coopctl import arms, render as rd, scenario as scn
 
     run_path = Path(run_file)
     try:
         with np.load(run_path) as z:
             keys = set(z.files)
             rows = len(z["obj_pos"]) if "obj_pos" in keys else 0
+            with_arms = "joint_pos" in keys and z["joint_pos"].size > 0
     except (OSError, ValueError) as e:
         raise ConfigError([(str(run_path), "RUN.npz", f"cannot be read as a run of coopctl simulate: {e}")]) from None
     missing = [k for k in ("obj_pos", "obj_quat", "tool_pos_c") if k not in keys]
@@ -779,7 +781,8 @@ def render(run_file, scenario, out, every, fps, width, height):
     every = every or max(1, -(-rows // 300))
     spec = json.dumps({"run": str(run_path), "scene": sc.scene, "object": sc.body, "out": str(frames), "every": every,
                        "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
-                       "surface_quat": np.asarray(sc.params.surface_quat).tolist()})
+                       "surface_quat": np.asarray(sc.params.surface_quat).tolist(),
+                       "arm_qadr": arms.joint_qpos_addresses(sc.scene, sc.grasps, sc.body) if with_arms else None})
     tried = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else list(rd.PLATFORMS)
     err.print(f"rendering {len(rd.frame_rows(rows, every))} frames of {run_path} ({sc.name})")
     notes = []

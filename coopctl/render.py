@@ -33,10 +33,11 @@ def frame_rows(n: int, every: int) -> list[int]:
 
 
 def draw(scene_file: str, object_name: str, surface_pos, surface_quat, run: dict, out_dir: Path,
-         every: int = 1, width: int = 640, height: int = 360) -> list[Path]:
+         every: int = 1, width: int = 640, height: int = 360, arm_qadr=None) -> list[Path]:
     """PNG frames (every `every`-th logged row) and `final.png` of a run in `out_dir`.
 
-    run: arrays of a `Trajectory` (obj_pos (T, 3) COM, obj_quat (T, 4), tool_pos_c (T, 3) in {C}).
+    run: arrays of a `Trajectory` (obj_pos (T, 3) COM, obj_quat (T, 4), tool_pos_c (T, 3) in {C},
+    and with `arm_qadr` (N, 6) qpos addresses, joint_pos (T, N, 6) rad of the arms backend).
     """
     import mujoco
     from PIL import Image
@@ -65,6 +66,8 @@ def draw(scene_file: str, object_name: str, surface_pos, surface_quat, run: dict
     for k, i in enumerate(rows):
         d.qpos[adr:adr + 3] = com[i] - _rotate(quat[i], ipos)
         d.qpos[adr + 3:adr + 7] = quat[i]
+        if arm_qadr is not None:
+            d.qpos[np.asarray(arm_qadr).ravel()] = np.asarray(run["joint_pos"][i], float).ravel()
         mujoco.mj_forward(m, d)
         renderer.update_scene(d, camera=cam)
         scn = renderer.scene
@@ -97,9 +100,9 @@ def main(argv=None) -> int:
         print(f"{type(e).__name__}: {e}", file=sys.stderr)
         return NO_GL
     with np.load(spec["run"]) as z:
-        run = {k: z[k] for k in ("obj_pos", "obj_quat", "tool_pos_c")}
+        run = {k: z[k] for k in ("obj_pos", "obj_quat", "tool_pos_c", "joint_pos") if k in z.files}
     paths = draw(spec["scene"], spec["object"], spec["surface_pos"], spec["surface_quat"], run, Path(spec["out"]),
-                 spec["every"], spec["width"], spec["height"])
+                 spec["every"], spec["width"], spec["height"], spec.get("arm_qadr"))
     print(json.dumps([str(p) for p in paths]))
     return 0
 

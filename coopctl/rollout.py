@@ -21,7 +21,8 @@ from coopctl import allocation, dynamics, environment, grasp, hic, linalg, noise
 from coopctl.errors import ConfigError
 
 FEEDBACK = ("measured", "reference")
-BACKENDS = ("analytic", "mjx")
+ARM_LAWS = ("natural", "sensor")
+BACKENDS = ("analytic", "mjx", "arms")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +36,9 @@ class Config:
     feedback: str = "measured"
     noise: bool = True
     impl: str = "fused"  # "fused" (elementwise kernels) or "reference" (einsum and LAPACK)
-    backend: str = "analytic"  # "analytic" (the solve of `dynamics`) or "mjx" (mujoco.mjx steps the plant)
+    arm_law: str = "natural"  # backend "arms": "natural" or "sensor" (see `coopctl.arms`)
+    backend: str = "analytic"  # "analytic" (the solve of `dynamics`), "mjx" (mujoco.mjx steps the plant) or
+    # "arms" (mujoco.mjx steps the scene's articulated arms under operational-space control; `coopctl.arms`)
 
     @property
     def noise_hold(self) -> int:
@@ -58,7 +61,7 @@ class Params(NamedTuple):
     init: dynamics.ObjectState
     sensor_bias: jax.Array  # (6,) constant wrench-sensor bias, {C}, N and N m
     meas_offset: jax.Array  # (3,) measured point from the plant COM, {O}, m (a COM error)
-    mjx: object = None  # the plant as an `mjx.Model` (backend "mjx" only; built from `plant` at load)
+    mjx: object = None  # backend "mjx": the plant as an `mjx.Model`; "arms": an `arms.Rig` (built at load)
 
 
 class State(NamedTuple):
@@ -70,6 +73,7 @@ class State(NamedTuple):
     phase: schedule.Phase
     step: jax.Array
     noise: tuple
+    arms: tuple = ()  # backend "arms": (qpos, qvel, h_meas (N, 6)) of `coopctl.arms`
 
 
 class Log(NamedTuple):
@@ -88,6 +92,8 @@ class Log(NamedTuple):
     obj_quat: jax.Array
     obj_twist: jax.Array
     phase: jax.Array
+    arm_error: jax.Array
+    joint_pos: jax.Array
 
 
 def tool_in_surface(params, body, state):
@@ -120,7 +126,16 @@ def init(params):
     n = params.plant.grasp_pos.shape[0]
     z = jnp.zeros((6,), params.gravity.dtype)
     held = (z, z, jnp.zeros((n, 6), z.dtype))
-    return State(params.init, ref, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32), held)
+    arms_state = ()
+    if _is_rig(params.mjx):
+        from coopctl import arms
+
+        arms_state = arms.init(params.mjx, z.dtype)
+    return State(params.init, ref, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32), held, arms_state)
+
+
+def _is_rig(x) -> bool:
+    return type(x).__name__ == "Rig"
 
 
 def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
@@ -164,7 +179,19 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     # Arm references from the reference object (eq. 24), then the plant.
     targets = dynamics.arm_targets(model, state.ref, a_obj, h_des)
     h_env = _to_world(params, h_env_c)
-    if cfg.backend == "mjx":
+    arm_error = jnp.zeros((n, 6), dt.dtype) if h_arm is None else h_arm
+    joint_pos = jnp.zeros((0,), dt.dtype)
+    arms_state = state.arms
+    if cfg.backend == "arms":
+        from coopctl import arms
+
+        r_t = quat.rotate(state.plant.quat, params.plant.tool_pos)
+        w_obj = -grasp.wrench_to_origin(r_t, h_env)
+        if h_obj is not None:
+            w_obj = w_obj + h_obj
+        arms_state, h_arm_out, arm_error, joint_pos, _ = arms.step(params.mjx, params.arms, state.arms, targets, w_obj, h_arm, cfg.arm_law)
+        plant = arms.object_state(params.mjx, arms_state[0], arms_state[1], dt.dtype)
+    elif cfg.backend == "mjx":
         from coopctl import mjxplant
 
         plant, a_plant, h_arm_out = mjxplant.step(
@@ -181,9 +208,9 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     phase = schedule.advance(cfg.schedule, plan, state.phase, new_pos_c, dt)
     log = Log(
         tpos, tquat, ttwist, h_env_c, h_meas_c, state.phase.hd, h_arm_out, f_int, t_int,
-        state.plant.pos, state.plant.quat, state.plant.twist, state.phase.phase,
+        state.plant.pos, state.plant.quat, state.plant.twist, state.phase.phase, arm_error, joint_pos,
     )
-    return State(plant, ref, phase, state.step + 1, held), log
+    return State(plant, ref, phase, state.step + 1, held, arms_state), log
 
 
 def run(cfg: Config, params: Params, gains: hic.Gains, key, state: State, n_steps: int, log_every: int = 1):
@@ -216,7 +243,10 @@ class Trajectory(NamedTuple):
     wrench_des_c (T, 6): the filtered h^d; arm_wrench (T, N, 6): each h_i, world frame, about
     its grasp point; internal_force, internal_torque (T,): norms of (I - G^+ G) h (N, 3N
     components each); obj_pos (T, 3), obj_quat (T, 4, w first), obj_twist (T, 6): the object
-    at its COM, world; phase (T,): the schedule phase.
+    at its COM, world; phase (T,): the schedule phase; arm_error (T, N, 6): h~_i of eq. 7, each
+    arm's departure from its ideal impedance, world, about its grasp (the injected arm noise on
+    the analytic and mjx backends; what the arm achieves on the arms backend); joint_pos
+    (T, N, 6) rad: the arms' joint angles, base to flange (arms backend; (T, 0) otherwise).
     """
 
     t: jax.Array
@@ -233,6 +263,8 @@ class Trajectory(NamedTuple):
     obj_quat: jax.Array
     obj_twist: jax.Array
     phase: jax.Array
+    arm_error: jax.Array
+    joint_pos: jax.Array
 
 
 def float_dtype():

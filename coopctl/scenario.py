@@ -34,6 +34,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "duration": (200.0, "pos"),
         "feedback": ("measured", rollout.FEEDBACK),
         "backend": ("analytic", rollout.BACKENDS),
+        "arm_law": ("natural", rollout.ARM_LAWS),
     },
     "arms": {name: (_REQ, "arm") for name in ("m", "J", "d", "delta", "k", "kappa")},
     "environment": {
@@ -451,7 +452,7 @@ def load_scenario(name_or_path) -> Scenario:
     )
     cfg = rollout.Config(
         dt=dt, noise_sample_time=nz["sample_time"], environment=env["model"],
-        schedule=sch["kind"], feedback=sim["feedback"],
+        schedule=sch["kind"], feedback=sim["feedback"], arm_law=sim["arm_law"],
     )
     to_np = lambda x: np.asarray(x, np.float64)
     sc = Scenario(
@@ -462,11 +463,17 @@ def load_scenario(name_or_path) -> Scenario:
 
 
 def with_backend(sc: Scenario, backend: str) -> Scenario:
-    """The scenario stepped by another physics backend ("analytic" or "mjx")."""
+    """The scenario stepped by another physics backend ("analytic", "mjx" or "arms")."""
     if backend not in rollout.BACKENDS:
         raise ConfigError([(sc.source, "backend", f"expected one of {list(rollout.BACKENDS)}, got {backend!r}")])
     params = sc.params._replace(mjx=None)
-    if backend == "mjx":
+    if backend == "arms":
+        from coopctl import arms
+
+        p = sc.params
+        params = params._replace(mjx=arms.build(sc.scene, sc.grasps, sc.body, jax.tree.map(np.asarray, p.init),
+                                                float(p.plant.mass), np.asarray(p.gravity), sc.config.dt))
+    elif backend == "mjx":
         from coopctl import mjxplant
 
         params = params._replace(mjx=mjxplant.build(params.plant, params.arms, params.gravity, sc.config.dt))
