@@ -3,7 +3,7 @@
 import time, jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 import coopctl
-from coopctl import tune, scenario as scn
+from coopctl import tune
 sc = coopctl.load_scenario("peel_off_arms")
 keys = jax.random.split(jax.random.key(0), 1)
 theta = tune.encode(coopctl.rollout.cast(sc.gains), sc.params.plan.selection)

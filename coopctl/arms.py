@@ -28,11 +28,12 @@ one MuJoCo model; the environment wrench and `h̃_o` act on the object as `xfrc_
 from __future__ import annotations
 
 import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import allocation, dynamics, grasp, quat
+from coopctl import allocation, dynamics, quat
 from coopctl.errors import ConfigError
 
 
@@ -158,16 +159,6 @@ def _layout(m, src, grasps, obj, object_name):
     return rows, names
 
 
-def joint_qpos_addresses(scene_file, grasps, object_name):
-    """(N, 6) qpos addresses of the arms' joints, base to flange, one row per grasp (NumPy)."""
-    import mujoco
-
-    m = mujoco.MjModel.from_xml_path(str(scene_file))
-    obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, object_name)
-    rows, _ = _layout(m, str(scene_file), grasps, obj, object_name)
-    return [[int(m.jnt_qposadr[j]) for j in r[3]] for r in rows]
-
-
 def build(mjcf, grasps, object_name, init, mass, gravity, dt) -> Rig:
     """The arms of scene `mjcf` holding body `object_name` at its grasp sites `grasps` (load time).
 
@@ -200,7 +191,8 @@ def build(mjcf, grasps, object_name, init, mass, gravity, dt) -> Rig:
         mujoco.mj_resetDataKeyframe(m, d, key)
     qa = m.jnt_qposadr[jnt]
     q0 = np.asarray(init.quat, np.float64)
-    r_ipos = _rot(q0) @ m.body_ipos[obj]
+    r_ipos = np.zeros(3)
+    mujoco.mju_rotVecQuat(r_ipos, m.body_ipos[obj], q0)
     d.qpos[qa:qa + 3] = np.asarray(init.pos, np.float64) - r_ipos
     d.qpos[qa + 3:qa + 7] = q0
     worst = _ik(m, d, [(ee, g, joints) for ee, g, _, joints, _ in rows])
@@ -220,13 +212,6 @@ def build(mjcf, grasps, object_name, init, mass, gravity, dt) -> Rig:
     )
 
 
-def _rot(q):
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def init(rig, dtype):
     """The backend's loop state: (qpos (nq,), qvel (nv,), h_meas (N, 6)) at rest on the grasps."""
     nv = rig.model.nv
@@ -243,13 +228,12 @@ def object_state(rig, qpos, qvel, dtype):
     return dynamics.ObjectState(qpos[a:a + 3].astype(dtype) + c, q, jnp.concatenate([vel, omega]))
 
 
-def _arm_kinematics(rig, d):
+def _arm_kinematics(rig, d, dof):
     """Per arm: J, J̇ (N, 6, 6) at the end-effector site, A (N, 6, 6), bias (N, 6), site pose."""
     from mujoco import mjx
-    from mujoco.mjx._src import support
+    from mujoco.mjx._src import support  # jac_dot has no public name in mujoco.mjx
 
     m = rig.model
-    dof = jnp.asarray(rig.dof)
     sites, bodies = jnp.asarray(rig.ee_site), jnp.asarray(rig.ee_body)
     pos = d.site_xpos[sites]
 
@@ -265,7 +249,7 @@ def _arm_kinematics(rig, d):
     return jac, jdot, inertia, d.qfrc_bias[dof], pos, q_site
 
 
-LAWS = ("natural", "sensor")  # = rollout.ARM_LAWS
+LAWS = ("natural", "sensor")
 
 
 def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
@@ -280,7 +264,8 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
         "sensor" (the flange sensor's wrench, one step late, shapes the inertia to M_i), static.
     Returns:
       (next state, h (N, 6) the welds' wrenches on the object about the grasps, arm_error (N, 6)
-      the departure from eq. 7, joint angles (N, 6) rad, saturated (N,) bool: a torque at its limit).
+      the departure from eq. 7, joint angles (N, 6) rad at the start of the step, joint torques
+      (N, 6) N m the law asks for, before the actuators clip them to their limits).
     """
     from mujoco import mjx
 
@@ -291,8 +276,9 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
     xfrc = jnp.zeros((m.nbody, 6), fd).at[rig.obj_body].set(w_obj.astype(fd))
     d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, xfrc_applied=xfrc)
     d = mjx.fwd_velocity(m, mjx.fwd_position(m, d))
-    jac, jdot, inertia, bias, pos, q_ee = (x.astype(dtype) for x in _arm_kinematics(rig, d))
-    qv = qvel[jnp.asarray(rig.dof)].astype(dtype)  # (N, 6)
+    dof = jnp.asarray(rig.dof)
+    jac, jdot, inertia, bias, pos, q_ee = (x.astype(dtype) for x in _arm_kinematics(rig, d, dof))
+    qv = qvel[dof].astype(dtype)  # (N, 6)
     nu = jnp.einsum("nij,nj->ni", jac, qv)
     e = jnp.concatenate([pos - targets.pos, quat.error(q_ee, targets.quat)], -1)
     dm, dd, dk = (jnp.diagonal(x, axis1=-2, axis2=-1) for x in arms)
@@ -300,10 +286,10 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
     want = targets.wrench - ap(dd, nu - targets.twist) - ap(dk, e)
     if h_arm is not None:
         want = want + h_arm
-    a_star = targets.accel + ap(1.0 / dm, want - h_meas)  # used by law "sensor"
     lam = jnp.linalg.inv(jac @ jnp.linalg.solve(inertia, jnp.swapaxes(jac, -1, -2)))
     jqd = jnp.einsum("nij,nj->ni", jdot, qv)
     if law == "sensor":
+        a_star = targets.accel + ap(1.0 / dm, want - h_meas)
         force = jnp.einsum("nij,nj->ni", lam, a_star - jqd) + h_meas
     else:
         force = jnp.einsum("nij,nj->ni", lam, targets.accel - jqd) + want
@@ -312,11 +298,9 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
     lo, hi = (m.actuator_ctrlrange[act, k].astype(dtype) for k in (0, 1))
     d = d.replace(ctrl=jnp.zeros((m.nu,), fd).at[act].set(jnp.clip(tau, lo, hi).astype(fd)))
     d = mjx.solve(m, mjx.fwd_acceleration(m, mjx.fwd_actuation(m, d)))
-    qfrc_c = d.qfrc_constraint[jnp.asarray(rig.dof)].astype(dtype)
+    qfrc_c = d.qfrc_constraint[dof].astype(dtype)
     h = -jnp.linalg.solve(jnp.swapaxes(jac, -1, -2), qfrc_c[..., None])[..., 0]
-    a_ee = jnp.einsum("nij,nj->ni", jac, d.qacc[jnp.asarray(rig.dof)].astype(dtype)) + jqd
+    a_ee = jnp.einsum("nij,nj->ni", jac, d.qacc[dof].astype(dtype)) + jqd
     arm_error = h - targets.wrench + ap(dm, a_ee - targets.accel) + ap(dd, nu - targets.twist) + ap(dk, e)
     d = mjx.euler(m, d)
-    angles = qpos[jnp.asarray(rig.qadr)].astype(dtype)
-    saturated = jnp.any((tau <= lo) | (tau >= hi), -1)
-    return (d.qpos, d.qvel, h), h, arm_error, angles, saturated
+    return (d.qpos, d.qvel, h), h, arm_error, qpos[jnp.asarray(rig.qadr)].astype(dtype), tau

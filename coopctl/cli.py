@@ -754,7 +754,7 @@ def render(run_file, scenario, out, every, fps, width, height):
 
     import numpy as np
 
-    from coopctl import arms, render as rd, scenario as scn
+    from coopctl import render as rd, scenario as scn
 
     run_path = Path(run_file)
     try:
@@ -774,6 +774,8 @@ def render(run_file, scenario, out, every, fps, width, height):
         except (OSError, ValueError):
             scenario = "peel_off"
     sc = scn.load_scenario(scenario)
+    if with_arms and sc.config.backend != "arms":
+        sc = scn.with_backend(sc, "arms")
     video = out is not None and str(out).endswith(".mp4")
     if video and not shutil.which("ffmpeg"):
         raise ConfigError([("render", "--out", "writing .mp4 needs ffmpeg on PATH; give a folder to get PNG frames")])
@@ -782,7 +784,7 @@ def render(run_file, scenario, out, every, fps, width, height):
     spec = json.dumps({"run": str(run_path), "scene": sc.scene, "object": sc.body, "out": str(frames), "every": every,
                        "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
                        "surface_quat": np.asarray(sc.params.surface_quat).tolist(),
-                       "arm_qadr": arms.joint_qpos_addresses(sc.scene, sc.grasps, sc.body) if with_arms else None})
+                       "arm_qadr": [list(r) for r in sc.params.mjx.qadr] if with_arms else None})
     tried = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else list(rd.PLATFORMS)
     err.print(f"rendering {len(rd.frame_rows(rows, every))} frames of {run_path} ({sc.name})")
     notes = []

@@ -18,10 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from coopctl import allocation, dynamics, environment, grasp, hic, linalg, noise, quat, schedule
+from coopctl import arms as articulated
 from coopctl.errors import ConfigError
 
 FEEDBACK = ("measured", "reference")
-ARM_LAWS = ("natural", "sensor")
+ARM_LAWS = articulated.LAWS
 BACKENDS = ("analytic", "mjx", "arms")
 
 
@@ -126,16 +127,9 @@ def init(params):
     n = params.plant.grasp_pos.shape[0]
     z = jnp.zeros((6,), params.gravity.dtype)
     held = (z, z, jnp.zeros((n, 6), z.dtype))
-    arms_state = ()
-    if _is_rig(params.mjx):
-        from coopctl import arms
-
-        arms_state = arms.init(params.mjx, z.dtype)
+    arms_state = articulated.init(params.mjx, z.dtype) if isinstance(params.mjx, articulated.Rig) else ()
     return State(params.init, ref, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32), held, arms_state)
 
-
-def _is_rig(x) -> bool:
-    return type(x).__name__ == "Rig"
 
 
 def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
@@ -183,14 +177,13 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     joint_pos = jnp.zeros((0,), dt.dtype)
     arms_state = state.arms
     if cfg.backend == "arms":
-        from coopctl import arms
-
         r_t = quat.rotate(state.plant.quat, params.plant.tool_pos)
         w_obj = -grasp.wrench_to_origin(r_t, h_env)
         if h_obj is not None:
             w_obj = w_obj + h_obj
-        arms_state, h_arm_out, arm_error, joint_pos, _ = arms.step(params.mjx, params.arms, state.arms, targets, w_obj, h_arm, cfg.arm_law)
-        plant = arms.object_state(params.mjx, arms_state[0], arms_state[1], dt.dtype)
+        arms_state, h_arm_out, arm_error, joint_pos, _ = articulated.step(
+            params.mjx, params.arms, state.arms, targets, w_obj, h_arm, cfg.arm_law)
+        plant = articulated.object_state(params.mjx, arms_state[0], arms_state[1], dt.dtype)
     elif cfg.backend == "mjx":
         from coopctl import mjxplant
 

@@ -45,12 +45,12 @@ def test_one_free_arm_follows_the_commanded_impedance(arms_sc):
     state = (state[0], state[1], jnp.zeros((n, 6)))
 
     def one(s, _):
-        s2, h, err, _, sat = arms.step(rig, imp, s, targets, jnp.zeros(6), None, law="sensor")
+        s2, h, err, _, tau = arms.step(rig, imp, s, targets, jnp.zeros(6), None, law="sensor")
         p = mjx.kinematics(m, mjx.make_data(m).replace(qpos=s2[0])).site_xpos[site[0]]
-        return s2, (p, sat)
+        return s2, (p, tau)
 
     steps = 600
-    _, (p, sat) = jax.jit(lambda s: jax.lax.scan(one, s, None, length=steps))(state)
+    _, (p, tau) = jax.jit(lambda s: jax.lax.scan(one, s, None, length=steps))(state)
     e_sim = np.asarray(p[:, 0] - (p0[0, 0] + 0.01), np.float64)
     e, v, ref, dt = -0.01, 0.0, [], 1e-3
     for _ in range(steps):
@@ -58,7 +58,8 @@ def test_one_free_arm_follows_the_commanded_impedance(arms_sc):
         e += dt * v
         ref.append(e)
     ref = np.asarray(ref)
-    assert not np.any(np.asarray(sat))
+    limit = np.asarray(m.actuator_ctrlrange)[np.asarray(rig.act), 1]
+    assert np.all(np.abs(np.asarray(tau)) < limit)  # no torque clipped
     assert np.abs(e_sim - ref).max() < 0.03 * 0.01  # within 3 % of the step
     assert ref.min() < -0.0095 and ref[-1] > -0.001  # the response moved: not a trivial pass
     off = np.asarray(p[:, 1:] - p0[0, 1:], np.float64)
@@ -96,3 +97,6 @@ def test_a_weld_on_a_missing_site_names_it(tmp_path):
     (tmp_path / "a.toml").write_text(toml)
     with pytest.raises(ConfigError, match="grasp9"):
         coopctl.load_scenario(str(tmp_path / "a.toml"))
+    r = CliRunner().invoke(main, ["simulate", str(tmp_path / "a.toml"), "--duration", "0.01", "--no-plots",
+                                  "--out", str(tmp_path / "r.npz")])
+    assert r.exit_code == 2 and "grasp9" in r.output and "Traceback" not in r.output
