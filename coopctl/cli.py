@@ -737,13 +737,15 @@ def reproduce(result, index, rtol):
 @main.command()
 @click.argument("run_file", metavar="RUN.npz", type=click.Path(dir_okay=False))
 @click.option("--scenario", help="Scenario of the run [default: the summary.json beside RUN.npz, else peel_off].")
+@click.option("--scene", type=click.Path(exists=True, dir_okay=False),
+              help="MJCF to draw instead of the scenario's (it must have the object's body and free joint).")
 @click.option("--out", type=click.Path(), help="A folder of PNG frames, or FILE.mp4 (needs ffmpeg) [default: frames/ beside RUN.npz].")
 @click.option("--every", type=click.IntRange(min=1), help="Logged rows between frames [at most 300 frames].")
 @click.option("--fps", type=click.IntRange(min=1), default=30, show_default=True, help="Frames a second of the video.")
 @click.option("--width", type=click.IntRange(min=16, max=4096), default=640, show_default=True)
 @click.option("--height", type=click.IntRange(min=16, max=4096), default=360, show_default=True)
 @_guard
-def render(run_file, scenario, out, every, fps, width, height):
+def render(run_file, scenario, scene, out, every, fps, width, height):
     """Draw a logged run offscreen with MuJoCo (object, arms where logged, block, the tool's path so far): PNG frames,
     a still of the final state (final.png), and a video where ffmpeg is on PATH."""
     import json
@@ -774,6 +776,10 @@ def render(run_file, scenario, out, every, fps, width, height):
         except (OSError, ValueError):
             scenario = "peel_off"
     sc = scn.load_scenario(scenario)
+    scene = str(Path(scene).resolve()) if scene else sc.scene
+    if with_arms and Path(scene) != Path(sc.scene).resolve():
+        err.print(f"[yellow]note[/]: {scene} is not the run's scene; the arms are not drawn")
+        with_arms = False
     if with_arms and sc.config.backend != "arms":
         sc = scn.with_backend(sc, "arms")
     video = out is not None and str(out).endswith(".mp4")
@@ -781,7 +787,7 @@ def render(run_file, scenario, out, every, fps, width, height):
         raise ConfigError([("render", "--out", "writing .mp4 needs ffmpeg on PATH; give a folder to get PNG frames")])
     frames = Path(tempfile.mkdtemp(prefix="frames_", dir=Path(out).parent)) if video else Path(out or run_path.parent / "frames")
     every = every or max(1, -(-rows // 300))
-    spec = json.dumps({"run": str(run_path), "scene": sc.scene, "object": sc.body, "out": str(frames), "every": every,
+    spec = json.dumps({"run": str(run_path), "scene": scene, "object": sc.body, "out": str(frames), "every": every,
                        "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
                        "surface_quat": np.asarray(sc.params.surface_quat).tolist(),
                        "arm_qadr": [list(r) for r in sc.params.mjx.qadr] if with_arms else None})

@@ -95,6 +95,7 @@ class Log(NamedTuple):
     phase: jax.Array
     arm_error: jax.Array
     joint_pos: jax.Array
+    joint_torque: jax.Array
 
 
 def tool_in_surface(params, body, state):
@@ -174,14 +175,14 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     targets = dynamics.arm_targets(model, state.ref, a_obj, h_des)
     h_env = _to_world(params, h_env_c)
     arm_error = jnp.zeros((n, 6), dt.dtype) if h_arm is None else h_arm
-    joint_pos = jnp.zeros((0,), dt.dtype)
+    joint_pos = joint_torque = jnp.zeros((0,), dt.dtype)
     arms_state = state.arms
     if cfg.backend == "arms":
         r_t = quat.rotate(state.plant.quat, params.plant.tool_pos)
         w_obj = -grasp.wrench_to_origin(r_t, h_env)
         if h_obj is not None:
             w_obj = w_obj + h_obj
-        arms_state, h_arm_out, arm_error, joint_pos, _ = articulated.step(
+        arms_state, h_arm_out, arm_error, joint_pos, joint_torque = articulated.step(
             params.mjx, params.arms, state.arms, targets, w_obj, h_arm, cfg.arm_law)
         plant = articulated.object_state(params.mjx, arms_state[0], arms_state[1], dt.dtype)
     elif cfg.backend == "mjx":
@@ -202,6 +203,7 @@ def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
     log = Log(
         tpos, tquat, ttwist, h_env_c, h_meas_c, state.phase.hd, h_arm_out, f_int, t_int,
         state.plant.pos, state.plant.quat, state.plant.twist, state.phase.phase, arm_error, joint_pos,
+        joint_torque,
     )
     return State(plant, ref, phase, state.step + 1, held, arms_state), log
 
@@ -239,7 +241,9 @@ class Trajectory(NamedTuple):
     at its COM, world; phase (T,): the schedule phase; arm_error (T, N, 6): h~_i of eq. 7, each
     arm's departure from its ideal impedance, world, about its grasp (the injected arm noise on
     the analytic and mjx backends; what the arm achieves on the arms backend); joint_pos
-    (T, N, 6) rad: the arms' joint angles, base to flange (arms backend; (T, 0) otherwise).
+    (T, N, 6) rad: the arms' joint angles, base to flange, and joint_torque (T, N, 6) N m: the
+    torques their law asks for, before the motors clip them at their limits (arms backend;
+    (T, 0) otherwise).
     """
 
     t: jax.Array
@@ -258,6 +262,7 @@ class Trajectory(NamedTuple):
     phase: jax.Array
     arm_error: jax.Array
     joint_pos: jax.Array
+    joint_torque: jax.Array
 
 
 def float_dtype():

@@ -76,6 +76,9 @@ def test_arms_track_like_the_analytic_plant(arms_sc):
     h = np.linalg.norm(np.asarray(b.arm_wrench)[..., :3], axis=-1)
     assert np.sqrt(np.mean(err ** 2)) < 0.02 * np.sqrt(np.mean(h ** 2))
     assert b.joint_pos.shape == (1000, 3, 6) and a.joint_pos.shape == (1000, 0)
+    limit = np.asarray(arms_sc.params.mjx.model.actuator_ctrlrange)[np.asarray(arms_sc.params.mjx.act), 1]
+    tau = np.abs(np.asarray(b.joint_torque))
+    assert tau.shape == (1000, 3, 6) and np.all(tau < limit) and tau.max() > 1.0  # loaded, not clipped
 
 
 def test_a_scene_without_arms_is_refused(tmp_path):

@@ -61,3 +61,27 @@ def test_render_bad_input_exits_2(tmp_path, scenario):
         _fake_run(scenario, good)
         r = CliRunner().invoke(main, ["render", str(good), "--out", str(tmp_path / "v.mp4")])
         assert r.exit_code == 2 and "ffmpeg" in r.output
+
+
+@pytest.mark.skipif(not _gl_available(), reason="no headless OpenGL (neither EGL nor OSMesa) can be started here")
+def test_render_draws_the_arms_and_takes_another_scene(tmp_path):
+    import coopctl
+    from coopctl.scenario import SCENE_DIRS
+
+    sc = coopctl.load_scenario("peel_off_arms")
+    run = tmp_path / "run.npz"
+    _fake_run(sc, run, rows=2)
+    rig = sc.params.mjx
+    with np.load(run) as z:
+        arrays = dict(z)
+    q = np.asarray(rig.qpos0)[np.asarray(rig.qadr)]
+    np.savez(run, **arrays, joint_pos=np.repeat(q[None], 2, 0))
+    bare = next(d for d in SCENE_DIRS if (d / "peel_off.xml").is_file()) / "peel_off.xml"
+    imgs = []
+    for extra, out in (([], "arms"), (["--scene", str(bare)], "bare")):
+        r = CliRunner().invoke(main, ["render", str(run), "--scenario", "peel_off_arms", *extra, "--out",
+                                      str(tmp_path / out), "--width", "160", "--height", "90"])
+        assert r.exit_code == 0, r.output
+        imgs.append(np.asarray(Image.open(tmp_path / out / "final.png"), float))
+    assert "not the run's scene" in r.output
+    assert np.abs(imgs[0] - imgs[1]).mean() > 1.0  # the arms are drawn in one and not the other
