@@ -78,24 +78,39 @@ def forward(sc, b, steps, noise, impl="vmap", block=128):
     return _timed(f, g, keys)
 
 
-def gradient_soa(sc, b, steps, compile_only=False):
-    """Value and reverse-mode gradient of the mean objective over B seeds through `kernel.metrics`
-    (holds and segments of holds rematerialised). compile_only: XLA's memory estimate, no run."""
+def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=False):
+    """Value and reverse-mode gradient of the summed objective of B gain sets (one seed each)
+    through `kernel.metrics` with the scene compiled in: impl "xla" (holds and segments of
+    holds rematerialised) or "pallas" (the kernel's custom VJP). compile_only: XLA's memory
+    estimate, no run. check: also the reference gradient (`loss.evaluate` under vmap)."""
     keys = jax.random.split(jax.random.key(0), b)
     params = rollout.cast(sc.params)
     w = loss.default_weights(sc)
-    g0 = rollout.cast(hic.Gains(*sc.gains))
+    const = kernel.Const(params, w)
+    gains = rollout.cast(hic.Gains(*np.moveaxis(gains_batch(sc, b), 1, 0)))
 
     def value(g):
-        gb = hic.Gains(*(jnp.broadcast_to(x, (b, 6)) for x in g))
-        return jnp.mean(kernel.metrics(sc.config, params, gb, keys, w, steps, checkpoint=True).objective)
+        m = kernel.metrics(sc.config, const, g, keys, n_steps=steps, impl=impl, block=block, checkpoint=True)
+        return jnp.sum(m.objective)
 
     f = jax.jit(jax.value_and_grad(value))
     if compile_only:
         t0 = time.perf_counter()
-        m = f.lower(g0).compile().memory_analysis()
+        m = f.lower(gains).compile().memory_analysis()
         return time.perf_counter() - t0, m
-    return _timed(f, g0)
+    timed = _timed(f, gains)
+    if not check:
+        return timed, None
+    (v, grad), peak = f(gains), _peak()
+    ref = jax.jit(jax.vmap(jax.value_and_grad(lambda gi, ki: loss.evaluate(sc.config, params, gi, ki, steps, w).objective)))
+    rv, rg = ref(gains, keys)
+    a = np.concatenate([np.asarray(x, float) for x in grad], -1)
+    r = np.concatenate([np.asarray(x, float) for x in rg], -1)
+    rel = np.linalg.norm(a - r, axis=-1) / np.maximum(np.linalg.norm(r, axis=-1), 1e-30)
+    ok = np.isfinite(rel)
+    return timed, dict(value_rel=float(abs(float(v) - float(np.sum(rv))) / abs(float(np.sum(rv)))),
+                       grad_rel_max=float(np.max(rel[ok])), grad_rel_median=float(np.median(rel[ok])),
+                       grad_rel_q99=float(np.quantile(rel[ok], 0.99)), nonfinite=int(np.sum(~ok)), peak_bytes=peak)
 
 
 def gradient(sc, b, steps, mode):
@@ -130,6 +145,9 @@ def main():
                     "xla and pallas (kernel.metrics)")
     ap.add_argument("--block", type=int, default=128, help="samples per Pallas program")
     ap.add_argument("--soa-grad-batches", default="", help="batches for the gradient through kernel.metrics")
+    ap.add_argument("--soa-grad-impls", default="xla", help="xla and/or pallas, for --soa-grad-batches")
+    ap.add_argument("--soa-grad-steps", default="", help="horizons for --soa-grad-batches (default --grad-steps)")
+    ap.add_argument("--check", action="store_true", help="compare each kernel gradient with the reference gradient")
     ap.add_argument("--soa-grad-memory", default="", help="B:T pairs: compile the kernel.metrics gradient, print "
                     "XLA's memory estimate, do not run")
     ap.add_argument("--numpy-batch", type=int, default=4096, help="0: no NumPy baseline.")
@@ -161,11 +179,17 @@ def main():
                 report(f"forward {impl}, noise {'on' if noise else 'off'}", b, a.steps,
                        *forward(sc, b, a.steps, noise, impl, a.block))
     for b in [int(x) for x in a.soa_grad_batches.split(",") if x]:
-        report("gradient xla (kernel)", b, a.grad_steps, *gradient_soa(sc, b, a.grad_steps))
+        for impl in a.soa_grad_impls.split(","):
+            for t in [int(x) for x in a.soa_grad_steps.split(",")] if a.soa_grad_steps else [a.grad_steps]:
+                timed, chk = gradient_soa(sc, b, t, impl, a.block, check=a.check)
+                report(f"gradient {impl} (kernel)", b, t, *timed)
+                if chk:
+                    rows[-1]["check"] = chk
+                    print("  against the reference gradient:", json.dumps(chk), flush=True)
     for pair in [x for x in a.soa_grad_memory.split(",") if x]:
         b, t = (int(v) for v in pair.split(":"))
-        secs, m = gradient_soa(sc, b, t, compile_only=True)
-        est = dict(batch=b, steps=t, kind="gradient xla (kernel), memory estimate", compile_s=round(secs, 1),
+        secs, m = gradient_soa(sc, b, t, a.soa_grad_impls.split(",")[0], a.block, compile_only=True)
+        est = dict(batch=b, steps=t, kind="gradient (kernel), memory estimate", compile_s=round(secs, 1),
                    temp_bytes=getattr(m, "temp_size_in_bytes", None), argument_bytes=getattr(m, "argument_size_in_bytes", None),
                    output_bytes=getattr(m, "output_size_in_bytes", None))
         rows.append(est)

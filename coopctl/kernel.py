@@ -497,57 +497,260 @@ def _xla_steps(cfg, p, gains, s, held, length, skip: int, unroll: int):
     return jax.lax.fori_loop(0, length, lambda _, c: body(c), s)
 
 
+def _pow2(n: int) -> int:
+    return 1 << max(0, n - 1).bit_length()
+
+
+def _pack(xs, dtype):
+    """Arrays (..., B) as one (..., R, B) array, R a power of 2 (Triton); integers as floats
+    (exact: counts and flags stay far below 2^24)."""
+    x = jnp.stack([jnp.asarray(v).astype(dtype) for v in xs], -2)
+    return jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(0, _pow2(len(xs)) - len(xs)), (0, 0)])
+
+
+def _rows(x, dtypes):
+    """Rows of a value (R, ...) as values of `dtypes`, one per row (a masked sum: Triton slices no tensors)."""
+    iota = jax.lax.broadcasted_iota(jnp.int32, x.shape, 0)
+    return [jnp.sum(jnp.where(iota == k, x, 0), axis=0).astype(d) for k, d in enumerate(dtypes)]
+
+
+def _stacked(vals, n_rows: int, dtype):
+    """Values (block,) as the rows of one (n_rows, block) value."""
+    shape = (n_rows,) + jnp.shape(vals[0])
+    iota = jax.lax.broadcasted_iota(jnp.int32, shape, 0)
+    out = jnp.zeros(shape, dtype)
+    for k, v in enumerate(vals):
+        out = jnp.where(iota == k, jnp.broadcast_to(jnp.asarray(v).astype(dtype), shape), out)
+    return out
+
+
+def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, *, params=(), extra_ins=(),
+            extra_outs=()):
+    """`body(count, params, values, extra_in_refs, extra_out_refs) -> values` over blocks of `block`
+    samples, one program each.
+
+    ins: arrays (B,), packed into one (R, B) array and read with one load; the body's values
+    (block,) are written with one store, unpacked to `out_dtypes`. Triton's coalescing pass
+    costs (memory operations) x (kernel size)^2 to compile, so each kernel has only a few:
+    packed inputs and outputs, `params` (scalars, one vector, the step count last) and the
+    body's own `extra_ins` / `extra_outs` ((L, R', B) arrays it reads or writes a row at a time).
+    """
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
+    x = _pack(ins, dtype)
+    b = x.shape[-1]
+    pad = -b % block
+    pv = jnp.stack([jnp.asarray(v, dtype) for v in params] + [jnp.asarray(count, dtype)])
+    pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
+    like = [v.dtype for v in ins]
+    n_out, n_ei = len(out_dtypes), len(extra_ins)
+
+    def spec(shape):
+        lead = (0,) * (len(shape) - 1)
+        return pl.BlockSpec(tuple(shape[:-1]) + (block,), lambda i: lead + (i,))
+
+    def kernel(p_ref, x_ref, *refs):
+        pvals = _rows(p_ref[...], [dtype] * (len(params) + 1))
+        outs = body(pvals[-1].astype(jnp.int32), pvals[:-1], _rows(x_ref[...], like), refs[:n_ei], refs[n_ei + 1:])
+        refs[n_ei][...] = _stacked(outs, _pow2(n_out), dtype)
+
+    padb = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, pad)], mode="edge")
+    ins_all = [padb(x)] + [padb(a) for a in extra_ins]
+    shapes = [jax.ShapeDtypeStruct((_pow2(n_out), b + pad), dtype)]
+    shapes += [jax.ShapeDtypeStruct(tuple(o.shape[:-1]) + (b + pad,), o.dtype) for o in extra_outs]
+    res = pl.pallas_call(
+        kernel, grid=((b + pad) // block,),
+        in_specs=[pl.BlockSpec(pv.shape, lambda i: (0,))] + [spec(a.shape) for a in ins_all],
+        out_specs=[spec(o.shape) for o in shapes], out_shape=shapes, interpret=interpret,
+        compiler_params=None if interpret else plt.CompilerParams(),  # Triton, not Mosaic GPU
+    )(pv, *ins_all)
+    out = [res[0][k, :b].astype(d) for k, d in enumerate(out_dtypes)]
+    return out, [a[..., :b] for a in res[1:]]
+
+
+def _held_leaves(held):
+    return [] if held is None else list(held[0] + held[1] + tuple(x for arm in held[2] for x in arm))
+
+
+def _held_of(h, n_arms):
+    if not h:
+        return None
+    return tuple(h[:6]), tuple(h[6:12]), [tuple(h[12 + 6 * i:18 + 6 * i]) for i in range(n_arms)]
+
+
+def _gains_of(g):
+    return tuple(g[:6]), tuple(g[6:12]), tuple(g[12:18])
+
+
 def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpret: bool):
     """`length` steps of every sample in one Pallas kernel: the state stays in registers.
 
-    Scenario parameters travel as one vector, read as scalars inside the kernel; every
-    per-sample array is split into blocks of `block` samples, one program each.
+    Scenario parameters travel as one vector, read as scalars inside the kernel (or, from
+    `Const`, compiled in); every per-sample array is split into blocks of `block` samples.
     """
-    from jax.experimental import pallas as pl
-
     s = _flag(s, jnp.int32)
     leaves, tree = jax.tree.flatten(s)
     p_leaves, p_tree = jax.tree.flatten(p)
     if any(jnp.ndim(x) for x in p_leaves):
         raise ValueError("impl='pallas' runs unbatched scenario parameters only (one plant for the batch)")
     const = all(_known(x) for x in p_leaves)  # `Const`: compiled into the kernel
-    dtype = s.acc.force_sq.dtype
-    n_p = 0 if const else len(p_leaves)
-    pvec = jnp.stack([jnp.asarray(x, dtype) for x in p_leaves[:n_p]] + [jnp.asarray(length, dtype)])  # + the step count
-    pvec = jnp.pad(pvec, (0, (1 << n_p.bit_length()) - n_p - 1))
-    ins = leaves + list(gains[0] + gains[1] + gains[2])
-    if held is not None:
-        ins += list(held[0] + held[1] + tuple(x for arm in held[2] for x in arm))
-    b = ins[0].shape[0]
-    pad = -b % block
-    ins = [jnp.pad(x, (0, pad), mode="edge") for x in ins]
     n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
 
-    def kernel(p_ref, *refs):
-        pk = p if const else jax.tree.unflatten(p_tree, [p_ref[k] for k in range(n_p)])
-        vals = [r[...] for r in refs[:len(ins)]]
-        st = jax.tree.unflatten(tree, vals[:n_state])
-        st = _flag(st, bool)
-        g = vals[n_state:n_state + 18]
-        gn = (tuple(g[:6]), tuple(g[6:12]), tuple(g[12:]))
-        hv = None
-        if held is not None:
-            h = vals[n_state + 18:]
-            hv = (tuple(h[:6]), tuple(h[6:12]), [tuple(h[12 + 6 * i:18 + 6 * i]) for i in range(n_arms)])
-        count = p_ref[n_p].astype(jnp.int32)
+    def body(count, pvals, vals, _, __):
+        pk = p if const else jax.tree.unflatten(p_tree, pvals)
+        st = _flag(jax.tree.unflatten(tree, vals[:n_state]), bool)
+        gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
         st = jax.lax.fori_loop(0, count, lambda _, c: step(cfg, pk, gn, c, hv, skip), st)
-        st = _flag(st, jnp.int32)
-        for r, v in zip(refs[len(ins):], jax.tree.leaves(st)):
-            r[...] = v
+        return jax.tree.leaves(_flag(st, jnp.int32))
 
-    spec = pl.BlockSpec((block,), lambda i: (i,))
-    out = pl.pallas_call(
-        kernel, grid=((b + pad) // block,),
-        in_specs=[pl.BlockSpec(pvec.shape, lambda i: (0,))] + [spec] * len(ins), out_specs=[spec] * n_state,
-        out_shape=[jax.ShapeDtypeStruct((b + pad,), x.dtype) for x in leaves],
-        input_output_aliases={i + 1: i for i in range(n_state)}, interpret=interpret,
-    )(pvec, *ins)
-    return _flag(jax.tree.unflatten(tree, [x[:b] for x in out]), bool)
+    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
+    out, _ = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, s.acc.force_sq.dtype,
+                     params=() if const else p_leaves)
+    return _flag(jax.tree.unflatten(tree, out), bool)
+
+
+# -- reverse mode through the Pallas kernel ---------------------------------------------------
+# A custom VJP over the whole rollout (scene compiled in, `Const`): the forward pass keeps the
+# state at the start of every segment of holds; the backward pass re-runs a segment keeping the
+# state at the start of each hold, and for each hold, last first, one kernel writes the state at
+# every step of the hold (a trace in memory) and a second walks it backwards, the cotangents of
+# the state and the gains in registers, `jax.vjp` of one step at a time inside the kernel.
+
+def _float_mask(leaves):
+    return [jnp.issubdtype(x.dtype, jnp.floating) for x in leaves]
+
+
+def _pallas_trace(cfg, p, gains, s, held, length, rows: int, skip: int, block: int, interpret: bool):
+    """`length` (<= rows) steps: the state after them, and the packed state at the start of each
+    step (rows, R, B) with the dtypes and tree of its leaves."""
+    s = _flag(s, jnp.int32)
+    leaves, tree = jax.tree.flatten(s)
+    n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
+    dtype = s.acc.force_sq.dtype
+
+    def body(count, _, vals, __, outs):
+        gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
+
+        def one(t, c):
+            outs[0][t] = _stacked(c, _pow2(n_state), dtype)
+            st = step(cfg, p, gn, _flag(jax.tree.unflatten(tree, c), bool), hv, skip)
+            return jax.tree.leaves(_flag(st, jnp.int32))
+
+        return jax.lax.fori_loop(0, count, one, vals[:n_state])
+
+    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
+    trace = jax.ShapeDtypeStruct((rows, _pow2(n_state), leaves[0].shape[-1]), dtype)
+    out, (tr,) = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, dtype, extra_outs=[trace])
+    return _flag(jax.tree.unflatten(tree, out), bool), tr, ([x.dtype for x in leaves], tree)
+
+
+def _pallas_adjoint(cfg, p, gains, trace, layout, held, ct, length, skip: int, block: int, interpret: bool):
+    """Cotangents of the float leaves of the state at a hold's start and of the 18 gains
+    (summed over the hold), from the hold's `trace` and the cotangents `ct` of the state after it."""
+    dtypes, tree = layout
+    mask = [jnp.issubdtype(d, jnp.floating) for d in dtypes]
+    g_in = list(gains[0] + gains[1] + gains[2])
+    n_arms, n_ct = len(p["plant"]["grasp_pos"]), len(ct)
+    dtype = trace.dtype
+
+    def body(count, _, vals, ins, __):
+        g, hv, c0 = vals[:18], _held_of(vals[18:len(vals) - n_ct], n_arms), vals[len(vals) - n_ct:]
+
+        def one(i, carry):
+            c, cg = carry
+            row = _rows(ins[0][count - 1 - i], dtypes)
+
+            def f(fl, gg):
+                it = iter(fl)
+                v = [next(it) if m else x for x, m in zip(row, mask)]
+                st = step(cfg, p, _gains_of(gg), _flag(jax.tree.unflatten(tree, v), bool), hv, skip)
+                return [x for x, m in zip(jax.tree.leaves(_flag(st, jnp.int32)), mask) if m]
+
+            _, vjp = jax.vjp(f, [x for x, m in zip(row, mask) if m], g)
+            dc, dg = vjp(c)
+            return dc, [a + b for a, b in zip(cg, dg)]
+
+        c, cg = jax.lax.fori_loop(0, count, one, (c0, [jnp.zeros_like(x) for x in g]))
+        return c + cg
+
+    ins = g_in + _held_leaves(held) + list(ct)
+    out, _ = _pallas(body, ins, [x.dtype for x in ct] + [x.dtype for x in g_in], length, block, interpret, dtype,
+                     extra_ins=[trace])
+    return out[:n_ct], out[n_ct:]
+
+
+def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool):
+    """`(gains 18 arrays (B,), keys (B,), s: State) -> State` after `n_steps`, differentiable in the
+    gains in reverse mode (the scene `p` compiled in)."""
+    hold = cfg.noise_hold if cfg.noise else 16  # without noise, any stretch of steps
+    rows = _pow2(hold)  # of the trace (Triton)
+    n_holds = -(-n_steps // hold)
+    seg = loss._segment_length(n_holds)
+    n_seg = -(-n_holds // seg)
+    n = len(p["plant"]["grasp_pos"])
+
+    def draw(keys, idx, dtype):
+        return _draw(cfg, p, keys, idx, n, dtype) if cfg.noise else None
+
+    def hold_len(idx):
+        return jnp.minimum(hold, n_steps - idx * hold)
+
+    def holds(g, keys, s, first, count, collect=False, trace=True):
+        """`count` holds from hold `first` (traced); with `collect`, the state at each hold's start.
+        Under differentiation the trace kernel runs here too (one kernel fewer to compile)."""
+        def one(st, idx):
+            length = jnp.where(idx < n_holds, hold_len(idx), 0)
+            held = draw(keys, idx, st.acc.force_sq.dtype)
+            if trace:
+                nxt = _pallas_trace(cfg, p, _gains_of(g), st, held, length, rows, skip, block, interpret)[0]
+            else:
+                nxt = _pallas_steps(cfg, p, _gains_of(g), st, held, length, skip, block, interpret)
+            return nxt, (st if collect else None)
+
+        return jax.lax.scan(one, s, first + jnp.arange(count))
+
+    @jax.custom_vjp
+    def run(g, keys, s):
+        return holds(g, keys, s, 0, n_holds, trace=False)[0]
+
+    def fwd(g, keys, s):
+        def segment(st, j):
+            return holds(g, keys, st, j * seg, seg)[0], st
+
+        out, starts = jax.lax.scan(segment, s, jnp.arange(n_seg))
+        return out, (g, keys, starts)
+
+    def bwd(res, ct_out):
+        g, keys, starts = res
+        leaves = jax.tree.leaves(ct_out)
+        mask = _float_mask(jax.tree.leaves(_flag(jax.tree.map(lambda x: x[0], starts), jnp.int32)))
+        ct = [x for x, m in zip(leaves, mask) if m]
+        cg = [jnp.zeros_like(x) for x in g]
+
+        def hold_back(carry, xs):
+            c, cg = carry
+            st, idx = xs
+            held = draw(keys, idx, st.acc.force_sq.dtype)
+            length = jnp.where(idx < n_holds, hold_len(idx), 0)
+            _, trace, layout = _pallas_trace(cfg, p, _gains_of(g), st, held, length, rows, skip, block, interpret)
+            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), trace, layout, held, c, length, skip, block, interpret)
+            return (c, [a + b for a, b in zip(cg, dg)]), None
+
+        def segment_back(carry, j):
+            st0 = jax.tree.map(lambda x: x[j], starts)
+            _, hold_starts = holds(g, keys, st0, j * seg, seg, collect=True)
+            idx = j * seg + jnp.arange(seg)
+            return jax.lax.scan(hold_back, carry, (hold_starts, idx), reverse=True)[0], None
+
+        (ct, cg), _ = jax.lax.scan(segment_back, (ct, cg), jnp.arange(n_seg), reverse=True)
+        it = iter(ct)
+        s_leaves, s_tree = jax.tree.flatten(jax.tree.map(lambda x: x[0], starts))
+        ct_s = [next(it) if m else np.zeros(x.shape, jax.dtypes.float0) for x, m in zip(s_leaves, mask)]
+        return cg, None, jax.tree.unflatten(s_tree, ct_s)
+
+    run.defvjp(fwd, bwd)
+    return run
 
 
 def _flag(s, dtype):
@@ -568,8 +771,11 @@ def rollout_state(cfg, p, gains, keys, s: State, n_steps: int, *, skip: int = 0,
     hold = cfg.noise_hold if cfg.noise else n_steps
     n = len(p["plant"]["grasp_pos"])
     dtype = s.acc.force_sq.dtype
+    interpret = jax.default_backend() == "cpu"
+    if impl == "pallas" and all(_known(x) for x in jax.tree.leaves(p)):  # `Const`: differentiable (custom VJP)
+        g = list(gains[0] + gains[1] + gains[2])
+        return _pallas_rollout(cfg, p, n_steps, skip, block, interpret)(g, keys, s)
     if impl == "pallas":
-        interpret = jax.default_backend() == "cpu"
         steps = lambda st, held, length: _pallas_steps(cfg, p, gains, st, held, length, skip, block, interpret)
     else:
         steps = lambda st, held, length: _xla_steps(cfg, p, gains, st, held, length, skip, unroll)
@@ -655,7 +861,9 @@ def metrics(cfg, params, gains, keys, weights=None, n_steps: int = 1, *, skip: i
       weights: (6,) motion weights; n_steps, skip: horizon and settling steps (static).
       impl: "xla" (one elementwise graph per step, fused by XLA) or "pallas" (a Pallas kernel
         that keeps the state in registers for a noise hold of steps; GPU, or interpreted on CPU).
-      checkpoint: rematerialise holds and segments of holds, for reverse-mode gradients.
+        With `Const`, "pallas" is differentiable in reverse mode in the gains (a custom VJP:
+        segment checkpoints, a trace of each hold, `jax.vjp` of one step at a time in a kernel).
+      checkpoint: for impl "xla", rematerialise holds and segments of holds (reverse mode).
     """
     opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint)
     if isinstance(params, Const):

@@ -94,3 +94,32 @@ def test_other_models_match_reference(scenario):
     gains, keys = _batch(scenario, 3, seed=4)
     w = loss.default_weights(scenario)
     _close(kernel.metrics(cfg, params, gains, keys, w, 300), _reference(cfg, params, gains, keys, 300, w), 2e-4)
+
+
+@pytest.mark.slow
+def test_pallas_gradient_matches_finite_differences(scenario):
+    """Reverse mode through the Pallas kernel (its custom VJP; interpreted on the CPU) against
+    central differences of its own forward pass, float64: per-sample gains, four noise holds in
+    two segments, the last hold short."""
+    with jax.enable_x64(True):
+        params = rollout.cast(scenario.params)
+        w = loss.default_weights(scenario)
+        const = kernel.Const(params, w)
+        g32, keys = _batch(scenario, 2, seed=3)
+        gains = rollout.cast(hic.Gains(*(np.asarray(x, np.float64) for x in g32)))
+        run = lambda g, k: kernel.metrics(scenario.config, const, g, k, n_steps=35, impl="pallas", block=2).objective
+        grad = jax.jit(jax.grad(lambda g: jnp.sum(run(g, keys))))(gains)
+        coords = [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3)]  # (M, D or K; axis): force and motion axes
+        h = 1e-4
+        rows = []
+        for part, j in coords:
+            for sign in (1.0, -1.0):
+                g = [np.asarray(x[0]).copy() for x in gains]
+                g[part][j] *= 1.0 + sign * h
+                rows.append(g)
+        batch = hic.Gains(*(jnp.asarray(np.stack([r[i] for r in rows])) for i in range(3)))
+        obj = np.asarray(jax.jit(run)(batch, jnp.repeat(keys[:1], len(rows))))
+        for n, (part, j) in enumerate(coords):
+            fd = (obj[2 * n] - obj[2 * n + 1]) / (2 * h * float(gains[part][0, j]))
+            np.testing.assert_allclose(float(grad[part][0, j]), fd, rtol=1e-5, atol=1e-9 * abs(obj[0]))
+        assert np.all(np.isfinite(np.asarray(grad.M))) and float(np.abs(np.asarray(grad.D)).max()) > 0
