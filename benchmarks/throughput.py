@@ -6,7 +6,10 @@
 
 Forward: `loss.metrics` (the objective accumulated along the scan, nothing stored) for B
 different gain sets (so the batch is real work), one noise seed each. Gradient: the tuning
-objective's value and gradient over B seeds (`tune.value_and_grad`) in each mode. NumPy: the
+objective's value and gradient over B seeds (`tune.value_and_grad`) in each mode; with
+--soa-grad-batches, the gradient of B gain sets' summed objective through `kernel.metrics`
+(--soa-grad-impls xla: checkpointed scan; pallas: the kernel's custom VJP; --check compares
+it per gain set with the reference gradient, --soa-grad-steps sets horizons). NumPy: the
 same noise-free step vectorised over the batch (benchmarks/numpy_step.py), float64 as a user
 would write it. Times are the second call (the first is reported as compile + run). Peak
 memory is the device's peak (GPU) or the process's peak RSS (CPU, cumulative).
@@ -99,8 +102,13 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
         m = f.lower(gains).compile().memory_analysis()
         return time.perf_counter() - t0, m
     timed = _timed(f, gains)
-    if not check:
-        return timed, None
+    return timed, (lambda: _check(sc, f, gains, keys, steps)) if check else None
+
+
+def _check(sc, f, gains, keys, steps):
+    """Per gain set, the relative difference of `f`'s gradient from the reference gradient."""
+    params = rollout.cast(sc.params)
+    w = loss.default_weights(sc)
     (v, grad), peak = f(gains), _peak()
     ref = jax.jit(jax.vmap(jax.value_and_grad(lambda gi, ki: loss.evaluate(sc.config, params, gi, ki, steps, w).objective)))
     rv, rg = ref(gains, keys)
@@ -184,7 +192,8 @@ def main():
                 timed, chk = gradient_soa(sc, b, t, impl, a.block, check=a.check)
                 report(f"gradient {impl} (kernel)", b, t, *timed)
                 if chk:
-                    rows[-1]["check"] = chk
+                    row = rows[-1]
+                    row["check"] = chk = chk()
                     print("  against the reference gradient:", json.dumps(chk), flush=True)
     for pair in [x for x in a.soa_grad_memory.split(",") if x]:
         b, t = (int(v) for v in pair.split(":"))

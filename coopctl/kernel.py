@@ -524,16 +524,15 @@ def _stacked(vals, n_rows: int, dtype):
     return out
 
 
-def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, *, params=(), extra_ins=(),
-            extra_outs=()):
-    """`body(count, params, values, extra_in_refs, extra_out_refs) -> values` over blocks of `block`
-    samples, one program each.
+def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, *, extra_ins=(), extra_outs=()):
+    """`body(count, values, extra_in_refs, extra_out_refs) -> values` over blocks of `block`
+    samples, one program each (the scene compiled in).
 
     ins: arrays (B,), packed into one (R, B) array and read with one load; the body's values
     (block,) are written with one store, unpacked to `out_dtypes`. Triton's coalescing pass
     costs (memory operations) x (kernel size)^2 to compile, so each kernel has only a few:
-    packed inputs and outputs, `params` (scalars, one vector, the step count last) and the
-    body's own `extra_ins` / `extra_outs` ((L, R', B) arrays it reads or writes a row at a time).
+    packed inputs and outputs, the step count, and the body's own `extra_ins` / `extra_outs`
+    ((L, R', B) arrays it reads or writes a row at a time).
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
@@ -541,8 +540,7 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, *,
     x = _pack(ins, dtype)
     b = x.shape[-1]
     pad = -b % block
-    pv = jnp.stack([jnp.asarray(v, dtype) for v in params] + [jnp.asarray(count, dtype)])
-    pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
+    pv = jnp.reshape(jnp.asarray(count, dtype), (1,))
     like = [v.dtype for v in ins]
     n_out, n_ei = len(out_dtypes), len(extra_ins)
 
@@ -551,8 +549,7 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, *,
         return pl.BlockSpec(tuple(shape[:-1]) + (block,), lambda i: lead + (i,))
 
     def kernel(p_ref, x_ref, *refs):
-        pvals = _rows(p_ref[...], [dtype] * (len(params) + 1))
-        outs = body(pvals[-1].astype(jnp.int32), pvals[:-1], _rows(x_ref[...], like), refs[:n_ei], refs[n_ei + 1:])
+        outs = body(p_ref[0].astype(jnp.int32), _rows(x_ref[...], like), refs[:n_ei], refs[n_ei + 1:])
         refs[n_ei][...] = _stacked(outs, _pow2(n_out), dtype)
 
     padb = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, pad)], mode="edge")
@@ -587,27 +584,45 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
     """`length` steps of every sample in one Pallas kernel: the state stays in registers.
 
     Scenario parameters travel as one vector, read as scalars inside the kernel (or, from
-    `Const`, compiled in); every per-sample array is split into blocks of `block` samples.
+    `Const`, compiled in); every per-sample array is split into blocks of `block` samples. One
+    ref per array, as measured on the H100 (the packed `_pallas` compiles faster; unmeasured there).
     """
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plt
+
     s = _flag(s, jnp.int32)
     leaves, tree = jax.tree.flatten(s)
     p_leaves, p_tree = jax.tree.flatten(p)
     if any(jnp.ndim(x) for x in p_leaves):
         raise ValueError("impl='pallas' runs unbatched scenario parameters only (one plant for the batch)")
     const = all(_known(x) for x in p_leaves)  # `Const`: compiled into the kernel
+    n_p = 0 if const else len(p_leaves)
+    pvec = jnp.stack([jnp.asarray(x, s.acc.force_sq.dtype) for x in p_leaves[:n_p] + [length]])  # + the step count
+    pvec = jnp.pad(pvec, (0, _pow2(n_p + 1) - n_p - 1))
+    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
+    b = ins[0].shape[0]
+    pad = -b % block
+    ins = [jnp.pad(x, (0, pad), mode="edge") for x in ins]
     n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
 
-    def body(count, pvals, vals, _, __):
-        pk = p if const else jax.tree.unflatten(p_tree, pvals)
+    def kernel(p_ref, *refs):
+        pk = p if const else jax.tree.unflatten(p_tree, [p_ref[k] for k in range(n_p)])
+        vals = [r[...] for r in refs[:len(ins)]]
         st = _flag(jax.tree.unflatten(tree, vals[:n_state]), bool)
         gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
-        st = jax.lax.fori_loop(0, count, lambda _, c: step(cfg, pk, gn, c, hv, skip), st)
-        return jax.tree.leaves(_flag(st, jnp.int32))
+        st = jax.lax.fori_loop(0, p_ref[n_p].astype(jnp.int32), lambda _, c: step(cfg, pk, gn, c, hv, skip), st)
+        for r, v in zip(refs[len(ins):], jax.tree.leaves(_flag(st, jnp.int32))):
+            r[...] = v
 
-    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
-    out, _ = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, s.acc.force_sq.dtype,
-                     params=() if const else p_leaves)
-    return _flag(jax.tree.unflatten(tree, out), bool)
+    spec = pl.BlockSpec((block,), lambda i: (i,))
+    out = pl.pallas_call(
+        kernel, grid=((b + pad) // block,),
+        in_specs=[pl.BlockSpec(pvec.shape, lambda i: (0,))] + [spec] * len(ins), out_specs=[spec] * n_state,
+        out_shape=[jax.ShapeDtypeStruct((b + pad,), x.dtype) for x in leaves],
+        input_output_aliases={i + 1: i for i in range(n_state)}, interpret=interpret,
+        compiler_params=None if interpret else plt.CompilerParams(),  # Triton (the default it ran with)
+    )(pvec, *ins)
+    return _flag(jax.tree.unflatten(tree, [x[:b] for x in out]), bool)
 
 
 # -- reverse mode through the Pallas kernel ---------------------------------------------------
@@ -629,7 +644,7 @@ def _pallas_trace(cfg, p, gains, s, held, length, rows: int, skip: int, block: i
     n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
     dtype = s.acc.force_sq.dtype
 
-    def body(count, _, vals, __, outs):
+    def body(count, vals, _, outs):
         gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
 
         def one(t, c):
@@ -654,7 +669,7 @@ def _pallas_adjoint(cfg, p, gains, trace, layout, held, ct, length, skip: int, b
     n_arms, n_ct = len(p["plant"]["grasp_pos"]), len(ct)
     dtype = trace.dtype
 
-    def body(count, _, vals, ins, __):
+    def body(count, vals, ins, _):
         g, hv, c0 = vals[:18], _held_of(vals[18:len(vals) - n_ct], n_arms), vals[len(vals) - n_ct:]
 
         def one(i, carry):
@@ -863,6 +878,8 @@ def metrics(cfg, params, gains, keys, weights=None, n_steps: int = 1, *, skip: i
         that keeps the state in registers for a noise hold of steps; GPU, or interpreted on CPU).
         With `Const`, "pallas" is differentiable in reverse mode in the gains (a custom VJP:
         segment checkpoints, a trace of each hold, `jax.vjp` of one step at a time in a kernel).
+        That gradient is NOT yet checked against the reference: it lowers for CUDA, but has not
+        run on a GPU, and the slow finite-difference test did not finish compiling on the CPU.
       checkpoint: for impl "xla", rematerialise holds and segments of holds (reverse mode).
     """
     opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint)

@@ -100,7 +100,8 @@ def test_other_models_match_reference(scenario):
 def test_pallas_gradient_matches_finite_differences(scenario):
     """Reverse mode through the Pallas kernel (its custom VJP; interpreted on the CPU) against
     central differences of its own forward pass, float64: per-sample gains, four noise holds in
-    two segments, the last hold short."""
+    two segments, the last hold short. Not yet seen to pass: interpreted on this project's
+    CPU it did not finish compiling in 40 minutes."""
     with jax.enable_x64(True):
         params = rollout.cast(scenario.params)
         w = loss.default_weights(scenario)
@@ -123,3 +124,4 @@ def test_pallas_gradient_matches_finite_differences(scenario):
             fd = (obj[2 * n] - obj[2 * n + 1]) / (2 * h * float(gains[part][0, j]))
             np.testing.assert_allclose(float(grad[part][0, j]), fd, rtol=1e-5, atol=1e-9 * abs(obj[0]))
         assert np.all(np.isfinite(np.asarray(grad.M))) and float(np.abs(np.asarray(grad.D)).max()) > 0
+
