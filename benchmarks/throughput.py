@@ -102,15 +102,13 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
         m = f.lower(gains).compile().memory_analysis()
         return time.perf_counter() - t0, m
     timed = _timed(f, gains)
-    return timed, (lambda: _check(sc, f, gains, keys, steps)) if check else None
+    return timed, (lambda: _check(sc.config, params, w, f, gains, keys, steps)) if check else None
 
 
-def _check(sc, f, gains, keys, steps):
+def _check(cfg, params, w, f, gains, keys, steps):
     """Per gain set, the relative difference of `f`'s gradient from the reference gradient."""
-    params = rollout.cast(sc.params)
-    w = loss.default_weights(sc)
     (v, grad), peak = f(gains), _peak()
-    ref = jax.jit(jax.vmap(jax.value_and_grad(lambda gi, ki: loss.evaluate(sc.config, params, gi, ki, steps, w).objective)))
+    ref = jax.jit(jax.vmap(jax.value_and_grad(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)))
     rv, rg = ref(gains, keys)
     a = np.concatenate([np.asarray(x, float) for x in grad], -1)
     r = np.concatenate([np.asarray(x, float) for x in rg], -1)

@@ -632,8 +632,8 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
 # every step of the hold (a trace in memory) and a second walks it backwards, the cotangents of
 # the state and the gains in registers, `jax.vjp` of one step at a time inside the kernel.
 
-def _float_mask(leaves):
-    return [jnp.issubdtype(x.dtype, jnp.floating) for x in leaves]
+def _float_mask(dtypes):
+    return [jnp.issubdtype(d, jnp.floating) for d in dtypes]
 
 
 def _pallas_trace(cfg, p, gains, s, held, length, rows: int, skip: int, block: int, interpret: bool):
@@ -664,7 +664,7 @@ def _pallas_adjoint(cfg, p, gains, trace, layout, held, ct, length, skip: int, b
     """Cotangents of the float leaves of the state at a hold's start and of the 18 gains
     (summed over the hold), from the hold's `trace` and the cotangents `ct` of the state after it."""
     dtypes, tree = layout
-    mask = [jnp.issubdtype(d, jnp.floating) for d in dtypes]
+    mask = _float_mask(dtypes)
     g_in = list(gains[0] + gains[1] + gains[2])
     n_arms, n_ct = len(p["plant"]["grasp_pos"]), len(ct)
     dtype = trace.dtype
@@ -738,9 +738,9 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
 
     def bwd(res, ct_out):
         g, keys, starts = res
-        leaves = jax.tree.leaves(ct_out)
-        mask = _float_mask(jax.tree.leaves(_flag(jax.tree.map(lambda x: x[0], starts), jnp.int32)))
-        ct = [x for x, m in zip(leaves, mask) if m]
+        s_leaves, s_tree = jax.tree.flatten(jax.tree.map(lambda x: x[0], starts))
+        mask = _float_mask([x.dtype for x in s_leaves])
+        ct = [x for x, m in zip(jax.tree.leaves(ct_out), mask) if m]
         cg = [jnp.zeros_like(x) for x in g]
 
         def hold_back(carry, xs):
@@ -760,7 +760,6 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
 
         (ct, cg), _ = jax.lax.scan(segment_back, (ct, cg), jnp.arange(n_seg), reverse=True)
         it = iter(ct)
-        s_leaves, s_tree = jax.tree.flatten(jax.tree.map(lambda x: x[0], starts))
         ct_s = [next(it) if m else np.zeros(x.shape, jax.dtypes.float0) for x, m in zip(s_leaves, mask)]
         return cg, None, jax.tree.unflatten(s_tree, ct_s)
 
@@ -783,13 +782,13 @@ def rollout_state(cfg, p, gains, keys, s: State, n_steps: int, *, skip: int = 0,
     """
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
-    hold = cfg.noise_hold if cfg.noise else n_steps
-    n = len(p["plant"]["grasp_pos"])
-    dtype = s.acc.force_sq.dtype
     interpret = jax.default_backend() == "cpu"
     if impl == "pallas" and all(_known(x) for x in jax.tree.leaves(p)):  # `Const`: differentiable (custom VJP)
         g = list(gains[0] + gains[1] + gains[2])
         return _pallas_rollout(cfg, p, n_steps, skip, block, interpret)(g, keys, s)
+    hold = cfg.noise_hold if cfg.noise else n_steps
+    n = len(p["plant"]["grasp_pos"])
+    dtype = s.acc.force_sq.dtype
     if impl == "pallas":
         steps = lambda st, held, length: _pallas_steps(cfg, p, gains, st, held, length, skip, block, interpret)
     else:

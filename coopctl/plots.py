@@ -85,8 +85,8 @@ def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
     axs[0, 0].axhline(1e3 * depth, color="k", ls="--", lw=0.8)
     axs[0, 0].set(title=f"depth (mm), first {zoom:g} s", xlabel="t (s)")
     for i, axis in ((0, "x"), (2, "z")):
-        axs[0, 1].plot(t, hd[:, i], label=f"hd_{axis}")
-        axs[0, 1].plot(t, he[:, i], label=f"he_{axis}")
+        axs[0, 1].plot(t, he[:, i], lw=0.5, alpha=0.5, label=f"he_{axis}")  # noisy: thin, underneath
+        axs[0, 1].plot(t, hd[:, i], lw=1.5, zorder=3, label=f"hd_{axis}")
     axs[0, 1].set(title="force x, z: desired vs true (N)", xlabel="t (s)")
     axs[0, 1].legend(fontsize=8)
     motion(axs[1, 0])
