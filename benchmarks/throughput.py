@@ -94,9 +94,9 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
 
     def value(g):
         m = kernel.metrics(sc.config, const, g, keys, n_steps=steps, impl=impl, block=block, checkpoint=True)
-        return jnp.sum(m.objective)
+        return jnp.sum(m.objective), m.objective
 
-    f = jax.jit(jax.value_and_grad(value))
+    f = jax.jit(jax.value_and_grad(value, has_aux=True))
     if compile_only:
         t0 = time.perf_counter()
         m = f.lower(gains).compile().memory_analysis()
@@ -105,18 +105,21 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
     return timed, (lambda: _check(sc.config, params, w, f, gains, keys, steps)) if check else None
 
 
-def _check(cfg, params, w, f, gains, keys, steps):
-    """Per gain set, the relative difference of `f`'s gradient from the reference gradient."""
-    (v, grad), peak = f(gains), _peak()
+def _check(cfg, params, w, f, gains, keys, steps, n=512):
+    """Relative difference of `f`'s gradient from the reference gradient, per gain set, on the
+    first `n` gain sets (the reference stores every step: its memory grows with B * T)."""
+    ((_, obj), grad), peak = f(gains), _peak()
+    n = min(n, len(keys))
+    sub = jax.tree.map(lambda x: x[:n], gains)
     ref = jax.jit(jax.vmap(jax.value_and_grad(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)))
-    rv, rg = ref(gains, keys)
-    a = np.concatenate([np.asarray(x, float) for x in grad], -1)
+    rv, rg = ref(sub, keys[:n])
+    a = np.concatenate([np.asarray(x, float)[:n] for x in grad], -1)
     r = np.concatenate([np.asarray(x, float) for x in rg], -1)
     rel = np.linalg.norm(a - r, axis=-1) / np.maximum(np.linalg.norm(r, axis=-1), 1e-30)
     ok = np.isfinite(rel)
-    return timed, dict(value_rel=float(abs(float(v) - float(np.sum(rv))) / abs(float(np.sum(rv)))),
-                       grad_rel_max=float(np.max(rel[ok])), grad_rel_median=float(np.median(rel[ok])),
-                       grad_rel_q99=float(np.quantile(rel[ok], 0.99)), nonfinite=int(np.sum(~ok)), peak_bytes=peak)
+    vrel = np.abs(np.asarray(obj, float)[:n] - np.asarray(rv, float)) / np.maximum(np.abs(np.asarray(rv, float)), 1e-30)
+    return dict(checked=n, value_rel_max=float(np.max(vrel)), grad_rel_max=float(np.max(rel[ok])),
+                grad_rel_median=float(np.median(rel[ok])), grad_rel_q99=float(np.quantile(rel[ok], 0.99)), nonfinite=int(np.sum(~ok)), peak_bytes=peak)
 
 
 def gradient(sc, b, steps, mode):

@@ -501,69 +501,55 @@ def _pow2(n: int) -> int:
     return 1 << max(0, n - 1).bit_length()
 
 
-def _pack(xs, dtype):
-    """Arrays (..., B) as one (..., R, B) array, R a power of 2 (Triton); integers as floats
-    (exact: counts and flags stay far below 2^24)."""
-    x = jnp.stack([jnp.asarray(v).astype(dtype) for v in xs], -2)
-    return jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(0, _pow2(len(xs)) - len(xs)), (0, 0)])
+def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_vec=None):
+    """`body(count, p_values, values) -> values` over blocks of `block` samples, one program each.
 
-
-def _rows(x, dtypes):
-    """Rows of a value (R, ...) as values of `dtypes`, one per row (a masked sum: Triton slices no tensors)."""
-    iota = jax.lax.broadcasted_iota(jnp.int32, x.shape, 0)
-    return [jnp.sum(jnp.where(iota == k, x, 0), axis=0).astype(d) for k, d in enumerate(dtypes)]
-
-
-def _stacked(vals, n_rows: int, dtype):
-    """Values (block,) as the rows of one (n_rows, block) value."""
-    shape = (n_rows,) + jnp.shape(vals[0])
-    iota = jax.lax.broadcasted_iota(jnp.int32, shape, 0)
-    out = jnp.zeros(shape, dtype)
-    for k, v in enumerate(vals):
-        out = jnp.where(iota == k, jnp.broadcast_to(jnp.asarray(v).astype(dtype), shape), out)
-    return out
-
-
-def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, *, extra_ins=(), extra_outs=()):
-    """`body(count, values, extra_in_refs, extra_out_refs) -> values` over blocks of `block`
-    samples, one program each (the scene compiled in).
-
-    ins: arrays (B,), packed into one (R, B) array and read with one load; the body's values
-    (block,) are written with one store, unpacked to `out_dtypes`. Triton's coalescing pass
-    costs (memory operations) x (kernel size)^2 to compile, so each kernel has only a few:
-    packed inputs and outputs, the step count, and the body's own `extra_ins` / `extra_outs`
-    ((L, R', B) arrays it reads or writes a row at a time).
+    ins: arrays (B,), packed as the rows of one (R, B) array (integers as floats: counts and
+    flags stay far below 2^24); the outputs come back the same way. Triton's coalescing pass
+    costs (memory operations) x (ops connected to them)^2 to compile, so the kernel has three:
+    rows are read and written in a loop over the row index, each row one value (block,) picked
+    out by selects (about R^2 selects a launch, against thousands of operations a step). Every
+    value is 1D over the samples: 2D tiles in a kernel this size make ptxas spill.
+    p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled in).
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
 
-    x = _pack(ins, dtype)
-    b = x.shape[-1]
+    b = ins[0].shape[-1]
     pad = -b % block
-    pv = jnp.reshape(jnp.asarray(count, dtype), (1,))
+    n_in, n_out = len(ins), len(out_dtypes)
+    x = jnp.stack([jnp.asarray(v).astype(dtype) for v in ins])
+    x = jnp.pad(x, [(0, 0), (0, pad)], mode="edge")
+    pv = jnp.concatenate([jnp.reshape(jnp.asarray(count, dtype), (1,)),
+                          jnp.zeros((0,), dtype) if p_vec is None else p_vec.astype(dtype)])
+    pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
+    n_pv = pv.shape[0]
     like = [v.dtype for v in ins]
-    n_out, n_ei = len(out_dtypes), len(extra_ins)
 
-    def spec(shape):
-        lead = (0,) * (len(shape) - 1)
-        return pl.BlockSpec(tuple(shape[:-1]) + (block,), lambda i: lead + (i,))
+    def kernel(p_ref, x_ref, o_ref):
+        def read(k, vals):
+            row = x_ref[k]
+            return [jnp.where(k == j, row, v) for j, v in enumerate(vals)]
 
-    def kernel(p_ref, x_ref, *refs):
-        outs = body(p_ref[0].astype(jnp.int32), _rows(x_ref[...], like), refs[:n_ei], refs[n_ei + 1:])
-        refs[n_ei][...] = _stacked(outs, _pow2(n_out), dtype)
+        vals = jax.lax.fori_loop(0, n_in, read, [jnp.zeros((block,), dtype)] * n_in)
+        vals = [v.astype(d) for v, d in zip(vals, like)]
+        outs = [jnp.asarray(v).astype(dtype) for v in
+                body(p_ref[0].astype(jnp.int32), [p_ref[k] for k in range(1, n_pv)], vals)]
 
-    padb = lambda a: jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, pad)], mode="edge")
-    ins_all = [padb(x)] + [padb(a) for a in extra_ins]
-    shapes = [jax.ShapeDtypeStruct((_pow2(n_out), b + pad), dtype)]
-    shapes += [jax.ShapeDtypeStruct(tuple(o.shape[:-1]) + (b + pad,), o.dtype) for o in extra_outs]
+        def write(k, c):
+            o_ref[k] = functools.reduce(lambda a, jv: jnp.where(k == jv[0], jv[1], a), enumerate(outs[1:], 1), outs[0])
+            return c
+
+        jax.lax.fori_loop(0, n_out, write, 0)
+
+    spec = lambda rows: pl.BlockSpec((rows, block), lambda i: (0, i))
     res = pl.pallas_call(
         kernel, grid=((b + pad) // block,),
-        in_specs=[pl.BlockSpec(pv.shape, lambda i: (0,))] + [spec(a.shape) for a in ins_all],
-        out_specs=[spec(o.shape) for o in shapes], out_shape=shapes, interpret=interpret,
+        in_specs=[pl.BlockSpec((n_pv,), lambda i: (0,)), spec(n_in)], out_specs=spec(n_out),
+        out_shape=jax.ShapeDtypeStruct((n_out, b + pad), dtype), interpret=interpret,
         compiler_params=None if interpret else plt.CompilerParams(),  # Triton, not Mosaic GPU
-    )(pv, *ins_all)
-    out = [res[0][k, :b].astype(d) for k, d in enumerate(out_dtypes)]
-    return out, [a[..., :b] for a in res[1:]]
+    )(pv, x)
+    return [res[k, :b].astype(d) for k, d in enumerate(out_dtypes)]
 
 
 def _held_leaves(held):
@@ -582,99 +568,62 @@ def _gains_of(g):
 
 def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpret: bool):
     """`length` steps of every sample in one Pallas kernel: the state stays in registers.
-
-    Scenario parameters travel as one vector, read as scalars inside the kernel (or, from
-    `Const`, compiled in); every per-sample array is split into blocks of `block` samples. One
-    ref per array, as measured on the H100 (the packed `_pallas` compiles faster; unmeasured there).
-    """
-    from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as plt
-
+    Scenario parameters are compiled in (`Const`) or travel as traced scalars."""
     s = _flag(s, jnp.int32)
     leaves, tree = jax.tree.flatten(s)
     p_leaves, p_tree = jax.tree.flatten(p)
     if any(jnp.ndim(x) for x in p_leaves):
         raise ValueError("impl='pallas' runs unbatched scenario parameters only (one plant for the batch)")
     const = all(_known(x) for x in p_leaves)  # `Const`: compiled into the kernel
-    n_p = 0 if const else len(p_leaves)
-    pvec = jnp.stack([jnp.asarray(x, s.acc.force_sq.dtype) for x in p_leaves[:n_p] + [length]])  # + the step count
-    pvec = jnp.pad(pvec, (0, _pow2(n_p + 1) - n_p - 1))
-    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
-    b = ins[0].shape[0]
-    pad = -b % block
-    ins = [jnp.pad(x, (0, pad), mode="edge") for x in ins]
     n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
+    dtype = s.acc.force_sq.dtype
 
-    def kernel(p_ref, *refs):
-        pk = p if const else jax.tree.unflatten(p_tree, [p_ref[k] for k in range(n_p)])
-        vals = [r[...] for r in refs[:len(ins)]]
+    def body(count, pv, vals):
+        pk = p if const else jax.tree.unflatten(p_tree, pv[:len(p_leaves)])
         st = _flag(jax.tree.unflatten(tree, vals[:n_state]), bool)
         gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
-        st = jax.lax.fori_loop(0, p_ref[n_p].astype(jnp.int32), lambda _, c: step(cfg, pk, gn, c, hv, skip), st)
-        for r, v in zip(refs[len(ins):], jax.tree.leaves(_flag(st, jnp.int32))):
-            r[...] = v
+        st = jax.lax.fori_loop(0, count, lambda _, c: step(cfg, pk, gn, c, hv, skip), st)
+        return jax.tree.leaves(_flag(st, jnp.int32))
 
-    spec = pl.BlockSpec((block,), lambda i: (i,))
-    out = pl.pallas_call(
-        kernel, grid=((b + pad) // block,),
-        in_specs=[pl.BlockSpec(pvec.shape, lambda i: (0,))] + [spec] * len(ins), out_specs=[spec] * n_state,
-        out_shape=[jax.ShapeDtypeStruct((b + pad,), x.dtype) for x in leaves],
-        input_output_aliases={i + 1: i for i in range(n_state)}, interpret=interpret,
-        compiler_params=None if interpret else plt.CompilerParams(),  # Triton (the default it ran with)
-    )(pvec, *ins)
-    return _flag(jax.tree.unflatten(tree, [x[:b] for x in out]), bool)
+    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
+    p_vec = None if const else jnp.stack([jnp.asarray(x, dtype) for x in p_leaves])
+    out = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, dtype, p_vec)
+    return _flag(jax.tree.unflatten(tree, out), bool)
 
 
 # -- reverse mode through the Pallas kernel ---------------------------------------------------
 # A custom VJP over the whole rollout (scene compiled in, `Const`): the forward pass keeps the
 # state at the start of every segment of holds; the backward pass re-runs a segment keeping the
-# state at the start of each hold, and for each hold, last first, one kernel writes the state at
-# every step of the hold (a trace in memory) and a second walks it backwards, the cotangents of
-# the state and the gains in registers, `jax.vjp` of one step at a time inside the kernel.
+# state at the start of each hold, and for each hold, last first, one kernel walks the hold's
+# steps backwards, recomputing the state before each step from the hold's start (k steps for
+# the k-th) and applying `jax.vjp` of that step, the cotangents of the state and gains in
+# registers. Nothing per step touches memory: a trace in memory, read back inside the loop,
+# costs Triton's coalescing pass the square of the step's size per load to compile.
 
 def _float_mask(dtypes):
     return [jnp.issubdtype(d, jnp.floating) for d in dtypes]
 
 
-def _pallas_trace(cfg, p, gains, s, held, length, rows: int, skip: int, block: int, interpret: bool):
-    """`length` (<= rows) steps: the state after them, and the packed state at the start of each
-    step (rows, R, B) with the dtypes and tree of its leaves."""
+def _pallas_adjoint(cfg, p, gains, s, held, ct, length, skip: int, block: int, interpret: bool):
+    """Cotangents of the float leaves of the state `s` at a hold's start and of the 18 gains
+    (summed over the hold's `length` steps), from the cotangents `ct` of the state after it."""
     s = _flag(s, jnp.int32)
     leaves, tree = jax.tree.flatten(s)
-    n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
-    dtype = s.acc.force_sq.dtype
-
-    def body(count, vals, _, outs):
-        gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
-
-        def one(t, c):
-            outs[0][t] = _stacked(c, _pow2(n_state), dtype)
-            st = step(cfg, p, gn, _flag(jax.tree.unflatten(tree, c), bool), hv, skip)
-            return jax.tree.leaves(_flag(st, jnp.int32))
-
-        return jax.lax.fori_loop(0, count, one, vals[:n_state])
-
-    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
-    trace = jax.ShapeDtypeStruct((rows, _pow2(n_state), leaves[0].shape[-1]), dtype)
-    out, (tr,) = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, dtype, extra_outs=[trace])
-    return _flag(jax.tree.unflatten(tree, out), bool), tr, ([x.dtype for x in leaves], tree)
-
-
-def _pallas_adjoint(cfg, p, gains, trace, layout, held, ct, length, skip: int, block: int, interpret: bool):
-    """Cotangents of the float leaves of the state at a hold's start and of the 18 gains
-    (summed over the hold), from the hold's `trace` and the cotangents `ct` of the state after it."""
-    dtypes, tree = layout
+    dtypes = [x.dtype for x in leaves]
     mask = _float_mask(dtypes)
     g_in = list(gains[0] + gains[1] + gains[2])
-    n_arms, n_ct = len(p["plant"]["grasp_pos"]), len(ct)
-    dtype = trace.dtype
+    n_state, n_arms, n_ct = len(leaves), len(p["plant"]["grasp_pos"]), len(ct)
 
-    def body(count, vals, ins, _):
-        g, hv, c0 = vals[:18], _held_of(vals[18:len(vals) - n_ct], n_arms), vals[len(vals) - n_ct:]
+    def body(count, _, vals):
+        st0, g = vals[:n_state], vals[n_state:n_state + 18]
+        hv, c0 = _held_of(vals[n_state + 18:len(vals) - n_ct], n_arms), vals[len(vals) - n_ct:]
+        gn = _gains_of(g)
+        fwd = lambda x: jax.tree.leaves(_flag(step(cfg, p, gn, _flag(jax.tree.unflatten(tree, x), bool), hv, skip),
+                                              jnp.int32))
 
         def one(i, carry):
             c, cg = carry
-            row = _rows(ins[0][count - 1 - i], dtypes)
+            row = jax.lax.fori_loop(0, count - 1 - i, lambda _, x: fwd(x), st0)  # the state before step k
 
             def f(fl, gg):
                 it = iter(fl)
@@ -689,17 +638,17 @@ def _pallas_adjoint(cfg, p, gains, trace, layout, held, ct, length, skip: int, b
         c, cg = jax.lax.fori_loop(0, count, one, (c0, [jnp.zeros_like(x) for x in g]))
         return c + cg
 
-    ins = g_in + _held_leaves(held) + list(ct)
-    out, _ = _pallas(body, ins, [x.dtype for x in ct] + [x.dtype for x in g_in], length, block, interpret, dtype,
-                     extra_ins=[trace])
+    ins = leaves + g_in + _held_leaves(held) + list(ct)
+    out = _pallas(body, ins, [x.dtype for x in ct] + [x.dtype for x in g_in], length, block, interpret,
+                  s.acc.force_sq.dtype)
     return out[:n_ct], out[n_ct:]
 
 
 def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool):
     """`(gains 18 arrays (B,), keys (B,), s: State) -> State` after `n_steps`, differentiable in the
     gains in reverse mode (the scene `p` compiled in)."""
-    hold = cfg.noise_hold if cfg.noise else 16  # without noise, any stretch of steps
-    rows = _pow2(hold)  # of the trace (Triton)
+    hold = cfg.noise_hold if cfg.noise else 10  # without noise, any stretch (the adjoint recomputes
+    # (hold - 1) / 2 steps per step)
     n_holds = -(-n_steps // hold)
     seg = loss._segment_length(n_holds)
     n_seg = -(-n_holds // seg)
@@ -711,23 +660,19 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
     def hold_len(idx):
         return jnp.minimum(hold, n_steps - idx * hold)
 
-    def holds(g, keys, s, first, count, collect=False, trace=True):
-        """`count` holds from hold `first` (traced); with `collect`, the state at each hold's start.
-        Under differentiation the trace kernel runs here too (one kernel fewer to compile)."""
+    def holds(g, keys, s, first, count, collect=False):
+        """`count` holds from hold `first` (traced); with `collect`, the state at each hold's start."""
         def one(st, idx):
             length = jnp.where(idx < n_holds, hold_len(idx), 0)
-            held = draw(keys, idx, st.acc.force_sq.dtype)
-            if trace:
-                nxt = _pallas_trace(cfg, p, _gains_of(g), st, held, length, rows, skip, block, interpret)[0]
-            else:
-                nxt = _pallas_steps(cfg, p, _gains_of(g), st, held, length, skip, block, interpret)
+            nxt = _pallas_steps(cfg, p, _gains_of(g), st, draw(keys, idx, st.acc.force_sq.dtype), length, skip,
+                                block, interpret)
             return nxt, (st if collect else None)
 
         return jax.lax.scan(one, s, first + jnp.arange(count))
 
     @jax.custom_vjp
     def run(g, keys, s):
-        return holds(g, keys, s, 0, n_holds, trace=False)[0]
+        return holds(g, keys, s, 0, n_holds)[0]
 
     def fwd(g, keys, s):
         def segment(st, j):
@@ -748,8 +693,7 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
             st, idx = xs
             held = draw(keys, idx, st.acc.force_sq.dtype)
             length = jnp.where(idx < n_holds, hold_len(idx), 0)
-            _, trace, layout = _pallas_trace(cfg, p, _gains_of(g), st, held, length, rows, skip, block, interpret)
-            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), trace, layout, held, c, length, skip, block, interpret)
+            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), st, held, c, length, skip, block, interpret)
             return (c, [a + b for a, b in zip(cg, dg)]), None
 
         def segment_back(carry, j):
