@@ -501,16 +501,61 @@ def _pow2(n: int) -> int:
     return 1 << max(0, n - 1).bit_length()
 
 
-def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_vec=None):
-    """`body(count, p_values, values) -> values` over blocks of `block` samples, one program each.
+_GROUP = 4  # rows a row loop reads or writes per iteration: its memory operations in the IR
+
+
+def _row_count(n: int) -> int:
+    return -(-n // _GROUP) * _GROUP
+
+
+def _read_rows(ref, n: int, dtype, lead=()):
+    """Rows 0..n-1 of `ref[*lead, k]` as n values (block,): a loop over groups of `_GROUP` rows
+    (Triton has no dynamic register indexing: each row lands by selects, n / _GROUP apiece)."""
+    n_a = -(-n // _GROUP)
+
+    def one(a, vals):
+        vals = list(vals)
+        for b in range(_GROUP):
+            row = ref[lead + (a * _GROUP + b,)].astype(dtype)
+            for a2 in range(n_a):
+                k = a2 * _GROUP + b
+                if k < n:
+                    vals[k] = jnp.where(a == a2, row, vals[k])
+        return vals
+
+    return jax.lax.fori_loop(0, n_a, one, [jnp.zeros(ref.shape[-1:], dtype)] * n)
+
+
+def _write_rows(ref, vals, lead=()):
+    """`vals` (block,) as rows 0..n-1 of `ref[*lead, k]` (the rows up to `_row_count(n)` get zeros)."""
+    n = len(vals)
+    n_a = -(-n // _GROUP)
+    vals = [jnp.asarray(v).astype(ref.dtype) for v in vals]
+    zero = jnp.zeros_like(vals[0])
+
+    def one(a, c):
+        for b in range(_GROUP):
+            cand = [vals[k] if k < n else zero for k in range(b, n_a * _GROUP, _GROUP)]
+            ref[lead + (a * _GROUP + b,)] = functools.reduce(
+                lambda acc, a2: jnp.where(a == a2, cand[a2], acc), range(1, n_a), cand[0])
+        return c
+
+    jax.lax.fori_loop(0, n_a, one, 0)
+
+
+def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_vec=None, *, extra_in=None,
+            extra_out=None):
+    """`body(count, p_values, values, extra_in_ref, extra_out_ref) -> values` over blocks of
+    `block` samples, one program each.
 
     ins: arrays (B,), packed as the rows of one (R, B) array (integers as floats: counts and
     flags stay far below 2^24); the outputs come back the same way. Triton's coalescing pass
-    costs (memory operations) x (ops connected to them)^2 to compile, so the kernel has three:
-    rows are read and written in a loop over the row index, each row one value (block,) picked
-    out by selects (about R^2 selects a launch, against thousands of operations a step). Every
-    value is 1D over the samples: 2D tiles in a kernel this size make ptxas spill.
-    p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled in).
+    costs (memory operations) x (ops connected to them)^2 to compile, so rows move in loops
+    (`_read_rows`, `_write_rows`): a kernel has a few memory operations whatever its number
+    of values. Every value is 1D over the samples: 2D tiles in a kernel this size make ptxas
+    spill. p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled
+    in). extra_in: an (L, R', B) array the body reads (a trace); extra_out: the
+    `ShapeDtypeStruct` (L, R', B) of one it writes.
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
@@ -519,37 +564,35 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     pad = -b % block
     n_in, n_out = len(ins), len(out_dtypes)
     x = jnp.stack([jnp.asarray(v).astype(dtype) for v in ins])
-    x = jnp.pad(x, [(0, 0), (0, pad)], mode="edge")
+    x = jnp.pad(x, [(0, _row_count(n_in) - n_in), (0, pad)], mode="edge")
     pv = jnp.concatenate([jnp.reshape(jnp.asarray(count, dtype), (1,)),
                           jnp.zeros((0,), dtype) if p_vec is None else p_vec.astype(dtype)])
     pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
     n_pv = pv.shape[0]
     like = [v.dtype for v in ins]
 
-    def kernel(p_ref, x_ref, o_ref):
-        def read(k, vals):
-            row = x_ref[k]
-            return [jnp.where(k == j, row, v) for j, v in enumerate(vals)]
+    def kernel(p_ref, x_ref, *refs):
+        e_in = refs[0] if extra_in is not None else None
+        o_ref = refs[int(extra_in is not None)]
+        e_out = refs[-1] if extra_out is not None else None
+        vals = [v.astype(d) for v, d in zip(_read_rows(x_ref, n_in, dtype), like)]
+        outs = body(p_ref[0].astype(jnp.int32), [p_ref[k] for k in range(1, n_pv)], vals, e_in, e_out)
+        if n_out:
+            _write_rows(o_ref, outs)
 
-        vals = jax.lax.fori_loop(0, n_in, read, [jnp.zeros((block,), dtype)] * n_in)
-        vals = [v.astype(d) for v, d in zip(vals, like)]
-        outs = [jnp.asarray(v).astype(dtype) for v in
-                body(p_ref[0].astype(jnp.int32), [p_ref[k] for k in range(1, n_pv)], vals)]
-
-        def write(k, c):
-            o_ref[k] = functools.reduce(lambda a, jv: jnp.where(k == jv[0], jv[1], a), enumerate(outs[1:], 1), outs[0])
-            return c
-
-        jax.lax.fori_loop(0, n_out, write, 0)
-
-    spec = lambda rows: pl.BlockSpec((rows, block), lambda i: (0, i))
+    spec = lambda shape: pl.BlockSpec(tuple(shape[:-1]) + (block,), lambda i: (0,) * (len(shape) - 1) + (i,))
+    args = [pv, x] + ([jnp.pad(extra_in, [(0, 0)] * (extra_in.ndim - 1) + [(0, pad)])] if extra_in is not None else [])
+    shapes = [jax.ShapeDtypeStruct((_row_count(max(n_out, 1)), b + pad), dtype)]
+    if extra_out is not None:
+        shapes.append(jax.ShapeDtypeStruct(tuple(extra_out.shape[:-1]) + (b + pad,), extra_out.dtype))
     res = pl.pallas_call(
         kernel, grid=((b + pad) // block,),
-        in_specs=[pl.BlockSpec((n_pv,), lambda i: (0,)), spec(n_in)], out_specs=spec(n_out),
-        out_shape=jax.ShapeDtypeStruct((n_out, b + pad), dtype), interpret=interpret,
+        in_specs=[pl.BlockSpec((n_pv,), lambda i: (0,))] + [spec(a.shape) for a in args[1:]],
+        out_specs=[spec(o.shape) for o in shapes], out_shape=shapes, interpret=interpret,
         compiler_params=None if interpret else plt.CompilerParams(),  # Triton, not Mosaic GPU
-    )(pv, x)
-    return [res[k, :b].astype(d) for k, d in enumerate(out_dtypes)]
+    )(*args)
+    outs = [res[0][k, :b].astype(d) for k, d in enumerate(out_dtypes)]
+    return (outs, res[1][..., :b]) if extra_out is not None else outs
 
 
 def _held_leaves(held):
@@ -578,7 +621,7 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
     n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
     dtype = s.acc.force_sq.dtype
 
-    def body(count, pv, vals):
+    def body(count, pv, vals, *_):
         pk = p if const else jax.tree.unflatten(p_tree, pv[:len(p_leaves)])
         st = _flag(jax.tree.unflatten(tree, vals[:n_state]), bool)
         gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
@@ -614,7 +657,7 @@ def _pallas_adjoint(cfg, p, gains, s, held, ct, length, skip: int, block: int, i
     g_in = list(gains[0] + gains[1] + gains[2])
     n_state, n_arms, n_ct = len(leaves), len(p["plant"]["grasp_pos"]), len(ct)
 
-    def body(count, _, vals):
+    def body(count, _, vals, *_refs):
         st0, g = vals[:n_state], vals[n_state:n_state + 18]
         hv, c0 = _held_of(vals[n_state + 18:len(vals) - n_ct], n_arms), vals[len(vals) - n_ct:]
         gn = _gains_of(g)
@@ -646,37 +689,40 @@ def _pallas_adjoint(cfg, p, gains, s, held, ct, length, skip: int, block: int, i
 
 def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool):
     """`(gains 18 arrays (B,), keys (B,), s: State) -> State` after `n_steps`, differentiable in the
-    gains in reverse mode (the scene `p` compiled in)."""
-    hold = cfg.noise_hold if cfg.noise else 10  # without noise, any stretch (the adjoint recomputes
-    # (hold - 1) / 2 steps per step)
-    n_holds = -(-n_steps // hold)
-    seg = loss._segment_length(n_holds)
-    n_seg = -(-n_holds // seg)
+    gains in reverse mode (the scene `p` compiled in).
+
+    Without differentiation, one kernel launch per noise hold. The custom VJP works in units of
+    at most 5 steps (a divisor of the hold, so one noise value each): its adjoint recomputes
+    (unit - 1) / 2 steps per step on average."""
+    noise_hold = cfg.noise_hold if cfg.noise else n_steps  # steps per noise draw
+    unit = max(d for d in range(1, 6) if noise_hold % d == 0) if cfg.noise else 5
+    n_units = -(-n_steps // unit)
+    seg = loss._segment_length(n_units)
+    n_seg = -(-n_units // seg)
     n = len(p["plant"]["grasp_pos"])
 
-    def draw(keys, idx, dtype):
-        return _draw(cfg, p, keys, idx, n, dtype) if cfg.noise else None
+    def draw(keys, idx, size, dtype):
+        return _draw(cfg, p, keys, idx * size // noise_hold, n, dtype) if cfg.noise else None
 
-    def hold_len(idx):
-        return jnp.minimum(hold, n_steps - idx * hold)
+    def length(idx, size):
+        return jnp.clip(n_steps - idx * size, 0, size)
 
-    def holds(g, keys, s, first, count, collect=False):
-        """`count` holds from hold `first` (traced); with `collect`, the state at each hold's start."""
+    def units(g, keys, s, size, first, count, collect=False):
+        """`count` runs of `size` steps from run `first` (traced); with `collect`, the state at each start."""
         def one(st, idx):
-            length = jnp.where(idx < n_holds, hold_len(idx), 0)
-            nxt = _pallas_steps(cfg, p, _gains_of(g), st, draw(keys, idx, st.acc.force_sq.dtype), length, skip,
-                                block, interpret)
+            held = draw(keys, idx, size, st.acc.force_sq.dtype)
+            nxt = _pallas_steps(cfg, p, _gains_of(g), st, held, length(idx, size), skip, block, interpret)
             return nxt, (st if collect else None)
 
         return jax.lax.scan(one, s, first + jnp.arange(count))
 
     @jax.custom_vjp
     def run(g, keys, s):
-        return holds(g, keys, s, 0, n_holds)[0]
+        return units(g, keys, s, noise_hold, 0, -(-n_steps // noise_hold))[0]
 
     def fwd(g, keys, s):
         def segment(st, j):
-            return holds(g, keys, st, j * seg, seg)[0], st
+            return units(g, keys, st, unit, j * seg, seg)[0], st
 
         out, starts = jax.lax.scan(segment, s, jnp.arange(n_seg))
         return out, (g, keys, starts)
@@ -688,19 +734,16 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
         ct = [x for x, m in zip(jax.tree.leaves(ct_out), mask) if m]
         cg = [jnp.zeros_like(x) for x in g]
 
-        def hold_back(carry, xs):
+        def unit_back(carry, xs):
             c, cg = carry
             st, idx = xs
-            held = draw(keys, idx, st.acc.force_sq.dtype)
-            length = jnp.where(idx < n_holds, hold_len(idx), 0)
-            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), st, held, c, length, skip, block, interpret)
+            held = draw(keys, idx, unit, st.acc.force_sq.dtype)
+            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), st, held, c, length(idx, unit), skip, block, interpret)
             return (c, [a + b for a, b in zip(cg, dg)]), None
 
         def segment_back(carry, j):
-            st0 = jax.tree.map(lambda x: x[j], starts)
-            _, hold_starts = holds(g, keys, st0, j * seg, seg, collect=True)
-            idx = j * seg + jnp.arange(seg)
-            return jax.lax.scan(hold_back, carry, (hold_starts, idx), reverse=True)[0], None
+            _, unit_starts = units(g, keys, jax.tree.map(lambda x: x[j], starts), unit, j * seg, seg, collect=True)
+            return jax.lax.scan(unit_back, carry, (unit_starts, j * seg + jnp.arange(seg)), reverse=True)[0], None
 
         (ct, cg), _ = jax.lax.scan(segment_back, (ct, cg), jnp.arange(n_seg), reverse=True)
         it = iter(ct)
