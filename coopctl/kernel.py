@@ -508,15 +508,15 @@ def _row_count(n: int) -> int:
     return -(-n // _GROUP) * _GROUP
 
 
-def _read_rows(ref, n: int, dtype, lead=()):
-    """Rows 0..n-1 of `ref[*lead, k]` as n values (block,): a loop over groups of `_GROUP` rows
+def _read_rows(ref, n: int, dtype):
+    """Rows 0..n-1 of `ref` (R, block) as n values (block,): a loop over groups of `_GROUP` rows
     (Triton has no dynamic register indexing: each row lands by selects, n / _GROUP apiece)."""
     n_a = -(-n // _GROUP)
 
     def one(a, vals):
         vals = list(vals)
         for b in range(_GROUP):
-            row = ref[lead + (a * _GROUP + b,)].astype(dtype)
+            row = ref[a * _GROUP + b].astype(dtype)
             for a2 in range(n_a):
                 k = a2 * _GROUP + b
                 if k < n:
@@ -526,8 +526,8 @@ def _read_rows(ref, n: int, dtype, lead=()):
     return jax.lax.fori_loop(0, n_a, one, [jnp.zeros(ref.shape[-1:], dtype)] * n)
 
 
-def _write_rows(ref, vals, lead=()):
-    """`vals` (block,) as rows 0..n-1 of `ref[*lead, k]` (the rows up to `_row_count(n)` get zeros)."""
+def _write_rows(ref, vals):
+    """`vals` (block,) as rows 0..n-1 of `ref` (R, block) (the rows up to `_row_count(n)` get zeros)."""
     n = len(vals)
     n_a = -(-n // _GROUP)
     vals = [jnp.asarray(v).astype(ref.dtype) for v in vals]
@@ -536,26 +536,22 @@ def _write_rows(ref, vals, lead=()):
     def one(a, c):
         for b in range(_GROUP):
             cand = [vals[k] if k < n else zero for k in range(b, n_a * _GROUP, _GROUP)]
-            ref[lead + (a * _GROUP + b,)] = functools.reduce(
+            ref[a * _GROUP + b] = functools.reduce(
                 lambda acc, a2: jnp.where(a == a2, cand[a2], acc), range(1, n_a), cand[0])
         return c
 
     jax.lax.fori_loop(0, n_a, one, 0)
 
 
-def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_vec=None, *, extra_in=None,
-            extra_out=None):
-    """`body(count, p_values, values, extra_in_ref, extra_out_ref) -> values` over blocks of
-    `block` samples, one program each.
+def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_vec=None):
+    """`body(count, p_values, values) -> values` over blocks of `block` samples, one program each.
 
     ins: arrays (B,), packed as the rows of one (R, B) array (integers as floats: counts and
     flags stay far below 2^24); the outputs come back the same way. Triton's coalescing pass
     costs (memory operations) x (ops connected to them)^2 to compile, so rows move in loops
     (`_read_rows`, `_write_rows`): a kernel has a few memory operations whatever its number
     of values. Every value is 1D over the samples: 2D tiles in a kernel this size make ptxas
-    spill. p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled
-    in). extra_in: an (L, R', B) array the body reads (a trace); extra_out: the
-    `ShapeDtypeStruct` (L, R', B) of one it writes.
+    spill. p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled in).
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
@@ -571,28 +567,18 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     n_pv = pv.shape[0]
     like = [v.dtype for v in ins]
 
-    def kernel(p_ref, x_ref, *refs):
-        e_in = refs[0] if extra_in is not None else None
-        o_ref = refs[int(extra_in is not None)]
-        e_out = refs[-1] if extra_out is not None else None
+    def kernel(p_ref, x_ref, o_ref):
         vals = [v.astype(d) for v, d in zip(_read_rows(x_ref, n_in, dtype), like)]
-        outs = body(p_ref[0].astype(jnp.int32), [p_ref[k] for k in range(1, n_pv)], vals, e_in, e_out)
-        if n_out:
-            _write_rows(o_ref, outs)
+        _write_rows(o_ref, body(p_ref[0].astype(jnp.int32), [p_ref[k] for k in range(1, n_pv)], vals))
 
-    spec = lambda shape: pl.BlockSpec(tuple(shape[:-1]) + (block,), lambda i: (0,) * (len(shape) - 1) + (i,))
-    args = [pv, x] + ([jnp.pad(extra_in, [(0, 0)] * (extra_in.ndim - 1) + [(0, pad)])] if extra_in is not None else [])
-    shapes = [jax.ShapeDtypeStruct((_row_count(max(n_out, 1)), b + pad), dtype)]
-    if extra_out is not None:
-        shapes.append(jax.ShapeDtypeStruct(tuple(extra_out.shape[:-1]) + (b + pad,), extra_out.dtype))
+    spec = lambda rows: pl.BlockSpec((rows, block), lambda i: (0, i))
     res = pl.pallas_call(
         kernel, grid=((b + pad) // block,),
-        in_specs=[pl.BlockSpec((n_pv,), lambda i: (0,))] + [spec(a.shape) for a in args[1:]],
-        out_specs=[spec(o.shape) for o in shapes], out_shape=shapes, interpret=interpret,
+        in_specs=[pl.BlockSpec((n_pv,), lambda i: (0,)), spec(x.shape[0])], out_specs=spec(_row_count(n_out)),
+        out_shape=jax.ShapeDtypeStruct((_row_count(n_out), b + pad), dtype), interpret=interpret,
         compiler_params=None if interpret else plt.CompilerParams(),  # Triton, not Mosaic GPU
-    )(*args)
-    outs = [res[0][k, :b].astype(d) for k, d in enumerate(out_dtypes)]
-    return (outs, res[1][..., :b]) if extra_out is not None else outs
+    )(pv, x)
+    return [res[k, :b].astype(d) for k, d in enumerate(out_dtypes)]
 
 
 def _held_leaves(held):
@@ -621,7 +607,7 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
     n_state, n_arms = len(leaves), len(p["plant"]["grasp_pos"])
     dtype = s.acc.force_sq.dtype
 
-    def body(count, pv, vals, *_):
+    def body(count, pv, vals):
         pk = p if const else jax.tree.unflatten(p_tree, pv[:len(p_leaves)])
         st = _flag(jax.tree.unflatten(tree, vals[:n_state]), bool)
         gn, hv = _gains_of(vals[n_state:n_state + 18]), _held_of(vals[n_state + 18:], n_arms)
@@ -636,12 +622,13 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
 
 # -- reverse mode through the Pallas kernel ---------------------------------------------------
 # A custom VJP over the whole rollout (scene compiled in, `Const`): the forward pass keeps the
-# state at the start of every segment of holds; the backward pass re-runs a segment keeping the
-# state at the start of each hold, and for each hold, last first, one kernel walks the hold's
-# steps backwards, recomputing the state before each step from the hold's start (k steps for
+# state at the start of every segment of units; the backward pass re-runs a segment keeping the
+# state at the start of each unit (<= 5 steps), and for each unit, last first, one kernel walks
+# its steps backwards, recomputing the state before each step from the unit's start (k steps for
 # the k-th) and applying `jax.vjp` of that step, the cotangents of the state and gains in
-# registers. Nothing per step touches memory: a trace in memory, read back inside the loop,
-# costs Triton's coalescing pass the square of the step's size per load to compile.
+# registers. Nothing per step touches memory. (A trace of the unit's states written by one kernel
+# and read back per step by the adjoint was measured too: its first form compiled for minutes,
+# and in the row-loop form ptxas fell back to 32 registers and 15 KB of spills.)
 
 def _float_mask(dtypes):
     return [jnp.issubdtype(d, jnp.floating) for d in dtypes]
@@ -657,7 +644,7 @@ def _pallas_adjoint(cfg, p, gains, s, held, ct, length, skip: int, block: int, i
     g_in = list(gains[0] + gains[1] + gains[2])
     n_state, n_arms, n_ct = len(leaves), len(p["plant"]["grasp_pos"]), len(ct)
 
-    def body(count, _, vals, *_refs):
+    def body(count, _, vals):
         st0, g = vals[:n_state], vals[n_state:n_state + 18]
         hv, c0 = _held_of(vals[n_state + 18:len(vals) - n_ct], n_arms), vals[len(vals) - n_ct:]
         gn = _gains_of(g)
@@ -863,9 +850,10 @@ def metrics(cfg, params, gains, keys, weights=None, n_steps: int = 1, *, skip: i
       impl: "xla" (one elementwise graph per step, fused by XLA) or "pallas" (a Pallas kernel
         that keeps the state in registers for a noise hold of steps; GPU, or interpreted on CPU).
         With `Const`, "pallas" is differentiable in reverse mode in the gains (a custom VJP:
-        segment checkpoints, a trace of each hold, `jax.vjp` of one step at a time in a kernel).
-        That gradient is NOT yet checked against the reference: it lowers for CUDA, but has not
-        run on a GPU, and the slow finite-difference test did not finish compiling on the CPU.
+        segment checkpoints; per unit of <= 5 steps, `jax.vjp` of one step at a time in a
+        kernel, each step's state recomputed from the unit's start). Checked on an H100
+        against `loss.evaluate`'s gradient (`benchmarks/throughput.py --check`); on a CPU it
+        runs interpreted and compiles too slowly to be of use.
       checkpoint: for impl "xla", rematerialise holds and segments of holds (reverse mode).
     """
     opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint)

@@ -97,18 +97,19 @@ def test_other_models_match_reference(scenario):
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(jax.default_backend() == "cpu", reason="interpreted on a CPU its compile does not finish in 25 min")
 def test_pallas_gradient_matches_finite_differences(scenario):
-    """Reverse mode through the Pallas kernel (its custom VJP; interpreted on the CPU) against
-    central differences of its own forward pass, float64: per-sample gains, four noise holds in
-    two segments, the last hold short. Not yet seen to pass: interpreted on this project's
-    CPU it did not finish compiling in 40 minutes."""
+    """Reverse mode through the Pallas kernel (its custom VJP) against central differences of
+    its own forward pass, float64, on a GPU: per-sample gains, seven VJP units of 5 steps in
+    segments, the last unit short. Not yet run (on the H100 the gradient was checked against
+    the reference gradient in float32 instead: `benchmarks/throughput.py --check`)."""
     with jax.enable_x64(True):
         params = rollout.cast(scenario.params)
         w = loss.default_weights(scenario)
         const = kernel.Const(params, w)
         g32, keys = _batch(scenario, 2, seed=3)
         gains = rollout.cast(hic.Gains(*(np.asarray(x, np.float64) for x in g32)))
-        run = lambda g, k: kernel.metrics(scenario.config, const, g, k, n_steps=35, impl="pallas", block=2).objective
+        run = lambda g, k: kernel.metrics(scenario.config, const, g, k, n_steps=33, impl="pallas", block=32).objective
         grad = jax.jit(jax.grad(lambda g: jnp.sum(run(g, keys))))(gains)
         coords = [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3)]  # (M, D or K; axis): force and motion axes
         h = 1e-4
