@@ -501,57 +501,16 @@ def _pow2(n: int) -> int:
     return 1 << max(0, n - 1).bit_length()
 
 
-_GROUP = 4  # rows a row loop reads or writes per iteration: its memory operations in the IR
-
-
-def _row_count(n: int) -> int:
-    return -(-n // _GROUP) * _GROUP
-
-
-def _read_rows(ref, n: int, dtype):
-    """Rows 0..n-1 of `ref` (R, block) as n values (block,): a loop over groups of `_GROUP` rows
-    (Triton has no dynamic register indexing: each row lands by selects, n / _GROUP apiece)."""
-    n_a = -(-n // _GROUP)
-
-    def one(a, vals):
-        vals = list(vals)
-        for b in range(_GROUP):
-            row = ref[a * _GROUP + b].astype(dtype)
-            for a2 in range(n_a):
-                k = a2 * _GROUP + b
-                if k < n:
-                    vals[k] = jnp.where(a == a2, row, vals[k])
-        return vals
-
-    return jax.lax.fori_loop(0, n_a, one, [jnp.zeros(ref.shape[-1:], dtype)] * n)
-
-
-def _write_rows(ref, vals):
-    """`vals` (block,) as rows 0..n-1 of `ref` (R, block) (the rows up to `_row_count(n)` get zeros)."""
-    n = len(vals)
-    n_a = -(-n // _GROUP)
-    vals = [jnp.asarray(v).astype(ref.dtype) for v in vals]
-    zero = jnp.zeros_like(vals[0])
-
-    def one(a, c):
-        for b in range(_GROUP):
-            cand = [vals[k] if k < n else zero for k in range(b, n_a * _GROUP, _GROUP)]
-            ref[a * _GROUP + b] = functools.reduce(
-                lambda acc, a2: jnp.where(a == a2, cand[a2], acc), range(1, n_a), cand[0])
-        return c
-
-    jax.lax.fori_loop(0, n_a, one, 0)
-
-
 def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_vec=None):
     """`body(count, p_values, values) -> values` over blocks of `block` samples, one program each.
 
     ins: arrays (B,), packed as the rows of one (R, B) array (integers as floats: counts and
     flags stay far below 2^24); the outputs come back the same way. Triton's coalescing pass
-    costs (memory operations) x (ops connected to them)^2 to compile, so rows move in loops
-    (`_read_rows`, `_write_rows`): a kernel has a few memory operations whatever its number
-    of values. Every value is 1D over the samples: 2D tiles in a kernel this size make ptxas
-    spill. p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled in).
+    costs (memory operations) x (ops connected to them)^2 to compile, so the kernel has three:
+    rows are read and written in a loop over the row index, each row one value (block,) picked
+    out by selects (about R^2 selects a launch, against thousands of operations a step). Every
+    value is 1D over the samples: 2D tiles in a kernel this size make ptxas spill.
+    p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled in).
     """
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plt
@@ -560,7 +519,7 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     pad = -b % block
     n_in, n_out = len(ins), len(out_dtypes)
     x = jnp.stack([jnp.asarray(v).astype(dtype) for v in ins])
-    x = jnp.pad(x, [(0, _row_count(n_in) - n_in), (0, pad)], mode="edge")
+    x = jnp.pad(x, [(0, 0), (0, pad)], mode="edge")
     pv = jnp.concatenate([jnp.reshape(jnp.asarray(count, dtype), (1,)),
                           jnp.zeros((0,), dtype) if p_vec is None else p_vec.astype(dtype)])
     pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
@@ -568,14 +527,26 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     like = [v.dtype for v in ins]
 
     def kernel(p_ref, x_ref, o_ref):
-        vals = [v.astype(d) for v, d in zip(_read_rows(x_ref, n_in, dtype), like)]
-        _write_rows(o_ref, body(p_ref[0].astype(jnp.int32), [p_ref[k] for k in range(1, n_pv)], vals))
+        def read(k, vals):
+            row = x_ref[k]
+            return [jnp.where(k == j, row, v) for j, v in enumerate(vals)]
+
+        vals = jax.lax.fori_loop(0, n_in, read, [jnp.zeros((block,), dtype)] * n_in)
+        vals = [v.astype(d) for v, d in zip(vals, like)]
+        outs = [jnp.asarray(v).astype(dtype) for v in
+                body(p_ref[0].astype(jnp.int32), [p_ref[k] for k in range(1, n_pv)], vals)]
+
+        def write(k, c):
+            o_ref[k] = functools.reduce(lambda a, jv: jnp.where(k == jv[0], jv[1], a), enumerate(outs[1:], 1), outs[0])
+            return c
+
+        jax.lax.fori_loop(0, n_out, write, 0)
 
     spec = lambda rows: pl.BlockSpec((rows, block), lambda i: (0, i))
     res = pl.pallas_call(
         kernel, grid=((b + pad) // block,),
-        in_specs=[pl.BlockSpec((n_pv,), lambda i: (0,)), spec(x.shape[0])], out_specs=spec(_row_count(n_out)),
-        out_shape=jax.ShapeDtypeStruct((_row_count(n_out), b + pad), dtype), interpret=interpret,
+        in_specs=[pl.BlockSpec((n_pv,), lambda i: (0,)), spec(n_in)], out_specs=spec(n_out),
+        out_shape=jax.ShapeDtypeStruct((n_out, b + pad), dtype), interpret=interpret,
         compiler_params=None if interpret else plt.CompilerParams(),  # Triton, not Mosaic GPU
     )(pv, x)
     return [res[k, :b].astype(d) for k, d in enumerate(out_dtypes)]
@@ -622,13 +593,14 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
 
 # -- reverse mode through the Pallas kernel ---------------------------------------------------
 # A custom VJP over the whole rollout (scene compiled in, `Const`): the forward pass keeps the
-# state at the start of every segment of units; the backward pass re-runs a segment keeping the
-# state at the start of each unit (<= 5 steps), and for each unit, last first, one kernel walks
-# its steps backwards, recomputing the state before each step from the unit's start (k steps for
+# state at the start of every segment of holds; the backward pass re-runs a segment keeping the
+# state at the start of each hold, and for each hold, last first, one kernel walks the hold's
+# steps backwards, recomputing the state before each step from the hold's start (k steps for
 # the k-th) and applying `jax.vjp` of that step, the cotangents of the state and gains in
-# registers. Nothing per step touches memory. (A trace of the unit's states written by one kernel
-# and read back per step by the adjoint was measured too: its first form compiled for minutes,
-# and in the row-loop form ptxas fell back to 32 registers and 15 KB of spills.)
+# registers. Nothing per step touches memory. Left out after measuring them on an H100: a trace
+# of each hold written by one kernel and read back by the adjoint, with inputs and outputs as 2D
+# tiles (20x slower: ptxas fell back to 32 registers and spilled), and units of 5 steps with rows
+# moved 4 at a time (less recomputation, yet 7 % slower and 3x the compile).
 
 def _float_mask(dtypes):
     return [jnp.issubdtype(d, jnp.floating) for d in dtypes]
@@ -676,40 +648,37 @@ def _pallas_adjoint(cfg, p, gains, s, held, ct, length, skip: int, block: int, i
 
 def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool):
     """`(gains 18 arrays (B,), keys (B,), s: State) -> State` after `n_steps`, differentiable in the
-    gains in reverse mode (the scene `p` compiled in).
-
-    Without differentiation, one kernel launch per noise hold. The custom VJP works in units of
-    at most 5 steps (a divisor of the hold, so one noise value each): its adjoint recomputes
-    (unit - 1) / 2 steps per step on average."""
-    noise_hold = cfg.noise_hold if cfg.noise else n_steps  # steps per noise draw
-    unit = max(d for d in range(1, 6) if noise_hold % d == 0) if cfg.noise else 5
-    n_units = -(-n_steps // unit)
-    seg = loss._segment_length(n_units)
-    n_seg = -(-n_units // seg)
+    gains in reverse mode (the scene `p` compiled in)."""
+    hold = cfg.noise_hold if cfg.noise else 10  # without noise, any stretch (the adjoint recomputes
+    # (hold - 1) / 2 steps per step)
+    n_holds = -(-n_steps // hold)
+    seg = loss._segment_length(n_holds)
+    n_seg = -(-n_holds // seg)
     n = len(p["plant"]["grasp_pos"])
 
-    def draw(keys, idx, size, dtype):
-        return _draw(cfg, p, keys, idx * size // noise_hold, n, dtype) if cfg.noise else None
+    def draw(keys, idx, dtype):
+        return _draw(cfg, p, keys, idx, n, dtype) if cfg.noise else None
 
-    def length(idx, size):
-        return jnp.clip(n_steps - idx * size, 0, size)
+    def hold_len(idx):
+        return jnp.minimum(hold, n_steps - idx * hold)
 
-    def units(g, keys, s, size, first, count, collect=False):
-        """`count` runs of `size` steps from run `first` (traced); with `collect`, the state at each start."""
+    def holds(g, keys, s, first, count, collect=False):
+        """`count` holds from hold `first` (traced); with `collect`, the state at each hold's start."""
         def one(st, idx):
-            held = draw(keys, idx, size, st.acc.force_sq.dtype)
-            nxt = _pallas_steps(cfg, p, _gains_of(g), st, held, length(idx, size), skip, block, interpret)
+            length = jnp.where(idx < n_holds, hold_len(idx), 0)
+            nxt = _pallas_steps(cfg, p, _gains_of(g), st, draw(keys, idx, st.acc.force_sq.dtype), length, skip,
+                                block, interpret)
             return nxt, (st if collect else None)
 
         return jax.lax.scan(one, s, first + jnp.arange(count))
 
     @jax.custom_vjp
     def run(g, keys, s):
-        return units(g, keys, s, noise_hold, 0, -(-n_steps // noise_hold))[0]
+        return holds(g, keys, s, 0, n_holds)[0]
 
     def fwd(g, keys, s):
         def segment(st, j):
-            return units(g, keys, st, unit, j * seg, seg)[0], st
+            return holds(g, keys, st, j * seg, seg)[0], st
 
         out, starts = jax.lax.scan(segment, s, jnp.arange(n_seg))
         return out, (g, keys, starts)
@@ -721,16 +690,19 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
         ct = [x for x, m in zip(jax.tree.leaves(ct_out), mask) if m]
         cg = [jnp.zeros_like(x) for x in g]
 
-        def unit_back(carry, xs):
+        def hold_back(carry, xs):
             c, cg = carry
             st, idx = xs
-            held = draw(keys, idx, unit, st.acc.force_sq.dtype)
-            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), st, held, c, length(idx, unit), skip, block, interpret)
+            held = draw(keys, idx, st.acc.force_sq.dtype)
+            length = jnp.where(idx < n_holds, hold_len(idx), 0)
+            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), st, held, c, length, skip, block, interpret)
             return (c, [a + b for a, b in zip(cg, dg)]), None
 
         def segment_back(carry, j):
-            _, unit_starts = units(g, keys, jax.tree.map(lambda x: x[j], starts), unit, j * seg, seg, collect=True)
-            return jax.lax.scan(unit_back, carry, (unit_starts, j * seg + jnp.arange(seg)), reverse=True)[0], None
+            st0 = jax.tree.map(lambda x: x[j], starts)
+            _, hold_starts = holds(g, keys, st0, j * seg, seg, collect=True)
+            idx = j * seg + jnp.arange(seg)
+            return jax.lax.scan(hold_back, carry, (hold_starts, idx), reverse=True)[0], None
 
         (ct, cg), _ = jax.lax.scan(segment_back, (ct, cg), jnp.arange(n_seg), reverse=True)
         it = iter(ct)
@@ -850,10 +822,10 @@ def metrics(cfg, params, gains, keys, weights=None, n_steps: int = 1, *, skip: i
       impl: "xla" (one elementwise graph per step, fused by XLA) or "pallas" (a Pallas kernel
         that keeps the state in registers for a noise hold of steps; GPU, or interpreted on CPU).
         With `Const`, "pallas" is differentiable in reverse mode in the gains (a custom VJP:
-        segment checkpoints; per unit of <= 5 steps, `jax.vjp` of one step at a time in a
-        kernel, each step's state recomputed from the unit's start). Checked on an H100
-        against `loss.evaluate`'s gradient (`benchmarks/throughput.py --check`); on a CPU it
-        runs interpreted and compiles too slowly to be of use.
+        segment checkpoints; per noise hold, `jax.vjp` of one step at a time in a kernel, each
+        step's state recomputed from the hold's start). Checked on an H100 against
+        `loss.evaluate`'s gradient (`benchmarks/throughput.py --check`); on a CPU it runs
+        interpreted and compiles too slowly to be of use.
       checkpoint: for impl "xla", rematerialise holds and segments of holds (reverse mode).
     """
     opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint)
