@@ -1,15 +1,15 @@
 """Forward and gradient throughput of the batched closed loop, against NumPy in the same run.
 
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python benchmarks/throughput.py  # CPU, both cores
-    python benchmarks/throughput.py --batches 16384,65536,262144 --grad-batches 4096,16384 \
-        --steps 1000 --numpy-batch 0 --out benchmarks/results/throughput_gpu.json   # GPU
+    python benchmarks/throughput.py --batches 262144 --steps 1000 --impls pallas --grad-batches= \
+        --numpy-batch 0 --soa-grad-batches 65536 --soa-grad-impls pallas --check   # GPU: the kernel
 
 Forward: `loss.metrics` (the objective accumulated along the scan, nothing stored) for B
 different gain sets (so the batch is real work), one noise seed each. Gradient: the tuning
 objective's value and gradient over B seeds (`tune.value_and_grad`) in each mode; with
 --soa-grad-batches, the gradient of B gain sets' summed objective through `kernel.metrics`
 (--soa-grad-impls xla: checkpointed scan; pallas: the kernel's custom VJP; --check compares
-it per gain set with the reference gradient, --soa-grad-steps sets horizons). NumPy: the
+it per gain set with the reference gradient on the first 512, --soa-grad-steps sets horizons). NumPy: the
 same noise-free step vectorised over the batch (benchmarks/numpy_step.py), float64 as a user
 would write it. Times are the second call (the first is reported as compile + run). Peak
 memory is the device's peak (GPU) or the process's peak RSS (CPU, cumulative).
