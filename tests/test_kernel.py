@@ -100,8 +100,8 @@ def test_other_models_match_reference(scenario):
 @pytest.mark.skipif(jax.default_backend() == "cpu", reason="interpreted on a CPU its compile does not finish in 25 min")
 def test_pallas_gradient_matches_finite_differences(scenario):
     """Reverse mode through the Pallas kernel (its custom VJP) against central differences of
-    its own forward pass, float64, on a GPU: per-sample gains, seven VJP units of 5 steps in
-    segments, the last unit short. Not yet run (on the H100 the gradient was checked against
+    its own forward pass, float64, on a GPU: per-sample gains, four noise holds in segments,
+    the last one short. Not yet run (on the H100 the gradient was checked against
     the reference gradient in float32 instead: `benchmarks/throughput.py --check`)."""
     with jax.enable_x64(True):
         params = rollout.cast(scenario.params)
