@@ -101,14 +101,21 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
         t0 = time.perf_counter()
         m = f.lower(gains).compile().memory_analysis()
         return time.perf_counter() - t0, m
-    timed = _timed(f, gains)
-    return timed, (lambda: _check(sc.config, params, w, f, gains, keys, steps)) if check else None
+    out = []  # the last result, for the check
+
+    def run(g):
+        out.append(f(g))
+        return out[-1]
+
+    timed = _timed(run, gains)
+    return timed, (lambda: _check(sc.config, params, w, out[-1], gains, keys, steps)) if check else None
 
 
-def _check(cfg, params, w, f, gains, keys, steps, n=512):
-    """Relative difference of `f`'s gradient from the reference gradient, per gain set, on the
-    first `n` gain sets (the reference stores every step: its memory grows with B * T)."""
-    ((_, obj), grad), peak = f(gains), _peak()
+def _check(cfg, params, w, out, gains, keys, steps, n=512):
+    """Relative difference of a kernel gradient `out` ((sum, objectives), grad) from the reference
+    gradient, per gain set, on the first `n` gain sets (the reference stores every step: its
+    memory grows with B * T)."""
+    ((_, obj), grad), peak = out, _peak()
     n = min(n, len(keys))
     sub = jax.tree.map(lambda x: x[:n], gains)
     ref = jax.jit(jax.vmap(jax.value_and_grad(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)))
@@ -193,9 +200,8 @@ def main():
                 timed, chk = gradient_soa(sc, b, t, impl, a.block, check=a.check)
                 report(f"gradient {impl} (kernel)", b, t, *timed)
                 if chk:
-                    row = rows[-1]
-                    row["check"] = chk = chk()
-                    print("  against the reference gradient:", json.dumps(chk), flush=True)
+                    rows[-1]["check"] = result = chk()
+                    print("  against the reference gradient:", json.dumps(result), flush=True)
     for pair in [x for x in a.soa_grad_memory.split(",") if x]:
         b, t = (int(v) for v in pair.split(":"))
         secs, m = gradient_soa(sc, b, t, a.soa_grad_impls.split(",")[0], a.block, compile_only=True)

@@ -562,8 +562,23 @@ def _held_of(h, n_arms):
     return tuple(h[:6]), tuple(h[6:12]), [tuple(h[12 + 6 * i:18 + 6 * i]) for i in range(n_arms)]
 
 
+def _gain_leaves(gains):
+    return list(gains[0] + gains[1] + gains[2])
+
+
 def _gains_of(g):
     return tuple(g[:6]), tuple(g[6:12]), tuple(g[12:18])
+
+
+def _floats(xs, mask):
+    """The entries of `xs` where `mask` (the float leaves of a state)."""
+    return [x for x, m in zip(xs, mask) if m]
+
+
+def _with_floats(xs, fl, mask):
+    """`xs` with its float entries replaced, in order, by `fl`."""
+    it = iter(fl)
+    return [next(it) if m else x for x, m in zip(xs, mask)]
 
 
 def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpret: bool):
@@ -585,7 +600,7 @@ def _pallas_steps(cfg, p, gains, s, held, length, skip: int, block: int, interpr
         st = jax.lax.fori_loop(0, count, lambda _, c: step(cfg, pk, gn, c, hv, skip), st)
         return jax.tree.leaves(_flag(st, jnp.int32))
 
-    ins = leaves + list(gains[0] + gains[1] + gains[2]) + _held_leaves(held)
+    ins = leaves + _gain_leaves(gains) + _held_leaves(held)
     p_vec = None if const else jnp.stack([jnp.asarray(x, dtype) for x in p_leaves])
     out = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, dtype, p_vec)
     return _flag(jax.tree.unflatten(tree, out), bool)
@@ -611,29 +626,21 @@ def _pallas_adjoint(cfg, p, gains, s, held, ct, length, skip: int, block: int, i
     (summed over the hold's `length` steps), from the cotangents `ct` of the state after it."""
     s = _flag(s, jnp.int32)
     leaves, tree = jax.tree.flatten(s)
-    dtypes = [x.dtype for x in leaves]
-    mask = _float_mask(dtypes)
-    g_in = list(gains[0] + gains[1] + gains[2])
+    mask = _float_mask([x.dtype for x in leaves])
+    g_in = _gain_leaves(gains)
     n_state, n_arms, n_ct = len(leaves), len(p["plant"]["grasp_pos"]), len(ct)
 
     def body(count, _, vals):
         st0, g = vals[:n_state], vals[n_state:n_state + 18]
         hv, c0 = _held_of(vals[n_state + 18:len(vals) - n_ct], n_arms), vals[len(vals) - n_ct:]
-        gn = _gains_of(g)
-        fwd = lambda x: jax.tree.leaves(_flag(step(cfg, p, gn, _flag(jax.tree.unflatten(tree, x), bool), hv, skip),
-                                              jnp.int32))
+        advance = lambda x, gg: jax.tree.leaves(
+            _flag(step(cfg, p, _gains_of(gg), _flag(jax.tree.unflatten(tree, x), bool), hv, skip), jnp.int32))
 
         def one(i, carry):
             c, cg = carry
-            row = jax.lax.fori_loop(0, count - 1 - i, lambda _, x: fwd(x), st0)  # the state before step k
-
-            def f(fl, gg):
-                it = iter(fl)
-                v = [next(it) if m else x for x, m in zip(row, mask)]
-                st = step(cfg, p, _gains_of(gg), _flag(jax.tree.unflatten(tree, v), bool), hv, skip)
-                return [x for x, m in zip(jax.tree.leaves(_flag(st, jnp.int32)), mask) if m]
-
-            _, vjp = jax.vjp(f, [x for x, m in zip(row, mask) if m], g)
+            row = jax.lax.fori_loop(0, count - 1 - i, lambda _, x: advance(x, g), st0)  # the state before step k
+            _, vjp = jax.vjp(lambda fl, gg: _floats(advance(_with_floats(row, fl, mask), gg), mask),
+                             _floats(row, mask), g)
             dc, dg = vjp(c)
             return dc, [a + b for a, b in zip(cg, dg)]
 
@@ -659,14 +666,13 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
     def draw(keys, idx, dtype):
         return _draw(cfg, p, keys, idx, n, dtype) if cfg.noise else None
 
-    def hold_len(idx):
-        return jnp.minimum(hold, n_steps - idx * hold)
+    def length(idx):  # steps of hold `idx`: the last may be short, those past the end (segment padding) 0
+        return jnp.clip(n_steps - idx * hold, 0, hold)
 
     def holds(g, keys, s, first, count, collect=False):
         """`count` holds from hold `first` (traced); with `collect`, the state at each hold's start."""
         def one(st, idx):
-            length = jnp.where(idx < n_holds, hold_len(idx), 0)
-            nxt = _pallas_steps(cfg, p, _gains_of(g), st, draw(keys, idx, st.acc.force_sq.dtype), length, skip,
+            nxt = _pallas_steps(cfg, p, _gains_of(g), st, draw(keys, idx, st.acc.force_sq.dtype), length(idx), skip,
                                 block, interpret)
             return nxt, (st if collect else None)
 
@@ -687,15 +693,14 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
         g, keys, starts = res
         s_leaves, s_tree = jax.tree.flatten(jax.tree.map(lambda x: x[0], starts))
         mask = _float_mask([x.dtype for x in s_leaves])
-        ct = [x for x, m in zip(jax.tree.leaves(ct_out), mask) if m]
+        ct = _floats(jax.tree.leaves(ct_out), mask)
         cg = [jnp.zeros_like(x) for x in g]
 
         def hold_back(carry, xs):
             c, cg = carry
             st, idx = xs
             held = draw(keys, idx, st.acc.force_sq.dtype)
-            length = jnp.where(idx < n_holds, hold_len(idx), 0)
-            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), st, held, c, length, skip, block, interpret)
+            c, dg = _pallas_adjoint(cfg, p, _gains_of(g), st, held, c, length(idx), skip, block, interpret)
             return (c, [a + b for a, b in zip(cg, dg)]), None
 
         def segment_back(carry, j):
@@ -705,8 +710,7 @@ def _pallas_rollout(cfg, p, n_steps: int, skip: int, block: int, interpret: bool
             return jax.lax.scan(hold_back, carry, (hold_starts, idx), reverse=True)[0], None
 
         (ct, cg), _ = jax.lax.scan(segment_back, (ct, cg), jnp.arange(n_seg), reverse=True)
-        it = iter(ct)
-        ct_s = [next(it) if m else np.zeros(x.shape, jax.dtypes.float0) for x, m in zip(s_leaves, mask)]
+        ct_s = _with_floats([np.zeros(x.shape, jax.dtypes.float0) for x in s_leaves], ct, mask)
         return cg, None, jax.tree.unflatten(s_tree, ct_s)
 
     run.defvjp(fwd, bwd)
@@ -730,8 +734,7 @@ def rollout_state(cfg, p, gains, keys, s: State, n_steps: int, *, skip: int = 0,
         raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     interpret = jax.default_backend() == "cpu"
     if impl == "pallas" and all(_known(x) for x in jax.tree.leaves(p)):  # `Const`: differentiable (custom VJP)
-        g = list(gains[0] + gains[1] + gains[2])
-        return _pallas_rollout(cfg, p, n_steps, skip, block, interpret)(g, keys, s)
+        return _pallas_rollout(cfg, p, n_steps, skip, block, interpret)(_gain_leaves(gains), keys, s)
     hold = cfg.noise_hold if cfg.noise else n_steps
     n = len(p["plant"]["grasp_pos"])
     dtype = s.acc.force_sq.dtype
