@@ -44,12 +44,13 @@ def _peak():
 
 
 def _timed(f, *a):
+    """(first call's seconds, second call's seconds, second call's result)."""
     t0 = time.perf_counter()
     jax.block_until_ready(f(*a))
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    jax.block_until_ready(f(*a))
-    return first, time.perf_counter() - t0
+    out = jax.block_until_ready(f(*a))
+    return first, time.perf_counter() - t0, out
 
 
 def gains_batch(sc, b, seed=0):
@@ -78,7 +79,7 @@ def forward(sc, b, steps, noise, impl="vmap", block=128):
     else:
         const = kernel.Const(params, w)  # the scene compiled in as constants
         f = jax.jit(lambda g, k: kernel.metrics(cfg, const, g, k, n_steps=steps, impl=impl, block=block).objective)
-    return _timed(f, g, keys)
+    return _timed(f, g, keys)[:2]
 
 
 def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=False):
@@ -101,14 +102,8 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
         t0 = time.perf_counter()
         m = f.lower(gains).compile().memory_analysis()
         return time.perf_counter() - t0, m
-    out = []  # the last result, for the check
-
-    def run(g):
-        out.append(f(g))
-        return out[-1]
-
-    timed = _timed(run, gains)
-    return timed, (lambda: _check(sc.config, params, w, out[-1], gains, keys, steps)) if check else None
+    first, secs, out = _timed(f, gains)
+    return (first, secs), (lambda: _check(sc.config, params, w, out, gains, keys, steps)) if check else None
 
 
 def _check(cfg, params, w, out, gains, keys, steps, n=512):
@@ -134,7 +129,7 @@ def gradient(sc, b, steps, mode):
     settings = tune.Settings(duration=steps * sc.config.dt, grad=mode, window=max(1, steps // 4))
     problem = tune.Problem(sc, keys, settings=settings)
     theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
-    return _timed(lambda th: tune.value_and_grad(problem, th)[:2], theta)
+    return _timed(lambda th: tune.value_and_grad(problem, th)[:2], theta)[:2]
 
 
 def numpy_rate(sc, b, steps):

@@ -520,8 +520,9 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     n_in, n_out = len(ins), len(out_dtypes)
     x = jnp.stack([jnp.asarray(v).astype(dtype) for v in ins])
     x = jnp.pad(x, [(0, 0), (0, pad)], mode="edge")
-    pv = jnp.concatenate([jnp.reshape(jnp.asarray(count, dtype), (1,)),
-                          jnp.zeros((0,), dtype) if p_vec is None else p_vec.astype(dtype)])
+    pv = jnp.reshape(jnp.asarray(count, dtype), (1,))
+    if p_vec is not None:
+        pv = jnp.concatenate([pv, p_vec.astype(dtype)])
     pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
     n_pv = pv.shape[0]
     like = [v.dtype for v in ins]
