@@ -30,7 +30,8 @@ IMPLS = ("xla", "pallas")
 
 # -- vectors, quaternions and 3x3 matrices as tuples of arrays --------------------------------
 # Scenario constants may be plain Python floats (`Const`): products with 0 or 1 and sums with 0
-# are then folded while tracing, so a zero offset or an axis-aligned frame costs nothing.
+# are then folded while tracing, so a zero offset or an axis-aligned frame costs nothing; an
+# isotropic arm impedance (d I) or body inertia (c I) is one too: R d R^T = d I, w x (c w) = 0.
 
 def _known(x):
     return isinstance(x, (int, float))
@@ -167,9 +168,42 @@ def _skew(r):
     return ((0.0, _s(0.0, z), y), (z, 0.0, _s(0.0, x)), (_s(0.0, y), x, 0.0))
 
 
+def _iso(d):
+    """The common value of a diagonal `d` (3) known to be isotropic, else None."""
+    return d[0] if all(_known(x) for x in d) and d[0] == d[1] == d[2] else None
+
+
+def _iso_m(a):
+    """The c of a 3x3 matrix known to be c I, else None."""
+    off = all(_known(a[i][j]) and a[i][j] == 0 for i in range(3) for j in range(3) if i != j)
+    return _iso([a[i][i] for i in range(3)]) if off else None
+
+
+def _diag(c):
+    return tuple(tuple(c if i == j else 0.0 for j in range(3)) for i in range(3))
+
+
+def _rmrt(rot, a):
+    """R A R^T; c I when A is known to be c I (an isotropic body costs nothing)."""
+    c = _iso_m(a)
+    if c is not None:
+        return _diag(c)
+    rot = rot()
+    return _mm(_mm(rot, a), _mt(rot))
+
+
 def _rdr(rot, d):
-    """R diag(d) R^T."""
+    """R diag(d) R^T (`rot` a thunk: never built for an isotropic d)."""
+    c = _iso(d)
+    if c is not None:
+        return _diag(c)
+    rot = rot()
     return tuple(tuple(_sum(*(_m(_m(rot[i][k], d[k]), rot[j][k]) for k in range(3))) for j in range(3)) for i in range(3))
+
+
+def _gyro(w, jw):
+    """w x (J w); zero when J is known to be c I."""
+    return (0.0, 0.0, 0.0) if _iso_m(jw) is not None else _cross(w, _mv(jw, w))
 
 
 def _inv3(a):
@@ -293,7 +327,11 @@ def _env(cfg, p, pos_c, vel_c):
 
 
 def _apply_diag(rot, d, x):
-    """(R diag(d) R^T) x."""
+    """(R diag(d) R^T) x (`rot` a thunk: never built for an isotropic d)."""
+    c = _iso(d)
+    if c is not None:
+        return _scale(c, x)
+    rot = rot()
     y = _mv(_mt(rot), x)
     return _mv(rot, (d[0] * y[0], d[1] * y[1], d[2] * y[2]))
 
@@ -336,14 +374,13 @@ def step(cfg: rollout.Config, p, gains, s: State, held, skip: int = 0):
     a_lin = _sub(_sub(_rotate(qc, a_c[:3]), _cross(alpha, r_t_src)), _cross(w_src, _cross(w_src, r_t_src)))
     # Inverse dynamics (eq. 22) on the measurement and the model, allocation (eq. 23).
     mdl = p["model"]
-    rm = _matrix(m_q)
-    jw_m = _mm(_mm(rm, mdl["inertia"]), _mt(rm))
+    jw_m = _rmrt(lambda: _matrix(m_q), mdl["inertia"])
     w_m = m_nu[3:]
     r_hat = [_rotate(m_q, g) for g in mdl["grasp_pos"]]
     r_t_hat = _rotate(m_q, mdl["tool_pos"])
     g = p["gravity"]
     ho_f = _add(_sub(_scale(mdl["mass"], a_lin), _scale(mdl["mass"], g)), hm_f)
-    ho_t = _add(_add(_mv(jw_m, alpha), _cross(w_m, _mv(jw_m, w_m))), _add(_cross(r_t_hat, hm_f), hm_t))
+    ho_t = _add(_add(_mv(jw_m, alpha), _gyro(w_m, jw_m)), _add(_cross(r_t_hat, hm_f), hm_t))
     y_f, y_t = _gram_solve(r_hat, ho_f, ho_t)
     # Arm references from the reference object (eq. 24).
     w_ref = s.ref_twist[3:]
@@ -358,18 +395,17 @@ def step(cfg: rollout.Config, p, gains, s: State, held, skip: int = 0):
     # The plant: object and arm impedances solved together (`dynamics.acceleration`).
     pl = p["plant"]
     w = nu[3:]
-    rot = _matrix(q)
-    jw = _mm(_mm(rot, pl["inertia"]), _mt(rot))
+    jw = _rmrt(lambda: _matrix(q), pl["inertia"])
     a11 = tuple(tuple(pl["mass"] if i == j else 0.0 for j in range(3)) for i in range(3))
     a12 = a21 = None
     a22 = jw
     rhs_f = _scale(pl["mass"], g)
-    rhs_t = _scale(-1.0, _cross(w, _mv(jw, w)))
+    rhs_t = _scale(-1.0, _gyro(w, jw))
     arms = []
     for i in range(n):
         r = _rotate(q, pl["grasp_pos"][i])
         qi = _qmul(q, pl["grasp_quat"][i])
-        ri = _matrix(qi)
+        ri = functools.cache(lambda qi=qi: _matrix(qi))  # R(q_i), built on first use: never for an isotropic arm
         vi = _add(nu[:3], _cross(w, r))
         b_lin = _cross(w, _cross(w, r))
         t = tgt[i]
@@ -456,7 +492,12 @@ def step(cfg: rollout.Config, p, gains, s: State, held, skip: int = 0):
 
 def _advance(cfg, p, s, pos_c):
     """`schedule.advance`: (filtered h^d, phase, z mark)."""
-    alpha = 1.0 - jnp.exp(-cfg.dt / p["tau_h"])
+    tau = p["tau_h"]
+    if _known(tau):  # evaluated now, as XLA would (Pallas lowers exp of a 0-d f64 as f32)
+        with jax.ensure_compile_time_eval():
+            alpha = float(1.0 - jnp.exp(jnp.asarray(-cfg.dt, s.hd[0].dtype) / tau))
+    else:
+        alpha = 1.0 - jnp.exp(-cfg.dt / tau)
     ph = s.phase
     if cfg.schedule == "constant":
         tgt = p["wrench"]
@@ -793,8 +834,9 @@ def check(cfg, params) -> None:
 
 class Const:
     """Scenario parameters and motion weights to be compiled in as constants (hashable, so a
-    static argument). Products with their zeros and ones fold away while tracing, and XLA folds
-    the rest: the program is specialised to one plant. `metrics(cfg, Const(params, w), ...)`."""
+    static argument). Products with their zeros and ones fold away while tracing, as do the
+    rotations of isotropic arm impedances and inertias, and XLA folds the rest: the program is
+    specialised to one plant. `metrics(cfg, Const(params, w), ...)`."""
 
     def __init__(self, params: rollout.Params, weights):
         host = jax.tree.map(np.asarray, params._replace(mjx=None))

@@ -72,6 +72,26 @@ def test_pallas_kernel_and_constants_match_xla_path(scenario):
     assert kernel.Const(params, w) != kernel.Const(params, w * 2)
 
 
+def test_constants_fold_isotropy_only_where_it_holds(scenario):
+    """`Const` drops R diag(d) R^T and w x (J w) where the scene's arms and bodies are isotropic
+    (the paper's scene); with an anisotropic inertia and arm damping, and with a grasp rotated
+    about another axis, the compiled-in step still equals the traced-parameter step."""
+    gains, keys = _batch(scenario, 3, seed=3)
+    base = rollout.cast(scenario.params)
+    w = loss.default_weights(scenario)
+    aniso = base._replace(
+        plant=base.plant._replace(inertia=jnp.asarray([[6.0, 0.4, 0.0], [0.4, 8.0, 0.2], [0.0, 0.2, 9.0]], jnp.float32)),
+        model=base.model._replace(inertia=jnp.diag(jnp.asarray([7.0, 8.0, 9.0], jnp.float32))),
+        arms=base.arms._replace(D=base.arms.D.at[1].set(jnp.diag(jnp.asarray([9.0, 12.0, 15.0, 8.0, 10.0, 12.0])))))
+    objective = []
+    for params in (base, aniso):
+        traced = kernel.metrics(scenario.config, params, gains, keys, w, 120)
+        const = kernel.metrics(scenario.config, kernel.Const(params, w), gains, keys, n_steps=120)
+        _close(const, traced, 1e-4)
+        objective.append(np.asarray(const.objective))
+    assert not np.allclose(*objective, rtol=1e-3)  # the anisotropy changes the run
+
+
 def test_unsupported_configurations_are_refused(scenario):
     params = rollout.cast(scenario.params)
     full = params.arms.M.at[0, 0, 1].set(0.1)
@@ -101,8 +121,8 @@ def test_other_models_match_reference(scenario):
 def test_pallas_gradient_matches_finite_differences(scenario):
     """Reverse mode through the Pallas kernel (its custom VJP) against central differences of
     its own forward pass, float64, on a GPU: per-sample gains, four noise holds in segments,
-    the last one short. Not yet run (on the H100 the gradient was checked against
-    the reference gradient in float32 instead: `benchmarks/throughput.py --check`)."""
+    the last one short. Passed on an H100 (25 s); `benchmarks/throughput.py --check` compares
+    the float32 gradient there with the reference path's."""
     with jax.enable_x64(True):
         params = rollout.cast(scenario.params)
         w = loss.default_weights(scenario)
