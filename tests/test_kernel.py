@@ -72,6 +72,34 @@ def test_pallas_kernel_and_constants_match_xla_path(scenario):
     assert kernel.Const(params, w) != kernel.Const(params, w * 2)
 
 
+def _final_plant(cfg, params, gains, keys, n, w):
+    """The reference path's plant (pos, quat, twist) (B, 13) after `n` guarded steps."""
+    cfg = dataclasses.replace(cfg, impl="reference")
+
+    def one(g, k):
+        c = (rollout.init(params), loss.zeros(params.gravity.dtype))
+        s = jax.lax.scan(lambda c, _: (loss.guarded_step(cfg, params, g, w, k, c), None), c, None, length=n)[0][0]
+        return jnp.concatenate([s.plant.pos, s.plant.quat, s.plant.twist])
+
+    return np.asarray(jax.jit(jax.vmap(one))(gains, keys))
+
+
+def test_fast_path_trajectory_matches_reference(scenario):
+    """The object's state after 400 steps (0.4 s: contact made, the first pass under way), scene
+    compiled in, noise on: position, orientation and twist of every sample equal the reference
+    path's to float32 rounding, and the object has really moved."""
+    gains, keys = _batch(scenario, 4, seed=5)
+    params = rollout.cast(scenario.params)
+    w = loss.default_weights(scenario)
+    const = kernel.Const(params, w)
+    g = tuple(tuple(x[:, j] for j in range(6)) for x in gains)
+    s = kernel.rollout_state(scenario.config, const.p, g, keys, kernel.init(params, (4,)), 400)
+    fast = np.concatenate([np.stack(s.pos, -1), np.stack(s.quat, -1), np.stack(s.twist, -1)], -1)
+    ref = _final_plant(scenario.config, params, gains, keys, 400, w)
+    np.testing.assert_allclose(fast, ref, atol=2e-5)
+    assert np.abs(ref[:, :3] - np.asarray(params.init.pos)).max() > 1e-3
+
+
 def test_constants_fold_isotropy_only_where_it_holds(scenario):
     """`Const` drops R diag(d) R^T and w x (J w) where the scene's arms and bodies are isotropic
     (the paper's scene); with an anisotropic inertia and arm damping, and with a grasp rotated
