@@ -102,8 +102,8 @@ def test_fast_path_trajectory_matches_reference(scenario):
 
 def test_constants_fold_isotropy_only_where_it_holds(scenario):
     """`Const` drops R diag(d) R^T and w x (J w) where the scene's arms and bodies are isotropic
-    (the paper's scene); with an anisotropic inertia and arm damping, and with a grasp rotated
-    about another axis, the compiled-in step still equals the traced-parameter step."""
+    (the paper's scene); there, and with an anisotropic inertia (off-diagonal terms in the plant's)
+    and one arm's anisotropic damping, the compiled-in step equals the traced-parameter step."""
     gains, keys = _batch(scenario, 3, seed=3)
     base = rollout.cast(scenario.params)
     w = loss.default_weights(scenario)
