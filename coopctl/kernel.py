@@ -179,26 +179,23 @@ def _iso_m(a):
     return _iso([a[i][i] for i in range(3)]) if off else None
 
 
-def _diag(c):
-    return tuple(tuple(c if i == j else 0.0 for j in range(3)) for i in range(3))
+def _diag(d):
+    """diag(d) for d (3), known zeros off the diagonal."""
+    return tuple(tuple(d[i] if i == j else 0.0 for j in range(3)) for i in range(3))
 
 
 def _rmrt(rot, a):
     """R A R^T; c I when A is known to be c I (an isotropic body costs nothing)."""
     c = _iso_m(a)
     if c is not None:
-        return _diag(c)
+        return _diag((c, c, c))
     rot = rot()
     return _mm(_mm(rot, a), _mt(rot))
 
 
 def _rdr(rot, d):
     """R diag(d) R^T (`rot` a thunk: never built for an isotropic d)."""
-    c = _iso(d)
-    if c is not None:
-        return _diag(c)
-    rot = rot()
-    return tuple(tuple(_sum(*(_m(_m(rot[i][k], d[k]), rot[j][k]) for k in range(3))) for j in range(3)) for i in range(3))
+    return _rmrt(rot, _diag(d))
 
 
 def _gyro(w, jw):
@@ -233,7 +230,7 @@ def _gram_solve(r, h1, h2):
     sks = [_skew(ri) for ri in r]
     s = functools.reduce(_madd, sks)
     ss = functools.reduce(_madd, [_mm(k, k) for k in sks])
-    eye = tuple(tuple(n if i == j else 0.0 for j in range(3)) for i in range(3))
+    eye = _diag((n, n, n))
     neg_s = tuple(tuple(_s(0.0, x) for x in row) for row in s)
     return _solve6(eye, neg_s, s, _msub(eye, ss), h1, h2)
 
@@ -396,7 +393,7 @@ def step(cfg: rollout.Config, p, gains, s: State, held, skip: int = 0):
     pl = p["plant"]
     w = nu[3:]
     jw = _rmrt(lambda: _matrix(q), pl["inertia"])
-    a11 = tuple(tuple(pl["mass"] if i == j else 0.0 for j in range(3)) for i in range(3))
+    a11 = _diag((pl["mass"],) * 3)
     a12 = a21 = None
     a22 = jw
     rhs_f = _scale(pl["mass"], g)

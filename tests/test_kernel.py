@@ -72,13 +72,12 @@ def test_pallas_kernel_and_constants_match_xla_path(scenario):
     assert kernel.Const(params, w) != kernel.Const(params, w * 2)
 
 
-def _final_plant(cfg, params, gains, keys, n, w):
-    """The reference path's plant (pos, quat, twist) (B, 13) after `n` guarded steps."""
+def _final_plant(cfg, params, gains, keys, n):
+    """The reference path's plant (pos, quat, twist) (B, 13) after `n` steps (`rollout.run`)."""
     cfg = dataclasses.replace(cfg, impl="reference")
 
     def one(g, k):
-        c = (rollout.init(params), loss.zeros(params.gravity.dtype))
-        s = jax.lax.scan(lambda c, _: (loss.guarded_step(cfg, params, g, w, k, c), None), c, None, length=n)[0][0]
+        s = rollout.run(cfg, params, g, k, rollout.init(params), n, log_every=n)[0]
         return jnp.concatenate([s.plant.pos, s.plant.quat, s.plant.twist])
 
     return np.asarray(jax.jit(jax.vmap(one))(gains, keys))
@@ -95,7 +94,7 @@ def test_fast_path_trajectory_matches_reference(scenario):
     g = tuple(tuple(x[:, j] for j in range(6)) for x in gains)
     s = kernel.rollout_state(scenario.config, const.p, g, keys, kernel.init(params, (4,)), 400)
     fast = np.concatenate([np.stack(s.pos, -1), np.stack(s.quat, -1), np.stack(s.twist, -1)], -1)
-    ref = _final_plant(scenario.config, params, gains, keys, 400, w)
+    ref = _final_plant(scenario.config, params, gains, keys, 400)
     np.testing.assert_allclose(fast, ref, atol=2e-5)
     assert np.abs(ref[:, :3] - np.asarray(params.init.pos)).max() > 1e-3
 
