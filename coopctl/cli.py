@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -15,8 +15,13 @@ from rich.table import Table
 
 from coopctl.errors import ConfigError
 
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)
 console = Console()
+
+
+def _INT32(lo):
+    """A whole-number option in [lo, 2^31 - 1]: counts and seeds live in int32 on the device."""
+    return click.IntRange(min=lo, max=2**31 - 1)
 
 
 def _guard(fn):
@@ -40,6 +45,12 @@ def _guard(fn):
             err.print("[yellow]interrupted[/]: the chunks saved so far are whole; run the same command with --resume "
                       "to go on (simulate, sweep, tune, montecarlo)")
             ctx.exit(130)
+        except OSError as e:  # a file or folder the run could not use
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            where = e.filename or "coopctl"
+            err.print(f"[bold red]error:[/] {where}: [bold]file[/]: {e.strerror or e}", highlight=False)
+            ctx.exit(2)
 
     return wrapper
 
@@ -70,11 +81,20 @@ def _load(name):
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--x64", is_flag=True, help="Compute in float64 (JAX x64) instead of float32.")
 @click.option("--debug", is_flag=True, help="Show tracebacks for bad input.")
+@click.option("--max-steps", type=click.FloatRange(min=1), help="Most sample-steps a command may start [1e11].")
+@click.option("--max-memory", type=click.FloatRange(min=0, min_open=True),
+              help="Most memory a command may plan to use, GiB [half of this machine's, at most 64].")
+@click.option("--max-disk", type=click.FloatRange(min=0, min_open=True), help="Most disk a command may write, GiB [4].")
 @click.version_option(package_name="coopctl")
 @click.pass_context
-def main(ctx, x64, debug):
+def main(ctx, x64, debug, max_steps, max_memory, max_disk):
     """Simulate, tune and stress-test cooperative force/position controllers."""
-    ctx.obj = {"debug": debug}
+    from coopctl import runs
+
+    lim = runs.default_limits()
+    lim = lim._replace(**{k: v for k, v in (("sample_steps", max_steps), ("memory", max_memory and max_memory * runs.GIB),
+                                           ("disk", max_disk and max_disk * runs.GIB)) if v})
+    ctx.obj = {"debug": debug, "limits": lim}
     if x64:
         import jax
 
@@ -119,7 +139,7 @@ def _progress():
 @_backend_option
 @click.argument("scenario", default="peel_off")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds (default: the scenario's).")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Noise seed.")
+@click.option("--seed", type=_INT32(0), default=0, show_default=True, help="Noise seed.")
 @click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
 @click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="Gains TOML (default: the scenario's).")
 @click.option("--log-every", type=click.IntRange(min=1), default=1, show_default=True, help="Keep every k-th step.")
@@ -135,7 +155,7 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     import jax
     import numpy as np
 
-    from coopctl import files, gainfile, metrics, plots as figs, rollout, scenario as scn
+    from coopctl import files, gainfile, metrics, plots as figs, rollout, runs
 
     sc = _load(scenario)
     gains = gainfile.load_gains(gains_file) if gains_file else None
@@ -145,91 +165,110 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     out = Path(out or Path("runs") / sc.name / "run.npz")
     plots = None if no_plots else Path(plots or out.parent)
     dt = sc.config.dt
-    t0 = time.perf_counter()
-    chunks = out.with_name(out.name + ".chunks")
-    meta = {"scenario": sc.source, "scenario_sha256": files.sha256(sc.source), "backend": sc.config.backend,
-            "gains": None if gains is None else [np.asarray(g).tolist() for g in gains], "seed": seed, "steps": n,
-            "noise": not no_noise, "log_every": log_every, "chunk_steps": chunk_steps, "dtype": str(rollout.float_dtype())}
-    start = _simulate_resume(chunks, meta, sc, resume)
-    with _progress() as bar:
-        task = bar.add_task(f"simulate {sc.name}", total=n, info="compiling" if start is None else "resuming")
-        if start is not None:
-            bar.update(task, completed=start[0])
+    row = rollout.row_bytes(sc, log_every)
+    rows = n // log_every
+    est = runs.check_work(_limits(), "simulate", sample_steps=n, memory=3 * rows * row + 2e8, disk=rows * row)
+    inputs = runs.scenario_files(sc) | {"gains": gains_file}
+    g_used = gains if gains is not None else sc.gains
+    ident = runs.identity("simulate", inputs=inputs, arrays={"gains": list(g_used)},
+                          settings={"backend": sc.config.backend, "seed": seed, "steps": n, "noise": not no_noise,
+                                    "log_every": log_every, "chunk_steps": chunk_steps})
+    targets = _existing(plots, ("fig*.png", "overview.png", "summary.json")) if plots else []
+    if rows * row > runs.GIB:
+        err.print(f"[yellow]note[/]: this run needs {est}")
+    with runs.file_run(out, "simulate", ident, inputs, resume=resume, targets=targets) as run:
+        start = _simulate_resume(run, sc) if resume else None
+        t0 = time.perf_counter()
+        with _progress() as bar:
+            task = bar.add_task(f"simulate {sc.name}", total=n, info="compiling" if start is None else "resuming")
+            if start is not None:
+                bar.update(task, completed=start[0])
+            count = [0 if start is None else len(start[2])]
 
-        def report(done, total):
-            bar.update(task, completed=done, info=f"t = {done * dt:.1f} / {total * dt:.1f} s")
+            def report(done, total):
+                bar.update(task, completed=done, info=f"t = {done * dt:.1f} / {total * dt:.1f} s")
 
-        def save(done, state, part):
-            k = len(list(chunks.glob("chunk_*.npz")))
-            arrays = {f"log_{f}": np.asarray(v) for f, v in part._asdict().items()}
-            arrays |= {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
-            files.save_npz(chunks / f"chunk_{k:05d}.npz", arrays | {"done": np.asarray(done)})
+            def save(done, state, part):
+                arrays = {f"log_{f}": np.asarray(v) for f, v in part._asdict().items()}
+                arrays |= {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state))}
+                run.save(f"chunk_{count[0]:05d}", arrays | {"done": np.asarray(done)})
+                count[0] += 1
 
-        traj = rollout.simulate(
-            sc, gains, jax.random.key(seed), duration=duration, noise=not no_noise,
-            log_every=log_every, progress=report, chunk_steps=chunk_steps, on_chunk=save, resume=start,
-        )
-    wall = time.perf_counter() - t0
-    files.save_npz(out, traj._asdict())
-    shutil.rmtree(chunks, ignore_errors=True)
-    summ = metrics.summary(traj, sc.params.plan.selection, float(sc.params.plan.pos[1]))
-    table = Table(title=f"{sc.name}: {n * dt:g} s, seed {seed}, noise {'off' if no_noise else 'on'}")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    table.add_column("unit")
-    for k, v in summ.items():
-        u, scale = metrics.unit(k)
-        table.add_row(k, f"{v * scale:.4g}" if isinstance(v, float) else str(v), u)
-    console.print(table)
-    written = [out]
-    if plots is not None:
-        written += figs.figures(traj, float(sc.params.plan.pos[1]), plots)
-        files.save_json(plots / "summary.json", {"provenance": files.provenance(sc), "scenario": sc.source, "seed": seed, "noise": not no_noise,
-                                                 "gains": {f: np.asarray(v).tolist() for f, v in zip("MDK", gains if gains is not None else sc.gains)},
-                                                 "duration": n * dt, "metrics": summ})
-        written.append(plots / "summary.json")
+            traj = rollout.simulate(
+                sc, gains, jax.random.key(seed), duration=duration, noise=not no_noise,
+                log_every=log_every, progress=report, chunk_steps=chunk_steps, on_chunk=save, resume=start,
+            )
+        wall = time.perf_counter() - t0
+        files.save_npz(out, traj._asdict())
+        run.clear()
+        summ = metrics.summary(traj, sc.params.plan.selection, float(sc.params.plan.pos[1]))
+        div = metrics.divergence(traj, sc.params.init.pos)
+        summ |= div
+        table = Table(title=f"{sc.name}: {n * dt:g} s, seed {seed}, noise {'off' if no_noise else 'on'}")
+        table.add_column("metric")
+        table.add_column("value", justify="right")
+        table.add_column("unit")
+        for k, v in summ.items():
+            u, scale = metrics.unit(k)
+            table.add_row(k, f"{v * scale:.4g}" if isinstance(v, float) else str(v), u)
+        console.print(table)
+        written = [out]
+        if plots is not None:
+            written += figs.figures(traj, float(sc.params.plan.pos[1]), plots)
+            files.save_json(plots / "summary.json", {
+                "provenance": files.provenance(sc), "run": {"identity": ident, "inputs": run.inputs},
+                "scenario": str(Path(sc.source).resolve()), "seed": seed, "noise": not no_noise,
+                "gains": {f: np.asarray(v).tolist() for f, v in zip("MDK", g_used)}, "duration": n * dt, "metrics": summ})
+            written.append(plots / "summary.json")
     err.print(f"{n:,} steps in {wall:.1f} s; wrote {out}" + (f" and {len(written) - 1} files in {plots}/" if plots else ""))
-    if not summ["finite"]:
-        err.print("[bold yellow]warning:[/] the run diverged (non-finite values in the trajectory)")
+    if div["diverged"]:
+        why = "non-finite values" if div["nonfinite"] else (f"the object went past {_bounds()}")
+        err.print(f"[bold yellow]warning:[/] the run diverged at t = {div['diverged_at']:g} s ({why}); its metrics are "
+                  "not meaningful")
         sys.exit(1)
 
 
-def _simulate_resume(chunks: Path, meta: dict, sc, resume: bool):
-    """Start a chunked simulate: clear old chunks, or (resume) check them and return
-    (steps done, state, log parts) to go on from; None to start afresh."""
-    import json
+def _bounds() -> str:
+    from coopctl import loss
 
+    return f"the documented bounds ({loss.BOUND_POS:g} m from its start, or {loss.BOUND_SPEED:g} m/s or rad/s)"
+
+
+def _limits():
+    return click.get_current_context().find_root().obj["limits"]
+
+
+def _existing(folder, patterns) -> list:
+    """The files in `folder` that a command would write over (names matching `patterns`)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted({p for pat in patterns for p in folder.glob(pat)})
+
+
+def _simulate_resume(run, sc):
+    """(steps done, state, log parts) from the chunks a killed simulate left, or None to start afresh."""
     import jax
-    import numpy as np
 
-    from coopctl import files, rollout
+    from coopctl import rollout
 
-    if not resume:
-        shutil.rmtree(chunks, ignore_errors=True)
-        files.save_json(chunks / "meta.json", meta)
-        return None
-    try:
-        old = json.loads((chunks / "meta.json").read_text())
-    except (OSError, ValueError):
-        raise ConfigError([(str(chunks), "--resume", "no chunks of an interrupted run beside --out")]) from None
-    meta = json.loads(json.dumps(meta))  # as it reads back
-    if old != meta:
-        diff = sorted(k for k in meta if old.get(k) != meta[k])
-        raise ConfigError([(str(chunks / "meta.json"), "--resume", f"the interrupted run differs from this one in {diff}")])
-    for f in chunks.glob(".*.tmp"):
-        f.unlink()
-    paths = sorted(chunks.glob("chunk_*.npz"))
-    if not paths:
-        return None
     treedef = jax.tree.structure(rollout.init(rollout.cast(sc.params)))
-    parts = []
-    for p in paths:
-        with np.load(p) as z:
-            parts.append(rollout.Log(*(jax.numpy.asarray(z[f"log_{f}"]) for f in rollout.Log._fields)))
-    with np.load(paths[-1]) as z:  # the state after the last saved chunk
-        done = int(z["done"])
-        leaves = [jax.numpy.asarray(z[f"state_{i}"]) for i in range(treedef.num_leaves)]
-    return done, jax.tree.unflatten(treedef, leaves), parts
+    keys = [f"log_{f}" for f in rollout.Log._fields] + [f"state_{i}" for i in range(treedef.num_leaves)] + ["done"]
+    parts, last, k = [], None, 0
+    while (z := run.load(f"chunk_{k:05d}", keys)) is not None:
+        parts.append(rollout.Log(*(jax.numpy.asarray(z[f"log_{f}"]) for f in rollout.Log._fields)))
+        last = z
+        k += 1
+    while (run.state / f"chunk_{k:05d}.npz").is_file():  # chunks after a damaged one
+        run.discard(f"chunk_{k:05d}")
+        k += 1
+    for name in run.damaged:
+        err.print(f"[yellow]note[/]: {run.state / name} was damaged; recomputing from there")
+    if last is None:
+        err.print("[yellow]note[/]: no saved chunks of this run; starting from the beginning")
+        return None
+    leaves = [jax.numpy.asarray(last[f"state_{i}"]) for i in range(treedef.num_leaves)]
+    return int(last["done"]), jax.tree.unflatten(treedef, leaves), parts
 
 
 def _weights(w):
@@ -256,18 +295,18 @@ def _write_csv(path, header, rows):
 @_backend_option
 @click.argument("scenario", default="peel_off")
 @click.option("--grid", "grid_spec", help="Grid: 'D.y=50:400:8:log,K.y=100:400:8' (lo:hi:points[:log|lin]).")
-@click.option("--random", "n_random", type=int, help="N random gain sets over the --range boxes.")
-@click.option("--lhs", "n_lhs", type=int, help="N Latin-hypercube gain sets over the --range boxes.")
+@click.option("--random", "n_random", type=_INT32(1), help="N random gain sets over the --range boxes.")
+@click.option("--lhs", "n_lhs", type=_INT32(1), help="N Latin-hypercube gain sets over the --range boxes.")
 @click.option("--range", "range_specs", multiple=True,
               help="For --random/--lhs: 'D.x=30:300:log' (lo:hi[:log|lin]); default every acting gain over [x/3, 3x], log.")
 @click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Gains TOML for the gains not swept.")
-@click.option("--seeds", type=click.IntRange(min=1), default=4, show_default=True, help="Noise seeds per gain set (shared).")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the design and the noise.")
+@click.option("--seeds", type=_INT32(1), default=4, show_default=True, help="Noise seeds per gain set (shared).")
+@click.option("--seed", type=_INT32(0), default=0, show_default=True, help="Seed of the design and the noise.")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds (default: the scenario's).")
 @click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
 @click.option("--w-motion", type=click.FloatRange(min=0), default=1e3, show_default=True, help="Motion-error weight, N/m.")
 @click.option("--alpha", type=click.FloatRange(min=0, max=1, min_open=True), default=0.1, show_default=True, help="CVaR level.")
-@click.option("--chunk", type=click.IntRange(min=1), default=256, show_default=True, help="Gain sets per batch.")
+@click.option("--chunk", type=_INT32(1), default=256, show_default=True, help="Gain sets per batch.")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/sweep].")
 @click.option("--resume", is_flag=True, help="Reuse the finished chunks in --out.")
 @_guard
@@ -275,9 +314,8 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
           w_motion, alpha, chunk, out, resume):
     """Run many target-impedance gain sets at once and rank them by the tuning objective."""
     import jax
-    import numpy as np
 
-    from coopctl import files, gainfile, hic, loss, plots as figs, rollout, scenario as scn, sweep as sw
+    from coopctl import gainfile, loss, rollout, runs, sweep as sw
 
     modes = [(m, v) for m, v in (("grid", grid_spec), ("random", n_random), ("lhs", n_lhs)) if v is not None]
     if len(modes) != 1:
@@ -289,40 +327,56 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
         if range_specs:
             raise ConfigError([("sweep", "--range", "goes with --random or --lhs; a grid carries its own ranges")])
         ranges = sw.parse(grid_spec, "--grid", grid=True)
-        gain_sets = sw.design(base, ranges, "grid")
     else:
         if arg < 1:
             raise ConfigError([(f"--{mode}", f"--{mode}", f"expected a positive number of gain sets, got {arg}")])
         ranges = (sw.parse(",".join(range_specs), "--range", grid=False) if range_specs
                   else sw.default_ranges(base, sc.params.plan.selection))
-        gain_sets = sw.design(base, ranges, mode, arg, seed)
     n = rollout.n_steps_of(sc, duration)
     out = Path(out or Path("runs") / sc.name / "sweep")
-    keys = jax.random.split(jax.random.key(seed), seeds)
-    b = len(gain_sets)
+    b = sw.size(ranges, mode, arg)
     chunk = min(chunk, b)
+    est = runs.check_work(_limits(), "sweep", sample_steps=b * seeds * n,
+                          memory=b * 400 + chunk * seeds * 20_000 + 2e8, disk=b * 500)
+    gain_sets = sw.design(base, ranges, mode, arg, seed)
+    keys = jax.random.split(jax.random.key(seed), seeds)
     n_chunks = -(-b // chunk)
-    err.print(f"{b:,} gain sets x {seeds} seeds x {n:,} steps = {b * seeds * n:,.0f} sample-steps in {n_chunks} chunk(s)")
+    inputs = runs.scenario_files(sc) | {"init": init_file}
+    ident = runs.identity("sweep", inputs=inputs, arrays={"gain_sets": gain_sets},
+                          settings={"backend": sc.config.backend, "mode": mode, "ranges": [r._asdict() for r in ranges],
+                                    "seeds": seeds, "seed": seed, "steps": n, "noise": not no_noise,
+                                    "w_motion": w_motion, "alpha": alpha, "chunk": chunk})
+    targets = ["results.csv", "best_gains.toml", "summary.json", "objective_vs_gains.png", "heatmap.png"]
+    err.print(f"{b:,} gain sets x {seeds} seeds x {n:,} steps in {n_chunks} chunk(s): {est}")
     parts = []
-    with _progress() as bar:
+    with runs.folder_run(out, "sweep", ident, inputs, resume=resume, targets=targets) as run, _progress() as bar:
         task = bar.add_task("sweep", total=b, info="compiling")
         for c in range(n_chunks):
             sl = gain_sets[c * chunk:(c + 1) * chunk]
-            path = out / "chunks" / f"chunk_{c:05d}.npz"
-            if resume and path.is_file():
-                with np.load(path) as z:
-                    if (z["gains"].shape == sl.shape and np.array_equal(z["gains"], sl)
-                            and all(f in z.files for f in loss.Metrics._fields)):
-                        parts.append(loss.Metrics(*(z[f] for f in loss.Metrics._fields)))
-                        bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks} (resumed)")
-                        continue
-            pad = np.concatenate([sl, np.repeat(sl[-1:], chunk - len(sl), 0)])  # one compiled shape
-            m = loss.metrics(sc, hic.Gains(*np.moveaxis(pad, 1, 0)), keys, duration=duration,
-                             weights=_weights(w_motion), noise=not no_noise, fast=True)
-            m = loss.Metrics(*(np.asarray(x)[: len(sl)] for x in m))
-            files.save_npz(path, {"gains": sl, **m._asdict()})
+            z = run.load(f"chunk_{c:05d}", loss.Metrics._fields) if resume else None
+            if z is not None:
+                parts.append(loss.Metrics(*(z[f] for f in loss.Metrics._fields)))
+                bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks} (resumed)")
+                continue
+            m = sw.evaluate(sc, sl, keys, chunk, duration=duration, weights=w_motion, noise=not no_noise)
+            run.save(f"chunk_{c:05d}", m._asdict())
             parts.append(m)
             bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks}")
+        _note_damaged(run)
+        _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_noise, w_motion, alpha, chunk, run)
+
+
+def _note_damaged(run):
+    for name in run.damaged:
+        err.print(f"[yellow]note[/]: {run.state / name} was damaged or not this run's; recomputed")
+
+
+def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_noise, w_motion, alpha, chunk, run):
+    import numpy as np
+
+    from coopctl import files, gainfile, hic, loss, plots as figs, sweep as sw
+
+    b = len(gain_sets)
     m = loss.Metrics(*(np.concatenate(x) for x in zip(*parts)))
     stats = sw.rows(m, alpha)
     stable = hic.stability(hic.Gains(*np.moveaxis(gain_sets, 1, 0)), sc.params.plan.selection, sc.config.dt)
@@ -332,8 +386,9 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     written = [out / "results.csv"]
     written += figs.sweep_figures(gain_sets, [r.objective_mean for r in stats], ranges, out, grid=mode == "grid")
     n_div = sum(r.diverged > 0 for r in stats)
-    summary = {"scenario": sc.source, "mode": mode, "gain_sets": b, "seeds": seeds, "seed": seed,
-               "duration": n * sc.config.dt, "noise": not no_noise, "w_motion": w_motion, "alpha": alpha,
+    summary = {"scenario": str(Path(sc.source).resolve()), "mode": mode, "gain_sets": b, "seeds": seeds, "seed": seed,
+               "duration": n * sc.config.dt, "steps": n, "noise": not no_noise, "w_motion": w_motion, "alpha": alpha,
+               "chunk": chunk, "backend": sc.config.backend, "run": {"identity": run.identity, "inputs": run.inputs},
                "ranges": [r._asdict() for r in ranges], "diverged_gain_sets": n_div, "best_index": i_best,
                "faults": _faults(m),
                "not_hurwitz_gain_sets": int(np.sum(~np.asarray(stable.hurwitz))),
@@ -376,14 +431,14 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
 @click.option("--steps", type=click.IntRange(min=1), help="Optimiser steps [100].")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam step on log-gains [0.05].")
 @click.option("--clip", type=click.FloatRange(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
-@click.option("--seeds", type=click.IntRange(min=1), help="Training seeds [16].")
-@click.option("--eval-seeds", type=click.IntRange(min=1), help="Fresh seeds for the final check [64].")
+@click.option("--seeds", type=_INT32(1), help="Training seeds [16].")
+@click.option("--eval-seeds", type=_INT32(1), help="Fresh seeds for the final check [64].")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds [20].")
 @click.option("--grad", type=click.Choice(["reverse", "forward", "truncated"]), help="Gradient mode [reverse].")
 @click.option("--window", type=click.IntRange(min=1), help="Truncated mode: steps between gradient stops [1000].")
 @click.option("--alpha", type=click.FloatRange(min=0, max=1, max_open=True), help="CVaR level (0: the mean) [0].")
 @click.option("--w-motion", type=click.FloatRange(min=0), help="Motion-error weight, N/m [1000].")
-@click.option("--seed", type=click.IntRange(min=0), help="Seed of the training seeds [0].")
+@click.option("--seed", type=_INT32(0), help="Seed of the training seeds [0].")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), help="Steps between checkpoints [5].")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/tune].")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in --out.")
@@ -392,9 +447,8 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
          w_motion, seed, checkpoint_every, out, resume):
     """Tune M_t, D_t, K_t by gradient descent (optax Adam) on the force-tracking objective."""
     import jax
-    import numpy as np
 
-    from coopctl import files, gainfile, loss, plots as figs, rollout, scenario as scn, tune as tn
+    from coopctl import gainfile, rollout, runs, tune as tn
 
     opts = tn.recipe_defaults()
     if recipe:
@@ -419,27 +473,44 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     theta0 = tn.encode(rollout.cast(start_gains), sel)
     opt = tn.optimizer(opts["lr"], opts["clip"])
     free = ("steps", "eval_seeds", "checkpoint_every")  # may change between a run and its resume
-    meta = {k: (v if not isinstance(v, list) else tuple(v)) for k, v in opts.items() if k not in free} | {
-        "init": repr(np.stack(start_gains).tolist()), "scenario_file": sc.source}
-    ckpt = out / "checkpoint.npz"
-    theta, opt_state, history, start = theta0, None, [], 0
-    if resume:
-        if not ckpt.is_file():
-            raise ConfigError([(str(ckpt), "--resume", "no checkpoint to resume from")])
-        start, theta, opt_state, history = tn.load_checkpoint(ckpt, theta0, opt, meta)
-        err.print(f"resuming at step {start} of {opts['steps']}")
-    every = opts["checkpoint_every"]
     total = opts["steps"]
-    with _progress() as bar:
-        task = bar.add_task(f"tune ({opts['grad']})", total=total, completed=start, info="compiling")
+    grad_cost = 3 * opts["seeds"] * n
+    runs.check_work(_limits(), "tune", sample_steps=grad_cost * total + 4 * (opts["seeds"] + opts["eval_seeds"]) * n,
+                    memory=opts["seeds"] * (n ** 0.5) * 20_000 + 2e8, disk=1e6)
+    inputs = runs.scenario_files(sc) | {"init": init_file, "recipe": recipe}
+    ident = runs.identity("tune", inputs=inputs, arrays={"start_gains": list(start_gains)},
+                          settings={k: v for k, v in opts.items() if k not in free} | {"backend": sc.config.backend})
+    targets = ["gains.toml", "history.csv", "report.json", "loss.png", "force_before_after.png"]
+    with runs.folder_run(out, "tune", ident, inputs, resume=resume, targets=targets) as run:
+        theta, opt_state, history, start = theta0, None, [], 0
+        if resume:
+            z = run.load("checkpoint")
+            if z is None:
+                what = f"{run.state / 'checkpoint.npz'} is damaged" if run.damaged else "no checkpoint was saved"
+                raise ConfigError([(str(out), "--resume", f"{what}; run without --resume to start afresh")])
+            start, theta, opt_state, history = tn.from_checkpoint(z, theta0, opt)
+            err.print(f"resuming at step {start} of {total}")
+        every = opts["checkpoint_every"]
+        with _progress() as bar:
+            task = bar.add_task(f"tune ({opts['grad']})", total=total, completed=start, info="compiling")
 
-        def report(rec, th, st):
-            history.append(rec)
-            bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  |g| = {rec.grad_norm:.3g}")
-            if (rec.step + 1) % every == 0 or rec.step + 1 == total:
-                tn.save_checkpoint(ckpt, rec.step + 1, th, st, history, meta)
+            def report(rec, th, st):
+                history.append(rec)
+                bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  |g| = {rec.grad_norm:.3g}")
+                if (rec.step + 1) % every == 0 or rec.step + 1 == total:
+                    run.save("checkpoint", tn.checkpoint_arrays(rec.step + 1, th, st, history))
 
-        theta, opt_state, _ = tn.run(problem, theta, total, opt, opt_state=opt_state, start=start, callback=report)
+            theta, opt_state, _ = tn.run(problem, theta, total, opt, opt_state=opt_state, start=start, callback=report)
+        _tune_finish(sc, out, opts, theta, theta0, keys, fresh, weights, history, run)
+
+
+def _tune_finish(sc, out, opts, theta, theta0, keys, fresh, weights, history, run):
+    import jax
+    import numpy as np
+
+    from coopctl import files, gainfile, loss, plots as figs, rollout, tune as tn
+
+    sel, total = sc.params.plan.selection, opts["steps"]
     tuned = jax.tree.map(np.asarray, tn.decode(theta, sel, rollout.cast(sc.gains)))
     err.print("evaluating on the training seeds and on fresh ones")
     ev = lambda g, k: float(loss.objective(sc, g, k, duration=opts["duration"], weights=weights, alpha=opts["alpha"] or None))
@@ -459,7 +530,8 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
                                                          "objective_fresh": report_["fresh_after"]})
     _write_csv(out / "history.csv", ["step", "loss", "grad_norm", *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]],
                [[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history])
-    files.save_json(out / "report.json", report_ | {"provenance": files.provenance(sc)})
+    files.save_json(out / "report.json", report_ | {"provenance": files.provenance(sc),
+                                                    "run": {"identity": run.identity, "inputs": run.inputs}})
     before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
     after = rollout.simulate(sc, tuned, fresh[0], duration=opts["duration"])
     figs.tuning_figures(history, before, after, out)
@@ -505,10 +577,10 @@ def _gain_sets(files_):
 @_backend_option
 @click.argument("scenario", required=False)
 @click.option("--study", "study_file", required=True, type=click.Path(dir_okay=False), help="Study TOML (see tuning/).")
-@click.option("--samples", type=click.IntRange(min=1), help="Samples (default: the study's).")
+@click.option("--samples", type=_INT32(1), help="Samples (default: the study's).")
 @click.option("--gains", "gains_files", multiple=True, type=click.Path(dir_okay=False),
               help="Gains TOML; repeat to compare gain sets on the same samples (default: the scenario's).")
-@click.option("--chunk", type=click.IntRange(min=1), help="Samples per batch (default: the study's); each chunk is saved.")
+@click.option("--chunk", type=_INT32(1), help="Samples per batch (default: the study's); each chunk is saved.")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/montecarlo].")
 @click.option("--resume", is_flag=True, help="Keep the finished chunks in --out and run the rest.")
 @click.option("--worst", type=click.IntRange(min=0), default=0, show_default=True,
@@ -521,13 +593,10 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                process_id):
     """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
     _distributed(coordinator, num_processes, process_id)
-    import dataclasses
-    import json
-
     import jax
     import numpy as np
 
-    from coopctl import files, hic, loss, montecarlo as mc, plots as figs, rollout, scenario as scn, study
+    from coopctl import hic, loss, montecarlo as mc, rollout, runs, study
 
     sc = _load(scenario or study.scenario_of(study_file))
     st = study.load(study_file, sc.n_arms)
@@ -544,47 +613,40 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in sets]) for f in hic.Gains._fields))
     lead = jax.process_index() == 0
     out = Path(out or Path("runs") / sc.name / "montecarlo")
-    meta = {"study": {k: v for k, v in st._asdict().items() if k not in ("source",)}, "study_file": files.sha256(study_file),
-            "scenario": sc.source, "scenario_file": files.sha256(sc.source), "gains": {l: np.stack(g).tolist() for l, g in sets},
-            "dtype": str(rollout.float_dtype())}
-    meta = json.loads(json.dumps(meta, default=list))
     n, c = st.samples, min(st.chunk, st.samples)
     n_chunks = -(-n // c)
-    chunks = out / "chunks"
-    if resume:
-        try:
-            old = json.loads((out / "meta.json").read_text())
-        except (OSError, ValueError):
-            raise ConfigError([(str(out / "meta.json"), "--resume", "no readable study in --out to resume")]) from None
-        if old != meta:
-            diff = sorted(k for k in meta if old.get(k) != meta[k])
-            raise ConfigError([(str(out / "meta.json"), "--resume", f"the study in --out differs from this one in {diff}")])
-    elif lead:
-        for f in chunks.glob("chunk_*.npz") if chunks.is_dir() else ():
-            f.unlink()
-        files.save_json(out / "meta.json", meta)
-    if lead:  # temporary files of a killed run
-        for f in chunks.glob(".chunk_*.tmp") if chunks.is_dir() else ():
-            f.unlink()
+    est = runs.check_work(_limits(), "montecarlo", sample_steps=n * len(sets) * steps,
+                          memory=n * (len(sets) * 60 + 8 * st_columns(st, sc)) + c * len(sets) * 20_000 + 2e8,
+                          disk=n * (len(sets) * 150 + 25 * st_columns(st, sc)))
+    inputs = runs.scenario_files(sc) | {"study": study_file} | {f"gains {l}": f for (l, _), f in zip(sets, gains_files)}
+    ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
+                          settings={"backend": sc.config.backend, "labels": labels, "samples": n, "chunk": c,
+                                    "steps": steps, "worst": worst})
+    targets = ["samples.csv", "summary.json", "metrics.png", "sensitivity.png"]
+    run = runs.folder_run(out, "montecarlo", ident, inputs, resume=resume, targets=targets) if lead else None
     if lead:
         err.print(f"{n:,} samples x {len(sets)} gain set(s) x {steps:,} steps in {n_chunks} chunk(s) of {c}, "
-                  f"on {jax.device_count()} device(s), {jax.process_count()} process(es)")
+                  f"on {jax.device_count()} device(s), {jax.process_count()} process(es): {est}")
     t0 = time.perf_counter()
-    with (_progress() if lead else _Quiet()) as bar:
+    with (run or contextlib.nullcontext()), (_progress() if lead else _Quiet()) as bar:
         task = bar.add_task("montecarlo", total=n, info="compiling")
-        todo = []
         vals, mets = [None] * n_chunks, [None] * n_chunks
+        keys = ["index", *(f"v_{d.name}" for d in st.draws), *(f"m_{f}" for f in loss.Metrics._fields)]
+        have = np.zeros(n_chunks, bool)
         for k in range(n_chunks):
-            idx = np.arange(k * c, min(n, (k + 1) * c))
-            path = chunks / f"chunk_{k:05d}.npz"
-            if resume and path.is_file():
-                with np.load(path) as z:
-                    if np.array_equal(z["index"], idx) and all(f"m_{f}" in z.files for f in loss.Metrics._fields):
-                        vals[k] = {d.name: z[f"v_{d.name}"] for d in st.draws}
-                        mets[k] = loss.Metrics(*(z[f"m_{f}"] for f in loss.Metrics._fields))
-                        bar.update(task, advance=len(idx), info="resumed")
-                        continue
-            todo.append((k, idx))
+            z = run.load(f"chunk_{k:05d}", keys) if (lead and resume) else None
+            if z is not None and np.array_equal(z["index"], np.arange(k * c, min(n, (k + 1) * c))):
+                vals[k] = {d.name: z[f"v_{d.name}"] for d in st.draws}
+                mets[k] = loss.Metrics(*(z[f"m_{f}"] for f in loss.Metrics._fields))
+                have[k] = True
+                bar.update(task, advance=len(z["index"]), info="resumed")
+        if jax.process_count() > 1:  # every process runs the same blocks: the lead's view of what is saved
+            from jax.experimental import multihost_utils
+
+            have = np.asarray(multihost_utils.broadcast_one_to_all(have))
+        if lead:
+            _note_damaged(run)
+        todo = [(k, np.arange(k * c, min(n, (k + 1) * c))) for k in range(n_chunks) if not have[k]]
         group = jax.device_count()  # one chunk a device per call
         done = 0
         for start in range(0, len(todo), group):
@@ -592,15 +654,32 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             for (k, idx), (v, m) in zip(part, mc.run_blocks(sc, st._replace(chunk=c), gains, [x for _, x in part])):
                 m = loss.Metrics(*m)
                 if lead:
-                    files.save_npz(chunks / f"chunk_{k:05d}.npz", {"index": idx, **{f"v_{a}": b for a, b in v.items()},
-                                                                   **{f"m_{a}": b for a, b in m._asdict().items()}})
+                    run.save(f"chunk_{k:05d}", {"index": idx, **{f"v_{a}": b for a, b in v.items()},
+                                                **{f"m_{a}": b for a, b in m._asdict().items()}})
                 vals[k], mets[k] = v, m
                 done += len(idx)
             rate = done * steps * len(sets) / (time.perf_counter() - t0)
             bar.update(task, advance=sum(len(x) for _, x in part),
                        info=f"chunk {part[-1][0] + 1}/{n_chunks}, {rate:.3g} sample-steps/s")
-    if not lead:
-        return
+        if lead:
+            _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, run, t0)
+
+
+def st_columns(st, sc) -> int:
+    from coopctl import study
+
+    return len(study.columns(st.draws, sc.n_arms))
+
+
+def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, run, t0):
+    import dataclasses
+
+    import numpy as np
+
+    from coopctl import files, hic, loss, montecarlo as mc, plots as figs, rollout, study
+
+    labels = [x for x, _ in sets]
+    n = st.samples
     names = study.columns(st.draws, sc.n_arms)
     table = (np.concatenate([np.concatenate([v[d.name].reshape(len(v[d.name]), -1) for d in st.draws], 1) for v in vals])
              if st.draws else np.zeros((n, 0)))
@@ -608,7 +687,10 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     by = {l: loss.Metrics(*(x[:, j] for x in met)) for j, l in enumerate(labels)}
     per = {l: {"metrics": mc.metric_stats(m), "failures": mc.failures(m, st.limits)} for l, m in by.items()}
     base = labels[0]
-    summary = {"samples": n, "study": str(study_file), "scenario": sc.source, "gains": labels, "limits": st.limits,
+    summary = {"samples": n, "study": str(Path(study_file).resolve()), "scenario": str(Path(sc.source).resolve()),
+               "gains": labels, "limits": st.limits, "chunk": min(st.chunk, n), "backend": sc.config.backend,
+               "gain_values": {l: np.stack(g).tolist() for l, g in sets},
+               "run": {"identity": run.identity, "inputs": run.inputs},
                "metrics": per[base]["metrics"], "failures": per[base]["failures"],
                "gain_stability": {l: _stability(g, sc) for l, g in sets},
                "faults": _faults(by[base]),
@@ -654,83 +736,31 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
 @click.option("--sample", "index", type=click.IntRange(min=0), default=0, show_default=True,
               help="Sample (montecarlo) or gain-set (sweep) index to re-run.")
 @click.option("--rtol", type=click.FloatRange(min=0), default=1e-5, show_default=True,
-              help="Largest relative difference accepted.")
+              help="Largest relative difference accepted (beyond --atol).")
+@click.option("--atol", type=click.FloatRange(min=0), default=1e-9, show_default=True,
+              help="Absolute difference always accepted (SI units of each quantity).")
 @_guard
-def reproduce(result, index, rtol):
+def reproduce(result, index, rtol, atol):
     """Re-run one recorded sample of a montecarlo or sweep folder and check it matches (exit 1 if not)."""
-    import csv
-    import json
-
     import jax
-    import numpy as np
 
-    from coopctl import files, hic, loss, montecarlo as mc, scenario as scn, study, sweep as sw
+    from coopctl import reproduce as rp
 
-    out = Path(result)
-    out = out.parent if out.is_file() else out
-    where = str(out / "summary.json")
-    try:
-        summary = json.loads((out / "summary.json").read_text())
-    except (OSError, ValueError):
-        raise ConfigError([(where, "summary.json", "expected the folder of a montecarlo or sweep run")]) from None
-    prov = summary.get("provenance", {})
-    for key, path in (("scenario_sha256", prov.get("scenario")), ("scene_sha256", prov.get("scene"))):
-        if path and prov.get(key) and Path(path).is_file() and files.sha256(path) != prov[key]:
-            raise ConfigError([(path, key, "the file changed since the run (its SHA-256 differs from the recorded one)")])
-    sc = scn.load_scenario(summary["scenario"])
-    if prov.get("backend", "analytic") != sc.config.backend:
-        sc = scn.with_backend(sc, prov["backend"])
-
-    def read_row(path):
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
-        if index >= len(rows):
-            raise ConfigError([(str(path), "--sample", f"expected an index below {len(rows)}, got {index}")])
-        return rows[index]
-
-    if (out / "samples.csv").is_file() and "study" in summary:
-        meta = json.loads((out / "meta.json").read_text())
-        if files.sha256(summary["study"]) != meta["study_file"]:
-            raise ConfigError([(summary["study"], "study", "the study file changed since the run")])
-        st = study.load(summary["study"], sc.n_arms)
-        n, chunk = summary["samples"], min(meta["study"]["chunk"], summary["samples"])
-        st = st._replace(samples=n, chunk=chunk)
-        row = read_row(out / "samples.csv")
-        labels = summary["gains"]
-        g = hic.Gains(*(np.stack([np.asarray(meta["gains"][l], np.float64)[j] for l in labels]) for j in range(3)))
-        # The sample's whole block, as the run computed it: the same program, so the same bits.
-        start = index // chunk * chunk
-        (_, m), = mc.run_blocks(sc, st, g, [np.arange(start, min(n, start + chunk))])
-        suffix = "" if len(labels) == 1 else f"@{labels[0]}"
-        pairs = [(f, float(row[f + suffix]), float(np.asarray(getattr(m, f))[index - start, 0])) for f in loss.Metrics._fields]
-        what = f"sample {index} of the study {summary['study']}"
-    elif (out / "results.csv").is_file() and "mode" in summary:
-        row = read_row(out / "results.csv")
-        gains = np.array([float(row[n.replace(".", "_")]) for n in sw.NAMES]).reshape(3, 6)
-        keys = jax.random.split(jax.random.key(summary["seed"]), summary["seeds"])
-        m = loss.metrics(sc, hic.Gains(*(x[None] for x in gains)), keys, duration=summary["duration"],
-                         weights=summary["w_motion"], noise=summary["noise"], fast=True)
-        r = sw.rows(m, summary["alpha"])[0]
-        pairs = [(f, float(row[f]), float(getattr(r, f))) for f in sw.Row._fields]
-        what = f"gain set {index} of the sweep in {out}"
-    else:
-        raise ConfigError([(where, "summary.json", "expected a montecarlo folder (samples.csv) or a sweep folder (results.csv)")])
-    t = Table(title=f"reproduce: {what}")
-    for col in ("quantity", "recorded", "re-run", "relative difference"):
+    if rp.recorded_dtype(result) == "float64":
+        jax.config.update("jax_enable_x64", True)
+    res = rp.reproduce(result, index, rtol=rtol, atol=atol, limits=_limits())
+    t = Table(title=f"reproduce: {res.what}")
+    for col in ("quantity", "recorded", "re-run", "difference"):
         t.add_column(col, justify="right")
-    worst, same = 0.0, True
-    for name, a, b in pairs:
-        same &= (a == b) or (np.isnan(a) and np.isnan(b))
-        rel = 0.0 if a == b else abs(a - b) / max(abs(a), 1e-30)
-        worst = max(worst, rel if np.isfinite(rel) else np.inf)
-        t.add_row(name, repr(a), repr(b), f"{rel:.2e}")
+    for name, a, b in res.rows:
+        t.add_row(name, repr(a), repr(b), "0" if a == b else f"{abs(a - b):.3g}")
     console.print(t)
-    if same:
+    if res.same:
         err.print("[green]reproduced bit for bit[/]")
-    elif worst <= rtol:
-        err.print(f"[green]reproduced within rtol {rtol:g}[/] (largest relative difference {worst:.2e})")
+    elif res.ok:
+        err.print(f"[green]reproduced within atol {atol:g} + rtol {rtol:g}[/] (largest relative excess {res.worst:.2e})")
     else:
-        err.print(f"[bold red]not reproduced:[/] largest relative difference {worst:.2e} > rtol {rtol:g}")
+        err.print(f"[bold red]not reproduced:[/] largest relative difference beyond atol {res.worst:.2e} > rtol {rtol:g}")
         raise SystemExit(1)
 
 
@@ -756,25 +786,29 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
 
     import numpy as np
 
-    from coopctl import render as rd, scenario as scn
+    from coopctl import files, render as rd, runs, scenario as scn
 
     run_path = Path(run_file)
-    try:
-        with np.load(run_path) as z:
-            keys = set(z.files)
-            rows = len(z["obj_pos"]) if "obj_pos" in keys else 0
-            with_arms = "joint_pos" in keys and z["joint_pos"].size > 0
-    except (OSError, ValueError) as e:
-        raise ConfigError([(str(run_path), "RUN.npz", f"cannot be read as a run of coopctl simulate: {e}")]) from None
-    missing = [k for k in ("obj_pos", "obj_quat", "tool_pos_c") if k not in keys]
-    if missing or rows < 1:
-        raise ConfigError([(str(run_path), missing[0] if missing else "obj_pos",
-                            "expected the trajectory of coopctl simulate (obj_pos, obj_quat, tool_pos_c), with rows")])
+    shapes = files.npz_shapes(run_path, "RUN.npz")
+    want = {"obj_pos": 3, "obj_quat": 4, "tool_pos_c": 3}
+    rows = shapes.get("obj_pos", ((0,), None))[0][0] if shapes.get("obj_pos", ((),))[0] else 0
+    for k, w in want.items():
+        shape, dtype = shapes.get(k, ((), None))
+        if dtype is None or dtype.kind != "f" or shape != (rows, w) or rows < 1:
+            raise ConfigError([(str(run_path), k, f"expected the trajectory of coopctl simulate: a float array of "
+                                                  f"shape (rows, {w}) with rows >= 1, got {shape or 'none'}")])
+    jp = shapes.get("joint_pos")
+    with_arms = jp is not None and int(np.prod(jp[0])) > 0
+    if with_arms and (len(jp[0]) != 3 or jp[0][0] != rows or jp[1].kind != "f"):
+        raise ConfigError([(str(run_path), "joint_pos", f"expected a float array of shape ({rows}, arms, joints), got {jp[0]}")])
+    size = sum(int(np.prod(s)) * d.itemsize for s, d in shapes.values())
+    runs.check_work(_limits(), "render", sample_steps=rows, memory=2 * size)
     if scenario is None:
-        try:
-            scenario = json.loads((run_path.parent / "summary.json").read_text()).get("scenario", "peel_off")
-        except (OSError, ValueError):
-            scenario = "peel_off"
+        summary = run_path.parent / "summary.json"
+        doc = files.read_json(summary, "summary.json") if summary.is_file() else {}
+        scenario = doc.get("scenario", "peel_off")
+        if not isinstance(scenario, str) or not scenario:
+            raise ConfigError([(str(summary), "scenario", f"expected a scenario name or path, got {scenario!r}")])
     sc = scn.load_scenario(scenario)
     scene = str(Path(scene).resolve()) if scene else sc.scene
     if with_arms and Path(scene) != Path(sc.scene).resolve():
@@ -785,8 +819,15 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
     video = out is not None and str(out).endswith(".mp4")
     if video and not shutil.which("ffmpeg"):
         raise ConfigError([("render", "--out", "writing .mp4 needs ffmpeg on PATH; give a folder to get PNG frames")])
-    frames = Path(tempfile.mkdtemp(prefix="frames_", dir=Path(out).parent)) if video else Path(out or run_path.parent / "frames")
     every = every or max(1, -(-rows // 300))
+    if video:
+        runs.check_outputs([Path(out), Path(out).with_suffix(".png")], {"RUN.npz": run_path, "scene": scene})
+        frames = Path(tempfile.mkdtemp(prefix="frames_", dir=files.mkdir(Path(out).parent)))
+    else:
+        frames = Path(out or run_path.parent / "frames")
+        if frames.exists() and not frames.is_dir():
+            raise ConfigError([(str(frames), "--out", "is a file; expected a folder for PNG frames, or FILE.mp4")])
+        runs.check_outputs(_existing(frames, ("frame_*.png", "final.png")), {"RUN.npz": run_path, "scene": scene})
     spec = json.dumps({"run": str(run_path), "scene": scene, "object": sc.body, "out": str(frames), "every": every,
                        "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
                        "surface_quat": np.asarray(sc.params.surface_quat).tolist(),
@@ -809,9 +850,11 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
     written = json.loads(p.stdout.strip().splitlines()[-1])
     if video:
         subprocess.run(["ffmpeg", "-y", "-loglevel", "error", "-framerate", str(fps), "-i", str(frames / "frame_%05d.png"),
-                        "-pix_fmt", "yuv420p", str(out)], check=True)
-        shutil.copy(frames / "final.png", Path(out).with_suffix(".png"))
-        shutil.rmtree(frames)
+                        "-pix_fmt", "yuv420p", str(frames / "video.mp4")], check=True)
+        for src, dst in ((frames / "video.mp4", Path(out)), (frames / "final.png", Path(out).with_suffix(".png"))):
+            with files.atomic(dst) as f:
+                f.write(src.read_bytes())
+        shutil.rmtree(frames)  # the temporary folder made above
         err.print(f"wrote {out} and {Path(out).with_suffix('.png')} (with {gl})")
     else:
         err.print(f"wrote {len(written) - 1} frames and final.png in {frames}/ (with {gl})")

@@ -1,14 +1,29 @@
-"""Result files written atomically: a temporary name in the target folder, then a rename."""
+"""Result files: written atomically (a temporary name in the target folder, then a rename), each
+one recorded with its SHA-256 in its folder's manifest (`.coopctl/files.json`), and never put
+over a file that the manifest does not show coopctl wrote, unchanged since.
+
+Reads are bounded too: `read_bytes` refuses a file larger than it may be, `npz_shapes` reads an
+npz's array headers without its data.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import hashlib
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from coopctl.errors import ConfigError
+
+MARK = ".coopctl"  # the folder of coopctl's own bookkeeping inside any folder it writes to
+TMP_EXTRA = 24  # characters a temporary name adds to a file's name
+TEXT_LIMIT = 1 << 20  # the most bytes a TOML, JSON or CSV input may have
 
 
 def _umask() -> int:
@@ -17,28 +32,141 @@ def _umask() -> int:
     return mask
 
 
+def sha256(path) -> str:
+    """Hex SHA-256 of a file's bytes (read in blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def in_mark(path: Path) -> bool:
+    """Whether `path` lies inside a `.coopctl` bookkeeping folder (coopctl's by construction)."""
+    return MARK in Path(path).parts
+
+
+def _manifest(folder: Path) -> dict:
+    try:
+        doc = json.loads((folder / MARK / "files.json").read_text())
+        return doc["files"] if isinstance(doc.get("files"), dict) else {}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: Path):
+    """An exclusive lock on a folder's manifest while it is read and rewritten."""
+    (folder / MARK).mkdir(exist_ok=True)
+    with open(folder / MARK / "files.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _record(folder: Path, name: str, digest: str | None) -> None:
+    files = _manifest(folder)
+    if digest is None:
+        files.pop(name, None)
+    else:
+        files[name] = digest
+    fd, tmp = tempfile.mkstemp(prefix=".files.", suffix=".tmp", dir=folder / MARK)
+    with os.fdopen(fd, "w") as f:
+        json.dump({"written_by": "coopctl", "files": files}, f, indent=1, sort_keys=True)
+    os.replace(tmp, folder / MARK / "files.json")
+
+
+def owned(path) -> bool:
+    """Whether coopctl wrote `path` (its folder's manifest lists it) and it is unchanged since."""
+    path = Path(path)
+    if in_mark(path):
+        return path.is_file()
+    want = _manifest(path.parent).get(path.name)
+    try:
+        return want is not None and path.is_file() and not path.is_symlink() and sha256(path) == want
+    except OSError:
+        return False
+
+
+def check_target(path, field: str = "--out") -> None:
+    """Refuse, before any work, a path that coopctl could not write or must not replace."""
+    path = Path(path)
+    if len(path.name.encode()) + TMP_EXTRA > 255:
+        raise ConfigError([(str(path), field, f"the file name is too long ({len(path.name.encode())} bytes; at most "
+                                              f"{255 - TMP_EXTRA})")])
+    for parent in path.parents:
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                raise ConfigError([(str(path), field, f"{parent} is not a folder")])
+            if not os.access(parent, os.W_OK | os.X_OK) and parent == path.parent:
+                raise ConfigError([(str(path), field, f"{parent} is not writable")])
+            break
+    if path.is_symlink() or path.exists():
+        if path.is_dir():
+            raise ConfigError([(str(path), field, "is a folder; expected a file name")])
+        if not owned(path):
+            raise ConfigError([(str(path), field, "exists and was not written by coopctl (or was changed since): "
+                                                  "move it away or choose another name")])
+
+
+def mkdir(folder, field: str = "--out") -> Path:
+    """Create a folder (and its parents) or refuse with the reason."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError([(str(folder), field, f"cannot be created as a folder: {e.strerror}")]) from None
+    return folder
+
+
 @contextlib.contextmanager
 def atomic(path, mode="wb"):
-    """Open a temporary file beside `path`; on success rename it to `path`, else remove it."""
+    """Open a temporary file beside `path`; on success rename it to `path` and record it in the
+    folder's manifest, else remove it. Refuses to replace a file coopctl did not write."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    check_target(path, "output")
+    mkdir(path.parent, "output")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:200]}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
+        if in_mark(path):
+            os.replace(tmp, path)
+        else:
+            digest = sha256(tmp)
+            with _folder_lock(path.parent):
+                check_target(path, "output")  # another process may have put something there meanwhile
+                os.replace(tmp, path)
+                _record(path.parent, path.name, digest)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
+def remove(path) -> bool:
+    """Delete `path` if coopctl wrote it and it is unchanged (and drop it from the manifest)."""
+    path = Path(path)
+    if not owned(path):
+        return False
+    path.unlink()
+    if not in_mark(path):
+        with _folder_lock(path.parent):
+            _record(path.parent, path.name, None)
+    return True
+
+
 def save_npz(path, arrays: dict) -> None:
-    """np.savez to `path` atomically (the name is kept as given)."""
-    with atomic(path) as f:
-        np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+    """An npz (what np.savez writes, readable by np.load) at `path`, atomically; the same arrays give
+    the same bytes (no time stamps)."""
+    with atomic(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+        for k, v in arrays.items():
+            with z.open(zipfile.ZipInfo(f"{k}.npy", date_time=(1980, 1, 1, 0, 0, 0)), "w", force_zip64=True) as m:
+                np.lib.format.write_array(m, np.asanyarray(v), allow_pickle=False)
 
 
 def save_json(path, obj) -> None:
@@ -48,11 +176,64 @@ def save_json(path, obj) -> None:
         f.write("\n")
 
 
-def sha256(path) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    import hashlib
+def read_bytes(path, what: str, limit: int = TEXT_LIMIT) -> bytes:
+    """A file's bytes, refusing one that cannot be read or holds more than `limit` bytes."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(limit + 1)
+    except RuntimeError:  # a symbolic-link loop, on some Pythons
+        raise ConfigError([(str(path), what, "cannot be read: symbolic link loop")]) from None
+    except OSError as e:
+        raise ConfigError([(str(path), what, f"cannot be read: {e.strerror or e}")]) from None
+    if len(raw) > limit:
+        raise ConfigError([(str(path), what, f"is larger than {limit:,} bytes: not a file coopctl reads")])
+    return raw
 
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+def read_json(path, what: str) -> dict:
+    """A JSON object from a file, or a `ConfigError` naming the file."""
+    try:
+        doc = json.loads(read_bytes(path, what).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        raise ConfigError([(str(path), what, f"is not valid JSON: {e}")]) from None
+    if not isinstance(doc, dict):
+        raise ConfigError([(str(path), what, "expected a JSON object")])
+    return doc
+
+
+def npz_shapes(path, what: str) -> dict:
+    """{name: (shape, dtype)} of an npz's arrays, from their headers alone (no data is read)."""
+    path = Path(path)
+    out = {}
+    try:
+        with zipfile.ZipFile(path) as z:
+            for info in z.infolist():
+                if not info.filename.endswith(".npy"):
+                    continue
+                with z.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read(f)
+                out[info.filename[:-4]] = (tuple(shape), np.dtype(dtype))
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
+        raise ConfigError([(str(path), what, f"cannot be read as an npz: {e}")]) from None
+    return out
+
+
+def is_input(target, inputs) -> str | None:
+    """The input that `target` is (the same path, or the same file through a link); else None."""
+    t = Path(target).resolve()
+    for p in inputs:
+        if p is None:
+            continue
+        q = Path(p).resolve()
+        try:
+            if t == q or (t.exists() and q.exists() and os.path.samefile(t, q)):
+                return str(p)
+        except OSError:
+            continue
+    return None
 
 
 def provenance(scenario=None) -> dict:
@@ -69,15 +250,19 @@ def provenance(scenario=None) -> dict:
     dev = jax.devices()[0]
     out = {"coopctl": coopctl.__version__, "jax": jax.__version__, "mujoco": mujoco.__version__,
            "python": platform.python_version(), "device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
-           "devices": jax.device_count(), "processes": jax.process_count(), "command": sys.argv,
+           "devices": jax.device_count(), "processes": jax.process_count(), "command": sys.argv, "cwd": os.getcwd(),
            "x64": bool(jax.config.jax_enable_x64), "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     if scenario is not None:
-        out["scenario"] = scenario.source
+        out["scenario"] = str(Path(scenario.source).resolve())
         out["backend"] = scenario.config.backend
-        out["scene"] = getattr(scenario, "scene", "")
-        for key, path in (("scenario_sha256", scenario.source), ("scene_sha256", out["scene"])):
+        out["scene"] = str(Path(scenario.scene).resolve()) if scenario.scene else ""
+        for key, path in (("scenario_sha256", out["scenario"]), ("scene_sha256", out["scene"])):
             try:
                 out[key] = sha256(path) if path else None
             except OSError:
                 out[key] = None
     return out
+
+
+__all__ = ["MARK", "atomic", "check_target", "in_mark", "is_input", "mkdir", "npz_shapes", "owned", "provenance",
+           "read_bytes", "read_json", "remove", "save_json", "save_npz", "sha256"]

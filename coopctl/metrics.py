@@ -56,6 +56,27 @@ def summary(traj, selection, depth) -> dict:
     return out
 
 
+def divergence(traj, init_pos) -> dict:
+    """Whether a logged run diverged, by the bounds of sweeps and studies (`loss.BOUND_POS` m from
+    the start, `loss.BOUND_SPEED` m/s or rad/s, or a non-finite value), and the first time it did."""
+    from coopctl.loss import BOUND_POS, BOUND_SPEED
+
+    tr = {k: np.asarray(v, np.float64) for k, v in traj._asdict().items()}
+    rows = len(tr["t"])
+    nonfin = np.zeros(rows, bool)
+    for v in tr.values():
+        if v.size:
+            nonfin |= ~np.isfinite(v.reshape(rows, -1)).all(1)
+    with np.errstate(invalid="ignore"):
+        far = np.abs(tr["obj_pos"] - np.asarray(init_pos, np.float64)).max(1) > BOUND_POS
+        fast = np.abs(tr["obj_twist"]).max(1) > BOUND_SPEED
+    bad = nonfin | far | fast
+    first = int(np.argmax(bad)) if bad.any() else None
+    return {"diverged": bool(bad.any()), "nonfinite": bool(nonfin.any()),
+            "out_of_bounds": bool((far | fast).any()),
+            "diverged_at": None if first is None else float(tr["t"][first])}
+
+
 UNITS = {
     "rms_force_error": ("N", 1.0), "rms_depth_error": ("mm", 1e3), "depth_at_1.5s": ("mm", 1e3),
     "depth_settling_time": ("s", 1.0), "depth_overshoot": ("mm", 1e3),

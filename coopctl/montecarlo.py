@@ -83,7 +83,9 @@ def evaluate(cfg, draws, n_steps, skip, params, gains, weights, seed, i):
     values = study.draw(draws, kd, n_arms, params.gravity.dtype)
     p = perturb(params, values, draws)
     one = lambda g: loss.evaluate(cfg, p, g, kn, n_steps, weights, skip=skip)
-    return values, jax.vmap(one)(gains)
+    met = jax.vmap(one)(gains)
+    bad = study.invalid(draws, values)  # counted as a failure of its own kind (non-finite), never as a valid plant
+    return values, met._replace(diverged=met.diverged | bad, nonfinite=met.nonfinite | bad)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "draws", "n_steps", "skip"))

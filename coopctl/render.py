@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from coopctl.files import atomic
+
 NO_GL = 3
 PLATFORMS = ("egl", "osmesa")
 
@@ -79,10 +81,12 @@ def draw(scene_file: str, object_name: str, surface_pos, surface_quat, run: dict
             scn.ngeom += 1
         img = renderer.render()
         path = out_dir / f"frame_{k:05d}.png"
-        Image.fromarray(img).save(path)
+        with atomic(path) as f:
+            Image.fromarray(img).save(f, format="PNG")
         written.append(path)
     final = out_dir / "final.png"
-    Image.open(written[-1]).save(final)
+    with atomic(final) as f:
+        f.write(written[-1].read_bytes())
     return written + [final]
 
 

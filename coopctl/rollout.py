@@ -265,9 +265,21 @@ class Trajectory(NamedTuple):
     joint_torque: jax.Array
 
 
+MAX_STEPS = 2**31 - 1  # step counts stay inside int32
+
+
 def float_dtype():
     """float64 when JAX x64 is enabled, else float32."""
     return jax.dtypes.canonicalize_dtype(jnp.float64)
+
+
+def out_of_range(v: float, dtype=None) -> str | None:
+    """Why a finite number cannot be computed in `dtype` (default `float_dtype()`): it would round
+    to infinity or, being nonzero, to zero or a subnormal; None if it can."""
+    fi = np.finfo(dtype or float_dtype())
+    if v != 0 and not float(fi.tiny) <= abs(v) <= float(fi.max):
+        return f"{v!r} is outside the range of {fi.dtype} (|x| in [{fi.tiny:.3g}, {fi.max:.3g}], or 0), the dtype it runs in"
+    return None
 
 
 def cast(tree, dtype=None):
@@ -296,7 +308,18 @@ def n_steps_of(scenario, duration=None) -> int:
     n = round(duration / scenario.config.dt)
     if n < 1:
         raise ConfigError([("simulate", "duration", f"expected at least one step ({scenario.config.dt} s), got {duration}")])
+    if n > MAX_STEPS:
+        raise ConfigError([("simulate", "duration", f"{duration:g} s is {n:,} steps of {scenario.config.dt:g} s; "
+                                                    f"expected at most {MAX_STEPS:,}")])
     return n
+
+
+def row_bytes(scenario, log_every: int = 1) -> int:
+    """Bytes of one logged row of `simulate` (every `Trajectory` field, in the run's dtype)."""
+    params, gains = cast(scenario.params), cast(scenario.gains)
+    log = jax.eval_shape(lambda p, g: run(scenario.config, p, g, jax.random.key(0), init(p), log_every, log_every)[1],
+                         params, gains)
+    return int(sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(log))) + np.dtype(float_dtype()).itemsize
 
 
 def _check_gains(gains) -> None:

@@ -86,6 +86,7 @@ class Scenario:
     source: str = dataclasses.field(default="", metadata=dict(static=True))
     grasps: tuple = dataclasses.field(default=(), metadata=dict(static=True))
     scene: str = dataclasses.field(default="", metadata=dict(static=True))  # the MJCF file
+    files: tuple = dataclasses.field(default=(), metadata=dict(static=True))  # the TOML files it was read from
     body: str = dataclasses.field(default="", metadata=dict(static=True))  # the object's body in it
 
     @property
@@ -108,10 +109,9 @@ def resolve(name_or_path) -> Path:
 
 def read_toml(path: Path, what: str = "file") -> dict:
     """Parse a TOML file, turning every failure into a `ConfigError` that names the file."""
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ConfigError([(str(path), what, f"cannot be read: {e.strerror}")]) from None
+    from coopctl.files import read_bytes
+
+    raw = read_bytes(path, what)
     try:
         return tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as e:
@@ -128,6 +128,8 @@ def _number(pb, field, v, kind):
     v = float(v)
     if not math.isfinite(v):
         pb.add(field, f"expected a finite number, got {v}")
+    elif rollout.out_of_range(v):
+        pb.add(field, rollout.out_of_range(v))
     elif kind == "pos" and v <= 0:
         pb.add(field, f"expected a positive number, got {v}")
     elif kind == "nonneg" and v < 0:
@@ -347,20 +349,21 @@ def check_gains(pb, gains, prefix="gains"):
             pb.add(f"{prefix}.{name}", f"expected every axis >= 0 (x y z rx ry rz), got {g.tolist()}")
 
 
-def _merged(path: Path, seen=()) -> dict:
+def _merged(path: Path, seen=()) -> tuple[dict, tuple]:
     """The TOML document, with `extends = "base.toml"` (a path beside it or a bundled name) merged
-    under it table by table; the base's relative `scene.mjcf` stays relative to the base."""
+    under it table by table (the base's relative `scene.mjcf` stays relative to the base), and
+    the files read, resolved."""
     doc = read_toml(path, "scenario")
     base_name = doc.pop("extends", None)
     if base_name is None:
-        return doc
+        return doc, (str(path.resolve()),)
     if not isinstance(base_name, str) or not base_name:
         raise ConfigError([(str(path), "extends", f"expected the name or path of a scenario, got {base_name!r}")])
     near = path.parent / base_name
     base_path = near if near.is_file() else resolve(base_name)
     if base_path.resolve() in seen or base_path.resolve() == path.resolve():
         raise ConfigError([(str(path), "extends", f"{base_name!r} extends itself")])
-    base = _merged(base_path, seen + (path.resolve(),))
+    base, read = _merged(base_path, seen + (path.resolve(),))
     if isinstance(base.get("scene"), dict) and "mjcf" in base["scene"]:
         base["scene"]["mjcf"] = str((base_path.parent / base["scene"]["mjcf"]).resolve())
     for sec, table in doc.items():
@@ -368,7 +371,7 @@ def _merged(path: Path, seen=()) -> dict:
             base[sec] = {**base[sec], **table}
         else:
             base[sec] = table
-    return base
+    return base, (str(path.resolve()), *read)
 
 
 def load_scenario(name_or_path) -> Scenario:
@@ -378,13 +381,20 @@ def load_scenario(name_or_path) -> Scenario:
     Raises `ConfigError` listing every problem, each naming the file and the field.
     """
     path = resolve(name_or_path)
-    doc = _merged(path)
+    try:
+        doc, read = _merged(path)
+    except (RuntimeError, OSError) as e:  # a symbolic-link loop
+        raise ConfigError([(str(name_or_path), "scenario", f"cannot be read: {e}")]) from None
     pb = Problems(str(path))
     v = _check_fields(pb, doc)
     if pb:
         raise pb.error()
     sc, sim = v["scene"], v["sim"]
-    mjcf = (path.parent / sc["mjcf"]).resolve()
+    try:
+        mjcf = (path.parent / sc["mjcf"]).resolve()
+    except (RuntimeError, OSError) as e:
+        pb.add("scene.mjcf", f"cannot be resolved: {e}")
+        raise pb.error() from None
     if not mjcf.is_file():
         pb.add("scene.mjcf", f"no such file: {mjcf}")
         raise pb.error()
@@ -401,6 +411,9 @@ def load_scenario(name_or_path) -> Scenario:
         pb.add("noise.sample_time", f"expected a whole multiple of sim.dt ({dt}), got {nz['sample_time']}")
     if round(sim["duration"] / dt) < 1:
         pb.add("sim.duration", f"expected at least one step of sim.dt ({dt}), got {sim['duration']}")
+    elif round(sim["duration"] / dt) > rollout.MAX_STEPS:
+        pb.add("sim.duration", f"{sim['duration']:g} s is {round(sim['duration'] / dt):,} steps of sim.dt ({dt}); "
+                               f"expected at most {rollout.MAX_STEPS:,}")
     gains = hic.Gains(*(v["gains"][k] for k in ("M", "D", "K")))
     check_gains(pb, gains)
     mdl = v["model"]
@@ -457,7 +470,7 @@ def load_scenario(name_or_path) -> Scenario:
     to_np = lambda x: np.asarray(x, np.float64)
     sc = Scenario(
         jax.tree.map(to_np, params), hic.Gains(*map(to_np, gains)), cfg, float(sim["duration"]),
-        name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(mjcf), body=sc["object"],
+        name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(mjcf), body=sc["object"], files=read,
     )
     return with_backend(sc, sim["backend"]) if sim["backend"] != "analytic" else sc
 

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from coopctl import rollout
 from coopctl.errors import ConfigError, Problems
 
 
@@ -128,6 +129,9 @@ def _num(pb, field, v):
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
         pb.add(field, f"expected a finite number, got {v!r}")
         return None
+    if rollout.out_of_range(float(v)):
+        pb.add(field, rollout.out_of_range(float(v)))
+        return None
     return float(v)
 
 
@@ -204,6 +208,9 @@ def _draw_spec(pb, name, spec, n_arms):
     return Draw(name, dist, tuple(a[f] for f in DISTS[dist]), apply)
 
 
+INT32 = 2**31 - 1  # sample indices and seeds are int32 on the device
+
+
 def _setting(pb, field, v, kind):
     if kind == "str":
         if not isinstance(v, str) or not v:
@@ -214,9 +221,9 @@ def _setting(pb, field, v, kind):
             pb.add(field, f"expected true or false, got {v!r}")
         return v
     if kind in ("count", "seed"):
-        ok = isinstance(v, int) and not isinstance(v, bool) and (v >= 1 if kind == "count" else v >= 0)
+        ok = isinstance(v, int) and not isinstance(v, bool) and (v >= 1 if kind == "count" else v >= 0) and v <= INT32
         if not ok:
-            pb.add(field, f"expected an integer {'>= 1' if kind == 'count' else '>= 0'}, got {v!r}")
+            pb.add(field, f"expected an integer {'>= 1' if kind == 'count' else '>= 0'} and <= {INT32:,}, got {v!r}")
         return v
     x = _num(pb, field, v)
     if x is not None and ((kind == "pos" and x <= 0) or (kind == "nonneg" and x < 0)):
@@ -306,6 +313,17 @@ def _one(key, d: Draw, shape, dtype):
         z = jax.random.truncated_normal(key, lo, hi, shape, dtype)
         return jnp.clip(a[0] + a[1] * z, a[2], a[3])
     return jnp.broadcast_to(a[0], shape)
+
+
+def invalid(draws, values: dict):
+    """Whether a sample's drawn values leave their support in the dtype they ran in (a positive
+    parameter that rounded to 0, a value that overflowed): such a sample is not a valid plant."""
+    bad = jnp.zeros((), bool)
+    for d in draws:
+        v, support = values[d.name], PARAMS[d.name].support
+        ok = jnp.isfinite(v) & (v > 0 if support == "pos" else v >= 0 if support == "nonneg" else True)
+        bad = bad | ~jnp.all(ok)
+    return bad
 
 
 def draw(draws, key, n_arms: int, dtype) -> dict:

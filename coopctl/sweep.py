@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import hic, loss
+from coopctl import hic, loss, rollout
 from coopctl.errors import ConfigError
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -58,6 +58,8 @@ def parse(text: str, option: str, grid: bool) -> list[Range]:
             continue
         if not (math.isfinite(lo) and math.isfinite(hi)):
             err("expected finite bounds")
+        elif rollout.out_of_range(lo) or rollout.out_of_range(hi):
+            err(rollout.out_of_range(lo) or rollout.out_of_range(hi))
         elif not lo < hi:
             err(f"empty or inverted range: lo ({lo}) must be below hi ({hi})")
         elif grid and n < 2:
@@ -127,6 +129,25 @@ def design(base: hic.Gains, ranges: list[Range], mode: str, n: int = 0, seed: in
         gi, ai = _index(r.name)
         out[:, gi, ai] = pts[:, j]
     return out
+
+
+def size(ranges: list[Range], mode: str, n: int = 0) -> int:
+    """How many gain sets `design` makes (computed before any is)."""
+    return math.prod(r.n for r in ranges) if mode == "grid" else n
+
+
+def evaluate(scenario, gain_sets: np.ndarray, keys, chunk: int, *, duration=None, weights=loss.W_MOTION,
+             noise=True) -> loss.Metrics:
+    """Metrics (B, S) of gain sets (B, 3, 6), B <= `chunk`, every one against the S noise `keys`.
+
+    The batch is padded to `chunk` gain sets (repeating the last), so every chunk of a sweep runs
+    one compiled program; `reproduce` re-runs a gain set's chunk through this same function.
+    """
+    b = len(gain_sets)
+    pad = np.concatenate([gain_sets, np.repeat(gain_sets[-1:], chunk - b, 0)])
+    m = loss.metrics(scenario, hic.Gains(*np.moveaxis(pad, 1, 0)), keys, duration=duration,
+                     weights=np.broadcast_to(np.asarray(weights, float), (6,)), noise=noise, fast=True)
+    return loss.Metrics(*(np.asarray(x)[:b] for x in m))
 
 
 class Row(NamedTuple):

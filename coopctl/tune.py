@@ -154,36 +154,25 @@ def _apply(opt, g, state, theta):
     return optax.apply_updates(theta, updates), state
 
 
-def save_checkpoint(path, step: int, theta: Theta, opt_state, history, meta: dict) -> None:
-    """Tuning state in one npz (atomic): theta, optimiser leaves, history, and a fingerprint."""
-    from coopctl.files import save_npz
-
-    leaves = jax.tree.leaves(opt_state)
-    arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)}
+def checkpoint_arrays(step: int, theta: Theta, opt_state, history) -> dict:
+    """Tuning state as arrays (for `runs.Run.save`): theta, optimiser leaves, history."""
+    arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(opt_state))}
     arrays.update({f"theta_{k}": np.asarray(v) for k, v in theta._asdict().items()})
     arrays["step"] = np.asarray(step)
     arrays["hist_loss"] = np.asarray([r.loss for r in history])
     arrays["hist_grad_norm"] = np.asarray([r.grad_norm for r in history])
     arrays["hist_gains"] = np.asarray([np.stack(r.gains) for r in history]).reshape(len(history), 3, 6)
-    arrays["meta"] = np.asarray(repr(sorted(meta.items())))
-    save_npz(path, arrays)
+    return arrays
 
 
-def load_checkpoint(path, theta_like: Theta, opt, meta: dict):
-    """(step, theta, opt_state, history) from `save_checkpoint`; refuses a different problem."""
-    path = Path(path)
-    with np.load(path) as z:
-        if str(z["meta"]) != repr(sorted(meta.items())):
-            raise ConfigError([(str(path), "checkpoint", "was written for other settings; rerun without --resume")])
-        theta = Theta(*(jnp.asarray(z[f"theta_{k}"]) for k in Theta._fields))
-        treedef = jax.tree.structure(opt.init(theta_like))
-        leaves = [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)]
-        opt_state = jax.tree.unflatten(treedef, leaves)
-        hist = [
-            Record(i, float(l), float(gn), hic.Gains(*g))
-            for i, (l, gn, g) in enumerate(zip(z["hist_loss"], z["hist_grad_norm"], z["hist_gains"]))
-        ]
-        return int(z["step"]), theta, opt_state, hist
+def from_checkpoint(z: dict, theta_like: Theta, opt):
+    """(step, theta, opt_state, history) from `checkpoint_arrays`' arrays."""
+    theta = Theta(*(jnp.asarray(z[f"theta_{k}"]) for k in Theta._fields))
+    treedef = jax.tree.structure(opt.init(theta_like))
+    opt_state = jax.tree.unflatten(treedef, [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)])
+    hist = [Record(i, float(l), float(gn), hic.Gains(*g))
+            for i, (l, gn, g) in enumerate(zip(z["hist_loss"], z["hist_grad_norm"], z["hist_gains"]))]
+    return int(z["step"]), theta, opt_state, hist
 
 
 RECIPE = {  # field: (default, check)
@@ -222,9 +211,9 @@ def check_recipe(values: dict, where: str) -> dict:
         num = isinstance(v, (int, float)) and not isinstance(v, bool)
         ok = {
             "str": isinstance(v, str) and bool(v),
-            "pos": num and math.isfinite(v) and v > 0,
-            "count": isinstance(v, int) and not isinstance(v, bool) and v >= 1,
-            "nonneg_int": isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+            "pos": num and math.isfinite(v) and v > 0 and not rollout.out_of_range(float(v)),
+            "count": isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 2**31 - 1,
+            "nonneg_int": isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 2**31 - 1,
             "unit": num and 0 <= v < 1,
             "weights": (num and math.isfinite(v) and v >= 0) or (
                 isinstance(v, list) and len(v) == 6 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
@@ -232,8 +221,8 @@ def check_recipe(values: dict, where: str) -> dict:
         }.get(kind, v in kind if isinstance(kind, tuple) else False)
         if not ok:
             expect = {
-                "str": "a non-empty string", "pos": "a positive number", "count": "a whole number >= 1",
-                "nonneg_int": "a whole number >= 0", "unit": "a number in [0, 1)",
+                "str": "a non-empty string", "pos": f"a positive number that {rollout.float_dtype().__name__} can hold",
+                "count": "a whole number in [1, 2^31 - 1]", "nonneg_int": "a whole number in [0, 2^31 - 1]", "unit": "a number in [0, 1)",
                 "weights": "a number >= 0 or a list of 6 (N/m, N/rad)",
             }.get(kind, f"one of {list(kind) if isinstance(kind, tuple) else kind}")
             pb.add(f"tune.{key}", f"expected {expect}, got {v!r}")

@@ -23,9 +23,15 @@ def _reference(cfg, params, gains, keys, n, w, skip=0, batched_params=False):
     return jax.jit(jax.vmap(f, in_axes=(0 if batched_params else None, 0, 0)))(params, gains, keys)
 
 
+# Absolute floors: float32 rounding of the ~100 N wrenches the sums are made of (an internal force
+# that is zero in exact arithmetic comes out near 1e-5 N, so rtol alone cannot compare it).
+FLOOR = {"objective": 1e-4, "rms_force": 1e-4, "rms_depth": 1e-8, "internal_max": 1e-4}
+
+
 def _close(a, b, rtol):
     for f in ("objective", "rms_force", "rms_depth", "internal_max"):
-        np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=rtol, err_msg=f)
+        np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=rtol, atol=FLOOR[f],
+                                   err_msg=f)
     np.testing.assert_array_equal(np.asarray(a.diverged), np.asarray(b.diverged))
     np.testing.assert_array_equal(np.asarray(a.nonfinite), np.asarray(b.nonfinite))
 

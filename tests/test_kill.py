@@ -39,13 +39,14 @@ def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     r = CliRunner().invoke(main, common + ["--out", str(whole)])
     assert r.exit_code == 0, r.output
-    finished = _kill_when(common + ["--out", str(cut)], lambda: (cut / "chunks" / "chunk_00000.npz").exists())
+    chunks = cut / ".coopctl" / "sweep"
+    finished = _kill_when(common + ["--out", str(cut)], lambda: (chunks / "chunk_00000.npz").exists())
     assert not finished, "the sweep ended before it could be killed"
-    done = sorted((cut / "chunks").glob("chunk_*.npz"))
+    done = sorted(chunks.glob("chunk_*.npz"))
     assert done and len(done) < 4 and not (cut / "results.csv").exists()
     for f in done:  # whatever carries a final name is whole
         with np.load(f) as z:
-            assert z["gains"].shape == (2, 3, 6) and z["objective"].shape == (2, 1)
+            assert z["objective"].shape == (2, 1) and len(str(z["_run"])) == 64  # the run's fingerprint
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
     assert _rows(cut / "results.csv") == _rows(whole / "results.csv")
@@ -56,20 +57,20 @@ def test_simulate_killed_then_resumed_equals_uninterrupted(tmp_path):
     whole, cut = tmp_path / "whole.npz", tmp_path / "cut.npz"
     r = CliRunner().invoke(main, common + ["--out", str(whole)])
     assert r.exit_code == 0, r.output
-    chunks = tmp_path / "cut.npz.chunks"
+    chunks = tmp_path / ".coopctl" / "simulate" / "cut.npz"
     finished, rc, stderr = _kill_when(common + ["--out", str(cut)], lambda: (chunks / "chunk_00001.npz").exists(),
                                       sig=signal.SIGINT)  # Ctrl-C: a clean stop that says how to resume
     assert not finished and rc == 130 and "--resume" in stderr and "Traceback" not in stderr
     assert not cut.exists() and 2 <= len(list(chunks.glob("chunk_*.npz"))) < 6
     r = CliRunner().invoke(main, common[:-2] + ["--log-every", "5", "--out", str(cut), "--resume"])
-    assert r.exit_code == 2 and "log_every" in r.output  # a different run is refused
+    assert r.exit_code == 2 and "setting log_every (10 -> 5)" in r.output  # a different run is refused
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
     with np.load(whole) as a, np.load(cut) as b:
         assert sorted(a.files) == sorted(b.files)
         for f in a.files:
             np.testing.assert_array_equal(a[f], b[f], err_msg=f)
-    assert not chunks.exists()
+    assert not list(chunks.glob("chunk_*"))
 
 
 @pytest.mark.slow
@@ -81,7 +82,7 @@ def test_tune_killed_then_resumed_equals_uninterrupted(tmp_path):
     assert r.exit_code == 0, r.output
 
     def two_steps():
-        ck = cut / "checkpoint.npz"
+        ck = cut / ".coopctl" / "tune" / "checkpoint.npz"
         try:
             with np.load(ck) as z:
                 return int(z["step"]) >= 2

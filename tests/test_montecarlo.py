@@ -340,16 +340,17 @@ def test_resume_after_kill_matches(tmp_path):
     assert r.exit_code == 0, r.output
     p = subprocess.Popen([sys.executable, "-m", "coopctl", "montecarlo", "--study", str(path), "--out", str(cut)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    first = cut / "chunks" / "chunk_00000.npz"
+    chunks = cut / ".coopctl" / "montecarlo"
+    first = chunks / "chunk_00000.npz"
     t0 = time.time()
     while not first.exists() and p.poll() is None and time.time() - t0 < 300:
         time.sleep(0.05)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    done = sorted(f.name for f in (cut / "chunks").glob("*.npz"))
+    done = sorted(f.name for f in chunks.glob("*.npz"))
     assert "chunk_00000.npz" in done and not (cut / "samples.csv").exists()
     for f in done:  # every chunk under its final name is whole
-        with np.load(cut / "chunks" / f) as z:
+        with np.load(chunks / f) as z:
             assert len(z["index"]) == 2
     r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output

@@ -107,11 +107,11 @@ def test_tune_cli_end_to_end_with_resume(tmp_path):
     assert rep["stability_after"] == {"hurwitz": True, "discrete_stable": True}
     g = gainfile.load_gains(out / "gains.toml")
     assert np.all(np.asarray(g.M) > 0)
-    for f in ("loss.png", "force_before_after.png", "checkpoint.npz"):
+    for f in ("loss.png", "force_before_after.png", ".coopctl/tune/checkpoint.npz"):
         assert (out / f).is_file()
     # a changed setting refuses the old checkpoint
     res = CliRunner().invoke(main, common + ["--steps", "3", "--resume", "--lr", "0.1"])
-    assert res.exit_code == 2 and "other settings" in res.output
+    assert res.exit_code == 2 and "setting lr (0.05 -> 0.1)" in res.output
 
 
 def test_tune_bad_input(tmp_path):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import coopctl
-from coopctl import loss, rollout, tune
+from coopctl import loss, rollout, runs, tune
 
 DUR = 0.3  # 300 steps, noise on: long enough that every gain matters
 
@@ -95,15 +95,19 @@ def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
     assert final < losses[0]
     # interrupted after 2 steps, resumed from the checkpoint
     theta2, st2, hist2 = tune.run(pb, theta0, 2, opt)
-    ck = tmp_path / "ck.npz"
-    tune.save_checkpoint(ck, 2, theta2, st2, hist2, {"a": 1})
-    start, th, st, h = tune.load_checkpoint(ck, theta0, opt, {"a": 1})
+    inputs = {"scenario": scenario.source}
+    ident = runs.identity("tune", inputs=inputs, settings={"a": 1})
+    with runs.folder_run(tmp_path / "t", "tune", ident, inputs, resume=False) as run:
+        run.save("checkpoint", tune.checkpoint_arrays(2, theta2, st2, hist2))
+    with runs.folder_run(tmp_path / "t", "tune", ident, inputs, resume=True) as run:
+        start, th, st, h = tune.from_checkpoint(run.load("checkpoint"), theta0, opt)
     assert start == 2 and len(h) == 2
     theta_r, _, _ = tune.run(pb, th, 4, opt, opt_state=st, start=start)
     for a, b in zip(theta_r, theta4):
         np.testing.assert_array_equal(a, b)
-    with pytest.raises(coopctl.ConfigError):
-        tune.load_checkpoint(ck, theta0, opt, {"a": 2})
+    other = runs.identity("tune", inputs=inputs, settings={"a": 2})
+    with pytest.raises(coopctl.ConfigError, match="setting a"):
+        runs.folder_run(tmp_path / "t", "tune", other, inputs, resume=True)
 
 
 def test_divergence_cause_is_recorded(scenario):

@@ -1,0 +1,310 @@
+"""The run layer, attacked as a careless or hostile user would: a changed input before --resume,
+--out naming an input, a second run on a busy output, foreign files where outputs go, huge or
+overflowing work, damaged chunks, crafted records. One test per cause."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import ROOT, scenario_file
+from coopctl import files, runs
+from coopctl.cli import main
+from coopctl.errors import ConfigError
+from test_montecarlo import SHORT
+
+SWEEP = ["sweep", "peel_off", "--random", "3", "--seeds", "2", "--duration", "0.05", "--chunk", "2"]
+
+
+def _run(args):
+    r = CliRunner().invoke(main, [str(a) for a in args])
+    assert "Traceback" not in r.output, r.output
+    return r
+
+
+def _refused(args, *words):
+    r = _run(args)
+    assert r.exit_code == 2, r.output
+    flat = " ".join(r.output.split())
+    for w in words:
+        assert w in flat, (w, r.output)
+    return flat
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+# ----------------------------------------------------------------------------- identity and resume
+
+
+def test_resume_refuses_changed_settings_and_names_them(tmp_path):
+    out = tmp_path / "sw"
+    assert _run(SWEEP + ["--out", out]).exit_code == 0
+    before = (out / "results.csv").read_bytes()
+    msg = _refused(SWEEP[:-4] + ["--duration", "0.1", "--chunk", "2", "--no-noise", "--out", out, "--resume"], "--resume")
+    assert "setting noise (true -> false)" in msg and "setting steps (50 -> 100)" in msg
+    assert (out / "results.csv").read_bytes() == before  # nothing mixed in
+
+
+def test_resume_refuses_changed_scenario_mjcf_gains_and_dtype(tmp_path):
+    xml = (ROOT / "scenes" / "peel_off.xml").read_text()
+    path = scenario_file(tmp_path, mjcf=xml)
+    gains = tmp_path / "g.toml"
+    gains.write_text("[gains]\nM = [20.0, 20.0, 20.0, 5.0, 5.0, 5.0]\nD = [100.0, 100.0, 100.0, 30.0, 30.0, 30.0]\n"
+                     "K = [0.0, 100.0, 0.0, 45.0, 45.0, 45.0]\n")
+    out = tmp_path / "sw"
+    args = ["sweep", path, "--random", "2", "--seeds", "1", "--duration", "0.02", "--init", gains, "--out", out]
+    assert _run(args).exit_code == 0
+    assert _run(args + ["--resume"]).exit_code == 0  # the same run resumes
+    with jax.enable_x64(True):
+        _refused(["--x64", *args, "--resume"], "dtype (\"float32\" -> \"float64\")")
+    jax.config.update("jax_enable_x64", False)
+    (tmp_path / "scene.xml").write_text(xml.replace("<mujoco", "<!-- edited -->\n<mujoco", 1))
+    _refused(args + ["--resume"], "file mjcf (contents changed)")
+    (tmp_path / "scene.xml").write_text(xml)
+    path.write_text(path.read_text() + "\n# a comment\n")
+    _refused(args + ["--resume"], "file scenario (contents changed)")
+    path.write_text(path.read_text().replace("\n# a comment\n", ""))
+    gains.write_text(gains.read_text().replace("45.0, 45.0, 45.0", "45.0, 45.0, 46.0"))
+    _refused(args + ["--resume"], "file init (contents changed)")
+
+
+def test_resume_refuses_a_changed_study(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(SHORT.replace("samples = 6", "samples = 2").replace("chunk = 3", "chunk = 1"))
+    out = tmp_path / "mc"
+    args = ["montecarlo", "peel_off", "--study", study, "--out", out]
+    assert _run(args).exit_code == 0
+    study.write_text(study.read_text().replace("sigma = 0.2", "sigma = 0.3"))
+    _refused(args + ["--resume"], "file study (contents changed)")
+
+
+def test_damaged_chunks_are_recomputed_to_the_same_bytes(tmp_path):
+    out = tmp_path / "sw"
+    args = ["sweep", "peel_off", "--random", "5", "--seeds", "1", "--duration", "0.05", "--chunk", "1", "--out", out]
+    assert _run(args).exit_code == 0
+    whole = (out / "results.csv").read_bytes()
+    state = out / ".coopctl" / "sweep"
+    c0, c1, c2 = (state / f"chunk_{k:05d}.npz" for k in range(3))
+    c0.write_bytes(c0.read_bytes()[:100])  # truncated
+    raw = bytearray(c1.read_bytes())
+    raw[-200] ^= 0xFF  # one byte flipped
+    c1.write_bytes(bytes(raw))
+    other = runs.Run(state, {"x": 1}, {}, None, False)  # a chunk of another run under the right name
+    other.save("chunk_00002", {"objective": np.zeros((1, 1))})
+    (state / ".chunk_00003.npz.abc.tmp").write_bytes(b"half a write")  # killed inside a write
+    r = _run(args + ["--resume"])
+    assert r.exit_code == 0, r.output
+    assert "chunk_00000.npz was damaged" in " ".join(r.output.split()) and r.output.count("was damaged") == 3
+    assert (out / "results.csv").read_bytes() == whole
+    assert not list(state.glob("*.tmp"))
+
+
+def test_simulate_chunks_of_two_seeds_never_mix(tmp_path):
+    out = tmp_path / "run.npz"
+    base = ["simulate", "--duration", "0.2", "--chunk-steps", "50", "--no-plots", "--out", out]
+    assert _run(base + ["--seed", "1"]).exit_code == 0
+    with runs.file_run(out, "simulate", {"x": 1}, {}, resume=False):  # a run of seed 0 in progress
+        _refused(base + ["--seed", "0"], "in use by another coopctl run", f"pid {os.getpid()}")
+    _refused(base + ["--seed", "0", "--resume"], "--resume")  # the other run's state is not this one's
+    assert _run(base + ["--seed", "0"]).exit_code == 0
+    with np.load(out) as z:
+        assert len(z["t"]) == 200
+
+
+def test_a_second_run_on_a_busy_output_is_refused(tmp_path):
+    out = tmp_path / "sw"
+    ident = runs.identity("sweep", inputs={}, settings={})
+    with runs.folder_run(out, "sweep", ident, {}, resume=False):
+        _refused(SWEEP + ["--out", out], "in use by another coopctl run")
+    assert _run(SWEEP + ["--out", out]).exit_code == 0  # free again once it ended
+
+
+# ----------------------------------------------------------------------------- outputs never destroy inputs
+
+
+def test_out_naming_an_input_is_refused(tmp_path):
+    path = scenario_file(tmp_path)
+    text = path.read_text()
+    _refused(["simulate", path, "--duration", "0.01", "--out", path], "is an input of this run")
+    assert path.read_text() == text
+    gains = tmp_path / "sw" / "best_gains.toml"
+    gains.parent.mkdir()
+    gains.write_text("[gains]\nM = [20.0, 20.0, 20.0, 5.0, 5.0, 5.0]\nD = [100.0, 100.0, 100.0, 30.0, 30.0, 30.0]\n"
+                     "K = [0.0, 100.0, 0.0, 45.0, 45.0, 45.0]\n")
+    _refused(SWEEP + ["--init", gains, "--out", gains.parent], "would replace an input of this run")
+
+
+def test_foreign_files_are_never_replaced_or_deleted(tmp_path):
+    chunks = tmp_path / "x.npz.chunks"
+    chunks.mkdir()
+    (chunks / "thesis.tex").write_text("my thesis")
+    mine = tmp_path / "fig07_depth.png"
+    mine.write_bytes(b"my figure")
+    _refused(["simulate", "--duration", "0.01", "--out", tmp_path / "x.npz"], "fig07_depth.png",
+             "was not written by coopctl")
+    assert _run(["simulate", "--duration", "0.01", "--out", tmp_path / "x.npz", "--no-plots"]).exit_code == 0
+    assert (chunks / "thesis.tex").read_text() == "my thesis" and mine.read_bytes() == b"my figure"
+    assert files.owned(tmp_path / "x.npz")
+    assert _run(["simulate", "--duration", "0.01", "--out", tmp_path / "x.npz", "--no-plots"]).exit_code == 0  # its own
+    (tmp_path / "x.npz").write_bytes(b"edited by the user")
+    _refused(["simulate", "--duration", "0.01", "--out", tmp_path / "x.npz", "--no-plots"], "changed since")
+    sw = tmp_path / "sw"
+    sw.mkdir()
+    (sw / "notes.txt").write_text("keep")
+    (sw / "results.csv").write_text("mine")
+    _refused(SWEEP + ["--out", sw], "results.csv", "was not written by coopctl")
+    (sw / "results.csv").unlink()
+    assert _run(SWEEP + ["--out", sw]).exit_code == 0
+    assert _run(SWEEP + ["--out", sw]).exit_code == 0  # a fresh run over its own results
+    assert (sw / "notes.txt").read_text() == "keep"
+
+
+def test_library_writers_refuse_foreign_files(tmp_path):
+    p = tmp_path / "a.json"
+    p.write_text("{}")
+    with pytest.raises(ConfigError, match="not written by coopctl"):
+        files.save_json(p, {"x": 1})
+    q = tmp_path / "b.json"
+    files.save_json(q, {"x": 1})
+    files.save_json(q, {"x": 2})
+    assert json.loads(q.read_text()) == {"x": 2} and files.remove(q) and not q.exists()
+    assert not files.remove(p) and p.exists()
+
+
+# ----------------------------------------------------------------------------- bounded work, clean errors
+
+
+def test_huge_work_is_refused_with_its_estimate(tmp_path):
+    _refused(["simulate", "--duration", "1e9"], "1,000,000,000,000 steps")
+    _refused(["simulate", "--duration", "1e6", "--no-plots", "--out", tmp_path / "r.npz"], "memory", "over the limit",
+             "--max-memory")
+    _refused(["--max-steps", "1000", "simulate", "--duration", "2", "--out", tmp_path / "r.npz"], "2,000 is over", "--max-steps")
+    path = scenario_file(tmp_path, {"sim": {"dt": 1e-12}, "noise": {"sample_time": 1e-10}})
+    _refused(["simulate", path, "--no-plots", "--out", tmp_path / "r.npz"], "sim.duration", "steps")
+    _refused(["--max-disk", "0.5", "simulate", "--duration", "3600", "--no-plots", "--out", tmp_path / "r.npz"],
+             "disk", "over the limit")
+    study = tmp_path / "s.toml"
+    study.write_text(SHORT.replace("samples = 6", "samples = 1000000000"))
+    _refused(["montecarlo", "--study", study, "--out", tmp_path / "mc"], "sample-steps")
+    _refused(["sweep", "--random", "1000000000", "--out", tmp_path / "sw"], "over the limit")
+    assert not (tmp_path / "mc").exists() and not (tmp_path / "sw").exists() and not (tmp_path / "r.npz").exists()
+
+
+def test_oversized_and_unreadable_inputs_exit_2(tmp_path):
+    _refused(["simulate", "--gains", "/dev/zero", "--duration", "0.01"], "/dev/zero", "larger than")
+    loop = tmp_path / "loop.xml"
+    os.symlink(loop, loop)
+    path = scenario_file(tmp_path)
+    path.write_text(path.read_text().replace(str(ROOT / "scenes" / "peel_off.xml"), str(loop)))
+    _refused(["simulate", path, "--duration", "0.01"], "scene.mjcf")
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    _refused(["simulate", "--duration", "0.01", "--out", afile / "run.npz"], "is not a folder")
+    _refused(["simulate", "--duration", "0.01", "--out", tmp_path / ("a" * 245 + ".npz")], "too long")
+    _refused(["sweep", "--random", "2", "--out", afile], "is a file")
+
+
+def test_values_that_cannot_run_in_float32_are_refused(tmp_path):
+    path = scenario_file(tmp_path, {"environment": {"A_f": 1e308}})
+    _refused(["simulate", path, "--duration", "0.01"], "environment.A_f", "float32")
+    path = scenario_file(tmp_path, {"noise": {"sensor": 1e-60}})
+    _refused(["simulate", path, "--duration", "0.01"], "noise.sensor", "float32")
+    study = tmp_path / "s.toml"
+    study.write_text(SHORT.replace('median = 1.0, sigma = 0.2', 'median = 1e-50, sigma = 0.2'))
+    _refused(["montecarlo", "--study", study, "--out", tmp_path / "mc"], "perturb.mass_scale", "float32")
+
+
+def test_a_plant_drawn_out_of_its_support_is_flagged(scenario):
+    from coopctl import montecarlo as mc, study as stm
+
+    st = stm.parse({"study": {"samples": 8, "duration": 0.01, "chunk": 8},
+                    "perturb": {"mass_scale": {"dist": "lognormal", "median": 1.0, "sigma": 1000.0}}}, scenario.n_arms)
+    values, met = mc.run_chunk(scenario, st, scenario.gains, np.arange(8))
+    v = np.asarray(values["mass_scale"])
+    bad = ~(np.isfinite(v) & (v > 0))
+    assert (v == 0).any(), "expected a draw that rounds to 0 in float32 at sigma = 1000"
+    np.testing.assert_array_equal(np.asarray(met.diverged)[:, 0], bad)
+    np.testing.assert_array_equal(np.asarray(met.nonfinite)[:, 0], bad)
+
+
+def test_simulate_reports_divergence_like_sweeps(tmp_path):
+    gains = tmp_path / "g.toml"
+    gains.write_text("[gains]\nM = [20.0, 0.0625, 20.0, 5.0, 5.0, 5.0]\nD = [100.0, 126.0, 100.0, 30.0, 30.0, 30.0]\n"
+                     "K = [0.0, 200.0, 0.0, 45.0, 45.0, 45.0]\n")  # dt D_y / M_y = 2: semi-implicit Euler is unstable
+    out = tmp_path / "r.npz"
+    r = _run(["simulate", "--gains", gains, "--duration", "1", "--out", out])
+    assert r.exit_code == 1 and "diverged" in r.output, r.output
+    summ = json.loads((tmp_path / "summary.json").read_text())["metrics"]
+    assert summ["diverged"] and summ["diverged_at"] is not None
+    sw = _run(["sweep", "--grid", "M.y=0.0625:0.07:2", "--init", gains, "--seeds", "1", "--duration", "1", "--no-noise",
+               "--out", tmp_path / "sw"])
+    assert sw.exit_code == 0 and "diverged" in sw.output
+
+
+# ----------------------------------------------------------------------------- reproduce
+
+
+def test_reproduce_untouched_grid_from_anywhere_and_in_its_dtype(tmp_path, monkeypatch):
+    out = tmp_path / "sw"
+    monkeypatch.chdir(tmp_path)
+    assert _run(["sweep", "--grid", "M.y=10:20:2", "--seeds", "1", "--no-noise", "--duration", "0.3", "--out", "sw"]).exit_code == 0
+    monkeypatch.chdir(ROOT)
+    r = _run(["reproduce", out, "--sample", "1"])
+    assert r.exit_code == 0 and "bit for bit" in r.output, r.output
+    x64 = tmp_path / "sw64"
+    with jax.enable_x64(True):
+        assert _run(["--x64", "sweep", "--grid", "M.y=10:20:2", "--seeds", "1", "--duration", "0.05", "--out", x64]).exit_code == 0
+    r = _run(["reproduce", x64, "--sample", "0"])
+    jax.config.update("jax_enable_x64", False)
+    assert r.exit_code == 0 and "bit for bit" in r.output, r.output
+
+
+def test_reproduce_validates_what_it_reads(tmp_path):
+    out = tmp_path / "sw"
+    assert _run(SWEEP + ["--out", out]).exit_code == 0
+    doc = json.loads((out / "summary.json").read_text())
+    doc["run"]["identity"]["setting seeds"] = 300_000_000
+    (out / "summary.json").write_text(json.dumps(doc))
+    _refused(["reproduce", out], "setting seeds")
+    doc["run"]["identity"]["setting seeds"] = 2
+    doc["gain_sets"] = "three"
+    (out / "summary.json").write_text(json.dumps(doc))
+    _refused(["reproduce", out], "gain_sets")
+    (out / "summary.json").write_text("{not json")
+    _refused(["reproduce", out], "summary.json", "not valid JSON")
+
+
+def test_reproduce_refuses_crafted_results_csv(tmp_path):
+    out = tmp_path / "sw"
+    assert _run(SWEEP + ["--out", out]).exit_code == 0
+    rows = _rows(out / "results.csv")
+    rows[1][1] = "1e9"  # another gain set than the run's
+    with open(out / "results.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    _refused(["reproduce", out], "gain sets differ")
+    rows[1][1] = "abc"
+    with open(out / "results.csv", "w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    _refused(["reproduce", out], "expected a number")
+
+
+def test_render_refuses_crafted_npz_and_summary(tmp_path):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, obj_pos=np.zeros((5, 3)), obj_quat=np.zeros((4, 4)), tool_pos_c=np.zeros((5, 3)))
+    _refused(["render", bad], "obj_quat")
+    bad.write_bytes(b"PK\x03\x04 not a zip")
+    _refused(["render", bad], "cannot be read as an npz")
+    good = tmp_path / "good.npz"
+    np.savez(good, obj_pos=np.zeros((5, 3)), obj_quat=np.tile([1.0, 0, 0, 0], (5, 1)), tool_pos_c=np.zeros((5, 3)))
+    (tmp_path / "summary.json").write_text('{"scenario": 7}')
+    _refused(["render", good], "scenario")
