@@ -21,7 +21,9 @@ console = Console()
 
 def _INT32(lo):
     """A whole-number option in [lo, 2^31 - 1]: counts and seeds live in int32 on the device."""
-    return click.IntRange(min=lo, max=2**31 - 1)
+    from coopctl.rollout import INT32_MAX
+
+    return click.IntRange(min=lo, max=INT32_MAX)
 
 
 def _guard(fn):
@@ -147,8 +149,8 @@ def _progress():
 @click.option("--plots", type=click.Path(file_okay=False), help="Figure folder [default: beside --out].")
 @click.option("--no-plots", is_flag=True, help="Write no figures.")
 @click.option("--chunk-steps", type=click.IntRange(min=1), default=10_000, show_default=True,
-              help="Steps between saved chunks (OUT.chunks/), for --resume.")
-@click.option("--resume", is_flag=True, help="Go on from the chunks a killed run left beside --out.")
+              help="Steps between saved chunks (in .coopctl/ beside --out), for --resume.")
+@click.option("--resume", is_flag=True, help="Go on from the chunks a killed run of this same run left.")
 @_guard
 def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plots, no_plots, chunk_steps, resume):
     """Run SCENARIO (a TOML path or a bundled name; default: the paper's peel_off, 200 s)."""
@@ -173,10 +175,11 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     ident = runs.identity("simulate", inputs=inputs, arrays={"gains": list(g_used)},
                           settings={"backend": sc.config.backend, "seed": seed, "steps": n, "noise": not no_noise,
                                     "log_every": log_every, "chunk_steps": chunk_steps})
-    targets = _existing(plots, ("fig*.png", "overview.png", "summary.json")) if plots else []
+    targets = [plots / f for f in (*figs.FIGURES, "summary.json")] if plots else []
     if rows * row > runs.GIB:
         err.print(f"[yellow]note[/]: this run needs {est}")
-    with runs.file_run(out, "simulate", ident, inputs, resume=resume, targets=targets) as run:
+    with runs.file_run(out, "simulate", ident, inputs, resume=resume, targets=targets,
+                       folders=[plots] if plots else []) as run:
         start = _simulate_resume(run, sc) if resume else None
         t0 = time.perf_counter()
         with _progress() as bar:
@@ -218,6 +221,7 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
             files.save_json(plots / "summary.json", {
                 "provenance": files.provenance(sc), "run": {"identity": ident, "inputs": run.inputs},
                 "scenario": str(Path(sc.source).resolve()), "seed": seed, "noise": not no_noise,
+                "trajectory": {"file": str(out.resolve()), "sha256": files.sha256(out)},
                 "gains": {f: np.asarray(v).tolist() for f, v in zip("MDK", g_used)}, "duration": n * dt, "metrics": summ})
             written.append(plots / "summary.json")
     err.print(f"{n:,} steps in {wall:.1f} s; wrote {out}" + (f" and {len(written) - 1} files in {plots}/" if plots else ""))
@@ -254,41 +258,19 @@ def _simulate_resume(run, sc):
 
     treedef = jax.tree.structure(rollout.init(rollout.cast(sc.params)))
     keys = [f"log_{f}" for f in rollout.Log._fields] + [f"state_{i}" for i in range(treedef.num_leaves)] + ["done"]
-    parts, last, k = [], None, 0
-    while (z := run.load(f"chunk_{k:05d}", keys)) is not None:
-        parts.append(rollout.Log(*(jax.numpy.asarray(z[f"log_{f}"]) for f in rollout.Log._fields)))
-        last = z
-        k += 1
-    while (run.state / f"chunk_{k:05d}.npz").is_file():  # chunks after a damaged one
-        run.discard(f"chunk_{k:05d}")
-        k += 1
-    for name in run.damaged:
-        err.print(f"[yellow]note[/]: {run.state / name} was damaged; recomputing from there")
-    if last is None:
+    chunks = run.load_prefix(keys)
+    _note_damaged(run)
+    if not chunks:
         err.print("[yellow]note[/]: no saved chunks of this run; starting from the beginning")
         return None
-    leaves = [jax.numpy.asarray(last[f"state_{i}"]) for i in range(treedef.num_leaves)]
-    return int(last["done"]), jax.tree.unflatten(treedef, leaves), parts
+    parts = [rollout.Log(*(jax.numpy.asarray(z[f"log_{f}"]) for f in rollout.Log._fields)) for z in chunks]
+    leaves = [jax.numpy.asarray(chunks[-1][f"state_{i}"]) for i in range(treedef.num_leaves)]
+    return int(chunks[-1]["done"]), jax.tree.unflatten(treedef, leaves), parts
 
 
-def _weights(w):
-    import numpy as np
-
-    return np.broadcast_to(np.asarray(w, float), (6,))
-
-
-def _write_csv(path, header, rows):
-    import csv
-    import io
-
-    from coopctl import files
-
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(header)
-    w.writerows(rows)
-    with files.atomic(path, "w") as f:
-        f.write(buf.getvalue())
+def _note_damaged(run):
+    for name in run.damaged:
+        err.print(f"[yellow]note[/]: {run.state / name} was damaged or not this run's; recomputed")
 
 
 @main.command()
@@ -315,7 +297,7 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     """Run many target-impedance gain sets at once and rank them by the tuning objective."""
     import jax
 
-    from coopctl import gainfile, loss, rollout, runs, sweep as sw
+    from coopctl import gainfile, loss, plots as figs, rollout, runs, sweep as sw
 
     modes = [(m, v) for m, v in (("grid", grid_spec), ("random", n_random), ("lhs", n_lhs)) if v is not None]
     if len(modes) != 1:
@@ -345,8 +327,8 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     ident = runs.identity("sweep", inputs=inputs, arrays={"gain_sets": gain_sets},
                           settings={"backend": sc.config.backend, "mode": mode, "ranges": [r._asdict() for r in ranges],
                                     "seeds": seeds, "seed": seed, "steps": n, "noise": not no_noise,
-                                    "w_motion": w_motion, "alpha": alpha, "chunk": chunk})
-    targets = ["results.csv", "best_gains.toml", "summary.json", "objective_vs_gains.png", "heatmap.png"]
+                                    "w_motion": w_motion, "chunk": chunk})  # alpha: only the tables, made anew
+    targets = ["results.csv", "best_gains.toml", "summary.json", *figs.SWEEP_FIGURES]
     err.print(f"{b:,} gain sets x {seeds} seeds x {n:,} steps in {n_chunks} chunk(s): {est}")
     parts = []
     with runs.folder_run(out, "sweep", ident, inputs, resume=resume, targets=targets) as run, _progress() as bar:
@@ -366,11 +348,6 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
         _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_noise, w_motion, alpha, chunk, run)
 
 
-def _note_damaged(run):
-    for name in run.damaged:
-        err.print(f"[yellow]note[/]: {run.state / name} was damaged or not this run's; recomputed")
-
-
 def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_noise, w_motion, alpha, chunk, run):
     import numpy as np
 
@@ -378,27 +355,19 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 
     b = len(gain_sets)
     m = loss.Metrics(*(np.concatenate(x) for x in zip(*parts)))
-    stats = sw.rows(m, alpha)
-    stable = hic.stability(hic.Gains(*np.moveaxis(gain_sets, 1, 0)), sc.params.plan.selection, sc.config.dt)
-    header, body = sw.table(gain_sets, stats, stable)
-    _write_csv(out / "results.csv", header, body)
-    i_best = sw.best(gain_sets, stats)
+    stats, stable, core = sw.summarize(gain_sets, m, alpha, sc.params.plan.selection, sc.config.dt)
+    files.save_csv(out / "results.csv", *sw.table(gain_sets, stats, stable))
     written = [out / "results.csv"]
     written += figs.sweep_figures(gain_sets, [r.objective_mean for r in stats], ranges, out, grid=mode == "grid")
-    n_div = sum(r.diverged > 0 for r in stats)
-    summary = {"scenario": str(Path(sc.source).resolve()), "mode": mode, "gain_sets": b, "seeds": seeds, "seed": seed,
-               "duration": n * sc.config.dt, "steps": n, "noise": not no_noise, "w_motion": w_motion, "alpha": alpha,
-               "chunk": chunk, "backend": sc.config.backend, "run": {"identity": run.identity, "inputs": run.inputs},
-               "ranges": [r._asdict() for r in ranges], "diverged_gain_sets": n_div, "best_index": i_best,
-               "faults": _faults(m),
-               "not_hurwitz_gain_sets": int(np.sum(~np.asarray(stable.hurwitz))),
-               "discrete_unstable_gain_sets": int(np.sum(~np.asarray(stable.discrete)))}
+    summary = core | {"scenario": str(Path(sc.source).resolve()), "mode": mode, "seeds": seeds, "seed": seed,
+                      "duration": n * sc.config.dt, "steps": n, "noise": not no_noise, "w_motion": w_motion,
+                      "alpha": alpha, "chunk": chunk, "backend": sc.config.backend,
+                      "run": {"identity": run.identity, "inputs": run.inputs}, "ranges": [r._asdict() for r in ranges]}
+    i_best, n_div = core["best_index"], core["diverged_gain_sets"]
     if i_best is not None:
-        g = gain_sets[i_best]
-        gainfile.save_gains(hic.Gains(*g), out / "best_gains.toml",
+        gainfile.save_gains(hic.Gains(*gain_sets[i_best]), out / "best_gains.toml",
                             meta={"source": "coopctl sweep", "scenario": sc.name, "objective_mean": stats[i_best].objective_mean})
         written.append(out / "best_gains.toml")
-        summary["best"] = stats[i_best]._asdict()
     files.save_json(out / "summary.json", summary | {"provenance": files.provenance(sc)})
     order = sorted(range(b), key=lambda i: (stats[i].diverged > 0, np.nan_to_num(stats[i].objective_mean, nan=np.inf)))
     t = Table(title=f"sweep of {sc.name}: best of {b} gain sets ({seeds} seeds, {n * sc.config.dt:g} s)")
@@ -447,8 +416,9 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
          w_motion, seed, checkpoint_every, out, resume):
     """Tune M_t, D_t, K_t by gradient descent (optax Adam) on the force-tracking objective."""
     import jax
+    import numpy as np
 
-    from coopctl import gainfile, rollout, runs, tune as tn
+    from coopctl import gainfile, plots as figs, rollout, runs, tune as tn
 
     opts = tn.recipe_defaults()
     if recipe:
@@ -466,7 +436,7 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     key = jax.random.key(opts["seed"])
     keys = jax.random.split(key, opts["seeds"])
     fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), opts["eval_seeds"])
-    weights = _weights(opts["w_motion"])
+    weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
     settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
                            segment=opts["segment"] or None, window=opts["window"])
     problem = tn.Problem(sc, keys, weights, settings)
@@ -479,8 +449,9 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
                     memory=opts["seeds"] * (n ** 0.5) * 20_000 + 2e8, disk=1e6)
     inputs = runs.scenario_files(sc) | {"init": init_file, "recipe": recipe}
     ident = runs.identity("tune", inputs=inputs, arrays={"start_gains": list(start_gains)},
-                          settings={k: v for k, v in opts.items() if k not in free} | {"backend": sc.config.backend})
-    targets = ["gains.toml", "history.csv", "report.json", "loss.png", "force_before_after.png"]
+                          settings={k: v for k, v in opts.items() if k not in (*free, "scenario")}  # its files are hashed
+                          | {"backend": sc.config.backend})
+    targets = ["gains.toml", "history.csv", "report.json", *figs.TUNING_FIGURES]
     with runs.folder_run(out, "tune", ident, inputs, resume=resume, targets=targets) as run:
         theta, opt_state, history, start = theta0, None, [], 0
         if resume:
@@ -505,41 +476,26 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
 
 
 def _tune_finish(sc, out, opts, theta, theta0, keys, fresh, weights, history, run):
-    import jax
-    import numpy as np
+    from coopctl import files, gainfile, plots as figs, rollout, tune as tn
 
-    from coopctl import files, gainfile, loss, plots as figs, rollout, tune as tn
-
-    sel, total = sc.params.plan.selection, opts["steps"]
-    tuned = jax.tree.map(np.asarray, tn.decode(theta, sel, rollout.cast(sc.gains)))
     err.print("evaluating on the training seeds and on fresh ones")
-    ev = lambda g, k: float(loss.objective(sc, g, k, duration=opts["duration"], weights=weights, alpha=opts["alpha"] or None))
-    start_g = jax.tree.map(np.asarray, tn.decode(theta0, sel, rollout.cast(sc.gains)))
-    report_ = {
-        "train_before": ev(start_g, keys), "train_after": ev(tuned, keys),
-        "fresh_before": ev(start_g, fresh), "fresh_after": ev(tuned, fresh),
-        "steps": total, "settings": {k: v for k, v in opts.items()},
-        "gains_before": {k: np.asarray(v).tolist() for k, v in start_g._asdict().items()},
-        "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
-        "stability_after": _stability(tuned, sc),
-    }
-    if not all(report_["stability_after"].values()):
-        err.print(f"[yellow]the tuned gains are outside the stable region: {report_['stability_after']}[/]")
+    rep, start_g, tuned = tn.report(sc, opts, theta0, theta, keys, fresh, weights)
+    if not all(rep["stability_after"].values()):
+        err.print(f"[yellow]the tuned gains are outside the stable region: {rep['stability_after']}[/]")
     gainfile.save_gains(tuned, out / "gains.toml", meta={"source": "coopctl tune", "scenario": sc.name,
-                                                         "objective_train": report_["train_after"],
-                                                         "objective_fresh": report_["fresh_after"]})
-    _write_csv(out / "history.csv", ["step", "loss", "grad_norm", *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]],
-               [[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history])
-    files.save_json(out / "report.json", report_ | {"provenance": files.provenance(sc),
-                                                    "run": {"identity": run.identity, "inputs": run.inputs}})
+                                                         "objective_train": rep["train_after"],
+                                                         "objective_fresh": rep["fresh_after"]})
+    files.save_csv(out / "history.csv", *tn.history_table(history))
+    files.save_json(out / "report.json", rep | {"provenance": files.provenance(sc),
+                                                "run": {"identity": run.identity, "inputs": run.inputs}})
     before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
     after = rollout.simulate(sc, tuned, fresh[0], duration=opts["duration"])
     figs.tuning_figures(history, before, after, out)
-    t = Table(title=f"tune {sc.name}: {total} steps, {opts['seeds']} training seeds, {opts['duration']:g} s")
+    t = Table(title=f"tune {sc.name}: {opts['steps']} steps, {opts['seeds']} training seeds, {opts['duration']:g} s")
     for c in ("objective J", "start", "tuned", "change"):
         t.add_column(c, justify="right")
-    for name, a, b in (("training seeds", report_["train_before"], report_["train_after"]),
-                       (f"{opts['eval_seeds']} fresh seeds", report_["fresh_before"], report_["fresh_after"])):
+    for name, a, b in (("training seeds", rep["train_before"], rep["train_after"]),
+                       (f"{opts['eval_seeds']} fresh seeds", rep["fresh_before"], rep["fresh_after"])):
         t.add_row(name, f"{a:.4g}", f"{b:.4g}", f"{100 * (b - a) / a:+.1f}%")
     console.print(t)
     err.print(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png in {out}/")
@@ -596,7 +552,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     import jax
     import numpy as np
 
-    from coopctl import hic, loss, montecarlo as mc, rollout, runs, study
+    from coopctl import files, hic, loss, montecarlo as mc, plots as figs, rollout, runs, study
 
     sc = _load(scenario or study.scenario_of(study_file))
     st = study.load(study_file, sc.n_arms)
@@ -609,7 +565,6 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk)
     steps = rollout.n_steps_of(sc, st.duration)
     sets = _gain_sets(gains_files) or [("scenario", sc.gains)]
-    labels = [x for x, _ in sets]
     gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in sets]) for f in hic.Gains._fields))
     lead = jax.process_index() == 0
     out = Path(out or Path("runs") / sc.name / "montecarlo")
@@ -620,10 +575,22 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                           disk=n * (len(sets) * 150 + 25 * st_columns(st, sc)))
     inputs = runs.scenario_files(sc) | {"study": study_file} | {f"gains {l}": f for (l, _), f in zip(sets, gains_files)}
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
-                          settings={"backend": sc.config.backend, "labels": labels, "samples": n, "chunk": c,
-                                    "steps": steps, "worst": worst})
-    targets = ["samples.csv", "summary.json", "metrics.png", "sensitivity.png"]
-    run = runs.folder_run(out, "montecarlo", ident, inputs, resume=resume, targets=targets) if lead else None
+                          settings={"backend": sc.config.backend, "samples": n, "chunk": c, "steps": steps})
+    targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES,  # and the last run's worst samples
+               *(str(p.relative_to(out)) for p in (out / "worst").rglob("*") if p.is_file() and files.owned(p))]
+    run, refused = None, None
+    if lead:
+        try:
+            run = runs.folder_run(out, "montecarlo", ident, inputs, resume=resume, targets=targets)
+        except ConfigError as e:
+            refused = e
+    if jax.process_count() > 1:  # every process stops when the lead refuses, instead of waiting in a collective
+        from jax.experimental import multihost_utils
+
+        if not int(multihost_utils.broadcast_one_to_all(np.int32(refused is None))) and not lead:
+            raise ConfigError([(str(out), "--out", "process 0 refused this run (see its message)")])
+    if refused is not None:
+        raise refused
     if lead:
         err.print(f"{n:,} samples x {len(sets)} gain set(s) x {steps:,} steps in {n_chunks} chunk(s) of {c}, "
                   f"on {jax.device_count()} device(s), {jax.process_count()} process(es): {est}")
@@ -676,58 +643,29 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
 
     import numpy as np
 
-    from coopctl import files, hic, loss, montecarlo as mc, plots as figs, rollout, study
+    from coopctl import files, hic, montecarlo as mc, plots as figs, rollout
 
-    labels = [x for x, _ in sets]
-    n = st.samples
-    names = study.columns(st.draws, sc.n_arms)
-    table = (np.concatenate([np.concatenate([v[d.name].reshape(len(v[d.name]), -1) for d in st.draws], 1) for v in vals])
-             if st.draws else np.zeros((n, 0)))
-    met = loss.Metrics(*(np.concatenate(x) for x in zip(*mets)))  # leaves (S, G)
-    by = {l: loss.Metrics(*(x[:, j] for x in met)) for j, l in enumerate(labels)}
-    per = {l: {"metrics": mc.metric_stats(m), "failures": mc.failures(m, st.limits)} for l, m in by.items()}
-    base = labels[0]
-    summary = {"samples": n, "study": str(Path(study_file).resolve()), "scenario": str(Path(sc.source).resolve()),
-               "gains": labels, "limits": st.limits, "chunk": min(st.chunk, n), "backend": sc.config.backend,
-               "gain_values": {l: np.stack(g).tolist() for l, g in sets},
-               "run": {"identity": run.identity, "inputs": run.inputs},
-               "metrics": per[base]["metrics"], "failures": per[base]["failures"],
-               "gain_stability": {l: _stability(g, sc) for l, g in sets},
-               "faults": _faults(by[base]),
-               "sensitivity": mc.sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}
-    if len(labels) > 1:
-        summary["by_gains"] = per
-        summary["paired"] = {f"{l} - {base}": mc.paired(by[base], by[l], st.limits) for l in labels[1:]}
-    files.save_json(out / "summary.json", summary | {"provenance": files.provenance(sc), "seed": st.seed})
-    suffix = (lambda l: "") if len(labels) == 1 else (lambda l: f"@{l}")
-    header = ["index", *names, *[f"{f}{suffix(l)}" for l in labels for f in loss.Metrics._fields]]
-    idx_all = np.arange(n)
-    cols = [idx_all[:, None], table] + [np.stack([np.asarray(getattr(by[l], f), np.float64) for f in loss.Metrics._fields], 1)
-                                        for l in labels]
-    rows = np.concatenate(cols, 1)
-    nf = len(loss.Metrics._fields)
-    flag_at = [loss.Metrics._fields.index(f) for f in ("diverged", "nonfinite")]
-    int_cols = {0} | {len(names) + 1 + j * nf + k for j in range(len(labels)) for k in flag_at}
-    _write_csv(out / "samples.csv", header,
-               ([int(x) if i in int_cols else repr(float(x)) for i, x in enumerate(r)] for r in rows))
+    res = mc.summarize(sc, st, sets, vals, mets)
+    summary = res.summary | {"study": str(Path(study_file).resolve()), "scenario": str(Path(sc.source).resolve()),
+                             "chunk": min(st.chunk, st.samples), "backend": sc.config.backend,
+                             "run": {"identity": run.identity, "inputs": run.inputs}, "provenance": files.provenance(sc)}
+    files.save_json(out / "summary.json", summary)
+    files.save_csv(out / "samples.csv", *mc.samples_table(res))
     written = ["samples.csv", "summary.json"]
-    written += [p.name for p in figs.montecarlo_figures(by, st.limits, summary["sensitivity"], out)]
-    _print_study(per, labels, summary.get("paired", {}), st.limits)
-    if worst:
-        j_all = np.where(np.asarray(by[base].diverged, bool), np.inf, np.asarray(by[base].objective))
-        for i in np.argsort(-np.nan_to_num(j_all, nan=np.inf), kind="stable")[:worst]:
-            params, key, _ = mc.sample_params(sc, st, int(i))
-            one = dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, noise=st.noise))
-            g = hic.Gains(*(np.asarray(x[0]) for x in gains))
-            traj = rollout.simulate(one, g, key, duration=st.duration, noise=st.noise)
-            files.save_npz(out / "worst" / f"sample_{i}.npz", traj._asdict())
-            figs.figures(traj, float(sc.params.plan.pos[1]), out / "worst" / f"sample_{i}")
-            written.append(f"worst/sample_{i}.npz")
+    written += [p.name for p in figs.montecarlo_figures(res.by, st.limits, summary["sensitivity"], out)]
+    _print_study(res.per, list(res.by), summary.get("paired", {}), st.limits)
+    for i in mc.worst(res, worst):
+        params, key, _ = mc.sample_params(sc, st, i)
+        one = dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, noise=st.noise))
+        traj = rollout.simulate(one, hic.Gains(*(np.asarray(x[0]) for x in gains)), key, duration=st.duration, noise=st.noise)
+        files.save_npz(out / "worst" / f"sample_{i}.npz", traj._asdict())
+        figs.figures(traj, float(sc.params.plan.pos[1]), out / "worst" / f"sample_{i}")
+        written.append(f"worst/sample_{i}.npz")
     fl = summary["faults"]
     if fl["diverged"]:
-        err.print(f"[yellow]{fl['diverged']} sample(s) diverged ({fl['nonfinite']} non-finite, {fl['out_of_bounds']} out of "
-                  "bounds): counted as failures, left out of the metric statistics[/]")
-    err.print(f"{n:,} samples in {time.perf_counter() - t0:.1f} s; wrote {', '.join(written[:4])}"
+        err.print(f"[yellow]{fl['diverged']} sample(s) diverged ({fl['nonfinite']} non-finite or not a valid plant, "
+                  f"{fl['out_of_bounds']} out of bounds): counted as failures, left out of the metric statistics[/]")
+    err.print(f"{st.samples:,} samples in {time.perf_counter() - t0:.1f} s; wrote {', '.join(written[:4])}"
               f"{' ...' if len(written) > 4 else ''} in {out}/")
 
 
@@ -749,6 +687,8 @@ def reproduce(result, index, rtol, atol):
     if rp.recorded_dtype(result) == "float64":
         jax.config.update("jax_enable_x64", True)
     res = rp.reproduce(result, index, rtol=rtol, atol=atol, limits=_limits())
+    for note in res.notes:
+        err.print(f"[yellow]note[/]: {note}")
     t = Table(title=f"reproduce: {res.what}")
     for col in ("quantity", "recorded", "re-run", "difference"):
         t.add_column(col, justify="right")
@@ -809,6 +749,10 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
         scenario = doc.get("scenario", "peel_off")
         if not isinstance(scenario, str) or not scenario:
             raise ConfigError([(str(summary), "scenario", f"expected a scenario name or path, got {scenario!r}")])
+        made = doc.get("trajectory", {}).get("sha256") if isinstance(doc.get("trajectory"), dict) else None
+        if doc and made != files.sha256(run_path):
+            raise ConfigError([(str(summary), "trajectory", f"is the summary of another run than {run_path}; "
+                                                            "give its scenario with --scenario")])
     sc = scn.load_scenario(scenario)
     scene = str(Path(scene).resolve()) if scene else sc.scene
     if with_arms and Path(scene) != Path(sc.scene).resolve():
@@ -827,7 +771,10 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
         frames = Path(out or run_path.parent / "frames")
         if frames.exists() and not frames.is_dir():
             raise ConfigError([(str(frames), "--out", "is a file; expected a folder for PNG frames, or FILE.mp4")])
-        runs.check_outputs(_existing(frames, ("frame_*.png", "final.png")), {"RUN.npz": run_path, "scene": scene})
+        old = _existing(frames, ("frame_*.png", "final.png"))
+        runs.check_outputs(old, {"RUN.npz": run_path, "scene": scene})
+        for f in old:  # coopctl's own frames of an earlier render (checked above)
+            files.remove(f)
     spec = json.dumps({"run": str(run_path), "scene": scene, "object": sc.body, "out": str(frames), "every": every,
                        "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
                        "surface_quat": np.asarray(sc.params.surface_quat).tolist(),
@@ -842,40 +789,30 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
             notes.append(f"{gl}: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else 'no context'}")
             continue
         if p.returncode != 0:
+            if video:
+                shutil.rmtree(frames)  # the temporary folder made above
             raise ConfigError([("render", gl, f"rendering failed: {p.stderr.strip()[-500:]}")])
         break
     else:
+        if video:
+            shutil.rmtree(frames)
         raise ConfigError([("render", "OpenGL", "no headless OpenGL could be started (" + "; ".join(notes) + "): install "
                             "EGL (libegl1) or OSMesa (libosmesa6), or set MUJOCO_GL")])
     written = json.loads(p.stdout.strip().splitlines()[-1])
     if video:
-        subprocess.run(["ffmpeg", "-y", "-loglevel", "error", "-framerate", str(fps), "-i", str(frames / "frame_%05d.png"),
-                        "-pix_fmt", "yuv420p", str(frames / "video.mp4")], check=True)
+        p = subprocess.run(["ffmpeg", "-y", "-loglevel", "error", "-framerate", str(fps), "-i",
+                            str(frames / "frame_%05d.png"), "-pix_fmt", "yuv420p", str(frames / "video.mp4")],
+                           capture_output=True, text=True)
+        if p.returncode != 0:
+            shutil.rmtree(frames)
+            raise ConfigError([("render", "--out", f"ffmpeg failed: {p.stderr.strip()[-300:]}")])
         for src, dst in ((frames / "video.mp4", Path(out)), (frames / "final.png", Path(out).with_suffix(".png"))):
-            with files.atomic(dst) as f:
-                f.write(src.read_bytes())
+            with files.atomic(dst) as f, open(src, "rb") as g:
+                shutil.copyfileobj(g, f)
         shutil.rmtree(frames)  # the temporary folder made above
         err.print(f"wrote {out} and {Path(out).with_suffix('.png')} (with {gl})")
     else:
         err.print(f"wrote {len(written) - 1} frames and final.png in {frames}/ (with {gl})")
-
-
-def _faults(m) -> dict:
-    """Counts of diverged samples, split into non-finite and out-of-bounds ones."""
-    import numpy as np
-
-    div, nonfin = np.asarray(m.diverged, bool), np.asarray(m.nonfinite, bool)
-    return {"diverged": int(div.sum()), "nonfinite": int((div & nonfin).sum()), "out_of_bounds": int((div & ~nonfin).sum())}
-
-
-def _stability(gains, sc) -> dict:
-    """`hic.stability` of one gain set as {hurwitz, discrete_stable} booleans."""
-    import numpy as np
-
-    from coopctl import hic
-
-    st = hic.stability(hic.Gains(*(np.asarray(x, np.float64) for x in gains)), sc.params.plan.selection, sc.config.dt)
-    return {"hurwitz": bool(st.hurwitz), "discrete_stable": bool(st.discrete)}
 
 
 class _Quiet(_Lines):

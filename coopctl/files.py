@@ -22,7 +22,7 @@ import numpy as np
 from coopctl.errors import ConfigError
 
 MARK = ".coopctl"  # the folder of coopctl's own bookkeeping inside any folder it writes to
-TMP_EXTRA = 24  # characters a temporary name adds to a file's name
+NAME_MAX = 255  # bytes in a file name (temporary names keep at most 200 bytes of it)
 TEXT_LIMIT = 1 << 20  # the most bytes a TOML, JSON or CSV input may have
 
 
@@ -93,9 +93,9 @@ def owned(path) -> bool:
 def check_target(path, field: str = "--out") -> None:
     """Refuse, before any work, a path that coopctl could not write or must not replace."""
     path = Path(path)
-    if len(path.name.encode()) + TMP_EXTRA > 255:
-        raise ConfigError([(str(path), field, f"the file name is too long ({len(path.name.encode())} bytes; at most "
-                                              f"{255 - TMP_EXTRA})")])
+    if len(path.name.encode()) > NAME_MAX:
+        raise ConfigError([(str(path)[:80] + "...", field, f"the file name is too long ({len(path.name.encode())} bytes; "
+                                                           f"at most {NAME_MAX})")])
     for parent in path.parents:
         if parent.exists() or parent.is_symlink():
             if not parent.is_dir():
@@ -128,7 +128,8 @@ def atomic(path, mode="wb"):
     path = Path(path)
     check_target(path, "output")
     mkdir(path.parent, "output")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:200]}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name.encode()[:200].decode(errors='ignore')}.", suffix=".tmp",
+                               dir=path.parent)
     try:
         with os.fdopen(fd, mode) as f:
             yield f
@@ -174,6 +175,19 @@ def save_json(path, obj) -> None:
     with atomic(path, "w") as f:
         json.dump(obj, f, indent=2, sort_keys=True)
         f.write("\n")
+
+
+def save_csv(path, header, rows) -> None:
+    """A CSV table (header, then rows) to `path` atomically."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    with atomic(path, "w") as f:
+        f.write(buf.getvalue())
 
 
 def read_bytes(path, what: str, limit: int = TEXT_LIMIT) -> bytes:
@@ -223,15 +237,18 @@ def npz_shapes(path, what: str) -> dict:
 
 def is_input(target, inputs) -> str | None:
     """The input that `target` is (the same path, or the same file through a link); else None."""
-    t = Path(target).resolve()
+    try:
+        t = Path(target).resolve()
+    except (OSError, RuntimeError) as e:  # a symbolic-link loop
+        raise ConfigError([(str(target), "--out", f"cannot be resolved: {e}")]) from None
     for p in inputs:
         if p is None:
             continue
-        q = Path(p).resolve()
         try:
+            q = Path(p).resolve()
             if t == q or (t.exists() and q.exists() and os.path.samefile(t, q)):
                 return str(p)
-        except OSError:
+        except (OSError, RuntimeError):
             continue
     return None
 
@@ -265,4 +282,4 @@ def provenance(scenario=None) -> dict:
 
 
 __all__ = ["MARK", "atomic", "check_target", "in_mark", "is_input", "mkdir", "npz_shapes", "owned", "provenance",
-           "read_bytes", "read_json", "remove", "save_json", "save_npz", "sha256"]
+           "read_bytes", "read_json", "remove", "save_csv", "save_json", "save_npz", "sha256"]

@@ -14,6 +14,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from coopctl import quat
 
@@ -71,3 +72,9 @@ def stability(gains, selection, dt: float) -> Stability:
     b = jnp.where(motion, dt * dt * k / m, 0.0)
     ok = (a > 0) & (a < 2) & jnp.where(motion, (b > 0) & (b < 4 - 2 * a), True)
     return Stability(hurwitz, jnp.all(ok, -1))
+
+
+def stable(gains, selection, dt: float) -> dict:
+    """`stability` of one gain set (leaves (6,)) as {"hurwitz", "discrete_stable"} Python booleans."""
+    st = stability(Gains(*(np.asarray(x, np.float64) for x in gains)), selection, dt)
+    return {"hurwitz": bool(st.hurwitz), "discrete_stable": bool(st.discrete)}

@@ -59,6 +59,12 @@ class Metrics(NamedTuple):
     nonfinite: jax.Array
 
 
+def faults(m: Metrics) -> dict:
+    """Counts of diverged samples (host side), split into non-finite and out-of-bounds ones."""
+    div, nonfin = np.asarray(m.diverged, bool), np.asarray(m.nonfinite, bool)
+    return {"diverged": int(div.sum()), "nonfinite": int((div & nonfin).sum()), "out_of_bounds": int((div & ~nonfin).sum())}
+
+
 def zeros(dtype) -> Acc:
     z = jnp.zeros((), dtype)
     f = jnp.zeros((), bool)

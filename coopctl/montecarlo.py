@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -235,3 +236,60 @@ def sample_params(scenario, st: study.Study, i: int):
     kd, kn = sample_keys(np.int32(st.seed), np.int32(i))
     values = study.draw(st.draws, kd, params.plant.grasp_pos.shape[0], params.gravity.dtype)
     return perturb(params, values, st.draws), kn, values
+
+
+class Study(NamedTuple):
+    """A finished study: per gain-set metrics `by` ({label: Metrics (S,)}), their statistics `per`,
+    the drawn values as a table (S, columns) with column `names`, and `summary` (JSON-ready)."""
+
+    by: dict
+    per: dict
+    table: np.ndarray
+    names: list
+    summary: dict
+
+
+def summarize(scenario, st: study.Study, sets, values: list, metrics: list) -> Study:
+    """Statistics of a study from its chunks: `sets` [(label, Gains)], per chunk drawn `values`
+    ({name: (C, ...)}) and `metrics` (Metrics of (C, G)); the first gain set is the base of paired differences."""
+    labels = [x for x, _ in sets]
+    n = st.samples
+    names = study.columns(st.draws, scenario.n_arms)
+    table = (np.concatenate([np.concatenate([v[d.name].reshape(len(v[d.name]), -1) for d in st.draws], 1) for v in values])
+             if st.draws else np.zeros((n, 0)))
+    met = loss.Metrics(*(np.concatenate(x) for x in zip(*metrics)))  # leaves (S, G)
+    by = {l: loss.Metrics(*(x[:, j] for x in met)) for j, l in enumerate(labels)}
+    per = {l: {"metrics": metric_stats(m), "failures": failures(m, st.limits)} for l, m in by.items()}
+    base = labels[0]
+    stab = lambda g: hic.stable(g, scenario.params.plan.selection, scenario.config.dt)
+    summary = {"samples": n, "gains": labels, "limits": st.limits, "seed": st.seed,
+               "gain_values": {l: np.stack(g).tolist() for l, g in sets},
+               "metrics": per[base]["metrics"], "failures": per[base]["failures"],
+               "gain_stability": {l: stab(g) for l, g in sets}, "faults": loss.faults(by[base]),
+               "sensitivity": sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}
+    if len(labels) > 1:
+        summary["by_gains"] = per
+        summary["paired"] = {f"{l} - {base}": paired(by[base], by[l], st.limits) for l in labels[1:]}
+    return Study(by, per, table, names, summary)
+
+
+def samples_table(res: Study) -> tuple[list, list]:
+    """CSV header and rows of a study: index, drawn values, each gain set's metrics (flags as 0/1)."""
+    labels = list(res.by)
+    suffix = (lambda l: "") if len(labels) == 1 else (lambda l: f"@{l}")
+    header = ["index", *res.names, *[f"{f}{suffix(l)}" for l in labels for f in loss.Metrics._fields]]
+    n = len(res.table)
+    cols = [np.arange(n)[:, None], res.table] + [
+        np.stack([np.asarray(getattr(res.by[l], f), np.float64) for f in loss.Metrics._fields], 1) for l in labels]
+    nf = len(loss.Metrics._fields)
+    flag_at = [loss.Metrics._fields.index(f) for f in ("diverged", "nonfinite")]
+    int_cols = {0} | {len(res.names) + 1 + j * nf + k for j in range(len(labels)) for k in flag_at}
+    rows = ([int(x) if i in int_cols else repr(float(x)) for i, x in enumerate(r)] for r in np.concatenate(cols, 1))
+    return header, rows
+
+
+def worst(res: Study, k: int) -> list[int]:
+    """Indices of the `k` worst samples of the base gain set by J (diverged ones first)."""
+    m = next(iter(res.by.values()))
+    j_all = np.where(np.asarray(m.diverged, bool), np.inf, np.asarray(m.objective))
+    return [int(i) for i in np.argsort(-np.nan_to_num(j_all, nan=np.inf), kind="stable")[:k]]

@@ -31,6 +31,14 @@ def _emit(fig, path: Path, written: list) -> None:
     written.append(path)
 
 
+# The files each command's figures are written to (so a command can check them before it starts).
+FIGURES = ("fig07_depth.png", "fig08_depth_error.png", "fig09_force_x.png", "fig10_force_error_x.png",
+           "fig11_force_z.png", "fig12_force_error_z.png", "fig13_motion_xz.png", "fig14_path_xz.png", "overview.png")
+SWEEP_FIGURES = ("objective_vs_gains.png", "heatmap.png")
+TUNING_FIGURES = ("loss.png", "force_before_after.png")
+MONTECARLO_FIGURES = ("metrics.png", "sensitivity.png")
+
+
 def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
     """Write fig07..fig14 and overview.png for a `Trajectory`; returns the paths."""
     plt = _plt()

@@ -31,6 +31,13 @@ class Outcome(NamedTuple):
     same: bool  # bit for bit
     worst: float  # largest |a - b| - atol, relative to |a| (0 when within atol)
     ok: bool
+    notes: tuple = ()  # versions or platform that differ from the run's
+
+
+def folder_of(result) -> Path:
+    """The run folder of a `reproduce` argument: the folder, or the folder of a file in it."""
+    p = Path(result)
+    return p.parent if p.is_file() else p
 
 
 def _summary(folder: Path) -> tuple[dict, dict, dict]:
@@ -44,10 +51,11 @@ def _summary(folder: Path) -> tuple[dict, dict, dict]:
 
 def recorded_dtype(folder) -> str:
     """The dtype a recorded run computed in ("float32" or "float64")."""
-    _, ident, _ = _summary(Path(folder))
+    folder = folder_of(folder)
+    _, ident, _ = _summary(folder)
     dt = ident.get("dtype")
     if dt not in ("float32", "float64"):
-        raise ConfigError([(str(Path(folder) / "summary.json"), "run.identity.dtype", f"expected float32 or float64, got {dt!r}")])
+        raise ConfigError([(str(folder / "summary.json"), "run.identity.dtype", f"expected float32 or float64, got {dt!r}")])
     return dt
 
 
@@ -58,6 +66,8 @@ def _inputs(where: str, ident: dict, inputs: dict) -> dict:
         want = ident.get(f"file {role}")
         if not isinstance(path, str) or not isinstance(want, str):
             raise ConfigError([(where, f"run.inputs.{role}", "expected a path with its recorded SHA-256")])
+        if not Path(path).is_file():
+            raise ConfigError([(path, role, "the run's input is missing or not a regular file")])
         try:
             got = files.sha256(path)
         except OSError as e:
@@ -68,17 +78,22 @@ def _inputs(where: str, ident: dict, inputs: dict) -> dict:
     return out
 
 
+def _count(v, field: str, where: str, hi: int, lo: int = 1) -> int:
+    """A whole number read from a file, in [lo, hi]."""
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ConfigError([(where, field, f"expected a whole number in [{lo:,}, {hi:,}], got {v!r}")])
+    return v
+
+
 def _setting(where, ident, name, kind, hi=None):
     v = ident.get(f"setting {name}")
     if kind == "count":
-        return runs.bounded_count(v, f"run.identity.setting {name}", where, hi)
+        return _count(v, f"run.identity.setting {name}", where, hi)
     if kind == "bool" and isinstance(v, bool):
         return v
     if kind == "real" and isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
         return float(v)
     if kind == "str" and isinstance(v, str):
-        return v
-    if kind == "list" and isinstance(v, list):
         return v
     raise ConfigError([(where, f"run.identity.setting {name}", f"expected a {kind}, got {v!r}")])
 
@@ -109,7 +124,7 @@ def _number(path, column, text):
         raise ConfigError([(str(path), column, f"expected a number, got {text!r}")]) from None
 
 
-def _compare(what, pairs, rtol, atol) -> Outcome:
+def _compare(what, pairs, rtol, atol, notes=()) -> Outcome:
     same, worst = True, 0.0
     for _, a, b in pairs:
         both_nan = math.isnan(a) and math.isnan(b)
@@ -117,7 +132,7 @@ def _compare(what, pairs, rtol, atol) -> Outcome:
         if not both_nan and a != b:
             excess = abs(a - b) - atol
             worst = max(worst, 0.0 if excess <= 0 else excess / max(abs(a), 1e-300) if math.isfinite(excess) else math.inf)
-    return Outcome(what, pairs, same, worst, same or worst <= rtol)
+    return Outcome(what, pairs, same, worst, same or worst <= rtol, tuple(notes))
 
 
 def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits: runs.Limits | None = None) -> Outcome:
@@ -127,8 +142,7 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
 
     from coopctl import hic, loss, montecarlo as mc, rollout, scenario as scn, study, sweep as sw
 
-    folder = Path(folder)
-    folder = folder.parent if folder.is_file() else folder
+    folder = folder_of(folder)
     where = str(folder / "summary.json")
     doc, ident, inputs = _summary(folder)
     dtype = recorded_dtype(folder)
@@ -140,17 +154,24 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
     if "scenario" not in paths:
         raise ConfigError([(where, "run.inputs.scenario", "missing")])
     sc = scn.load_scenario(paths["scenario"])
+    now = runs.identity(command, inputs=runs.scenario_files(sc), settings={})
+    changed = [k for k in now if k.startswith("file ") and ident.get(k) != now[k]]
+    if changed:  # what the scenario loads now (its `extends`, its MJCF) is not what the run loaded
+        raise ConfigError([(paths["scenario"], changed[0][5:], "the file the scenario loads now differs from the run's")])
     backend = _setting(where, ident, "backend", "str")
     if backend != sc.config.backend:
         sc = scn.with_backend(sc, backend)
-    steps = _setting(where, ident, "steps", "count", rollout.MAX_STEPS)
+    steps = _setting(where, ident, "steps", "count", rollout.INT32_MAX)
     limits = limits or runs.default_limits()
+    notes = [f"{k}: the run had {ident.get(k)}, this is {v}" for k, v in runs.versions().items() if ident.get(k) != v]
     if command == "montecarlo":
         if "study" not in paths:
             raise ConfigError([(where, "run.inputs.study", "missing")])
-        n = _setting(where, ident, "samples", "count", runs.MAX_SAMPLES)
+        n = _setting(where, ident, "samples", "count", rollout.INT32_MAX)
         chunk = _setting(where, ident, "chunk", "count", n)
-        labels = _setting(where, ident, "labels", "list")
+        labels = doc.get("gains")
+        if not (isinstance(labels, list) and labels and all(isinstance(l, str) for l in labels)):
+            raise ConfigError([(where, "gains", f"expected the list of gain-set labels, got {labels!r}")])
         if index >= n:
             raise ConfigError([(str(folder / "samples.csv"), "--sample", f"expected an index below {n}, got {index}")])
         values = doc.get("gain_values")
@@ -177,15 +198,17 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
             if f + suffix not in got:
                 raise ConfigError([(str(path), f + suffix, "missing column")])
             pairs.append((f, _number(path, f + suffix, got[f + suffix]), float(np.asarray(getattr(m, f))[index - start, 0])))
-        return _compare(f"sample {index} of the study {paths['study']}", pairs, rtol, atol)
+        return _compare(f"sample {index} of the study {paths['study']}", pairs, rtol, atol, notes)
     if command == "sweep":
-        b = runs.bounded_count(doc.get("gain_sets"), "gain_sets", where, MAX_ROWS)
+        b = _count(doc.get("gain_sets"), "gain_sets", where, MAX_ROWS)
         chunk = _setting(where, ident, "chunk", "count", max(b, 1))
         seeds = _setting(where, ident, "seeds", "count", MAX_SEEDS)
-        seed = _setting(where, ident, "seed", "count", 2**63 - 1)
+        seed = _count(ident.get("setting seed"), "run.identity.setting seed", where, rollout.INT32_MAX, lo=0)
         noise = _setting(where, ident, "noise", "bool")
         w_motion = _setting(where, ident, "w_motion", "real")
-        alpha = _setting(where, ident, "alpha", "real")
+        alpha = doc.get("alpha")  # the tables' CVaR level: not part of the chunks, so not of the identity
+        if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha <= 1:
+            raise ConfigError([(where, "alpha", f"expected a CVaR level in (0, 1], got {alpha!r}")])
         if not 1 <= seeds or index >= b:
             raise ConfigError([(str(folder / "results.csv"), "--sample", f"expected an index below {b}, got {index}")])
         path = folder / "results.csv"
@@ -205,5 +228,5 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
         r = sw.rows(m, alpha)[index - start]
         rec = dict(zip(header, body[index]))
         pairs = [(f, _number(path, f, rec.get(f)), float(getattr(r, f))) for f in sw.Row._fields]
-        return _compare(f"gain set {index} of the sweep in {folder}", pairs, rtol, atol)
+        return _compare(f"gain set {index} of the sweep in {folder}", pairs, rtol, atol, notes)
     raise ConfigError([(where, "run.identity.command", f"expected a montecarlo or sweep run, got {command!r}")])

@@ -265,7 +265,7 @@ class Trajectory(NamedTuple):
     joint_torque: jax.Array
 
 
-MAX_STEPS = 2**31 - 1  # step counts stay inside int32
+INT32_MAX = 2**31 - 1  # step counts, sample indices and seeds are int32 on the device
 
 
 def float_dtype():
@@ -308,9 +308,9 @@ def n_steps_of(scenario, duration=None) -> int:
     n = round(duration / scenario.config.dt)
     if n < 1:
         raise ConfigError([("simulate", "duration", f"expected at least one step ({scenario.config.dt} s), got {duration}")])
-    if n > MAX_STEPS:
+    if n > INT32_MAX:
         raise ConfigError([("simulate", "duration", f"{duration:g} s is {n:,} steps of {scenario.config.dt:g} s; "
-                                                    f"expected at most {MAX_STEPS:,}")])
+                                                    f"expected at most {INT32_MAX:,}")])
     return n
 
 

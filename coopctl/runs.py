@@ -18,7 +18,6 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
-import math
 import os
 import re
 import zipfile
@@ -31,7 +30,6 @@ from coopctl import files
 from coopctl.errors import ConfigError
 
 GIB = 1 << 30
-MAX_SAMPLES = 2**31 - 1
 
 
 class Limits(NamedTuple):
@@ -83,12 +81,20 @@ def versions() -> dict:
             "mujoco": mujoco.__version__, "dtype": str(np.dtype(rollout.float_dtype())), "platform": jax.default_backend()}
 
 
-_FILE_ATTR = re.compile(rb'\bfile\s*=\s*"([^"]+)"')
+_FILE_ATTR = re.compile(rb'\bfile\s*=\s*["\']([^"\']+)["\']')
+_DIR_ATTR = re.compile(rb'\b(meshdir|texturedir|assetdir)\s*=\s*["\']([^"\']+)["\']')
 
 
 def mjcf_files(mjcf) -> list[Path]:
-    """The MJCF and every existing file it names in a `file="..."` attribute (includes, meshes), recursively."""
-    seen, todo = [], [Path(mjcf).resolve()]
+    """The MJCF and every existing file it names in a `file="..."` attribute (includes, meshes,
+    textures: beside the including file, or under the main file's compiler meshdir, texturedir or
+    assetdir), recursively."""
+    main = Path(mjcf).resolve()
+    try:
+        dirs = {main.parent / d.decode(errors="replace") for _, d in _DIR_ATTR.findall(main.read_bytes())}
+    except OSError:
+        dirs = set()
+    seen, todo = [], [main]
     while todo:
         p = todo.pop()
         if p in seen or not p.is_file():
@@ -99,7 +105,9 @@ def mjcf_files(mjcf) -> list[Path]:
                 text = p.read_bytes()
             except OSError:
                 continue
-            todo += [(p.parent / m.decode(errors="replace")).resolve() for m in _FILE_ATTR.findall(text)]
+            for m in _FILE_ATTR.findall(text):
+                name = m.decode(errors="replace")
+                todo += [(base / name).resolve() for base in (p.parent, main.parent, *dirs)]
     return seen
 
 
@@ -116,13 +124,8 @@ def _plain(v):
 
 
 def array_digest(*arrays) -> str:
-    """SHA-256 of arrays' dtypes, shapes and bytes."""
-    h = hashlib.sha256()
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+    """SHA-256 of arrays' dtypes, shapes and bytes, in order."""
+    return _digest({f"{i:06d}": a for i, a in enumerate(arrays)})
 
 
 def identity(command: str, *, inputs: dict, settings: dict, arrays: dict | None = None) -> dict:
@@ -130,6 +133,8 @@ def identity(command: str, *, inputs: dict, settings: dict, arrays: dict | None 
     out = {"command": command} | versions()
     for role, path in inputs.items():
         if path is not None:
+            if not Path(path).is_file():
+                raise ConfigError([(str(path), role, "is not a regular file")])
             try:
                 out[f"file {role}"] = files.sha256(path)
             except OSError as e:
@@ -158,16 +163,20 @@ def differences(old: dict, new: dict) -> list[str]:
 
 
 def check_outputs(targets, inputs: dict, field: str = "--out") -> None:
-    """Refuse outputs that are, or would replace, an input, or that would replace a file coopctl did not make."""
+    """Refuse outputs that are, or would replace, an input, that lie in coopctl's bookkeeping, or
+    that would replace a file coopctl did not make."""
     for t in targets:
         hit = files.is_input(t, inputs.values())
         if hit:
             raise ConfigError([(str(t), field, f"would replace an input of this run ({hit}); choose another output")])
+        if files.in_mark(t):
+            raise ConfigError([(str(t), field, f"lies inside a {files.MARK} folder, coopctl's own bookkeeping")])
     for t in targets:
         files.check_target(t, field)
 
 
-def _digest_arrays(arrays: dict) -> str:
+def _digest(arrays: dict) -> str:
+    """SHA-256 of named arrays (names, dtypes, shapes, bytes)."""
     h = hashlib.sha256()
     for k in sorted(arrays):
         a = np.ascontiguousarray(arrays[k])
@@ -176,44 +185,52 @@ def _digest_arrays(arrays: dict) -> str:
     return h.hexdigest()
 
 
+def _lock(folder: Path, out: Path, field: str):
+    """An exclusive lock on an output folder (its `.coopctl/lock`), held until the file closes."""
+    files.mkdir(folder / files.MARK, field)
+    f = open(folder / files.MARK / "lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        who = f.read().strip() or "?"
+        f.close()
+        raise ConfigError([(str(out), field, f"{folder} is in use by another coopctl run (pid {who}); wait for it or "
+                                             "choose another output")]) from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
+
+
 class Run:
-    """One command's run on its output: its identity, a lock, and chunks that prove they belong to it.
+    """One command's run on its output: its identity, locks on the folders it writes, and chunks
+    that prove they belong to it. Use `Run.open(...)` as a context manager; the locks are released
+    when it closes (or the process dies)."""
 
-    Use `Run.open(...)` as a context manager; the lock is released when it closes (or the process dies).
-    """
-
-    def __init__(self, state: Path, ident: dict, inputs: dict, lock, resumed: bool):
-        self.state, self.identity, self.inputs, self._lock = state, ident, inputs, lock
+    def __init__(self, state: Path, ident: dict, inputs: dict, locks=()):
+        self.state, self.identity, self.inputs, self._locks = state, ident, inputs, list(locks)
         self.fingerprint = fingerprint(ident)
-        self.resumed = resumed
         self.damaged: list[str] = []
 
     @classmethod
-    def open(cls, out: Path, state: Path, ident: dict, inputs: dict, *, resume: bool, targets=(), field="--out"):
-        """Take `state` (a folder under `out`'s `.coopctl`) for this run: refuse outputs that would replace
-        an input or a file coopctl did not make, refuse an output in use, and (resume) a run of another
-        identity; a fresh run clears the chunks of the last one."""
+    def open(cls, out: Path, state: Path, ident: dict, inputs: dict, *, resume: bool, targets=(), folders=(),
+             field="--out"):
+        """Take `state` (a folder under a `.coopctl`) for this run: refuse outputs that would replace an
+        input or a file coopctl did not make, refuse output `folders` in use by another run, and (resume)
+        a run of another identity; a fresh run removes the last run's `targets` and chunks."""
         hit = files.is_input(out, inputs.values())
         if hit:
             raise ConfigError([(str(out), field, f"is an input of this run ({hit}); choose another output")])
         check_outputs(targets, inputs, field)
-        files.mkdir(state, field)
-        lock = open(state / "lock", "a+")
+        locks = []
         try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.seek(0)
-            who = lock.read().strip() or "?"
-            lock.close()
-            raise ConfigError([(str(out), field, f"is in use by another coopctl run (pid {who}); wait for it or "
-                                                 "choose another output")]) from None
-        lock.seek(0)
-        lock.truncate()
-        lock.write(str(os.getpid()))
-        lock.flush()
-        run_json = state / "run.json"
-        inputs_doc = {k: str(Path(v).resolve()) for k, v in inputs.items() if v is not None}
-        try:
+            for folder in dict.fromkeys(Path(f).resolve() for f in folders):
+                locks.append(_lock(folder, out, field))
+            files.mkdir(state, field)
+            run_json = state / "run.json"
+            inputs_doc = {k: str(Path(v).resolve()) for k, v in inputs.items() if v is not None}
             if resume:
                 try:
                     old = json.loads(run_json.read_text())["identity"]
@@ -226,18 +243,19 @@ class Run:
                     raise ConfigError([(str(out), "--resume", "the run saved here differs from this one in: " + "; ".join(diff)
                                         + " (run without --resume to start afresh)")])
             else:
-                for t in targets:  # the last run's results: coopctl's own (checked above), so never mixed with this one's
+                for t in targets:  # the last run's results: coopctl's own (checked above), never mixed with this one's
                     files.remove(t)
-                for f in state.iterdir():
-                    if f.name.startswith(("chunk_", "checkpoint")) or f.name.endswith(".tmp"):
-                        f.unlink()
+                for f in state.glob("chunk_*.npz"):
+                    f.unlink()
+                (state / "checkpoint.npz").unlink(missing_ok=True)
                 files.save_json(run_json, {"identity": ident, "fingerprint": fingerprint(ident), "inputs": inputs_doc})
+            for f in state.glob(".*.tmp"):  # temporary files of a killed run
+                f.unlink(missing_ok=True)
         except BaseException:
-            lock.close()
+            for f in locks:
+                f.close()
             raise
-        for f in state.glob(".*.tmp"):  # temporary files of a killed run
-            f.unlink(missing_ok=True)
-        return cls(state, ident, inputs_doc, lock, resume)
+        return cls(state, ident, inputs_doc, locks)
 
     def __enter__(self):
         return self
@@ -247,15 +265,15 @@ class Run:
         return False
 
     def close(self) -> None:
-        if self._lock is not None:
-            self._lock.close()
-            self._lock = None
+        for f in self._locks:
+            f.close()
+        self._locks = []
 
     def save(self, name: str, arrays: dict) -> None:
         """Save a chunk (or checkpoint) with this run's fingerprint and a checksum of its arrays."""
         arrays = {k: np.asarray(v) for k, v in arrays.items()}
         files.save_npz(self.state / f"{name}.npz",
-                       arrays | {"_run": np.asarray(self.fingerprint), "_sha256": np.asarray(_digest_arrays(arrays))})
+                       arrays | {"_run": np.asarray(self.fingerprint), "_sha256": np.asarray(_digest(arrays))})
 
     def load(self, name: str, keys=()) -> dict | None:
         """A saved chunk's arrays, or None when there is none, or it is damaged or not this run's
@@ -267,7 +285,7 @@ class Run:
             with np.load(path, allow_pickle=False) as z:
                 ok = str(z["_run"]) == self.fingerprint  # before any data is read
                 arrays = {k: z[k] for k in z.files if k not in ("_run", "_sha256")} if ok else {}
-                ok = ok and str(z["_sha256"]) == _digest_arrays(arrays) and all(k in arrays for k in keys)
+                ok = ok and str(z["_sha256"]) == _digest(arrays) and all(k in arrays for k in keys)
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             ok = False
         if not ok:
@@ -276,8 +294,16 @@ class Run:
             return None
         return arrays
 
-    def discard(self, name: str) -> None:
-        (self.state / f"{name}.npz").unlink(missing_ok=True)
+    def load_prefix(self, keys=()) -> list[dict]:
+        """The chunks `chunk_00000`, `chunk_00001`, ... up to the first missing or damaged one; the
+        chunks after it are deleted (a run that goes on in order recomputes them)."""
+        out = []
+        while (z := self.load(f"chunk_{len(out):05d}", keys)) is not None:
+            out.append(z)
+        for f in self.state.glob("chunk_*.npz"):
+            if int(f.stem[6:] or 0) > len(out):
+                f.unlink()
+        return out
 
     def clear(self) -> None:
         """Delete this run's chunks (its result is written)."""
@@ -286,29 +312,18 @@ class Run:
 
 
 def folder_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, targets=()) -> Run:
-    """`Run.open` for a command whose output is a folder (sweep, tune, montecarlo)."""
+    """`Run.open` for a command whose output is a folder (sweep, tune, montecarlo): it locks the folder."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError([(str(out), "--out", "is a file; expected a folder")])
     return Run.open(out, out / files.MARK / command, ident, inputs, resume=resume,
-                    targets=[out / t for t in targets])
+                    targets=[out / t for t in targets], folders=[files.mkdir(out)])
 
 
-def file_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, targets=()) -> Run:
-    """`Run.open` for a command whose output is one file (simulate's npz), with other targets beside it."""
+def file_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, targets=(), folders=()) -> Run:
+    """`Run.open` for a command whose output is one file (simulate's npz), with other targets beside it
+    or in `folders`: it locks the npz's folder and those."""
     out = Path(out)
+    check_outputs([out], inputs)
     return Run.open(out, out.parent / files.MARK / command / out.name[:200], ident, inputs, resume=resume,
-                    targets=[out, *targets])
-
-
-def bounded_count(v, field: str, where: str, hi: int) -> int:
-    """A whole number read from a file, in [0, hi]."""
-    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= hi:
-        raise ConfigError([(where, field, f"expected a whole number in [0, {hi:,}], got {v!r}")])
-    return v
-
-
-def finite_in(dtype, value: float) -> bool:
-    """Whether `value` stays finite when cast to `dtype`."""
-    with np.errstate(over="ignore"):
-        return bool(math.isfinite(float(value)) and np.isfinite(np.asarray(value, dtype)))
+                    targets=[out, *targets], folders=[files.mkdir(out.parent), *map(files.mkdir, folders)])

@@ -411,9 +411,9 @@ def load_scenario(name_or_path) -> Scenario:
         pb.add("noise.sample_time", f"expected a whole multiple of sim.dt ({dt}), got {nz['sample_time']}")
     if round(sim["duration"] / dt) < 1:
         pb.add("sim.duration", f"expected at least one step of sim.dt ({dt}), got {sim['duration']}")
-    elif round(sim["duration"] / dt) > rollout.MAX_STEPS:
+    elif round(sim["duration"] / dt) > rollout.INT32_MAX:
         pb.add("sim.duration", f"{sim['duration']:g} s is {round(sim['duration'] / dt):,} steps of sim.dt ({dt}); "
-                               f"expected at most {rollout.MAX_STEPS:,}")
+                               f"expected at most {rollout.INT32_MAX:,}")
     gains = hic.Gains(*(v["gains"][k] for k in ("M", "D", "K")))
     check_gains(pb, gains)
     mdl = v["model"]

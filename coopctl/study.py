@@ -208,9 +208,6 @@ def _draw_spec(pb, name, spec, n_arms):
     return Draw(name, dist, tuple(a[f] for f in DISTS[dist]), apply)
 
 
-INT32 = 2**31 - 1  # sample indices and seeds are int32 on the device
-
-
 def _setting(pb, field, v, kind):
     if kind == "str":
         if not isinstance(v, str) or not v:
@@ -221,9 +218,9 @@ def _setting(pb, field, v, kind):
             pb.add(field, f"expected true or false, got {v!r}")
         return v
     if kind in ("count", "seed"):
-        ok = isinstance(v, int) and not isinstance(v, bool) and (v >= 1 if kind == "count" else v >= 0) and v <= INT32
+        ok = isinstance(v, int) and not isinstance(v, bool) and (v >= 1 if kind == "count" else v >= 0) and v <= rollout.INT32_MAX
         if not ok:
-            pb.add(field, f"expected an integer {'>= 1' if kind == 'count' else '>= 0'} and <= {INT32:,}, got {v!r}")
+            pb.add(field, f"expected an integer {'>= 1' if kind == 'count' else '>= 0'} and <= {rollout.INT32_MAX:,}, got {v!r}")
         return v
     x = _num(pb, field, v)
     if x is not None and ((kind == "pos" and x <= 0) or (kind == "nonneg" and x < 0)):

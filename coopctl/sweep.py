@@ -198,3 +198,18 @@ def best(gain_sets: np.ndarray, stats: list[Row]) -> int | None:
     """Index of the lowest mean objective among gain sets with no diverged seed."""
     cand = [(r.objective_mean, i) for i, r in enumerate(stats) if r.diverged == 0 and math.isfinite(r.objective_mean)]
     return min(cand)[1] if cand else None
+
+
+def summarize(gain_sets: np.ndarray, m: loss.Metrics, alpha: float, selection, dt: float):
+    """(per gain-set `Row`s, `hic.Stability` of the gain sets, summary dict: counts of diverged and
+    unstable gain sets, faults, the best gain set's index and row)."""
+    stats = rows(m, alpha)
+    stable = hic.stability(hic.Gains(*np.moveaxis(gain_sets, 1, 0)), selection, dt)
+    i_best = best(gain_sets, stats)
+    summary = {"gain_sets": len(gain_sets), "diverged_gain_sets": sum(r.diverged > 0 for r in stats),
+               "best_index": i_best, "faults": loss.faults(m),
+               "not_hurwitz_gain_sets": int(np.sum(~np.asarray(stable.hurwitz))),
+               "discrete_unstable_gain_sets": int(np.sum(~np.asarray(stable.discrete)))}
+    if i_best is not None:
+        summary["best"] = stats[i_best]._asdict()
+    return stats, stable, summary

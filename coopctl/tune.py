@@ -175,6 +175,28 @@ def from_checkpoint(z: dict, theta_like: Theta, opt):
     return int(z["step"]), theta, opt_state, hist
 
 
+def report(scenario, settings: dict, theta0: Theta, theta: Theta, keys, fresh, weights) -> tuple[dict, hic.Gains, hic.Gains]:
+    """The tuning report: the objective of the start and tuned gains on the training `keys` and on
+    `fresh` seeds, both gain sets and the tuned gains' stability; and (start, tuned) `Gains`."""
+    sel = scenario.params.plan.selection
+    start, tuned = (jax.tree.map(np.asarray, decode(t, sel, rollout.cast(scenario.gains))) for t in (theta0, theta))
+    alpha = settings["alpha"] or None
+    ev = lambda g, k: float(loss.objective(scenario, g, k, duration=settings["duration"], weights=weights, alpha=alpha))
+    rep = {"train_before": ev(start, keys), "train_after": ev(tuned, keys),
+           "fresh_before": ev(start, fresh), "fresh_after": ev(tuned, fresh),
+           "steps": settings["steps"], "settings": dict(settings),
+           "gains_before": {k: np.asarray(v).tolist() for k, v in start._asdict().items()},
+           "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
+           "stability_after": hic.stable(tuned, sel, scenario.config.dt)}
+    return rep, start, tuned
+
+
+def history_table(history) -> tuple[list, list]:
+    """CSV header and rows of a tuning history: step, loss, gradient norm, the 18 gains."""
+    header = ["step", "loss", "grad_norm", *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]]
+    return header, [[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history]
+
+
 RECIPE = {  # field: (default, check)
     "scenario": ("peel_off", "str"),
     "duration": (20.0, "pos"),
@@ -212,8 +234,8 @@ def check_recipe(values: dict, where: str) -> dict:
         ok = {
             "str": isinstance(v, str) and bool(v),
             "pos": num and math.isfinite(v) and v > 0 and not rollout.out_of_range(float(v)),
-            "count": isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 2**31 - 1,
-            "nonneg_int": isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 2**31 - 1,
+            "count": isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= rollout.INT32_MAX,
+            "nonneg_int": isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= rollout.INT32_MAX,
             "unit": num and 0 <= v < 1,
             "weights": (num and math.isfinite(v) and v >= 0) or (
                 isinstance(v, list) and len(v) == 6 and all(isinstance(x, (int, float)) and not isinstance(x, bool)

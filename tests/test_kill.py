@@ -1,7 +1,6 @@
 """Long commands killed with SIGKILL mid-run leave only whole files, and `--resume` finishes
 them with the bits of an uninterrupted run."""
 
-import csv
 import signal
 import subprocess
 import sys
@@ -12,11 +11,6 @@ import pytest
 from click.testing import CliRunner
 
 from coopctl.cli import main
-
-
-def _rows(path):
-    with open(path, newline="") as f:
-        return list(csv.reader(f))
 
 
 def _kill_when(args, ready, timeout=300, sig=signal.SIGKILL):
@@ -49,7 +43,7 @@ def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
             assert z["objective"].shape == (2, 1) and len(str(z["_run"])) == 64  # the run's fingerprint
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
-    assert _rows(cut / "results.csv") == _rows(whole / "results.csv")
+    assert (cut / "results.csv").read_bytes() == (whole / "results.csv").read_bytes()
 
 
 def test_simulate_killed_then_resumed_equals_uninterrupted(tmp_path):
@@ -66,11 +60,20 @@ def test_simulate_killed_then_resumed_equals_uninterrupted(tmp_path):
     assert r.exit_code == 2 and "setting log_every (10 -> 5)" in r.output  # a different run is refused
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
-    with np.load(whole) as a, np.load(cut) as b:
-        assert sorted(a.files) == sorted(b.files)
-        for f in a.files:
-            np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+    assert cut.read_bytes() == whole.read_bytes()
     assert not list(chunks.glob("chunk_*"))
+
+
+def test_simulate_sigkilled_then_resumed_is_byte_identical(tmp_path):
+    common = ["simulate", "peel_off", "--duration", "3", "--chunk-steps", "500", "--no-plots", "--log-every", "10"]
+    whole, cut = tmp_path / "whole.npz", tmp_path / "cut.npz"
+    assert CliRunner().invoke(main, common + ["--out", str(whole)]).exit_code == 0
+    chunks = tmp_path / ".coopctl" / "simulate" / "cut.npz"
+    assert not _kill_when(common + ["--out", str(cut)], lambda: (chunks / "chunk_00001.npz").exists())
+    assert not cut.exists()
+    r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
+    assert r.exit_code == 0, r.output
+    assert cut.read_bytes() == whole.read_bytes()
 
 
 @pytest.mark.slow
@@ -93,5 +96,5 @@ def test_tune_killed_then_resumed_equals_uninterrupted(tmp_path):
     assert not (cut / "gains.toml").exists()
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
-    assert _rows(cut / "history.csv") == _rows(whole / "history.csv")
+    assert (cut / "history.csv").read_bytes() == (whole / "history.csv").read_bytes()
     assert (cut / "gains.toml").read_text() == (whole / "gains.toml").read_text()

@@ -354,7 +354,7 @@ def test_resume_after_kill_matches(tmp_path):
             assert len(z["index"]) == 2
     r = CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
-    assert _csv(cut / "samples.csv") == _csv(whole / "samples.csv")
+    assert (cut / "samples.csv").read_bytes() == (whole / "samples.csv").read_bytes()
     other = _study(tmp_path, text.replace("sigma = 0.2", "sigma = 0.3"), "other.toml")
     r = CliRunner().invoke(main, ["montecarlo", "--study", str(other), "--out", str(cut), "--resume"])
     assert r.exit_code == 2 and "differs" in r.output

@@ -7,9 +7,9 @@ from __future__ import annotations
 import csv
 import json
 import os
-from pathlib import Path
+import subprocess
+import sys
 
-import jax
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -36,6 +36,11 @@ def _refused(args, *words):
     for w in words:
         assert w in flat, (w, r.output)
     return flat
+
+
+def _cli(args):
+    """`coopctl ARGS` in a fresh interpreter (for float64, which is global to a process)."""
+    return subprocess.run([sys.executable, "-m", "coopctl", *map(str, args)], capture_output=True, text=True, timeout=600)
 
 
 def _rows(path):
@@ -65,9 +70,8 @@ def test_resume_refuses_changed_scenario_mjcf_gains_and_dtype(tmp_path):
     args = ["sweep", path, "--random", "2", "--seeds", "1", "--duration", "0.02", "--init", gains, "--out", out]
     assert _run(args).exit_code == 0
     assert _run(args + ["--resume"]).exit_code == 0  # the same run resumes
-    with jax.enable_x64(True):
-        _refused(["--x64", *args, "--resume"], "dtype (\"float32\" -> \"float64\")")
-    jax.config.update("jax_enable_x64", False)
+    r = _cli(["--x64", *args, "--resume"])  # float64 in a fresh interpreter
+    assert r.returncode == 2 and 'dtype ("float32" -> "float64")' in " ".join(r.stderr.split()), r.stderr
     (tmp_path / "scene.xml").write_text(xml.replace("<mujoco", "<!-- edited -->\n<mujoco", 1))
     _refused(args + ["--resume"], "file mjcf (contents changed)")
     (tmp_path / "scene.xml").write_text(xml)
@@ -99,7 +103,7 @@ def test_damaged_chunks_are_recomputed_to_the_same_bytes(tmp_path):
     raw = bytearray(c1.read_bytes())
     raw[-200] ^= 0xFF  # one byte flipped
     c1.write_bytes(bytes(raw))
-    other = runs.Run(state, {"x": 1}, {}, None, False)  # a chunk of another run under the right name
+    other = runs.Run(state, {"x": 1}, {})  # a chunk of another run under the right name
     other.save("chunk_00002", {"objective": np.zeros((1, 1))})
     (state / ".chunk_00003.npz.abc.tmp").write_bytes(b"half a write")  # killed inside a write
     r = _run(args + ["--resume"])
@@ -135,7 +139,7 @@ def test_a_second_run_on_a_busy_output_is_refused(tmp_path):
 def test_out_naming_an_input_is_refused(tmp_path):
     path = scenario_file(tmp_path)
     text = path.read_text()
-    _refused(["simulate", path, "--duration", "0.01", "--out", path], "is an input of this run")
+    _refused(["simulate", path, "--duration", "0.01", "--out", path], "would replace an input of this run")
     assert path.read_text() == text
     gains = tmp_path / "sw" / "best_gains.toml"
     gains.parent.mkdir()
@@ -210,7 +214,7 @@ def test_oversized_and_unreadable_inputs_exit_2(tmp_path):
     afile = tmp_path / "afile"
     afile.write_text("x")
     _refused(["simulate", "--duration", "0.01", "--out", afile / "run.npz"], "is not a folder")
-    _refused(["simulate", "--duration", "0.01", "--out", tmp_path / ("a" * 245 + ".npz")], "too long")
+    _refused(["simulate", "--duration", "0.01", "--out", tmp_path / ("a" * 300 + ".npz")], "too long")
     _refused(["sweep", "--random", "2", "--out", afile], "is a file")
 
 
@@ -261,12 +265,11 @@ def test_reproduce_untouched_grid_from_anywhere_and_in_its_dtype(tmp_path, monke
     monkeypatch.chdir(ROOT)
     r = _run(["reproduce", out, "--sample", "1"])
     assert r.exit_code == 0 and "bit for bit" in r.output, r.output
-    x64 = tmp_path / "sw64"
-    with jax.enable_x64(True):
-        assert _run(["--x64", "sweep", "--grid", "M.y=10:20:2", "--seeds", "1", "--duration", "0.05", "--out", x64]).exit_code == 0
-    r = _run(["reproduce", x64, "--sample", "0"])
-    jax.config.update("jax_enable_x64", False)
-    assert r.exit_code == 0 and "bit for bit" in r.output, r.output
+    x64 = tmp_path / "sw64"  # float64, each in a fresh interpreter: reproduce turns x64 on itself
+    r = _cli(["--x64", "sweep", "--grid", "M.y=10:20:2", "--seeds", "1", "--duration", "0.05", "--out", x64])
+    assert r.returncode == 0, r.stderr
+    r = _cli(["reproduce", x64, "--sample", "0"])
+    assert r.returncode == 0 and "bit for bit" in r.stderr, r.stderr
 
 
 def test_reproduce_validates_what_it_reads(tmp_path):
@@ -308,3 +311,24 @@ def test_render_refuses_crafted_npz_and_summary(tmp_path):
     np.savez(good, obj_pos=np.zeros((5, 3)), obj_quat=np.tile([1.0, 0, 0, 0], (5, 1)), tool_pos_c=np.zeros((5, 3)))
     (tmp_path / "summary.json").write_text('{"scenario": 7}')
     _refused(["render", good], "scenario")
+
+
+def test_shared_figure_folder_and_bookkeeping_paths(tmp_path):
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    ident = runs.identity("simulate", inputs={}, settings={})
+    with runs.file_run(a, "simulate", ident, {}, resume=False):  # a simulate writing figures into tmp_path
+        _refused(["simulate", "--duration", "0.01", "--out", b], "in use by another coopctl run")
+    _refused(["simulate", "--duration", "0.01", "--out", tmp_path / ".coopctl" / "x.npz"], "bookkeeping")
+    loop = tmp_path / "loop"
+    os.symlink(loop, loop)
+    _refused(["sweep", "--random", "2", "--duration", "0.01", "--out", loop / "x"], "--out")
+    assert _run(["simulate", "--duration", "0.01", "--out", a]).exit_code == 0
+    assert _run(["simulate", "--duration", "0.01", "--seed", "1", "--out", b]).exit_code == 0  # summary.json: b
+    _refused(["render", a], "summary of another run", "--scenario")
+
+
+def test_reproduce_takes_the_summary_file_too(tmp_path):
+    out = tmp_path / "sw"
+    assert _run(SWEEP + ["--out", out]).exit_code == 0
+    r = _run(["reproduce", out / "summary.json", "--sample", "2"])
+    assert r.exit_code == 0 and "bit for bit" in r.output, r.output
