@@ -168,7 +168,9 @@ def build(mjcf, grasps, object_name, init, mass, gravity, dt) -> Rig:
     six limited hinges on a fixed base with a torque-limited motor on each, an unreachable grasp.
     """
     import mujoco
-    from mujoco import mjx
+    from coopctl.mjxplant import load_mjx
+
+    mjx = load_mjx()
 
     src = str(mjcf)
     try:
@@ -230,7 +232,9 @@ def object_state(rig, qpos, qvel, dtype):
 
 def _arm_kinematics(rig, d, dof):
     """Per arm: J, J̇ (N, 6, 6) at the end-effector site, A (N, 6, 6), bias (N, 6), site pose."""
-    from mujoco import mjx
+    from coopctl.mjxplant import load_mjx
+
+    mjx = load_mjx()
     from mujoco.mjx._src import support  # jac_dot has no public name in mujoco.mjx
 
     m = rig.model
@@ -267,7 +271,9 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
       the departure from eq. 7, joint angles (N, 6) rad at the start of the step, joint torques
       (N, 6) N m the law asks for, before the actuators clip them to their limits).
     """
-    from mujoco import mjx
+    from coopctl.mjxplant import load_mjx
+
+    mjx = load_mjx()
 
     m = rig.model
     qpos, qvel, h_meas = state

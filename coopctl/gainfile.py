@@ -13,7 +13,7 @@ from coopctl.files import atomic
 
 def load_gains(path) -> hic.Gains:
     """Read and validate a gains TOML file (the `[gains]` table of a scenario has the same form)."""
-    from coopctl.scenario import _vector, check_gains, read_toml
+    from coopctl.scenario import _vector, read_toml
 
     path = Path(path)
     doc = read_toml(path, "gains")
@@ -38,7 +38,7 @@ def load_gains(path) -> hic.Gains:
     if pb:
         raise pb.error()
     gains = hic.Gains(*vals)
-    check_gains(pb, gains)
+    hic.check_gains(pb, gains)
     if pb:
         raise pb.error()
     return gains

@@ -78,3 +78,15 @@ def stable(gains, selection, dt: float) -> dict:
     """`stability` of one gain set (leaves (6,)) as {"hurwitz", "discrete_stable"} Python booleans."""
     st = stability(Gains(*(np.asarray(x, np.float64) for x in gains)), selection, dt)
     return {"hurwitz": bool(st.hurwitz), "discrete_stable": bool(st.discrete)}
+
+
+def check_gains(pb, gains, prefix="gains"):
+    """M_t and D_t positive, K_t non-negative, all finite."""
+    for name, g in zip(("M", "D", "K"), gains):
+        g = np.asarray(g, float)
+        if g.shape != (6,) or not np.all(np.isfinite(g)):
+            pb.add(f"{prefix}.{name}", f"expected 6 finite numbers, got {g.tolist()}")
+        elif name in ("M", "D") and not np.all(g > 0):
+            pb.add(f"{prefix}.{name}", f"expected every axis > 0 (x y z rx ry rz), got {g.tolist()}")
+        elif name == "K" and not np.all(g >= 0):
+            pb.add(f"{prefix}.{name}", f"expected every axis >= 0 (x y z rx ry rz), got {g.tolist()}")

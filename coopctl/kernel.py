@@ -317,6 +317,8 @@ def _env(cfg, p, pos_c, vel_c):
         speed = jnp.sqrt(vx * vx + vz * vz + _quat.EPS_SPEED ** 2)
         ad = p["A_f"] * depth
         return (ad * vx, p["A_n"] * depth * speed, ad * vz), (zero, p["A_tau"] * depth * speed, zero)
+    if cfg.environment != "wall":  # static: a model this path does not know is an error, never the wall
+        raise ValueError(f"kernel: no environment model {cfg.environment!r} (known: {COVERED['environment']})")
     speed = jnp.sqrt(vx * vx + vz * vz + _quat.EPS_SPEED ** 2)
     fn = jnp.where(depth > 0, jnp.maximum(p["k_w"] * depth + p["c_w"] * vel_c[1], 0.0), 0.0)
     fr = p["mu"] * fn / speed
@@ -815,9 +817,14 @@ def finish(s: State, plan) -> loss.Metrics:
     return jax.vmap(loss.finish, in_axes=(0, None))(acc, plan)
 
 
+# The static configurations this path is written for; `check` refuses the rest.
+COVERED = {"environment": ("cutting", "wall"), "schedule": ("raster", "constant"), "feedback": ("measured", "reference")}
+
+
 def check(cfg, params) -> None:
     """Raise `ConfigError` where this path does not cover the configuration."""
-    problems = []
+    problems = [("sim", f, f"the fast path runs {f} in {known} only, got {getattr(cfg, f)!r}")
+                for f, known in COVERED.items() if getattr(cfg, f) not in known]
     if cfg.backend != "analytic":
         problems.append(("sim", "backend", f"the fast path runs the analytic backend only, got {cfg.backend!r}"))
     for name in ("M", "D", "K"):

@@ -18,6 +18,17 @@ from coopctl import dynamics, grasp, linalg, quat
 from coopctl.errors import ConfigError
 
 
+def load_mjx():
+    """`mujoco.mjx`, imported without the two lines its optional Warp backend prints to stdout when
+    Warp is not installed (it is not used here)."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        mjx = load_mjx()
+    return mjx
+
+
 def _xml(body, arms, gravity, dt) -> str:
     j = np.asarray(body.inertia, np.float64)
     full = " ".join(f"{x:.17g}" for x in (j[0, 0], j[1, 1], j[2, 2], j[0, 1], j[0, 2], j[1, 2]))
@@ -37,7 +48,7 @@ def _xml(body, arms, gravity, dt) -> str:
 def build(body, arms, gravity, dt):
     """An `mjx.Model` of the plant (NumPy inputs, at load time)."""
     import mujoco
-    from mujoco import mjx
+    mjx = load_mjx()
 
     m = mujoco.MjModel.from_xml_string(_xml(body, arms, gravity, dt))
     m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_CONTACT
@@ -46,7 +57,7 @@ def build(body, arms, gravity, dt):
 
 def step(model, body, arms, gravity, state, targets, h_env, h_obj, h_arm, dt):
     """One plant step in MJX: (next `ObjectState`, a_o (6,) at the COM, h (N, 6) arm wrenches), world."""
-    from mujoco import mjx
+    mjx = load_mjx()
 
     q, nu = state.quat, state.twist
     omega = nu[3:]

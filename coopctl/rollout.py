@@ -325,7 +325,6 @@ def row_bytes(scenario, log_every: int = 1) -> int:
 def _check_gains(gains) -> None:
     """Validate concrete gains at the API boundary (traced ones are the caller's business)."""
     from coopctl.errors import Problems
-    from coopctl.scenario import check_gains
 
     try:
         concrete = [np.asarray(g, np.float64) for g in gains]
@@ -334,7 +333,7 @@ def _check_gains(gains) -> None:
     if any(g.shape != (6,) for g in concrete):
         raise ConfigError([("simulate", "gains", f"expected M, D, K of shape (6,), got {[g.shape for g in concrete]}")])
     pb = Problems("simulate")
-    check_gains(pb, concrete)
+    hic.check_gains(pb, concrete)
     if pb:
         raise pb.error()
 

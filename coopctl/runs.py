@@ -78,7 +78,10 @@ def versions() -> dict:
     from coopctl import rollout
 
     return {"coopctl": coopctl.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
-            "mujoco": mujoco.__version__, "dtype": str(np.dtype(rollout.float_dtype())), "platform": jax.default_backend()}
+            "mujoco": mujoco.__version__, "dtype": str(np.dtype(rollout.float_dtype())), "platform": jax.default_backend(),
+            "device_kind": jax.devices()[0].device_kind,
+            "threefry_partitionable": bool(jax.config.jax_threefry_partitionable),
+            "matmul_precision": str(jax.config.jax_default_matmul_precision)}
 
 
 _FILE_ATTR = re.compile(rb'\bfile\s*=\s*["\']([^"\']+)["\']')

@@ -337,18 +337,6 @@ def _grasp_condition(r):
     return np.linalg.cond(gg)
 
 
-def check_gains(pb, gains, prefix="gains"):
-    """M_t and D_t positive, K_t non-negative, all finite."""
-    for name, g in zip(("M", "D", "K"), gains):
-        g = np.asarray(g, float)
-        if g.shape != (6,) or not np.all(np.isfinite(g)):
-            pb.add(f"{prefix}.{name}", f"expected 6 finite numbers, got {g.tolist()}")
-        elif name in ("M", "D") and not np.all(g > 0):
-            pb.add(f"{prefix}.{name}", f"expected every axis > 0 (x y z rx ry rz), got {g.tolist()}")
-        elif name == "K" and not np.all(g >= 0):
-            pb.add(f"{prefix}.{name}", f"expected every axis >= 0 (x y z rx ry rz), got {g.tolist()}")
-
-
 def _merged(path: Path, seen=()) -> tuple[dict, tuple]:
     """The TOML document, with `extends = "base.toml"` (a path beside it or a bundled name) merged
     under it table by table (the base's relative `scene.mjcf` stays relative to the base), and
@@ -415,7 +403,7 @@ def load_scenario(name_or_path) -> Scenario:
         pb.add("sim.duration", f"{sim['duration']:g} s is {round(sim['duration'] / dt):,} steps of sim.dt ({dt}); "
                                f"expected at most {rollout.INT32_MAX:,}")
     gains = hic.Gains(*(v["gains"][k] for k in ("M", "D", "K")))
-    check_gains(pb, gains)
+    hic.check_gains(pb, gains)
     mdl = v["model"]
     if mdl["grasp_pos"] is not None and mdl["grasp_pos"].shape != (n, 3):
         pb.add("model.grasp_pos", f"expected {n} rows of [x, y, z], got {mdl['grasp_pos'].shape[0]}")

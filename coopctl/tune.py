@@ -243,7 +243,7 @@ def check_recipe(values: dict, where: str) -> dict:
         }.get(kind, v in kind if isinstance(kind, tuple) else False)
         if not ok:
             expect = {
-                "str": "a non-empty string", "pos": f"a positive number that {rollout.float_dtype().__name__} can hold",
+                "str": "a non-empty string", "pos": f"a positive number that {np.dtype(rollout.float_dtype()).name} can hold",
                 "count": "a whole number in [1, 2^31 - 1]", "nonneg_int": "a whole number in [0, 2^31 - 1]", "unit": "a number in [0, 1)",
                 "weights": "a number >= 0 or a list of 6 (N/m, N/rad)",
             }.get(kind, f"one of {list(kind) if isinstance(kind, tuple) else kind}")

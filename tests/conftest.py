@@ -59,3 +59,17 @@ def scenario_file(tmp_path: Path, edits=None, mjcf: str | None = None, name="sce
 @pytest.fixture(scope="session")
 def scenario():
     return coopctl.load_scenario("peel_off")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_compiled_code():
+    """Drop each module's compiled programs when it ends: every XLA executable maps code pages,
+    and a whole suite in one process would otherwise pass the kernel's map limit (vm.max_map_count)
+    and crash in the compiler."""
+    yield
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()

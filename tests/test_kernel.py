@@ -132,6 +132,9 @@ def test_unsupported_configurations_are_refused(scenario):
         kernel.check(scenario.config, params._replace(arms=params.arms._replace(M=full)))
     with pytest.raises(ConfigError, match="analytic"):
         kernel.check(dataclasses.replace(scenario.config, backend="mjx"), params)
+    for field in ("environment", "schedule", "feedback"):  # a model the path does not know: refused, never approximated
+        with pytest.raises(ConfigError, match=field):
+            kernel.check(dataclasses.replace(scenario.config, **{field: "something_new"}), params)
     gains, keys = _batch(scenario, 2)
     with pytest.raises(ValueError, match="impl"):
         kernel.metrics(scenario.config, params, gains, keys, loss.default_weights(scenario), 5, impl="cuda")

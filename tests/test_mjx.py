@@ -67,3 +67,14 @@ def test_cli_backend_option(tmp_path):
     assert out.is_file()
     r = CliRunner().invoke(main, ["simulate", "--backend", "bullet", "--duration", "0.05"])
     assert r.exit_code == 2 and "--backend" in r.output
+
+
+def test_mjx_backend_keeps_the_terminal_clean():
+    """mujoco.mjx prints two lines about its optional Warp backend on import; coopctl's import hides them."""
+    import subprocess
+    import sys
+
+    code = "from coopctl import scenario as s; s.with_backend(s.load_scenario('peel_off'), 'mjx')"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "warp" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr

@@ -332,3 +332,12 @@ def test_reproduce_takes_the_summary_file_too(tmp_path):
     assert _run(SWEEP + ["--out", out]).exit_code == 0
     r = _run(["reproduce", out / "summary.json", "--sample", "2"])
     assert r.exit_code == 0 and "bit for bit" in r.output, r.output
+
+
+def test_a_damaged_tune_checkpoint_is_refused_by_name(tmp_path):
+    out = tmp_path / "tu"
+    args = ["tune", "peel_off", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.05", "--steps", "1", "--out", out]
+    assert _run(args).exit_code == 0
+    ck = out / ".coopctl" / "tune" / "checkpoint.npz"
+    ck.write_bytes(ck.read_bytes()[:-50])
+    _refused(args + ["--steps", "2", "--resume"], "checkpoint.npz is damaged")

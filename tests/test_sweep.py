@@ -77,7 +77,7 @@ def test_random_and_lhs_designs_cover_their_ranges(scenario):
         (["--grid", "D.x=0:10:3:log"], "log range"),
         (["--grid", "M.x=-1:10:3"], "positive"),
         (["--grid", "D.x=1:10:1"], "at least 2"),
-        (["--random", "0"], "positive number"),
+        (["--random", "0"], "1<=x"),
         (["--lhs", "8", "--range", "K.y=1:2:3:log"], "lo:hi"),
         (["--random", "4", "--grid", "D.x=1:2:2"], "exactly one"),
         ([], "exactly one"),
