@@ -25,7 +25,7 @@ def load_mjx():
     import io
 
     with contextlib.redirect_stdout(io.StringIO()):
-        mjx = load_mjx()
+        from mujoco import mjx
     return mjx
 
 
