@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import sys
 import time
 from pathlib import Path
@@ -17,6 +18,16 @@ from coopctl.errors import ConfigError
 
 err = Console(stderr=True, soft_wrap=True)
 console = Console()
+
+
+class _Finite(click.FloatRange):
+    """A number option in a range that is also finite (click's FloatRange lets NaN through)."""
+
+    def convert(self, value, param, ctx):
+        v = super().convert(value, param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return v
 
 
 def _INT32(lo):
@@ -83,10 +94,10 @@ def _load(name):
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--x64", is_flag=True, help="Compute in float64 (JAX x64) instead of float32.")
 @click.option("--debug", is_flag=True, help="Show tracebacks for bad input.")
-@click.option("--max-steps", type=click.FloatRange(min=1), help="Most sample-steps a command may start [1e11].")
-@click.option("--max-memory", type=click.FloatRange(min=0, min_open=True),
+@click.option("--max-steps", type=_Finite(min=1), help="Most sample-steps a command may start [1e11].")
+@click.option("--max-memory", type=_Finite(min=0, min_open=True),
               help="Most memory a command may plan to use, GiB [half of this machine's, at most 64].")
-@click.option("--max-disk", type=click.FloatRange(min=0, min_open=True), help="Most disk a command may write, GiB [4].")
+@click.option("--max-disk", type=_Finite(min=0, min_open=True), help="Most disk a command may write, GiB [4].")
 @click.version_option(package_name="coopctl")
 @click.pass_context
 def main(ctx, x64, debug, max_steps, max_memory, max_disk):
@@ -140,7 +151,7 @@ def _progress():
 @main.command()
 @_backend_option
 @click.argument("scenario", default="peel_off")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds (default: the scenario's).")
+@click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds (default: the scenario's).")
 @click.option("--seed", type=_INT32(0), default=0, show_default=True, help="Noise seed.")
 @click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
 @click.option("--gains", "gains_file", type=click.Path(dir_okay=False), help="Gains TOML (default: the scenario's).")
@@ -284,10 +295,10 @@ def _note_damaged(run):
 @click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Gains TOML for the gains not swept.")
 @click.option("--seeds", type=_INT32(1), default=4, show_default=True, help="Noise seeds per gain set (shared).")
 @click.option("--seed", type=_INT32(0), default=0, show_default=True, help="Seed of the design and the noise.")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds (default: the scenario's).")
+@click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds (default: the scenario's).")
 @click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
-@click.option("--w-motion", type=click.FloatRange(min=0), default=1e3, show_default=True, help="Motion-error weight, N/m.")
-@click.option("--alpha", type=click.FloatRange(min=0, max=1, min_open=True), default=0.1, show_default=True, help="CVaR level.")
+@click.option("--w-motion", type=_Finite(min=0), default=1e3, show_default=True, help="Motion-error weight, N/m.")
+@click.option("--alpha", type=_Finite(min=0, max=1, min_open=True), default=0.1, show_default=True, help="CVaR level.")
 @click.option("--chunk", type=_INT32(1), default=256, show_default=True, help="Gain sets per batch.")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/sweep].")
 @click.option("--resume", is_flag=True, help="Reuse the finished chunks in --out.")
@@ -398,15 +409,15 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 @click.option("--recipe", type=click.Path(dir_okay=False), help="Tuning recipe TOML ([tune] table); options override it.")
 @click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Starting gains TOML (default: the scenario's).")
 @click.option("--steps", type=click.IntRange(min=1), help="Optimiser steps [100].")
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam step on log-gains [0.05].")
-@click.option("--clip", type=click.FloatRange(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
+@click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam step on log-gains [0.05].")
+@click.option("--clip", type=_Finite(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
 @click.option("--seeds", type=_INT32(1), help="Training seeds [16].")
 @click.option("--eval-seeds", type=_INT32(1), help="Fresh seeds for the final check [64].")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), help="Seconds [20].")
+@click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds [20].")
 @click.option("--grad", type=click.Choice(["reverse", "forward", "truncated"]), help="Gradient mode [reverse].")
 @click.option("--window", type=click.IntRange(min=1), help="Truncated mode: steps between gradient stops [1000].")
-@click.option("--alpha", type=click.FloatRange(min=0, max=1, max_open=True), help="CVaR level (0: the mean) [0].")
-@click.option("--w-motion", type=click.FloatRange(min=0), help="Motion-error weight, N/m [1000].")
+@click.option("--alpha", type=_Finite(min=0, max=1, max_open=True), help="CVaR level (0: the mean) [0].")
+@click.option("--w-motion", type=_Finite(min=0), help="Motion-error weight, N/m [1000].")
 @click.option("--seed", type=_INT32(0), help="Seed of the training seeds [0].")
 @click.option("--checkpoint-every", type=click.IntRange(min=1), help="Steps between checkpoints [5].")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/tune].")
@@ -433,6 +444,11 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     tn.check_start(start_gains, sel, init_file or sc.source)
     n = rollout.n_steps_of(sc, opts["duration"])
     out = Path(out or Path("runs") / sc.name / "tune")
+    free = ("steps", "eval_seeds", "checkpoint_every")  # may change between a run and its resume
+    total = opts["steps"]
+    runs.check_work(_limits(), "tune", sample_steps=(3 * total + 4) * opts["seeds"] * n + 4 * opts["eval_seeds"] * n,
+                    memory=opts["seeds"] * (n ** 0.5) * 20_000 + (opts["seeds"] + opts["eval_seeds"]) * 20_000 + 2e8,
+                    disk=1e6)
     key = jax.random.key(opts["seed"])
     keys = jax.random.split(key, opts["seeds"])
     fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), opts["eval_seeds"])
@@ -442,11 +458,6 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     problem = tn.Problem(sc, keys, weights, settings)
     theta0 = tn.encode(rollout.cast(start_gains), sel)
     opt = tn.optimizer(opts["lr"], opts["clip"])
-    free = ("steps", "eval_seeds", "checkpoint_every")  # may change between a run and its resume
-    total = opts["steps"]
-    grad_cost = 3 * opts["seeds"] * n
-    runs.check_work(_limits(), "tune", sample_steps=grad_cost * total + 4 * (opts["seeds"] + opts["eval_seeds"]) * n,
-                    memory=opts["seeds"] * (n ** 0.5) * 20_000 + 2e8, disk=1e6)
     inputs = runs.scenario_files(sc) | {"init": init_file, "recipe": recipe}
     ident = runs.identity("tune", inputs=inputs, arrays={"start_gains": list(start_gains)},
                           settings={k: v for k, v in opts.items() if k not in (*free, "scenario")}  # its files are hashed
@@ -460,6 +471,9 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
                 what = f"{run.state / 'checkpoint.npz'} is damaged" if run.damaged else "no checkpoint was saved"
                 raise ConfigError([(str(out), "--resume", f"{what}; run without --resume to start afresh")])
             start, theta, opt_state, history = tn.from_checkpoint(z, theta0, opt)
+            if start > total:
+                raise ConfigError([(str(out), "--steps", f"the saved run is at step {start}; expected --steps >= {start} "
+                                                         "to resume it (or run without --resume)")])
             err.print(f"resuming at step {start} of {total}")
         every = opts["checkpoint_every"]
         with _progress() as bar:
@@ -577,7 +591,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
                           settings={"backend": sc.config.backend, "samples": n, "chunk": c, "steps": steps})
     targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES,  # and the last run's worst samples
-               *(str(p.relative_to(out)) for p in (out / "worst").rglob("*") if p.is_file() and files.owned(p))]
+               *(str(p.relative_to(out)) for p in (out / "worst").rglob("*") if p.is_file() and not files.in_mark(p))]
     run, refused = None, None
     if lead:
         try:
@@ -673,9 +687,9 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
 @click.argument("result", type=click.Path(exists=True))
 @click.option("--sample", "index", type=click.IntRange(min=0), default=0, show_default=True,
               help="Sample (montecarlo) or gain-set (sweep) index to re-run.")
-@click.option("--rtol", type=click.FloatRange(min=0), default=1e-5, show_default=True,
+@click.option("--rtol", type=_Finite(min=0), default=1e-5, show_default=True,
               help="Largest relative difference accepted (beyond --atol).")
-@click.option("--atol", type=click.FloatRange(min=0), default=1e-9, show_default=True,
+@click.option("--atol", type=_Finite(min=0), default=1e-9, show_default=True,
               help="Absolute difference always accepted (SI units of each quantity).")
 @_guard
 def reproduce(result, index, rtol, atol):

@@ -93,6 +93,10 @@ def owned(path) -> bool:
 def check_target(path, field: str = "--out") -> None:
     """Refuse, before any work, a path that coopctl could not write or must not replace."""
     path = Path(path)
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        raise ConfigError([(ascii(str(path)), field, "is not valid UTF-8: coopctl writes only names it can print and record")]) from None
     if len(path.name.encode()) > NAME_MAX:
         raise ConfigError([(str(path)[:80] + "...", field, f"the file name is too long ({len(path.name.encode())} bytes; "
                                                            f"at most {NAME_MAX})")])
@@ -194,6 +198,8 @@ def read_bytes(path, what: str, limit: int = TEXT_LIMIT) -> bytes:
     """A file's bytes, refusing one that cannot be read or holds more than `limit` bytes."""
     path = Path(path)
     try:
+        if path.exists() and not path.is_file():  # a FIFO or device would block or never end
+            raise ConfigError([(str(path), what, "is not a regular file")])
         with open(path, "rb") as f:
             raw = f.read(limit + 1)
     except RuntimeError:  # a symbolic-link loop, on some Pythons

@@ -186,7 +186,7 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
         if rollout.n_steps_of(sc, st.duration) != steps:
             raise ConfigError([(where, "steps", "the study's duration gives another step count than the run's")])
         start = index // chunk * chunk
-        runs.check_work(limits, "reproduce", sample_steps=chunk * len(sets) * steps)
+        runs.check_work(limits, "reproduce", sample_steps=chunk * len(sets) * steps, memory=chunk * len(sets) * 20_000)
         gains = hic.Gains(*(np.stack([g[j] for g in sets]) for j in range(3)))
         (_, m), = mc.run_blocks(sc, st, gains, [np.arange(start, min(n, start + chunk))])
         path = folder / "samples.csv"
@@ -221,7 +221,7 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
         if runs.array_digest(gain_sets) != ident.get("array gain_sets"):
             raise ConfigError([(str(path), "gains", "the gain sets differ from the ones the run recorded")])
         start = index // chunk * chunk
-        runs.check_work(limits, "reproduce", sample_steps=chunk * seeds * steps)
+        runs.check_work(limits, "reproduce", sample_steps=chunk * seeds * steps, memory=chunk * seeds * 20_000 + b * 200)
         keys = jax.random.split(jax.random.key(seed), seeds)
         m = sw.evaluate(sc, gain_sets[start:start + chunk], keys, chunk, duration=steps * sc.config.dt,
                         weights=w_motion, noise=noise)

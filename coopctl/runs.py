@@ -218,11 +218,12 @@ class Run:
         self.damaged: list[str] = []
 
     @classmethod
-    def open(cls, out: Path, state: Path, ident: dict, inputs: dict, *, resume: bool, targets=(), folders=(),
-             field="--out"):
+    def open(cls, out: Path, command: str, state: Path, ident: dict, inputs: dict, *, resume: bool, targets=(),
+             folders=(), field="--out"):
         """Take `state` (a folder under a `.coopctl`) for this run: refuse outputs that would replace an
-        input or a file coopctl did not make, refuse output `folders` in use by another run, and (resume)
-        a run of another identity; a fresh run removes the last run's `targets` and chunks."""
+        input or a file coopctl did not make, refuse output `folders` in use by another run or holding another
+        command's results, and (resume) a run of another identity; a fresh run removes the last run's
+        `targets` and chunks."""
         hit = files.is_input(out, inputs.values())
         if hit:
             raise ConfigError([(str(out), field, f"is an input of this run ({hit}); choose another output")])
@@ -231,6 +232,11 @@ class Run:
         try:
             for folder in dict.fromkeys(Path(f).resolve() for f in folders):
                 locks.append(_lock(folder, out, field))
+                other = [p.parent.name for p in (folder / files.MARK).glob("*/run.json") if p.parent.name != command]
+                other += ["simulate"] if command != "simulate" and list((folder / files.MARK).glob("simulate/*/run.json")) else []
+                if other:
+                    raise ConfigError([(str(out), field, f"{folder} holds the results of a coopctl {other[0]} run; "
+                                                         "choose another folder")])
             files.mkdir(state, field)
             run_json = state / "run.json"
             inputs_doc = {k: str(Path(v).resolve()) for k, v in inputs.items() if v is not None}
@@ -275,8 +281,8 @@ class Run:
     def save(self, name: str, arrays: dict) -> None:
         """Save a chunk (or checkpoint) with this run's fingerprint and a checksum of its arrays."""
         arrays = {k: np.asarray(v) for k, v in arrays.items()}
-        files.save_npz(self.state / f"{name}.npz",
-                       arrays | {"_run": np.asarray(self.fingerprint), "_sha256": np.asarray(_digest(arrays))})
+        files.save_npz(self.state / f"{name}.npz",  # the checksum covers the name: a chunk moved to another place is foreign
+                       arrays | {"_run": np.asarray(self.fingerprint), "_sha256": np.asarray(_digest(arrays | {name: np.zeros(0)}))})
 
     def load(self, name: str, keys=()) -> dict | None:
         """A saved chunk's arrays, or None when there is none, or it is damaged or not this run's
@@ -288,7 +294,7 @@ class Run:
             with np.load(path, allow_pickle=False) as z:
                 ok = str(z["_run"]) == self.fingerprint  # before any data is read
                 arrays = {k: z[k] for k in z.files if k not in ("_run", "_sha256")} if ok else {}
-                ok = ok and str(z["_sha256"]) == _digest(arrays) and all(k in arrays for k in keys)
+                ok = ok and str(z["_sha256"]) == _digest(arrays | {name: np.zeros(0)}) and all(k in arrays for k in keys)
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             ok = False
         if not ok:
@@ -319,7 +325,7 @@ def folder_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, ta
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError([(str(out), "--out", "is a file; expected a folder")])
-    return Run.open(out, out / files.MARK / command, ident, inputs, resume=resume,
+    return Run.open(out, command, out / files.MARK / command, ident, inputs, resume=resume,
                     targets=[out / t for t in targets], folders=[files.mkdir(out)])
 
 
@@ -328,5 +334,6 @@ def file_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, targ
     or in `folders`: it locks the npz's folder and those."""
     out = Path(out)
     check_outputs([out], inputs)
-    return Run.open(out, out.parent / files.MARK / command / out.name[:200], ident, inputs, resume=resume,
+    name = out.name if len(os.fsencode(out.name)) <= 200 else f"{out.name[:120]}-{hashlib.sha256(os.fsencode(out.name)).hexdigest()[:16]}"
+    return Run.open(out, command, out.parent / files.MARK / command / name, ident, inputs, resume=resume,
                     targets=[out, *targets], folders=[files.mkdir(out.parent), *map(files.mkdir, folders)])

@@ -205,7 +205,18 @@ def test_huge_work_is_refused_with_its_estimate(tmp_path):
 
 
 def test_oversized_and_unreadable_inputs_exit_2(tmp_path):
-    _refused(["simulate", "--gains", "/dev/zero", "--duration", "0.01"], "/dev/zero", "larger than")
+    _refused(["simulate", "--gains", "/dev/zero", "--duration", "0.01"], "/dev/zero", "not a regular file")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    _refused(["simulate", "--gains", fifo, "--duration", "0.01"], "not a regular file")  # never blocks
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * (2 << 20))
+    _refused(["simulate", "--gains", big, "--duration", "0.01"], "larger than")
+    _refused(["simulate", "--duration", "0.01", "--out", os.fsdecode(os.fsencode(str(tmp_path)) + b"/\xff.npz")], "UTF-8")
+    for opt in (["--max-memory", "nan"], ["--max-disk", "inf"]):
+        _refused([*opt, "simulate", "--duration", "0.01"], opt[0], "not a finite number")
+    _refused(["tune", "--lr", "nan", "--steps", "1"], "--lr", "not a finite number")
+    _refused(["sweep", "--random", "2", "--w-motion", "nan"], "--w-motion", "not a finite number")
     loop = tmp_path / "loop.xml"
     os.symlink(loop, loop)
     path = scenario_file(tmp_path)
@@ -341,3 +352,48 @@ def test_a_damaged_tune_checkpoint_is_refused_by_name(tmp_path):
     ck = out / ".coopctl" / "tune" / "checkpoint.npz"
     ck.write_bytes(ck.read_bytes()[:-50])
     _refused(args + ["--steps", "2", "--resume"], "checkpoint.npz is damaged")
+
+
+def test_moved_chunks_are_foreign(tmp_path):
+    out = tmp_path / "sw"
+    args = ["sweep", "peel_off", "--random", "3", "--seeds", "1", "--duration", "0.05", "--chunk", "1", "--out", out]
+    assert _run(args).exit_code == 0
+    whole = (out / "results.csv").read_bytes()
+    state = out / ".coopctl" / "sweep"
+    a, b = state / "chunk_00000.npz", state / "chunk_00001.npz"
+    tmp = state / "swap"
+    a.rename(tmp), b.rename(a), tmp.rename(b)
+    r = _run(args + ["--resume"])
+    assert r.exit_code == 0 and r.output.count("was damaged or not this run's") == 2, r.output
+    assert (out / "results.csv").read_bytes() == whole
+
+
+def test_one_folder_holds_one_command(tmp_path):
+    out = tmp_path / "shared"
+    assert _run(SWEEP + ["--out", out]).exit_code == 0
+    study = tmp_path / "study.toml"
+    study.write_text(SHORT.replace("samples = 6", "samples = 2").replace("chunk = 3", "chunk = 2"))
+    _refused(["montecarlo", "--study", study, "--out", out], "holds the results of a coopctl sweep run")
+    _refused(["simulate", "--duration", "0.01", "--out", out / "x.npz"], "holds the results of a coopctl sweep run")
+
+
+def test_tune_resume_needs_at_least_the_saved_steps(tmp_path):
+    out = tmp_path / "tu"
+    args = ["tune", "peel_off", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.02", "--checkpoint-every", "2",
+            "--out", out]
+    assert _run(args + ["--steps", "4"]).exit_code == 0
+    _refused(args + ["--steps", "2", "--resume"], "--steps", "at step 4")
+
+
+def test_montecarlo_worst_samples_rerun_over_their_own_files(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(SHORT.replace("samples = 6", "samples = 2").replace("chunk = 3", "chunk = 2")
+                     .replace("duration = 0.2", "duration = 0.05"))
+    args = ["montecarlo", "--study", study, "--out", tmp_path / "mc", "--worst", "1"]
+    assert _run(args).exit_code == 0
+    assert _run(args).exit_code == 0
+    assert _run(args + ["--resume"]).exit_code == 0
+    mine = next((tmp_path / "mc" / "worst").glob("sample_*.npz"))
+    mine.write_bytes(b"the user's file now")
+    _refused(args, "was not written by coopctl")
+    assert mine.read_bytes() == b"the user's file now"
