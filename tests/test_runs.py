@@ -92,12 +92,17 @@ def test_resume_refuses_a_changed_study(tmp_path):
     _refused(args + ["--resume"], "file study (contents changed)")
 
 
-def test_damaged_chunks_are_recomputed_to_the_same_bytes(tmp_path):
+def _chunked_sweep(tmp_path, n):
+    """A finished sweep of `n` gain sets in chunks of one: (its args, results.csv bytes, state folder)."""
     out = tmp_path / "sw"
-    args = ["sweep", "peel_off", "--random", "5", "--seeds", "1", "--duration", "0.05", "--chunk", "1", "--out", out]
+    args = ["sweep", "peel_off", "--random", str(n), "--seeds", "1", "--duration", "0.05", "--chunk", "1", "--out", out]
     assert _run(args).exit_code == 0
-    whole = (out / "results.csv").read_bytes()
-    state = out / ".coopctl" / "sweep"
+    return args, (out / "results.csv").read_bytes(), out / ".coopctl" / "sweep"
+
+
+def test_damaged_chunks_are_recomputed_to_the_same_bytes(tmp_path):
+    args, whole, state = _chunked_sweep(tmp_path, 5)
+    out = tmp_path / "sw"
     c0, c1, c2 = (state / f"chunk_{k:05d}.npz" for k in range(3))
     c0.write_bytes(c0.read_bytes()[:100])  # truncated
     raw = bytearray(c1.read_bytes())
@@ -355,11 +360,8 @@ def test_a_damaged_tune_checkpoint_is_refused_by_name(tmp_path):
 
 
 def test_moved_chunks_are_foreign(tmp_path):
+    args, whole, state = _chunked_sweep(tmp_path, 3)
     out = tmp_path / "sw"
-    args = ["sweep", "peel_off", "--random", "3", "--seeds", "1", "--duration", "0.05", "--chunk", "1", "--out", out]
-    assert _run(args).exit_code == 0
-    whole = (out / "results.csv").read_bytes()
-    state = out / ".coopctl" / "sweep"
     a, b = state / "chunk_00000.npz", state / "chunk_00001.npz"
     tmp = state / "swap"
     a.rename(tmp), b.rename(a), tmp.rename(b)
