@@ -584,9 +584,10 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     out = Path(out or Path("runs") / sc.name / "montecarlo")
     n, c = st.samples, min(st.chunk, st.samples)
     n_chunks = -(-n // c)
+    cols = len(study.columns(st.draws, sc.n_arms))
     est = runs.check_work(_limits(), "montecarlo", sample_steps=n * len(sets) * steps,
-                          memory=n * (len(sets) * 60 + 8 * st_columns(st, sc)) + c * len(sets) * 20_000 + 2e8,
-                          disk=n * (len(sets) * 150 + 25 * st_columns(st, sc)))
+                          memory=n * (len(sets) * 60 + 8 * cols) + c * len(sets) * 20_000 + 2e8,
+                          disk=n * (len(sets) * 150 + 25 * cols))
     inputs = runs.scenario_files(sc) | {"study": study_file} | {f"gains {l}": f for (l, _), f in zip(sets, gains_files)}
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
                           settings={"backend": sc.config.backend, "samples": n, "chunk": c, "steps": steps})
@@ -644,12 +645,6 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                        info=f"chunk {part[-1][0] + 1}/{n_chunks}, {rate:.3g} sample-steps/s")
         if lead:
             _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, run, t0)
-
-
-def st_columns(st, sc) -> int:
-    from coopctl import study
-
-    return len(study.columns(st.draws, sc.n_arms))
 
 
 def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, run, t0):

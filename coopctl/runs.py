@@ -178,9 +178,9 @@ def check_outputs(targets, inputs: dict, field: str = "--out") -> None:
         files.check_target(t, field)
 
 
-def _digest(arrays: dict) -> str:
-    """SHA-256 of named arrays (names, dtypes, shapes, bytes)."""
-    h = hashlib.sha256()
+def _digest(arrays: dict, name: str = "") -> str:
+    """SHA-256 of `name` and named arrays (names, dtypes, shapes, bytes)."""
+    h = hashlib.sha256(name.encode())
     for k in sorted(arrays):
         a = np.ascontiguousarray(arrays[k])
         h.update(k.encode() + f"{a.dtype.str}{a.shape}".encode())
@@ -232,10 +232,10 @@ class Run:
         try:
             for folder in dict.fromkeys(Path(f).resolve() for f in folders):
                 locks.append(_lock(folder, out, field))
-                other = [p.parent.name for p in (folder / files.MARK).glob("*/run.json") if p.parent.name != command]
-                other += ["simulate"] if command != "simulate" and list((folder / files.MARK).glob("simulate/*/run.json")) else []
+                other = {p.relative_to(folder / files.MARK).parts[0] for p in (folder / files.MARK).rglob("run.json")}
+                other.discard(command)
                 if other:
-                    raise ConfigError([(str(out), field, f"{folder} holds the results of a coopctl {other[0]} run; "
+                    raise ConfigError([(str(out), field, f"{folder} holds the results of a coopctl {min(other)} run; "
                                                          "choose another folder")])
             files.mkdir(state, field)
             run_json = state / "run.json"
@@ -254,8 +254,7 @@ class Run:
             else:
                 for t in targets:  # the last run's results: coopctl's own (checked above), never mixed with this one's
                     files.remove(t)
-                for f in state.glob("chunk_*.npz"):
-                    f.unlink()
+                _clear(state)
                 (state / "checkpoint.npz").unlink(missing_ok=True)
                 files.save_json(run_json, {"identity": ident, "fingerprint": fingerprint(ident), "inputs": inputs_doc})
             for f in state.glob(".*.tmp"):  # temporary files of a killed run
@@ -282,7 +281,7 @@ class Run:
         """Save a chunk (or checkpoint) with this run's fingerprint and a checksum of its arrays."""
         arrays = {k: np.asarray(v) for k, v in arrays.items()}
         files.save_npz(self.state / f"{name}.npz",  # the checksum covers the name: a chunk moved to another place is foreign
-                       arrays | {"_run": np.asarray(self.fingerprint), "_sha256": np.asarray(_digest(arrays | {name: np.zeros(0)}))})
+                       arrays | {"_run": np.asarray(self.fingerprint), "_sha256": np.asarray(_digest(arrays, name))})
 
     def load(self, name: str, keys=()) -> dict | None:
         """A saved chunk's arrays, or None when there is none, or it is damaged or not this run's
@@ -294,7 +293,7 @@ class Run:
             with np.load(path, allow_pickle=False) as z:
                 ok = str(z["_run"]) == self.fingerprint  # before any data is read
                 arrays = {k: z[k] for k in z.files if k not in ("_run", "_sha256")} if ok else {}
-                ok = ok and str(z["_sha256"]) == _digest(arrays | {name: np.zeros(0)}) and all(k in arrays for k in keys)
+                ok = ok and str(z["_sha256"]) == _digest(arrays, name) and all(k in arrays for k in keys)
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
             ok = False
         if not ok:
@@ -309,14 +308,18 @@ class Run:
         out = []
         while (z := self.load(f"chunk_{len(out):05d}", keys)) is not None:
             out.append(z)
-        for f in self.state.glob("chunk_*.npz"):
-            if int(f.stem[6:] or 0) > len(out):
-                f.unlink()
+        _clear(self.state, keep=len(out))
         return out
 
     def clear(self) -> None:
         """Delete this run's chunks (its result is written)."""
-        for f in self.state.glob("chunk_*.npz"):
+        _clear(self.state)
+
+
+def _clear(state: Path, keep: int = 0) -> None:
+    """Delete the chunks in `state` from `chunk_{keep:05d}` on."""
+    for f in state.glob("chunk_*.npz"):
+        if not f.stem[6:].isdigit() or int(f.stem[6:]) >= keep:
             f.unlink()
 
 
