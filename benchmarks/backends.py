@@ -78,7 +78,7 @@ def figure(sc, runs, backend, path):
     axs[0].set_title(f"{sc.name}: {backend} against the ideal impedances")
     if arms:
         tr = runs["arms"]
-        rig = sc.params.mjx
+        rig = sc.plant.rig
         limit = np.asarray(rig.model.actuator_ctrlrange)[np.asarray(rig.act), 1]
         err = np.linalg.norm(np.asarray(tr.arm_error, np.float64)[..., :3], axis=-1)
         use = (np.abs(np.asarray(tr.joint_torque, np.float64)) / limit).max(-1)
@@ -100,7 +100,7 @@ def per_arm(sc, traj):
     import mujoco
 
     err = np.asarray(traj.arm_error, np.float64)  # (T, N, 6)
-    rig = sc.params.mjx
+    rig = sc.plant.rig
     q = np.asarray(traj.joint_pos, np.float64)  # (T, N, 6)
     m = mujoco.MjModel.from_xml_path(sc.scene)
     joint_of = {int(adr): j for j, adr in enumerate(m.jnt_qposadr)}

@@ -66,10 +66,18 @@ def blk(a, b):
 
 
 class Loop:
-    """The loop of docs/model.md for B gain sets at once; parameters from a coopctl Scenario."""
+    """The loop of docs/model.md for B gain sets at once; parameters from a coopctl Scenario
+    (no sensor bias, no COM offset: the measurement is the plant's state). The environment
+    (cutting or wall), schedule (raster or constant) and feedback (measured or reference) are
+    the scenario's."""
 
     def __init__(self, scenario, gains):
         p = scenario.params
+        cfg = scenario.config
+        self.env, self.schedule, self.feedback = cfg.environment, cfg.schedule, cfg.feedback
+        self.k_w, self.c_w, self.mu = float(p.material.k_w), float(p.material.c_w), float(p.material.mu)
+        self.wrench = g_w = np.asarray(p.plan.wrench, np.float64)
+        assert g_w.shape == (6,)
         g = lambda x: np.asarray(x, np.float64)
         self.dt = scenario.config.dt
         self.m, self.J = float(p.plant.mass), g(p.plant.inertia)
@@ -107,8 +115,15 @@ class Loop:
         v_tau = tw_c[:, :3] * np.array([1.0, 0, 1])
         speed = np.sqrt(np.sum(v_tau ** 2, 1) + 1e-12)
         n = np.array([0.0, 1, 0])
-        he_c = np.concatenate([self.A_f * depth[:, None] * v_tau + (self.A_n * depth * speed)[:, None] * n,
-                               (self.A_tau * depth * speed)[:, None] * n], 1)
+        if self.env == "cutting":
+            he_c = np.concatenate([self.A_f * depth[:, None] * v_tau + (self.A_n * depth * speed)[:, None] * n,
+                                   (self.A_tau * depth * speed)[:, None] * n], 1)
+        else:  # wall
+            fn = np.where(depth > 0, np.maximum(self.k_w * depth + self.c_w * tw_c[:, 1], 0.0), 0.0)
+            he_c = np.concatenate([fn[:, None] * n + (self.mu * fn / speed)[:, None] * v_tau, np.zeros_like(v_tau)], 1)
+        self.last_he_c = he_c
+        if self.feedback == "reference":  # the HIC sees the controller's reference object
+            pos_c, q_c, tw_c, r_t = self.tool_c(self.ref)
         e = np.concatenate([pos_c - self.pd, qerr(q_c, self.qd[None])], 1)
         motion = -(self.D * tw_c + self.K * e + he_c) / self.M
         force = (self.hd - he_c - self.D * tw_c) / self.M
@@ -116,7 +131,9 @@ class Loop:
         at = np.concatenate([at_c[:, :3] @ self.Rc.T, at_c[:, 3:] @ self.Rc.T], 1)
         p, q, nu = self.plant
         w = nu[:, 3:]
-        a_obj = np.concatenate([at[:, :3] - np.cross(at[:, 3:], r_t) - np.cross(w, np.cross(w, r_t)), at[:, 3:]], 1)
+        w_src = (self.ref if self.feedback == "reference" else self.plant)[2][:, 3:]
+        a_obj = np.concatenate([at[:, :3] - np.cross(at[:, 3:], r_t) - np.cross(w_src, np.cross(w_src, r_t)), at[:, 3:]], 1)
+        r_t = np.einsum("bij,j->bi", qmat(q), self.tp)  # the true tool, for the environment's wrench
         R = qmat(q)
         Jw = R @ self.J @ np.swapaxes(R, 1, 2)
         Mo = blk(self.m * np.broadcast_to(np.eye(3), Jw.shape), Jw)
@@ -162,7 +179,11 @@ class Loop:
         target = np.zeros((len(self.phase), 6))
         target[:, 0] = np.where(self.phase == 0, -self.F, np.where(self.phase == 2, self.F, 0.0))
         target[:, 2] = np.where((self.phase == 1) | (self.phase == 3), -self.F, 0.0)
+        if self.schedule == "constant":
+            target = np.broadcast_to(self.wrench, target.shape)
         self.hd = self.hd + (1 - np.exp(-dt / self.tau)) * (target - self.hd)
+        if self.schedule == "constant":
+            return pos_c
         x, z = self.tool_c(self.plant)[0][:, [0, 2]].T
         ph = self.phase
         done = np.where(ph == 0, x <= self.x0 - self.L, np.where(ph == 2, x >= self.x0, z <= self.zmark - self.S))

@@ -4,12 +4,15 @@
     python benchmarks/throughput.py --batches 262144 --steps 1000 --impls pallas --grad-batches= \
         --numpy-batch 0 --soa-grad-batches 65536 --soa-grad-impls pallas --check   # GPU: the kernel
 
-Forward: `loss.metrics` (the objective accumulated along the scan, nothing stored) for B
-different gain sets (so the batch is real work), one noise seed each. Gradient: the tuning
-objective's value and gradient over B seeds (`tune.value_and_grad`) in each mode; with
---soa-grad-batches, the gradient of B gain sets' summed objective through `kernel.metrics`
-(--soa-grad-impls xla: checkpointed scan; pallas: the kernel's custom VJP; --check compares
-it per gain set with the reference gradient on the first 512, --soa-grad-steps sets horizons). NumPy: the
+Forward: the objective accumulated along the scan (nothing stored) for B different gain sets
+(so the batch is real work), one noise seed each: impl "objective" is the public API
+(`coopctl.objective`, its driver chosen by `kernel.choose`), "xla" and "pallas" `kernel.metrics`
+with the scene compiled in (`kernel.Const`), "traced" the XLA driver with the scene's parameters
+traced. Gradient: the tuning objective's value and gradient over B seeds (`tune.value_and_grad`)
+in each mode; with --soa-grad-batches, the gradient of B gain sets' summed objective through
+`kernel.metrics` (--soa-grad-impls xla: per-step remat; pallas: the kernel's custom VJP; --check
+compares it per gain set with the XLA driver's gradient on the first 512, --soa-grad-steps sets
+horizons). NumPy: the
 same noise-free step vectorised over the batch (benchmarks/numpy_step.py), float64 as a user
 would write it. Times are the second call (the first is reported as compile + run). Peak
 memory is the device's peak (GPU) or the process's peak RSS (CPU, cumulative).
@@ -32,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import coopctl  # noqa: E402
-from coopctl import hic, kernel, loss, rollout, tune  # noqa: E402
+from coopctl import engine, hic, kernel, loss, rollout, tune  # noqa: E402
 
 
 def _peak():
@@ -67,18 +70,22 @@ def _shard(x):
     return jax.device_put(x, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("b")))
 
 
-def forward(sc, b, steps, noise, impl="vmap", block=128):
-    """impl: "vmap" (`loss.evaluate` under vmap), "xla" or "pallas" (`kernel.metrics` on `kernel.Const`)."""
+def forward(sc, b, steps, noise, impl="objective", block=128):
+    """impl: "objective" (`coopctl.objective`, one seed a gain set), "xla" or "pallas"
+    (`kernel.metrics` on `kernel.Const`), "traced" (the XLA driver, parameters traced)."""
     g = _shard(rollout.cast(hic.Gains(*np.moveaxis(gains_batch(sc, b), 1, 0))))
     keys = _shard(jax.random.split(jax.random.key(0), b))
     cfg = sc.config.__class__(**{**sc.config.__dict__, "noise": noise})
-    params = rollout.cast(sc.params)
-    w = loss.default_weights(sc)
-    if impl == "vmap":
-        f = jax.jit(lambda g, k: jax.vmap(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)(g, k))
+    w = engine.weights_of(sc)
+    if impl == "objective":
+        sc1 = sc.__class__(**{**sc.__dict__, "config": cfg})
+        f = lambda g, k: coopctl.objective(sc1, g, k[:1], duration=steps * cfg.dt)  # B gain sets, one shared seed
+    elif impl == "traced":
+        params = rollout.cast(sc.params)
+        f = jax.jit(lambda g, k: kernel.metrics(cfg, sc.plant, params, g, k, w, steps, impl="xla").objective)
     else:
-        const = kernel.Const(params, w)  # the scene compiled in as constants
-        f = jax.jit(lambda g, k: kernel.metrics(cfg, const, g, k, n_steps=steps, impl=impl, block=block).objective)
+        const = kernel.Const(sc.params, w)  # the scene compiled in as constants
+        f = jax.jit(lambda g, k: kernel.metrics(cfg, sc.plant, const, g, k, n_steps=steps, impl=impl, block=block).objective)
     return _timed(f, g, keys)[:2]
 
 
@@ -88,13 +95,13 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
     holds rematerialised) or "pallas" (the kernel's custom VJP). compile_only: XLA's memory
     estimate, no run. check: also the reference gradient (`loss.evaluate` under vmap)."""
     keys = jax.random.split(jax.random.key(0), b)
-    params = rollout.cast(sc.params)
-    w = loss.default_weights(sc)
-    const = kernel.Const(params, w)
+    w = engine.weights_of(sc)
+    const = kernel.Const(sc.params, w)
     gains = rollout.cast(hic.Gains(*np.moveaxis(gains_batch(sc, b), 1, 0)))
 
-    def value(g):
-        m = kernel.metrics(sc.config, const, g, keys, n_steps=steps, impl=impl, block=block, checkpoint=True)
+    def value(g, impl=impl):
+        m = kernel.metrics(sc.config, sc.plant, const, g, keys, n_steps=steps, impl=impl, block=block,
+                           checkpoint=impl == "xla")
         return jnp.sum(m.objective), m.objective
 
     f = jax.jit(jax.value_and_grad(value, has_aux=True))
@@ -103,18 +110,19 @@ def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=
         m = f.lower(gains).compile().memory_analysis()
         return time.perf_counter() - t0, m
     first, secs, out = _timed(f, gains)
-    return (first, secs), (lambda: _check(sc.config, params, w, out, gains, keys, steps)) if check else None
+    ref = lambda sub, ks: jax.jit(jax.value_and_grad(
+        lambda g: (lambda m: (jnp.sum(m.objective), m.objective))(kernel.metrics(
+            sc.config, sc.plant, const, g, ks, n_steps=steps, impl="xla", checkpoint=True)), has_aux=True))(sub)
+    return (first, secs), (lambda: _check(ref, out, gains, keys)) if check else None
 
 
-def _check(cfg, params, w, out, gains, keys, steps, n=512):
-    """Relative difference of a kernel gradient `out` ((sum, objectives), grad) from the reference
-    gradient, per gain set, on the first `n` gain sets (the reference stores every step: its
-    memory grows with B * T)."""
+def _check(ref, out, gains, keys, n=512):
+    """Relative difference of a kernel gradient `out` ((sum, objectives), grad) from the XLA
+    driver's gradient (`ref`), per gain set, on the first `n` gain sets."""
     ((_, obj), grad), peak = out, _peak()
     n = min(n, len(keys))
     sub = jax.tree.map(lambda x: x[:n], gains)
-    ref = jax.jit(jax.vmap(jax.value_and_grad(lambda gi, ki: loss.evaluate(cfg, params, gi, ki, steps, w).objective)))
-    rv, rg = ref(sub, keys[:n])
+    (_, rv), rg = ref(sub, keys[:n])
     a = np.concatenate([np.asarray(x, float)[:n] for x in grad], -1)
     r = np.concatenate([np.asarray(x, float) for x in rg], -1)
     rel = np.linalg.norm(a - r, axis=-1) / np.maximum(np.linalg.norm(r, axis=-1), 1e-30)
@@ -152,8 +160,8 @@ def main():
     ap.add_argument("--grad-steps", type=int, default=1000)
     ap.add_argument("--grad-modes", default="reverse,truncated,forward")
     ap.add_argument("--noise-off", action="store_true", help="Also time the forward pass with noise off.")
-    ap.add_argument("--impls", default="vmap,xla", help="forward implementations: vmap (loss.evaluate under vmap), "
-                    "xla and pallas (kernel.metrics)")
+    ap.add_argument("--impls", default="objective,xla,traced", help="forward implementations: objective "
+                    "(coopctl's engine), xla and pallas (kernel.metrics, scene compiled in), traced (XLA, traced scene)")
     ap.add_argument("--block", type=int, default=128, help="samples per Pallas program")
     ap.add_argument("--soa-grad-batches", default="", help="batches for the gradient through kernel.metrics")
     ap.add_argument("--soa-grad-impls", default="xla", help="xla and/or pallas, for --soa-grad-batches")

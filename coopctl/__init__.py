@@ -9,14 +9,15 @@ from coopctl.environment import Material
 from coopctl.errors import ConfigError
 from coopctl.gainfile import load_gains, save_gains
 from coopctl.hic import Gains
-from coopctl.loss import Metrics, objective
+from coopctl.engine import objective
+from coopctl.loss import Metrics
 from coopctl.noise import Power
 from coopctl.rollout import Config, Log, Params, State, Trajectory, init, run, simulate, step
 from coopctl.scenario import Scenario, default_gains, load_scenario
 from coopctl.schedule import Phase, Plan
 from coopctl.tune import Theta
 
-from coopctl import kernel, loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
+from coopctl import engine, kernel, loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
 
 __version__ = "0.1.0"
 

@@ -33,7 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import allocation, dynamics, quat
+from coopctl import allocation, dynamics, grasp, quat
+from coopctl import linalg as la
 from coopctl.errors import ConfigError
 
 
@@ -260,7 +261,8 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
     """One step of the arms and the object.
 
     Args:
-      rig: `Rig`; arms: the eq. 7 impedances `Arms` (N, 6, 6), diagonal in each grasp frame.
+      rig: `Rig`; arms: the eq. 7 impedances `Arms` (N, 6, 6) or their tuple form (`dynamics.split`),
+        diagonal in each grasp frame.
       state: (qpos, qvel, h_meas); targets: `ArmTargets` of the system controller (world).
       w_obj: (6,) wrench on the object at its COM besides the arms' (environment, h̃_o), world.
       h_arm: (N, 6) arm wrench errors h̃_i to inject, or None.
@@ -276,6 +278,8 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
     mjx = load_mjx()
 
     m = rig.model
+    if not isinstance(arms.M, list):  # arrays (N, 6, 6): the tuple form of their diagonals
+        arms = dynamics.split(dynamics.Arms(*arms))
     qpos, qvel, h_meas = state
     dtype = h_meas.dtype
     fd = qpos.dtype
@@ -286,16 +290,12 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
     jac, jdot, inertia, bias, pos, q_ee = (x.astype(dtype) for x in _arm_kinematics(rig, d, dof))
     qv = qvel[dof].astype(dtype)  # (N, 6)
     nu = jnp.einsum("nij,nj->ni", jac, qv)
-    e = jnp.concatenate([pos - targets.pos, quat.error(q_ee, targets.quat)], -1)
-    dm, dd, dk = (jnp.diagonal(x, axis1=-2, axis2=-1) for x in arms)
-    ap = lambda dg, x: dynamics._apply_diag(dg, q_ee, x)
-    want = targets.wrench - ap(dd, nu - targets.twist) - ap(dk, e)
-    if h_arm is not None:
-        want = want + h_arm
+    want = dynamics.arm_wrenches(arms, q_ee, pos, nu, targets, targets.accel, h_arm)  # eq. 7 with a = a^d
     lam = jnp.linalg.inv(jac @ jnp.linalg.solve(inertia, jnp.swapaxes(jac, -1, -2)))
     jqd = jnp.einsum("nij,nj->ni", jdot, qv)
     if law == "sensor":
-        a_star = targets.accel + ap(1.0 / dm, want - h_meas)
+        inv_m = 1.0 / la.join(arms.M, "V")
+        a_star = targets.accel + dynamics.apply_in_frame(inv_m, q_ee, want - h_meas)
         force = jnp.einsum("nij,nj->ni", lam, a_star - jqd) + h_meas
     else:
         force = jnp.einsum("nij,nj->ni", lam, targets.accel - jqd) + want
@@ -307,6 +307,32 @@ def step(rig, arms, state, targets, w_obj, h_arm, law="natural"):
     qfrc_c = d.qfrc_constraint[dof].astype(dtype)
     h = -jnp.linalg.solve(jnp.swapaxes(jac, -1, -2), qfrc_c[..., None])[..., 0]
     a_ee = jnp.einsum("nij,nj->ni", jac, d.qacc[dof].astype(dtype)) + jqd
-    arm_error = h - targets.wrench + ap(dm, a_ee - targets.accel) + ap(dd, nu - targets.twist) + ap(dk, e)
+    arm_error = h - dynamics.arm_wrenches(arms, q_ee, pos, nu, targets, a_ee)  # what eq. 7 leaves
     d = mjx.euler(m, d)
     return (d.qpos, d.qvel, h), h, arm_error, qpos[jnp.asarray(rig.qadr)].astype(dtype), tau
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """The articulated-arms plant: the `Rig` (static to the step, outside the traced scenario
+    parameters) under control law `law`; its state is (qpos, qvel, h_meas) of `init`."""
+
+    rig: Rig
+    law: str = dataclasses.field(default="natural", metadata=dict(static=True))
+    name = "arms"
+
+    def init(self, params, obj, dtype):
+        return init(self.rig, dtype)
+
+    def step(self, params, state, obj, targets, h_env, h_obj, h_arm, dt):
+        """One step of the arms and the object (`dynamics.Step`, tuple form)."""
+        r_t = quat.rotate(obj.quat, params.plant.tool_pos)
+        w_obj = la.scale(-1.0, grasp.wrench_to_origin(r_t, h_env))
+        if h_obj is not None:
+            w_obj = la.vadd(w_obj, h_obj)
+        h_arm_a = None if h_arm is None else la.join(h_arm, "V")
+        state, h, err, jp, jt = step(self.rig, params.arms, state, dynamics.join(targets), la.join(w_obj, "v"),
+                                     h_arm_a, self.law)
+        nxt = object_state(self.rig, state[0], state[1], jp.dtype)
+        return dynamics.Step(state, dynamics.split(nxt), la.split(h, "V"), la.split(err, "V"), jp, jt)

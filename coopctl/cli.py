@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -69,17 +70,48 @@ def _guard(fn):
 
 
 def _backend_option(fn):
-    """`--backend analytic|mjx|arms` on a command: overrides the scenario's `sim.backend`."""
+    """`--backend analytic|mjx|arms` (overrides the scenario's `sim.backend`) and `--impl` on a command."""
 
     @click.option("--backend", type=click.Choice(["analytic", "mjx", "arms"]),
                   help="Physics of the plant: the analytic solve, mujoco.mjx on the free body, or mujoco.mjx on "
                        "the scene's articulated arms [default: the scenario's].")
+    @click.option("--impl", type=click.Choice(["auto", "xla", "pallas"]), default="auto", show_default=True,
+                  help="Driver of the closed loop: auto picks Pallas on a GPU and XLA elsewhere.")
     @functools.wraps(fn)
-    def wrapper(*args, backend=None, **kwargs):
-        click.get_current_context().obj["backend"] = backend
+    def wrapper(*args, backend=None, impl="auto", **kwargs):
+        click.get_current_context().obj.update(backend=backend, impl=impl)
         return fn(*args, **kwargs)
 
     return wrapper
+
+
+def _batch(per: int) -> int:
+    """Default chunk: `kernel.default_batch` sample runs, over `per` runs an item (seeds, gain sets)."""
+    from coopctl import kernel
+
+    return max(1, kernel.default_batch() // max(1, per))
+
+
+def _impl(sc, batched_plants: bool = False, needs: str = "") -> str:
+    """The driver this command runs (`kernel.choose`, or what --impl asks), printed. Pallas runs one
+    analytic plant for the whole batch; auto falls back to XLA otherwise, an explicit --impl pallas
+    is refused."""
+    import jax
+
+    from coopctl import kernel
+
+    asked = click.get_current_context().obj.get("impl", "auto")
+    impl = kernel.choose(asked)
+    why = ("per-sample plants" if batched_plants else f"the {sc.config.backend} backend"
+           if sc.config.backend != "analytic" else needs)
+    if impl == "pallas" and why:
+        if asked == "pallas":
+            raise ConfigError([("--impl", "--impl", f"the Pallas driver cannot run {why}; use --impl xla or auto")])
+        impl = "xla"
+    dev = jax.devices()[0]
+    err.print(f"driver: {impl} on {dev.platform} ({getattr(dev, 'device_kind', dev.platform)})"
+              + (f"; {why}" if why and asked == "auto" and jax.default_backend() == "gpu" else ""), highlight=False)
+    return impl
 
 
 def _load(name):
@@ -98,9 +130,11 @@ def _load(name):
 @click.option("--max-memory", type=_Finite(min=0, min_open=True),
               help="Most memory a command may plan to use, GiB [half of this machine's, at most 64].")
 @click.option("--max-disk", type=_Finite(min=0, min_open=True), help="Most disk a command may write, GiB [4].")
+@click.option("--no-compile-cache", is_flag=True,
+              help="Do not keep compiled programs between runs (JAX's persistent cache, in the user cache folder).")
 @click.version_option(package_name="coopctl")
 @click.pass_context
-def main(ctx, x64, debug, max_steps, max_memory, max_disk):
+def main(ctx, x64, debug, max_steps, max_memory, max_disk, no_compile_cache):
     """Simulate, tune and stress-test cooperative force/position controllers."""
     from coopctl import runs
 
@@ -112,6 +146,21 @@ def main(ctx, x64, debug, max_steps, max_memory, max_disk):
         import jax
 
         jax.config.update("jax_enable_x64", True)
+    if not no_compile_cache and os.environ.get("COOPCTL_COMPILE_CACHE", "1") != "0":
+        _compile_cache()
+
+
+def _compile_cache():
+    """JAX's persistent compilation cache in the user cache folder (a second run skips compiling)."""
+    import jax
+
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "coopctl" / "jax"
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # no cache folder: compile every time
+    jax.config.update("jax_compilation_cache_dir", str(base))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 class _Lines:
@@ -171,6 +220,7 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
     from coopctl import files, gainfile, metrics, plots as figs, rollout, runs
 
     sc = _load(scenario)
+    _impl(sc, needs="a logged run of one sample")
     gains = gainfile.load_gains(gains_file) if gains_file else None
     n = rollout.n_steps_of(sc, duration)
     if n % log_every:
@@ -267,7 +317,7 @@ def _simulate_resume(run, sc):
 
     from coopctl import rollout
 
-    treedef = jax.tree.structure(rollout.init(rollout.cast(sc.params)))
+    treedef = jax.tree.structure(rollout.initial_state(sc))
     keys = [f"log_{f}" for f in rollout.Log._fields] + [f"state_{i}" for i in range(treedef.num_leaves)] + ["done"]
     chunks = run.load_prefix(keys)
     _note_damaged(run)
@@ -299,7 +349,8 @@ def _note_damaged(run):
 @click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
 @click.option("--w-motion", type=_Finite(min=0), default=1e3, show_default=True, help="Motion-error weight, N/m.")
 @click.option("--alpha", type=_Finite(min=0, max=1, min_open=True), default=0.1, show_default=True, help="CVaR level.")
-@click.option("--chunk", type=_INT32(1), default=256, show_default=True, help="Gain sets per batch.")
+@click.option("--chunk", type=_INT32(1), help="Gain sets per batch [65,536 sample runs on a GPU, 1,024 on a CPU, "
+                                              "over --seeds].")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/sweep].")
 @click.option("--resume", is_flag=True, help="Reuse the finished chunks in --out.")
 @_guard
@@ -328,15 +379,16 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
     n = rollout.n_steps_of(sc, duration)
     out = Path(out or Path("runs") / sc.name / "sweep")
     b = sw.size(ranges, mode, arg)
-    chunk = min(chunk, b)
+    chunk = min(chunk or _batch(seeds), b)
     est = runs.check_work(_limits(), "sweep", sample_steps=b * seeds * n,
                           memory=b * 400 + chunk * seeds * 20_000 + 2e8, disk=b * 500)
     gain_sets = sw.design(base, ranges, mode, arg, seed)
+    impl = _impl(sc)
     keys = jax.random.split(jax.random.key(seed), seeds)
     n_chunks = -(-b // chunk)
     inputs = runs.scenario_files(sc) | {"init": init_file}
     ident = runs.identity("sweep", inputs=inputs, arrays={"gain_sets": gain_sets},
-                          settings={"backend": sc.config.backend, "mode": mode, "ranges": [r._asdict() for r in ranges],
+                          settings={"backend": sc.config.backend, "impl": impl, "mode": mode, "ranges": [r._asdict() for r in ranges],
                                     "seeds": seeds, "seed": seed, "steps": n, "noise": not no_noise,
                                     "w_motion": w_motion, "chunk": chunk})  # alpha: only the tables, made anew
     targets = ["results.csv", "best_gains.toml", "summary.json", *figs.SWEEP_FIGURES]
@@ -351,7 +403,7 @@ def sweep(scenario, grid_spec, n_random, n_lhs, range_specs, init_file, seeds, s
                 parts.append(loss.Metrics(*(z[f] for f in loss.Metrics._fields)))
                 bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks} (resumed)")
                 continue
-            m = sw.evaluate(sc, sl, keys, chunk, duration=duration, weights=w_motion, noise=not no_noise)
+            m = sw.evaluate(sc, sl, keys, chunk, duration=duration, weights=w_motion, noise=not no_noise, impl=impl)
             run.save(f"chunk_{c:05d}", m._asdict())
             parts.append(m)
             bar.update(task, advance=len(sl), info=f"chunk {c + 1}/{n_chunks}")
@@ -380,7 +432,9 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
                             meta={"source": "coopctl sweep", "scenario": sc.name, "objective_mean": stats[i_best].objective_mean})
         written.append(out / "best_gains.toml")
     files.save_json(out / "summary.json", summary | {"provenance": files.provenance(sc)})
-    order = sorted(range(b), key=lambda i: (stats[i].diverged > 0, np.nan_to_num(stats[i].objective_mean, nan=np.inf)))
+    key = np.where(np.asarray([r.diverged for r in stats]) > 0, np.inf, np.nan_to_num(
+        np.asarray([r.objective_mean for r in stats], float), nan=np.inf))
+    order = np.argsort(key, kind="stable")[:10].tolist()  # diverged and NaN last
     t = Table(title=f"sweep of {sc.name}: best of {b} gain sets ({seeds} seeds, {n * sc.config.dt:g} s)")
     shown = ranges if len(ranges) <= 3 else []  # more gains than that: see results.csv
     for col in ("#", *[r.name for r in shown], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged", "stable"):
@@ -454,7 +508,10 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), opts["eval_seeds"])
     weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
     settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
-                           segment=opts["segment"] or None, window=opts["window"])
+                           segment=opts["segment"] or None, window=opts["window"], impl=_impl(sc))
+    if settings.driver() != settings.impl:
+        err.print(f"driver: {settings.driver()} for the {settings.grad} gradient (the Pallas VJP is reverse mode)")
+    opts["impl"] = settings.driver()
     problem = tn.Problem(sc, keys, weights, settings)
     theta0 = tn.encode(rollout.cast(start_gains), sel)
     opt = tn.optimizer(opts["lr"], opts["clip"])
@@ -576,7 +633,8 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
         if bad:
             raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.config.backend} backend builds its bodies from the scene once; "
                                 "perturb masses, inertias and grasp geometry with --backend analytic")])
-    st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk)
+    st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk or _batch(len(gains_files) or 1))
+    impl = _impl(sc, batched_plants=True)
     steps = rollout.n_steps_of(sc, st.duration)
     sets = _gain_sets(gains_files) or [("scenario", sc.gains)]
     gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in sets]) for f in hic.Gains._fields))
@@ -590,7 +648,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                           disk=n * (len(sets) * 150 + 25 * cols))
     inputs = runs.scenario_files(sc) | {"study": study_file} | {f"gains {l}": f for (l, _), f in zip(sets, gains_files)}
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
-                          settings={"backend": sc.config.backend, "samples": n, "chunk": c, "steps": steps})
+                          settings={"backend": sc.config.backend, "impl": impl, "samples": n, "chunk": c, "steps": steps})
     targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES,  # and the last run's worst samples
                *(str(p.relative_to(out)) for p in (out / "worst").rglob("*") if p.is_file() and not files.in_mark(p))]
     run, refused = None, None
@@ -633,7 +691,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
         done = 0
         for start in range(0, len(todo), group):
             part = todo[start:start + group]
-            for (k, idx), (v, m) in zip(part, mc.run_blocks(sc, st._replace(chunk=c), gains, [x for _, x in part])):
+            for (k, idx), (v, m) in zip(part, mc.run_blocks(sc, st._replace(chunk=c), gains, [x for _, x in part], impl)):
                 m = loss.Metrics(*m)
                 if lead:
                     run.save(f"chunk_{k:05d}", {"index": idx, **{f"v_{a}": b for a, b in v.items()},
@@ -787,7 +845,7 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
     spec = json.dumps({"run": str(run_path), "scene": scene, "object": sc.body, "out": str(frames), "every": every,
                        "width": width, "height": height, "surface_pos": np.asarray(sc.params.surface_pos).tolist(),
                        "surface_quat": np.asarray(sc.params.surface_quat).tolist(),
-                       "arm_qadr": [list(r) for r in sc.params.mjx.qadr] if with_arms else None})
+                       "arm_qadr": [list(r) for r in sc.plant.rig.qadr] if with_arms else None})
     tried = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else list(rd.PLATFORMS)
     err.print(f"rendering {len(rd.frame_rows(rows, every))} frames of {run_path} ({sc.name})")
     notes = []

@@ -2,19 +2,26 @@
 
 World frame throughout. The object state is taken at its centre of mass. Arm i applies
 `h_i = h_i^d + h~_i - M_i (a_i - a_i^d) - D_i (nu_i - nu_i^d) - K_i e_i` about its grasp
-point; since `a_i` depends on the object acceleration `a_o`, both are solved together:
+point (eq. 7, `arm_wrench`); since `a_i` depends on the object acceleration `a_o`, both are
+solved together:
 `H a_o = sum_i T_i^T [h_i^d + h~_i - M_i (b_i - a_i^d) - D_i (..) - K_i e_i]
          - T_t^T h_e + w_g + h~_o - c_o`, with `H = M_o + sum_i T_i^T M_i T_i`.
+Arm impedances are diagonal in each grasp frame {X_i}. Written on tuples (`coopctl.linalg`);
+`acceleration` and `integrate` also take arrays.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from coopctl import grasp, linalg, quat
+from coopctl import grasp, quat
+from coopctl import linalg as la
 
 
 class Body(NamedTuple):
@@ -29,7 +36,8 @@ class Body(NamedTuple):
 
 
 class Arms(NamedTuple):
-    """Arm impedances (N, 6, 6), block-diagonal (linear, angular), given in each grasp frame {X_i}."""
+    """Arm impedances (N, 6, 6), diagonal (x y z rx ry rz), given in each grasp frame {X_i}.
+    In tuple form each field is a list of N diagonals (6)."""
 
     M: jax.Array
     D: jax.Array
@@ -45,7 +53,8 @@ class ObjectState(NamedTuple):
 
 
 class ArmTargets(NamedTuple):
-    """What each arm is told (paper eq. 24): pose, twist, acceleration and wrench, world frame."""
+    """What each arm is told (paper eq. 24): pose, twist, acceleration and wrench, world frame.
+    Arrays (N, k), or in tuple form lists of N tuples."""
 
     pos: jax.Array  # (N, 3)
     quat: jax.Array  # (N, 4)
@@ -54,114 +63,225 @@ class ArmTargets(NamedTuple):
     wrench: jax.Array  # (N, 6)
 
 
-def _blockdiag(a, b):
-    """blockdiag(a, b) of two (..., 3, 3) blocks."""
-    z = jnp.zeros_like(a)
-    return jnp.concatenate(
-        [jnp.concatenate([a, z], -1), jnp.concatenate([z, b], -1)], -2
-    )
+# -- arrays <-> tuples --------------------------------------------------------------------------
+
+KINDS = {Body: Body("s", "m", "V", "V", "v", "v"), ObjectState: ObjectState("v", "v", "v"),
+         ArmTargets: ArmTargets("V", "V", "V", "V", "V")}
 
 
-def to_world(mat, q, ops=linalg.FUSED):
-    """A (..., 6, 6) matrix given in a frame with orientation q, expressed in the world frame."""
-    r = quat.to_matrix(q)
-    rb = _blockdiag(r, r)
-    return ops.mm(ops.mm(rb, mat), jnp.swapaxes(rb, -1, -2))
+def split(x):
+    """A `Body`, `ObjectState` or `ArmTargets` of arrays in tuple form; `Arms` as lists of diagonals."""
+    if isinstance(x, Arms):
+        return Arms(*_split_arms(x))
+    return type(x)(*(la.split(v, k) for v, k in zip(x, KINDS[type(x)])))
 
 
-def mass_matrix(body, q, ops=linalg.FUSED):
-    """M_o = diag(m I, R J R^T) (6, 6) at the COM, world frame."""
-    r = quat.to_matrix(q)
-    eye = jnp.eye(3, dtype=body.inertia.dtype)
-    return _blockdiag(body.mass * eye, ops.mm(ops.mm(r, body.inertia), r.T))
+def _split_arms(arms):
+    def diag(m):  # NumPy stays NumPy (a scene compiled in as constants is split while tracing)
+        m = m if isinstance(m, np.ndarray) else jnp.asarray(m)
+        return la.split((np if isinstance(m, np.ndarray) else jnp).diagonal(m, axis1=-2, axis2=-1), "V")
+
+    return [diag(m) for m in arms]
 
 
-def bias(body, q, omega, ops=linalg.FUSED):
-    """c_o = (0, omega x (R J R^T omega)): gyroscopic wrench (6,)."""
-    r = quat.to_matrix(q)
-    jw = ops.mv(r, ops.mv(body.inertia, ops.mv(r.T, omega)))
-    return jnp.concatenate([jnp.zeros_like(omega), jnp.cross(omega, jw)])
+def join(x):
+    """The inverse of `split` for a `Body`, `ObjectState` or `ArmTargets`."""
+    return type(x)(*(la.join(v, k) for v, k in zip(x, KINDS[type(x)])))
+
+
+def check_diagonal(arms, field="arms") -> None:
+    """ValueError unless concrete arm impedances are diagonal (the model's assumption)."""
+    for name, x in zip(Arms._fields, arms):
+        try:
+            x = np.asarray(x)
+        except jax.errors.TracerArrayConversionError:
+            return
+        if np.any(x - np.eye(6) * np.diagonal(x, axis1=-2, axis2=-1)[..., None, :] != 0):
+            raise ValueError(f"{field}.{name}: arm impedances must be diagonal in the grasp frame")
+
+
+# -- the pieces (tuple form) --------------------------------------------------------------------
+
+def inertia_world(rot, j):
+    """R J R^T (3x3); c I when J is known to be c I (then `rot`, a thunk, is never called)."""
+    c = la.iso_m(j)
+    if c is not None:
+        return la.diag((c, c, c))
+    r = rot()
+    return la.mm(la.mm(r, j), la.mt(r))
+
+
+def gyro(w, jw):
+    """w x (J_w w), zero when J_w is known to be c I."""
+    return (0.0, 0.0, 0.0) if la.iso_m(jw) is not None else la.cross(w, la.mv(jw, w))
+
+
+def apply_diag(rot, d, x):
+    """(R diag(d) R^T) x for 3-vectors (`rot` a thunk: never built for an isotropic d)."""
+    c = la.iso(d)
+    if c is not None:
+        return la.scale(c, x)
+    r = rot()
+    y = la.mv(la.mt(r), x)
+    return la.mv(r, tuple(la.mul(di, yi) for di, yi in zip(d, y)))
+
+
+def apply_arm(rot, d, x):
+    """(R_b diag(d) R_b^T) x for a diagonal d (6) in a grasp frame and x (6) world."""
+    return apply_diag(rot, d[:3], x[:3]) + apply_diag(rot, d[3:], x[3:])
+
+
+def rotation_of(q):
+    """R(q) as a cached thunk: built once, on first use (never for isotropic impedances)."""
+    return functools.cache(lambda: quat.to_matrix(q))
 
 
 def gravity_wrench(body, gravity):
-    """w_g = (m g, 0) at the COM."""
-    return jnp.concatenate([body.mass * gravity, jnp.zeros_like(gravity)])
+    """w_g = (m g, 0) at the COM (6)."""
+    if not la.is_tuple_form(gravity):
+        return la.join(gravity_wrench(body._replace(mass=jnp.asarray(body.mass)), la.split(gravity, "v")), "v")
+    return la.scale(body.mass, gravity) + (0.0, 0.0, 0.0)
 
 
 def arm_targets(body, ref, accel, wrench):
-    """Arm references from a reference object state, its acceleration (6,) and arm wrenches (N, 6)."""
-    p, q, nu, r = grasp.frames(ref.pos, ref.quat, ref.twist, body.grasp_pos, body.grasp_quat)
-    a = grasp.accel_at(r, accel, ref.twist[3:])
-    return ArmTargets(p, q, nu, a, wrench)
+    """Arm references (eq. 24) from a reference object state, its acceleration a (6) and the arm
+    wrenches h^d (N x 6): `ArmTargets` of lists, world frame."""
+    out = []
+    for bp, bq, h in zip(body.grasp_pos, body.grasp_quat, wrench):
+        p, q, nu, r = grasp.frames(ref.pos, ref.quat, ref.twist, bp, bq)
+        out.append((p, q, nu, grasp.accel_at(r, accel, ref.twist[3:]), h))
+    return ArmTargets(*map(list, zip(*out)))
 
 
-def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=None, ops=linalg.FUSED):
+def arm_wrench(rot, arm, frame, target, b, h_arm=None):
+    """Eq. 7 without the arm's acceleration: `h^d + h~ - M (b - a^d) - D (nu - nu^d) - K e`.
+
+    rot: thunk of R(q_i); arm: the diagonals (M, D, K) (6 each) in {X_i}; frame: the grasp's
+    (position, quaternion, twist) world; target: (pos, quat, twist, accel, wrench) world;
+    b (6): the part of a_i that does not depend on a_o (0 for the wrench applied explicitly).
+    The arm's wrench on the object is this minus `M T(r_i) a_o`.
+    """
+    (dm, dd, dk), (p_i, q_i, nu_i) = arm, frame
+    t_pos, t_quat, t_twist, t_acc, t_h = target
+    e = la.vsub(p_i, t_pos) + quat.error(q_i, t_quat)
+    h = la.vsub(la.vsub(la.vsub(t_h, apply_arm(rot, dm, la.vsub(b, t_acc))), apply_arm(rot, dd, la.vsub(nu_i, t_twist))),
+                apply_arm(rot, dk, e))
+    return h if h_arm is None else la.vadd(h, h_arm)
+
+
+def _arm_inertia(rot, d, r):
+    """T(r)^T M T(r) (4 blocks) for a diagonal M (6) in the frame R: [[A, -A S], [S A, B - S A S]]."""
+    a, bb, sk = inertia_world(rot, la.diag(d[:3])), inertia_world(rot, la.diag(d[3:])), la.skew(r)
+    sa = la.mm(sk, a)
+    return a, la.mneg(la.mm(a, sk)), sa, la.msub(bb, la.mm(sa, sk))
+
+
+def acceleration(body, arms, gravity, state, targets, h_env, h_obj=None, h_arm=None):
     """Solve the object and arm impedances together.
 
     Args:
-      body: the plant's `Body`; arms: `Arms`; gravity: (3,) m/s^2.
+      body: the plant's `Body`; arms: `Arms`; gravity: (3) m/s^2.
       state: `ObjectState`; targets: `ArmTargets`.
-      h_env: (6,) wrench the tool exerts on the environment, about the tool point, world.
-      h_obj: (6,) object-model disturbance h~_o at the COM; h_arm: (N, 6) arm errors h~_i.
-      ops: `linalg.FUSED` (elementwise kernels) or `linalg.REFERENCE` (einsum and LAPACK).
+      h_env: (6) wrench the tool exerts on the environment, about the tool point, world.
+      h_obj: (6) object-model disturbance h~_o at the COM; h_arm: (N x 6) arm errors h~_i.
+      Tuple form, or arrays (`Arms` (N, 6, 6) then, diagonal).
     Returns:
-      (a_o (6,) at the COM, h (N, 6) arm wrenches about the grasp points), world frame.
+      (a_o (6) at the COM, h (N x 6) arm wrenches about the grasp points), world frame.
     """
-    q, nu = state.quat, state.twist
-    omega = nu[3:]
-    p_i, q_i, nu_i, r = grasp.frames(state.pos, q, nu, body.grasp_pos, body.grasp_quat)
+    if not la.is_tuple_form(state.pos):
+        check_diagonal(arms)
+        a, h = acceleration(split(body), _split_arms(arms), la.split(gravity, "v"), split(state), split(targets),
+                            la.split(h_env, "v"), None if h_obj is None else la.split(h_obj, "v"),
+                            None if h_arm is None else la.split(h_arm, "V"))
+        return la.join(a, "v"), la.join(h, "V")
+    pos, q, nu = state
+    w = nu[3:]
+    jw = inertia_world(rotation_of(q), body.inertia)
+    a11, a12, a21, a22 = la.diag((body.mass,) * 3), None, None, jw
+    rhs_f, rhs_t = la.scale(body.mass, gravity), la.scale(-1.0, gyro(w, jw))
+    arm_parts = []
+    for i in range(len(body.grasp_pos)):
+        p_i, q_i, nu_i, r = grasp.frames(pos, q, nu, body.grasp_pos[i], body.grasp_quat[i])
+        rot = rotation_of(q_i)
+        arm = (arms[0][i], arms[1][i], arms[2][i])
+        b = la.cross(w, la.cross(w, r)) + (0.0, 0.0, 0.0)
+        k = arm_wrench(rot, arm, (p_i, q_i, nu_i), tuple(t[i] for t in targets), b,
+                       None if h_arm is None else h_arm[i])
+        m11, m12, m21, m22 = _arm_inertia(rot, arm[0], r)
+        a11 = la.madd(a11, m11)
+        a12 = m12 if a12 is None else la.madd(a12, m12)
+        a21 = m21 if a21 is None else la.madd(a21, m21)
+        a22 = la.madd(a22, m22)
+        kw = grasp.wrench_to_origin(r, k)
+        rhs_f, rhs_t = la.vadd(rhs_f, kw[:3]), la.vadd(rhs_t, kw[3:])
+        arm_parts.append((r, rot, arm[0], k))
     r_t = quat.rotate(q, body.tool_pos)
-    b = grasp.accel_at(r, jnp.zeros_like(nu), omega)  # (omega x (omega x r_i), 0)
-    e = jnp.concatenate([p_i - targets.pos, quat.error(q_i, targets.quat)], -1)
-    if ops is linalg.REFERENCE:  # full 6x6 world-frame impedances
-        mw, dw, kw = (to_world(x, q_i, ops) for x in arms)
-        apply_m = lambda x: ops.mv(mw, x)
-        known = targets.wrench - apply_m(b - targets.accel) - ops.mv(dw, nu_i - targets.twist) - ops.mv(kw, e)
-        tmap = grasp.twist_map(r)  # (N, 6, 6)
-        arm_h = linalg.total(ops.mm(ops.mm(jnp.swapaxes(tmap, -1, -2), mw), tmap), 0)
-    else:  # diagonal impedances in the grasp frames: rotations and 3x3 blocks only
-        dm, dd, dk = (jnp.diagonal(x, axis1=-2, axis2=-1) for x in arms)
-        apply_m = lambda x: _apply_diag(dm, q_i, x)
-        known = targets.wrench - apply_m(b - targets.accel) - _apply_diag(dd, q_i, nu_i - targets.twist) - _apply_diag(dk, q_i, e)
-        arm_h = _arm_inertia(dm, q_i, r, ops)
-    if h_arm is not None:
-        known = known + h_arm
-    hmat = mass_matrix(body, q, ops) + arm_h
-    rhs = (
-        linalg.total(grasp.wrench_to_origin(r, known), 0)
-        - grasp.wrench_to_origin(r_t, h_env)
-        + gravity_wrench(body, gravity)
-        - bias(body, q, omega, ops)
-    )
+    he = grasp.wrench_to_origin(r_t, h_env)
+    rhs = la.vsub(rhs_f, he[:3]) + la.vsub(rhs_t, he[3:])
     if h_obj is not None:
-        rhs = rhs + h_obj
-    a_o = ops.solve6(hmat, rhs)
-    h = known - apply_m(grasp.twist_at(r, a_o))
+        rhs = la.vadd(rhs, h_obj)
+    a_o = la.solve6(la.block(a11, a12, a21, a22), rhs)
+    h = [la.vsub(k, apply_arm(rot, dm, grasp.twist_at(r, a_o))) for r, rot, dm, k in arm_parts]
     return a_o, h
-
-
-def _apply_diag(d, q, x):
-    """(R D R^T) x for diagonal D = diag(d) (..., 6) given in frames q (..., 4), x (..., 6) world."""
-    qc = quat.conj(q)
-    lin = quat.rotate(q, d[..., :3] * quat.rotate(qc, x[..., :3]))
-    ang = quat.rotate(q, d[..., 3:] * quat.rotate(qc, x[..., 3:]))
-    return jnp.concatenate([lin, ang], -1)
-
-
-def _arm_inertia(d, q, r, ops):
-    """sum_i T(r_i)^T M_i T(r_i) (6, 6) for diagonal M_i in frames q_i: [[A, -A S], [S A, B - S A S]]."""
-    rot = quat.to_matrix(q)  # (N, 3, 3)
-    rt = jnp.swapaxes(rot, -1, -2)
-    a = ops.mm(rot * d[..., None, :3], rt)
-    bb = ops.mm(rot * d[..., None, 3:], rt)
-    sk = quat.skew(r)
-    sa = ops.mm(sk, a)
-    top = jnp.concatenate([a, -ops.mm(a, sk)], -1)
-    bot = jnp.concatenate([sa, bb - ops.mm(sa, sk)], -1)
-    return linalg.total(jnp.concatenate([top, bot], -2), 0)
 
 
 def integrate(state, accel, dt):
     """Semi-implicit Euler: nu += dt a; p += dt v; q = normalize(exp(dt omega / 2) q)."""
-    nu = state.twist + dt * accel
-    return ObjectState(state.pos + dt * nu[:3], quat.integrate(state.quat, nu[3:], dt), nu)
+    if not la.is_tuple_form(state.pos):
+        return join(integrate(split(state), la.split(accel, "v"), dt))
+    nu = la.vadd(state.twist, la.scale(dt, accel))
+    return ObjectState(la.vadd(state.pos, la.scale(dt, nu[:3])), quat.integrate(state.quat, nu[3:], dt), nu)
+
+
+# -- the analytic plant (the backend protocol; see `coopctl.rollout`) ---------------------------
+
+class Step(NamedTuple):
+    """What a plant's step returns: its own state, the object's next state, the arm wrenches
+    h_i (N x 6) on the object, the arms' departure h~_i from eq. 7 (N x 6), and the joint
+    angles and torques (arrays (N, 6), or (0,) for a plant without joints)."""
+
+    state: object
+    obj: ObjectState
+    arm_wrench: list
+    arm_error: list
+    joint_pos: jax.Array
+    joint_torque: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """The analytic plant: the joint solve of `acceleration`, semi-implicit Euler."""
+
+    name = "analytic"
+
+    def init(self, params, obj, dtype):
+        """The plant's own state (none)."""
+        return ()
+
+    def step(self, params, state, obj, targets, h_env, h_obj, h_arm, dt):
+        """One step: `Step` (tuple form)."""
+        a, h = acceleration(params.plant, params.arms, params.gravity, obj, targets, h_env, h_obj, h_arm)
+        zero = jnp.zeros((0,), jnp.result_type(dt))
+        err = h_arm if h_arm is not None else [(0.0,) * 6 for _ in h]
+        return Step((), integrate(obj, a, dt), h, err, zero, zero)
+
+
+# -- array forms for the backends that step arrays (MJX, articulated arms) ------------------------
+
+@la.lift("vvv->v")
+def apply_in_frame(d, q, x):
+    """(R_b diag(d) R_b^T) x, R = R(q): a diagonal d (6) in the frame q (4) applied to x (6) world."""
+    return apply_arm(rotation_of(q), d, x)
+
+
+def arm_wrenches(ds, q_i, pos_i, twist_i, targets, b, h_arm=None):
+    """`arm_wrench` of every arm, arrays: grasp frames (N, 3), (N, 4), (N, 6), `ArmTargets` (N, k),
+    b (N, 6), h_arm (N, 6) or None; `ds` the arms in tuple form (`split`). Returns (N, 6), world."""
+    sp = lambda x, i: la.split(x[i], "v")
+    out = []
+    for i in range(len(ds[0])):
+        out.append(arm_wrench(rotation_of(sp(q_i, i)), (ds[0][i], ds[1][i], ds[2][i]),
+                              (sp(pos_i, i), sp(q_i, i), sp(twist_i, i)), tuple(sp(t, i) for t in targets),
+                              sp(b, i), None if h_arm is None else sp(h_arm, i)))
+    return la.join(out, "V")

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from coopctl import linalg as la
 from coopctl import quat
 
 MODELS = ("cutting", "wall")
@@ -31,19 +32,23 @@ class Material(NamedTuple):
     mu: jax.Array
 
 
-def wrench(model: str, mat: Material, pos_c, vel_c):
-    """h_e (6,) in {C} from the tool position (3,) m and linear velocity (3,) m/s in {C}."""
-    depth = jnp.maximum(pos_c[1], 0.0)
-    n = jnp.array([0.0, 1.0, 0.0], pos_c.dtype)
-    v_tau = vel_c * (1.0 - n)
-    speed = quat.eps_norm(v_tau)
-    if model == "cutting":
-        f = mat.A_f * depth * v_tau + mat.A_n * depth * speed * n
-        t = mat.A_tau * depth * speed * n
-    elif model == "wall":
-        fn = jnp.where(depth > 0, jnp.maximum(mat.k_w * depth + mat.c_w * vel_c[1], 0.0), 0.0)
-        f = fn * n + mat.mu * fn * v_tau / speed
-        t = jnp.zeros_like(f)
-    else:
+def check(model: str) -> None:
+    """Raise ValueError for a model this module does not define (a static choice)."""
+    if model not in MODELS:
         raise ValueError(f"environment model must be one of {MODELS}, got {model!r}")
-    return jnp.concatenate([f, t])
+
+
+@la.lift("..vv->v")
+def wrench(model: str, mat: Material, pos_c, vel_c):
+    """h_e (6) in {C} from the tool position (3) m and linear velocity (3) m/s in {C}."""
+    check(model)
+    depth = jnp.maximum(pos_c[1], 0.0)
+    vx, vz = vel_c[0], vel_c[2]
+    speed = quat.eps_norm((vx, 0.0, vz))
+    if model == "cutting":
+        ad = la.mul(mat.A_f, depth)
+        return ((la.mul(ad, vx), la.mul(la.mul(mat.A_n, depth), speed), la.mul(ad, vz))
+                + (0.0, la.mul(la.mul(mat.A_tau, depth), speed), 0.0))
+    fn = jnp.where(depth > 0, jnp.maximum(la.add(la.mul(mat.k_w, depth), la.mul(mat.c_w, vel_c[1])), 0.0), 0.0)
+    fr = la.mul(mat.mu, fn) / speed
+    return (la.mul(fr, vx), fn, la.mul(fr, vz), 0.0, 0.0, 0.0)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from coopctl import linalg as la
 from coopctl import quat
 
 
@@ -29,22 +30,29 @@ class Gains(NamedTuple):
 
 
 def accel(gains, selection, pos, q, twist, plan_pos, plan_quat, h_des, h_meas):
-    """Target tool acceleration (6,) in {C}, for a regulation task (nu^d = a^d = 0).
+    """Target tool acceleration (6) in {C}, for a regulation task (nu^d = a^d = 0).
 
-    pos (3,) m, q (4,), twist (6,) are the tool's pose and twist in {C}; h_des (6,) the
-    filtered desired wrench, h_meas (6,) the measured tool wrench on the environment, both {C}.
+    pos (3) m, q (4), twist (6) are the tool's pose and twist in {C}; h_des (6) the filtered
+    desired wrench, h_meas (6) the measured tool wrench on the environment, both {C}; gains
+    (M, D, K) and selection (6) per axis. Tuples (`coopctl.linalg`), or arrays (..., k).
     """
-    e = jnp.concatenate([pos - plan_pos, quat.error(q, plan_quat)])
-    motion = -(gains.D * twist + gains.K * e + h_meas) / gains.M
-    force = (h_des - h_meas - gains.D * twist) / gains.M
-    return jnp.where(selection > 0.5, motion, force)
+    if not la.is_tuple_form(pos):
+        g = tuple(la.split(x, "v") for x in gains)
+        args = (la.split(x, "v") for x in (selection, pos, q, twist, plan_pos, plan_quat, h_des, h_meas))
+        return la.join(accel(g, *args), "v")
+    gm, gd, gk = gains
+    e = la.vsub(pos, plan_pos) + quat.error(q, plan_quat)
+    motion = lambda j: -(la.add(la.add(la.mul(gd[j], twist[j]), la.mul(gk[j], e[j])), h_meas[j])) / gm[j]
+    force = lambda j: la.sub(la.sub(h_des[j], h_meas[j]), la.mul(gd[j], twist[j])) / gm[j]
+    return tuple(jnp.where(selection[j] > 0.5, motion(j), force(j)) for j in range(6))
 
 
+@la.lift("vvv->v")
 def tool_to_object(a_tool, omega, r_t):
-    """COM acceleration (6,) from the tool's (6,) (world): (a - alpha x r_t - w x (w x r_t), alpha)."""
+    """COM acceleration (6) from the tool's (6) (world): (a - alpha x r_t - w x (w x r_t), alpha)."""
     alpha = a_tool[3:]
-    lin = a_tool[:3] - jnp.cross(alpha, r_t) - jnp.cross(omega, jnp.cross(omega, r_t))
-    return jnp.concatenate([lin, alpha])
+    lin = la.vsub(la.vsub(a_tool[:3], la.cross(alpha, r_t)), la.cross(omega, la.cross(omega, r_t)))
+    return lin + tuple(alpha)
 
 
 class Stability(NamedTuple):

@@ -15,7 +15,6 @@ is frozen (so nothing downstream turns into NaN) and its objective is flagged.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -23,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, linalg, quat, rollout
+from coopctl import linalg as la
+from coopctl import quat, rollout
 
 BOUND_POS = 100.0
 BOUND_SPEED = 100.0
@@ -65,33 +65,41 @@ def faults(m: Metrics) -> dict:
     return {"diverged": int(div.sum()), "nonfinite": int((div & nonfin).sum()), "out_of_bounds": int((div & ~nonfin).sum())}
 
 
-def zeros(dtype) -> Acc:
-    z = jnp.zeros((), dtype)
-    f = jnp.zeros((), bool)
-    return Acc(z, z, z, z, jnp.zeros((), jnp.int32), f, f)
+def zeros(dtype, shape=()) -> Acc:
+    z = jnp.zeros(shape, dtype)
+    f = jnp.zeros(shape, bool)
+    return Acc(z, z, z, z, jnp.zeros(shape, jnp.int32), f, f)
 
 
 def motion_error(plan, pos_c, quat_c):
-    """Tool pose error (6,) in {C}: (position - desired, e_R(q, q_d))."""
-    return jnp.concatenate([pos_c - plan.pos, quat.error(quat_c, plan.quat)], -1)
+    """Tool pose error (6) in {C}: (position - desired, e_R(q, q_d)); tuples or arrays (..., k)."""
+    if not la.is_tuple_form(pos_c):
+        p = schedule_split(plan)
+        return la.join(motion_error(p, la.split(pos_c, "v"), la.split(quat_c, "v")), "v")
+    return la.vsub(pos_c, plan.pos) + quat.error(quat_c, plan.quat)
 
 
-def add(acc: Acc, plan, weights, row: rollout.Log, on=True) -> Acc:
-    """Add one logged step to the sums (unless `on` is false: a step inside the settling time)."""
-    sel = plan.selection > 0.5
-    ferr = jnp.where(sel, 0.0, row.wrench_des_c - row.wrench_env_c)
+def schedule_split(plan):
+    """A plan's pose and selection in tuple form."""
+    return plan._replace(pos=la.split(plan.pos, "v"), quat=la.split(plan.quat, "v"), selection=la.split(plan.selection, "v"))
+
+
+def add(acc: Acc, plan, weights, row, on=True) -> Acc:
+    """Add one step's `rollout.Log` row (tuple form) to the sums (unless `on` is false: a step
+    inside the settling time). `plan` and `weights` (6) in tuple form."""
     e = motion_error(plan, row.tool_pos_c, row.tool_quat_c)
-    merr = jnp.where(sel, weights * e, 0.0)
-    w = jnp.asarray(on, acc.force_sq.dtype)
+    fsq = msq = 0.0
+    for j in range(6):
+        sel = plan.selection[j] > 0.5
+        ferr = jnp.where(sel, 0.0, la.sub(row.wrench_des_c[j], row.wrench_env_c[j]))
+        merr = jnp.where(sel, la.mul(weights[j], e[j]), 0.0)
+        fsq, msq = fsq + ferr * ferr, msq + merr * merr
+    won = 1.0 if on is True else jnp.where(on, 1.0, 0.0)
+    internal = jnp.maximum(acc.internal_max, row.internal_force)
     return Acc(
-        acc.force_sq + w * linalg.total(ferr * ferr),
-        acc.motion_sq + w * linalg.total(merr * merr),
-        acc.depth_sq + w * (e[1] * e[1]),
-        jnp.where(on, jnp.maximum(acc.internal_max, row.internal_force), acc.internal_max),
-        acc.steps + jnp.asarray(on, jnp.int32),
-        acc.diverged,
-        acc.nonfinite,
-    )
+        acc.force_sq + la.mul(won, fsq), acc.motion_sq + la.mul(won, msq), acc.depth_sq + la.mul(won, e[1] * e[1]),
+        internal if on is True else jnp.where(on, internal, acc.internal_max),
+        acc.steps + (1 if on is True else jnp.where(on, 1, 0)), acc.diverged, acc.nonfinite)
 
 
 def _sqrt(x):
@@ -101,77 +109,45 @@ def _sqrt(x):
 
 
 def finish(acc: Acc, plan) -> Metrics:
-    """Metrics from the sums."""
-    sel = plan.selection > 0.5
+    """Metrics from the sums (plan arrays; sums of any shape)."""
+    sel = jnp.asarray(plan.selection) > 0.5
     n = jnp.maximum(acc.steps, 1).astype(acc.force_sq.dtype)
-    n_force = jnp.maximum(jnp.sum(~sel), 1)
-    n_motion = jnp.maximum(jnp.sum(sel), 1)
+    n_force = jnp.maximum(jnp.sum(~sel, -1), 1)
+    n_motion = jnp.maximum(jnp.sum(sel, -1), 1)
     rms_force = _sqrt(acc.force_sq / (n * n_force))
     j = rms_force + _sqrt(acc.motion_sq / (n * n_motion))
     return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.diverged, acc.nonfinite)
 
 
-def _bad(state: rollout.State, params) -> tuple[jax.Array, jax.Array]:
-    """(non-finite, outside the documented bounds)."""
-    leaves = jax.tree.leaves((state.plant, state.ref))
-    finite = jnp.isfinite(sum(linalg.total(0.0 * x) for x in leaves))  # 0 x is NaN where x is not finite
-    largest = lambda x: functools.reduce(jnp.maximum, [jnp.abs(x[i]) for i in range(x.shape[0])])
-    far = largest(state.plant.pos - params.init.pos) > BOUND_POS
-    fast = largest(state.plant.twist) > BOUND_SPEED
+def bad(s: rollout.State, init_pos):
+    """(non-finite, outside the documented bounds) of a state (tuple form)."""
+    leaves = jax.tree.leaves((s.plant, s.ref))
+    finite = functools.reduce(lambda a, b: a + b, [0.0 * x for x in leaves]) == 0.0  # 0 x is NaN unless x is finite
+    far = functools.reduce(jnp.maximum, [jnp.abs(la.sub(a, b)) for a, b in zip(s.plant.pos, init_pos)]) > BOUND_POS
+    fast = functools.reduce(jnp.maximum, [jnp.abs(x) for x in s.plant.twist]) > BOUND_SPEED
     return ~finite, far | fast
 
 
-def guarded_step(cfg, params, gains, weights, key, carry, skip=0):
-    """One step that adds to the sums (from step `skip` on) and freezes a diverged sample."""
+def guarded_step(cfg, plant, p, gains, weights, held, carry, skip: int = 0):
+    """One step (`rollout.step`) that adds to the sums (from step `skip` on) and freezes a
+    diverged sample: its state stops where it was and its sums stop growing, so nothing
+    downstream turns into NaN. Tuple form; `carry` is (state, `Acc`)."""
     s, acc = carry
-    s2, row = rollout.step(cfg, params, gains, s, key)
-    nonfinite, out = _bad(s2, params)
+    s2, row = rollout.step(cfg, plant, p, gains, s, held)
+    nonfinite, out = bad(s2, p.init.pos)
     dead = acc.diverged | nonfinite | out
-    acc2 = add(acc, params.plan, weights, row, True if not skip else s.step >= skip)
-    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(dead, b, a), new, old)
+    acc2 = add(acc, p.plan, weights, row, True if not skip else s.step >= skip)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(dead, b, a).astype(jnp.result_type(b)), new, old)
     # The step count advances regardless, so that it stays one number for the whole batch.
-    return keep(s2, s)._replace(step=s2.step), keep(acc2, acc)._replace(
+    return keep(s2, s)._replace(step=s.step + 1), keep(acc2, acc)._replace(
         diverged=dead, nonfinite=acc.nonfinite | (~acc.diverged & nonfinite))
 
 
-def _segment_length(n: int) -> int:
+def segment_length(n: int) -> int:
     """About sqrt(n), a divisor of n where one is near (a remainder segment doubles compile time)."""
     root = n ** 0.5
     divisors = [d for d in range(max(1, int(root / 4)), int(4 * root) + 1) if n % d == 0]
     return min(divisors, key=lambda d: abs(d - root)) if divisors else max(1, round(root))
-
-
-def evaluate(cfg, params, gains, key, n_steps: int, weights, *, segment: int | None = None, window: int | None = None,
-             skip: int = 0):
-    """Metrics of one rollout of `n_steps` from the initial state, without storing it.
-
-    The first `skip` steps (a settling time) run but are not counted in the metrics.
-    The scan runs in checkpointed segments of `segment` steps (default ~sqrt(n_steps)), so a
-    reverse-mode gradient keeps one state per segment plus one segment's residuals. With
-    `window`, the gradient is stopped at the first segment start of every `window` steps
-    (truncated backpropagation through time).
-    """
-    seg = min(segment or _segment_length(n_steps), n_steps)
-    state = rollout.init(params)
-    carry = (state, zeros(params.gravity.dtype))
-
-    def body(c, _):
-        return guarded_step(cfg, params, gains, weights, key, c, skip), None
-
-    def block(c, start, length):
-        if window:
-            cut = (start % window) < seg
-            s = jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c[0])
-            c = (s, c[1])
-        return jax.lax.scan(body, c, None, length=length)[0]
-
-    full = jax.checkpoint(lambda c, start: block(c, start, seg), prevent_cse=False)
-    starts = jnp.arange(n_steps // seg) * seg
-    carry = jax.lax.scan(lambda c, start: (full(c, start), None), carry, starts)[0]
-    rem = n_steps % seg
-    if rem:
-        carry = jax.checkpoint(lambda c: block(c, n_steps - rem, rem), prevent_cse=False)(carry)
-    return finish(carry[1], params.plan)
 
 
 def default_weights(scenario, w_motion: float = W_MOTION):
@@ -194,54 +170,6 @@ def cvar(values, alpha: float, mask=None):
     return jnp.sum(jnp.where(take, srt, 0.0), -1) / k
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "n_steps", "segment", "window"))
-def _metrics(cfg, params, gains, keys, weights, n_steps, segment=None, window=None):
-    def one(g, k):
-        return evaluate(cfg, params, g, k, n_steps, weights, segment=segment, window=window)
-
-    over_seeds = jax.vmap(one, in_axes=(None, 0))
-    if gains.M.ndim == 2:
-        return jax.vmap(over_seeds, in_axes=(0, None))(gains, keys)
-    return over_seeds(gains, keys)
-
-
-def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, segment=None, window=None,
-            fast=False) -> Metrics:
-    """Per-sample `Metrics` of gains (leaves (6,) or (B, 6)) over seeds `keys` (S,): shape (S,) or (B, S).
-
-    Every gain set sees the same S seeds (common random numbers). `fast`: run the elementwise
-    step of `coopctl.kernel` with the scene compiled in, where it applies (analytic backend,
-    diagonal arm impedances; not differentiable in reverse mode); equal to float32 rounding.
-    """
-    n = rollout.n_steps_of(scenario, duration)
-    cfg = dataclasses.replace(scenario.config, noise=bool(noise))
-    params = rollout.cast(scenario.params)
-    gains = rollout.cast(hic.Gains(*gains))
-    w = default_weights(scenario) if weights is None else rollout.cast(jnp.broadcast_to(jnp.asarray(weights, float), (6,)))
-    if fast and fast_applies(cfg, params):
-        from coopctl import kernel
-
-        b = gains.M.shape[:-1]
-        s = keys.shape[0]
-        flat = hic.Gains(*(jnp.repeat(jnp.reshape(x, (-1, 6)), s, 0) for x in gains))
-        ks = jnp.tile(keys, int(np.prod(b, dtype=int)))
-        m = kernel.metrics(cfg, kernel.Const(params, w), flat, ks, n_steps=n)
-        return Metrics(*(x.reshape(b + (s,)) for x in m))
-    return _metrics(cfg, params, gains, keys, w, n, segment, window)
-
-
-def fast_applies(cfg, params) -> bool:
-    """Whether `coopctl.kernel` covers a configuration (analytic backend, diagonal arms)."""
-    from coopctl import kernel
-    from coopctl.errors import ConfigError
-
-    try:
-        kernel.check(cfg, params)
-    except ConfigError:
-        return False
-    return True
-
-
 def reduce(m: Metrics, alpha: float | None = None):
     """Objective over seeds (last axis), diverged samples left out: the mean, or CVaR_alpha."""
     ok = ~m.diverged
@@ -251,13 +179,3 @@ def reduce(m: Metrics, alpha: float | None = None):
     else:
         val = jnp.sum(jnp.where(ok, m.objective, 0.0), -1) / jnp.maximum(count, 1)
     return jnp.where(count > 0, val, jnp.nan)
-
-
-def objective(scenario, gains, keys, *, duration=None, weights=None, alpha=None, noise=True):
-    """The tuning objective J: (B,) for gains leaves (B, 6), a scalar for (6,).
-
-    Each value is the mean over the same S seeds `keys` (S,) (or CVaR at level `alpha`),
-    leaving diverged samples out (NaN if every seed diverged). Differentiable in the gains.
-    `weights` (6,) or a scalar: motion-axis weights, N/m or N/rad (default 1e3).
-    """
-    return reduce(metrics(scenario, gains, keys, duration=duration, weights=weights, noise=noise), alpha)

@@ -11,10 +11,14 @@ MuJoCo adds the gyroscopic term `ω × J_i ω` of the arm inertias (the impedanc
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import dynamics, grasp, linalg, quat
+from coopctl import allocation, dynamics, grasp, quat
+from coopctl import linalg as la
 from coopctl.errors import ConfigError
 
 
@@ -55,37 +59,53 @@ def build(body, arms, gravity, dt):
     return mjx.put_model(m)
 
 
-def step(model, body, arms, gravity, state, targets, h_env, h_obj, h_arm, dt):
-    """One plant step in MJX: (next `ObjectState`, a_o (6,) at the COM, h (N, 6) arm wrenches), world."""
-    mjx = load_mjx()
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """The MJX plant: an `mjx.Model` of the object and the arm inertias (static to the step,
+    outside the traced scenario parameters); its state is the `mjx.Data`, carried step to step."""
 
-    q, nu = state.quat, state.twist
-    omega = nu[3:]
-    p_i, q_i, nu_i, r = grasp.frames(state.pos, q, nu, body.grasp_pos, body.grasp_quat)
-    e = jnp.concatenate([p_i - targets.pos, quat.error(q_i, targets.quat)], -1)
-    dm, dd, dk = (jnp.diagonal(x, axis1=-2, axis2=-1) for x in arms)
-    ap = lambda d, x: dynamics._apply_diag(d, q_i, x)
-    b = grasp.accel_at(r, jnp.zeros_like(nu), omega)
-    explicit = targets.wrench + ap(dm, targets.accel) - ap(dd, nu_i - targets.twist) - ap(dk, e)
-    if h_arm is not None:
-        explicit = explicit + h_arm
-    r_t = quat.rotate(q, body.tool_pos)
-    w_obj = linalg.total(grasp.wrench_to_origin(r, explicit), 0) - grasp.wrench_to_origin(r_t, h_env)
-    if h_obj is not None:
-        w_obj = w_obj + h_obj
-    n = r.shape[0]
-    lift = jnp.concatenate([-dm[:, :1] * gravity, jnp.zeros((n, 3), nu.dtype)], -1)  # cancel the arms' weight
-    xfrc = jnp.concatenate([jnp.zeros((1, 6), nu.dtype), w_obj[None], lift], 0)
-    data = mjx.make_data(model)
-    data = data.replace(qpos=jnp.concatenate([state.pos, q]).astype(data.qpos.dtype),
-                        qvel=jnp.concatenate([nu[:3], quat.rotate(quat.conj(q), omega)]).astype(data.qvel.dtype),
-                        xfrc_applied=xfrc.astype(data.xfrc_applied.dtype))
-    out = mjx.step(model, data)
-    dtype = nu.dtype
-    q2 = out.qpos[3:7].astype(dtype)
-    q2 = quat.normalize(q2)
-    twist = jnp.concatenate([out.qvel[:3].astype(dtype), quat.rotate(q2, out.qvel[3:6].astype(dtype))])
-    a_o = jnp.concatenate([out.qacc[:3].astype(dtype), quat.rotate(q, out.qacc[3:6].astype(dtype))])
-    known = explicit - ap(dm, b)
-    h = known - ap(dm, grasp.twist_at(r, a_o))
-    return dynamics.ObjectState(out.qpos[:3].astype(dtype), q2, twist), a_o, h
+    model: object
+    name = "mjx"
+
+    def init(self, params, obj, dtype):
+        """`mjx.Data` at the object state `obj` (arrays)."""
+        mjx = load_mjx()
+        data = mjx.make_data(self.model)
+        q, nu = jnp.asarray(obj.quat), jnp.asarray(obj.twist)
+        return data.replace(qpos=jnp.concatenate([jnp.asarray(obj.pos), q]).astype(data.qpos.dtype),
+                            qvel=jnp.concatenate([nu[:3], quat.rotate(quat.conj(q), nu[3:])]).astype(data.qvel.dtype))
+
+    def step(self, params, data, obj, targets, h_env, h_obj, h_arm, dt):
+        """One plant step in MJX (`dynamics.Step`, tuple form)."""
+        mjx = load_mjx()
+        body, arms = params.plant, params.arms
+        obj, targets = dynamics.join(obj), dynamics.join(targets)
+        h_env = la.join(h_env, "v")
+        h_obj = None if h_obj is None else la.join(h_obj, "v")
+        h_arm_a = None if h_arm is None else la.join(h_arm, "V")
+        body = dynamics.join(body)
+        gravity = la.join(params.gravity, "v")
+        dm = la.join(arms.M, "V")
+        q, nu = obj.quat, obj.twist
+        p_i, q_i, nu_i, r = grasp.frames(obj.pos, q, nu, body.grasp_pos, body.grasp_quat)
+        zero = jnp.zeros_like(nu_i)
+        explicit = dynamics.arm_wrenches(arms, q_i, p_i, nu_i, targets, zero, h_arm_a)  # eq. 7 less M_i a_i
+        r_t = quat.rotate(q, body.tool_pos)
+        w_obj = allocation.net(r, explicit) - grasp.wrench_to_origin(r_t, h_env)
+        if h_obj is not None:
+            w_obj = w_obj + h_obj
+        n = r.shape[0]
+        lift = jnp.concatenate([-dm[:, :1] * gravity, jnp.zeros((n, 3), nu.dtype)], -1)  # cancel the arms' weight
+        xfrc = jnp.concatenate([jnp.zeros((1, 6), nu.dtype), w_obj[None], lift], 0)
+        out = mjx.step(self.model, data.replace(xfrc_applied=xfrc.astype(data.xfrc_applied.dtype)))
+        dtype = nu.dtype
+        q2 = quat.normalize(out.qpos[3:7].astype(dtype))
+        twist = jnp.concatenate([out.qvel[:3].astype(dtype), quat.rotate(q2, out.qvel[3:6].astype(dtype))])
+        a_o = jnp.concatenate([out.qacc[:3].astype(dtype), quat.rotate(q, out.qacc[3:6].astype(dtype))])
+        b = grasp.accel_at(r, jnp.zeros_like(nu), nu[3:])
+        h = explicit - dynamics.apply_in_frame(dm, q_i, b + grasp.twist_at(r, a_o))
+        nxt = dynamics.split(dynamics.ObjectState(out.qpos[:3].astype(dtype), q2, twist))
+        err = h_arm if h_arm is not None else [(0.0,) * 6] * n
+        none = jnp.zeros((0,), dtype)
+        return dynamics.Step(out, nxt, la.split(h, "V"), err, none, none)

@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, loss, quat, rollout, study
+from coopctl import hic, kernel, loss, quat, rollout, study
+from coopctl import linalg as la
 from coopctl.study import Draw
 
 Z95 = 1.959963984540054  # two-sided 95 % normal quantile
@@ -77,21 +78,31 @@ def sample_keys(seed, i):
     return jax.random.fold_in(k, 0), jax.random.fold_in(k, 1)
 
 
-def evaluate(cfg, draws, n_steps, skip, params, gains, weights, seed, i):
-    """One sample: (drawn values {name: array}, `loss.Metrics` with a leading gain-set axis (G,))."""
+def draw_sample(draws, params, seed, i):
+    """One sample's (drawn values {name: array}, perturbed `Params`, noise key, invalid flag)."""
     kd, kn = sample_keys(seed, i)
-    n_arms = params.plant.grasp_pos.shape[0]
-    values = study.draw(draws, kd, n_arms, params.gravity.dtype)
-    p = perturb(params, values, draws)
-    one = lambda g: loss.evaluate(cfg, p, g, kn, n_steps, weights, skip=skip)
-    met = jax.vmap(one)(gains)
-    bad = study.invalid(draws, values)  # counted as a failure of its own kind (non-finite), never as a valid plant
+    values = study.draw(draws, kd, params.plant.grasp_pos.shape[0], params.gravity.dtype)
+    return values, perturb(params, values, draws), kn, study.invalid(draws, values)
+
+
+def evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl="xla"):
+    """Samples `idx` (C,): (drawn values {name: (C, ...)}, `loss.Metrics` (C, G)) for gain sets
+    (G, 6), on the engine's driver (`kernel.evaluate`) with one perturbed plant per sample."""
+    values, p, kn, bad = jax.vmap(lambda i: draw_sample(draws, params, seed, i))(idx)
+    c, g = idx.shape[0], gains.M.shape[0]
+    rep = lambda x: jnp.repeat(x, g, 0)  # sample-major: (C * G,)
+    p = jax.tree.map(rep, p)
+    scene = (rollout.split(p), la.split(weights, "v"))
+    flat = hic.Gains(*(jnp.tile(x, (c, 1)) for x in gains))
+    met = kernel.evaluate(cfg, plant, scene, True, params.plan, flat, rep(kn), n_steps=n_steps, skip=skip, impl=impl)
+    met = loss.Metrics(*(x.reshape(c, g) for x in met))
+    bad = bad[:, None]  # counted as a failure of its own kind (non-finite), never as a valid plant
     return values, met._replace(diverged=met.diverged | bad, nonfinite=met.nonfinite | bad)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "draws", "n_steps", "skip"))
-def _chunk(cfg, draws, n_steps, skip, params, gains, weights, seed, idx):
-    return jax.vmap(lambda i: evaluate(cfg, draws, n_steps, skip, params, gains, weights, seed, i))(idx)
+@functools.partial(jax.jit, static_argnames=("cfg", "draws", "n_steps", "skip", "impl"))
+def _chunk(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl="xla"):
+    return evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl)
 
 
 def mesh():
@@ -99,7 +110,7 @@ def mesh():
     return jax.sharding.Mesh(np.array(jax.devices()), ("samples",))
 
 
-def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndarray]):
+def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndarray], impl: str = "xla"):
     """Evaluate blocks of sample indices (each at most `st.chunk` long) for gain sets `gains` (leaves (G, 6)).
 
     Every device evaluates one block of exactly `st.chunk` samples per call (short blocks and a
@@ -123,7 +134,7 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
         group += [group[-1]] * (n_dev - len(group))
         pad = np.concatenate([np.concatenate([x, np.repeat(x[-1:], b - len(x))]) for x in group]).astype(np.int32)
         arr = jax.make_array_from_callback(pad.shape, sharding, lambda s: pad[s])
-        out = _chunk(cfg, st.draws, n_steps, skip, params, g, w, np.int32(st.seed), arr)
+        out = _chunk(cfg, scenario.plant, st.draws, n_steps, skip, params, g, w, np.int32(st.seed), arr, impl)
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 

@@ -109,6 +109,9 @@ def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
     return written
 
 
+SCATTER_MAX = 4000  # points a scatter panel draws
+
+
 def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path]:
     """Objective against each swept gain, and a heat map for a 2-D grid."""
     plt = _plt()
@@ -117,25 +120,35 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
     outdir = Path(outdir)
     obj = np.asarray(objective)
     ok = np.isfinite(obj)
+    shown = np.arange(len(obj))
+    if len(obj) > SCATTER_MAX:  # a fixed subsample keeps the figure quick to draw and to read; the best is in it
+        shown = np.sort(np.random.default_rng(0).choice(len(obj), SCATTER_MAX, replace=False))
+        if ok.any():
+            shown = np.union1d(shown, [int(np.nanargmin(np.where(ok, obj, np.nan)))])
     n = len(ranges)
     cols = min(n, 3)
     rows = (n + cols - 1) // cols
     fig, axs = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
     for ax, r in zip(axs.flat, ranges):
         gi, ai = _index(r.name)
-        x = gain_sets[:, gi, ai]
-        ax.scatter(x[ok], obj[ok], s=6, alpha=0.5)
-        if (~ok).any():
-            ax.scatter(x[~ok], np.full((~ok).sum(), np.nanmax(obj) if ok.any() else 1.0), s=10, marker="x",
-                       color="r", label="diverged")
+        x, y, good = gain_sets[shown, gi, ai], obj[shown], ok[shown]
+        ax.scatter(x[good], y[good], s=6, alpha=0.5, rasterized=True)
+        if (~good).any():
+            ax.scatter(x[~good], np.full((~good).sum(), np.nanmax(obj) if ok.any() else 1.0), s=10, marker="x",
+                       color="r", label="diverged", rasterized=True)
             ax.legend(fontsize=7)
         ax.set(xlabel=r.name, ylabel="objective J", xscale="log" if r.log else "linear")
         ax.xaxis.set_minor_formatter(plt.NullFormatter())
+        if r.log:  # plain tick labels: mathtext 10^k labels take seconds to lay out on many panels
+            ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v:g}"))
         ax.grid(alpha=0.3)
     for ax in list(axs.flat)[n:]:
         ax.set_visible(False)
-    fig.suptitle("objective (mean over seeds) against each swept gain")
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    fig.suptitle("objective (mean over seeds) against each swept gain"
+                 + (f" ({len(shown):,} of {len(obj):,} gain sets shown)" if len(shown) < len(obj) else ""))
+    h = 3.4 * rows  # inches: fixed margins (tight_layout takes seconds on a grid of 18 panels)
+    fig.subplots_adjust(left=0.9 / (4.2 * cols), right=1 - 0.15 / (4.2 * cols), bottom=0.55 / h, top=1 - 0.75 / h,
+                        wspace=0.35, hspace=0.5)
     written = []
     _emit(fig, outdir / "objective_vs_gains.png", written)
     if grid and n == 2:

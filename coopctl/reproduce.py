@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import files, runs
+from coopctl import files, kernel, runs
 from coopctl.errors import ConfigError
 
 MAX_SEEDS = 1_000_000
@@ -96,6 +96,14 @@ def _setting(where, ident, name, kind, hi=None):
     if kind == "str" and isinstance(v, str):
         return v
     raise ConfigError([(where, f"run.identity.setting {name}", f"expected a {kind}, got {v!r}")])
+
+
+def _impl(where, ident) -> str:
+    """The driver the run recorded (runs before drivers were recorded: XLA)."""
+    v = ident.get("setting impl", "xla")
+    if v not in kernel.IMPLS:
+        raise ConfigError([(where, "run.identity.setting impl", f"expected one of {kernel.IMPLS}, got {v!r}")])
+    return v
 
 
 def _csv_rows(path: Path, start: int, stop: int, limit: int):
@@ -188,7 +196,7 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
         start = index // chunk * chunk
         runs.check_work(limits, "reproduce", sample_steps=chunk * len(sets) * steps, memory=chunk * len(sets) * 20_000)
         gains = hic.Gains(*(np.stack([g[j] for g in sets]) for j in range(3)))
-        (_, m), = mc.run_blocks(sc, st, gains, [np.arange(start, min(n, start + chunk))])
+        (_, m), = mc.run_blocks(sc, st, gains, [np.arange(start, min(n, start + chunk))], _impl(where, ident))
         path = folder / "samples.csv"
         header, row = _csv_rows(path, index, index + 1, n)
         suffix = "" if len(labels) == 1 else f"@{labels[0]}"
@@ -224,7 +232,7 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
         runs.check_work(limits, "reproduce", sample_steps=chunk * seeds * steps, memory=chunk * seeds * 20_000 + b * 200)
         keys = jax.random.split(jax.random.key(seed), seeds)
         m = sw.evaluate(sc, gain_sets[start:start + chunk], keys, chunk, duration=steps * sc.config.dt,
-                        weights=w_motion, noise=noise)
+                        weights=w_motion, noise=noise, impl=_impl(where, ident))
         r = sw.rows(m, alpha)[index - start]
         rec = dict(zip(header, body[index]))
         pairs = [(f, _number(path, f, rec.get(f)), float(getattr(r, f))) for f in sw.Row._fields]

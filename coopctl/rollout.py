@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import allocation, dynamics, environment, grasp, hic, linalg, noise, quat, schedule
-from coopctl import arms as articulated
+from coopctl import allocation, dynamics, environment, grasp, hic, noise, quat, schedule
+from coopctl import linalg as la
 from coopctl.errors import ConfigError
 
 FEEDBACK = ("measured", "reference")
-ARM_LAWS = articulated.LAWS
+ARM_LAWS = ("natural", "sensor")  # see `coopctl.arms`
 BACKENDS = ("analytic", "mjx", "arms")
 
 
@@ -36,7 +36,6 @@ class Config:
     schedule: str = "raster"
     feedback: str = "measured"
     noise: bool = True
-    impl: str = "fused"  # "fused" (elementwise kernels) or "reference" (einsum and LAPACK)
     arm_law: str = "natural"  # backend "arms": "natural" or "sensor" (see `coopctl.arms`)
     backend: str = "analytic"  # "analytic" (the solve of `dynamics`), "mjx" (mujoco.mjx steps the plant) or
     # "arms" (mujoco.mjx steps the scene's articulated arms under operational-space control; `coopctl.arms`)
@@ -48,7 +47,8 @@ class Config:
 
 
 class Params(NamedTuple):
-    """Every traced number of a scenario. `plant` is what happens, `model` what the controller believes."""
+    """Every traced number of a scenario. `plant` is what happens, `model` what the controller believes.
+    Arrays as listed, or the tuple form of `split` that the step runs on."""
 
     plant: dynamics.Body
     model: dynamics.Body
@@ -62,23 +62,36 @@ class Params(NamedTuple):
     init: dynamics.ObjectState
     sensor_bias: jax.Array  # (6,) constant wrench-sensor bias, {C}, N and N m
     meas_offset: jax.Array  # (3,) measured point from the plant COM, {O}, m (a COM error)
-    mjx: object = None  # backend "mjx": the plant as an `mjx.Model`; "arms": an `arms.Rig` (built at load)
+
+
+_PLAN = schedule.Plan("v", "v", "v", "s", "s", "s", "s", "v", "s")
+
+
+def split(params: Params) -> Params:
+    """`Params` of arrays (leaves unbatched, or with leading batch axes) in the tuple form the step
+    runs on (`coopctl.linalg`): vectors as tuples of scalars, grasps and arms as lists."""
+    dynamics.check_diagonal(params.arms)
+    v = lambda x: la.split(x, "v")
+    return Params(
+        dynamics.split(params.plant), dynamics.split(params.model), dynamics.split(params.arms), v(params.gravity),
+        v(params.surface_pos), v(params.surface_quat), params.material, params.noise,
+        schedule.Plan(*(la.split(x, k) for x, k in zip(params.plan, _PLAN))), dynamics.split(params.init),
+        v(params.sensor_bias), v(params.meas_offset))
 
 
 class State(NamedTuple):
-    """Loop state: the plant, the controller's reference object, the schedule, the step count,
-    and the noise sample being held (n_s (6,), h~_o (6,), h~_i (N, 6); see `noise.sample`)."""
+    """Loop state (tuple form): the plant object, the controller's reference object, the schedule,
+    the step count, and the plant backend's own state (`()`, an `mjx.Data`, the arms' joints)."""
 
     plant: dynamics.ObjectState
     ref: dynamics.ObjectState
     phase: schedule.Phase
     step: jax.Array
-    noise: tuple
-    arms: tuple = ()  # backend "arms": (qpos, qvel, h_meas (N, 6)) of `coopctl.arms`
+    backend: object = ()
 
 
 class Log(NamedTuple):
-    """One logged row; see `Trajectory` for units and frames."""
+    """One logged row; see `Trajectory` for units and frames (tuple form inside the step)."""
 
     tool_pos_c: jax.Array
     tool_quat_c: jax.Array
@@ -98,135 +111,137 @@ class Log(NamedTuple):
     joint_torque: jax.Array
 
 
-def tool_in_surface(params, body, state):
-    """Tool pose and twist in {C} for an object state: (pos (3,), quat (4,), twist (6,), r_t (3,) world)."""
-    p, q, nu, r_t = grasp.frames(state.pos, state.quat, state.twist, body.tool_pos, body.tool_quat)
-    qc = params.surface_quat
-    pos_c = quat.rotate(quat.conj(qc), p - params.surface_pos)
-    twist_c = jnp.concatenate([quat.rotate(quat.conj(qc), nu[:3]), quat.rotate(quat.conj(qc), nu[3:])])
-    return pos_c, quat.mul(quat.conj(qc), q), twist_c, r_t
+_LOG = Log("v", "v", "v", "v", "v", "v", "V", "s", "s", "v", "v", "v", "s", "V", ".", ".")
 
 
-def _to_world(params, h_c):
-    """A (6,) vector pair given in {C}, in world coordinates."""
-    qc = params.surface_quat
-    return jnp.concatenate([quat.rotate(qc, h_c[:3]), quat.rotate(qc, h_c[3:])])
+def join_log(row: Log) -> Log:
+    """A tuple-form `Log` row as arrays."""
+    return Log(*(la.join(x, k) for x, k in zip(row, _LOG)))
 
 
-def measure(params, plant):
+def _to_world(p, h_c):
+    """A (6) vector pair given in {C}, in world coordinates."""
+    return quat.rotate(p.surface_quat, h_c[:3]) + quat.rotate(p.surface_quat, h_c[3:])
+
+
+def tool_in_surface(p, body, state):
+    """Tool pose and twist in {C} for an object state: (pos (3), quat (4), twist (6), r_t (3) world)."""
+    pos, q, nu, r_t = grasp.frames(state.pos, state.quat, state.twist, body.tool_pos, body.tool_quat)
+    qc = quat.conj(p.surface_quat)
+    pos_c = quat.rotate(qc, la.vsub(pos, p.surface_pos))
+    return pos_c, quat.mul(qc, q), quat.rotate(qc, nu[:3]) + quat.rotate(qc, nu[3:]), r_t
+
+
+def measure(p, obj):
     """The controller's measurement of the object: the plant's state at `meas_offset` from its COM."""
-    o = quat.rotate(plant.quat, params.meas_offset)
-    omega = plant.twist[3:]
-    v = plant.twist[:3] + jnp.cross(omega, o)
-    return dynamics.ObjectState(plant.pos + o, plant.quat, jnp.concatenate([v, omega]))
+    if not la.is_tuple_form(obj.pos):  # arrays
+        return dynamics.join(measure(p._replace(meas_offset=la.split(p.meas_offset, "v")), dynamics.split(obj)))
+    o = quat.rotate(obj.quat, p.meas_offset)
+    w = obj.twist[3:]
+    return dynamics.ObjectState(la.vadd(obj.pos, o), obj.quat, la.vadd(obj.twist[:3], la.cross(w, o)) + tuple(w))
 
 
-def init(params):
-    """Initial loop state: the plant at the initial state, the reference at its measurement, phase 0."""
-    ref = measure(params, params.init)
-    pos_c = tool_in_surface(params, params.model, ref)[0]
-    n = params.plant.grasp_pos.shape[0]
-    z = jnp.zeros((6,), params.gravity.dtype)
-    held = (z, z, jnp.zeros((n, 6), z.dtype))
-    arms_state = articulated.init(params.mjx, z.dtype) if isinstance(params.mjx, articulated.Rig) else ()
-    return State(params.init, ref, schedule.init(params.plan, pos_c), jnp.zeros((), jnp.int32), held, arms_state)
+def _array(x, dtype):
+    return jnp.asarray(x, dtype)
 
 
+def init(plant, p: Params, dtype=None) -> State:
+    """Initial loop state: the plant at the initial state, the reference at its measurement, phase 0.
+    `p` in tuple form (`split`); components take the shape of the parameters'."""
+    dtype = dtype or float_dtype()
+    obj = jax.tree.map(lambda x: _array(x, dtype), p.init)
+    ref = jax.tree.map(lambda x: _array(x, dtype), measure(p, p.init))
+    pos_c = tool_in_surface(p, p.model, ref)[0]
+    backend = plant.init(p, dynamics.join(obj), dtype)
+    return State(obj, ref, schedule.init(p.plan, pos_c, dtype), jnp.zeros((), jnp.int32), backend)
 
-def step(cfg: Config, params: Params, gains: hic.Gains, state: State, key):
-    """One closed-loop step: returns (next state, this step's `Log` row)."""
-    n = params.plant.grasp_pos.shape[0]
-    ops = linalg.IMPLS[cfg.impl]
-    dt = jnp.asarray(cfg.dt, params.gravity.dtype)
-    meas = measure(params, state.plant)  # exact, at the point the model takes for the COM
+
+def check(cfg: Config) -> None:
+    """Raise ValueError where a static choice names no model (environment, schedule, feedback)."""
+    environment.check(cfg.environment)
+    schedule.check(cfg.schedule)
+    if cfg.feedback not in FEEDBACK:
+        raise ValueError(f"feedback must be one of {FEEDBACK}, got {cfg.feedback!r}")
+
+
+def step(cfg: Config, plant, p: Params, gains, s: State, held):
+    """One closed-loop step (MODEL.md, "Time stepping"): returns (next `State`, this step's `Log` row).
+
+    Tuple form throughout: `p` from `split`, gains (M, D, K) tuples of 6 scalars, `held` the
+    noise over this step (`noise.draw`: n_s, h~_o, N x h~_i) or None with noise off. Every
+    scalar may be one sample's (), a batch's (B,) or a known float; the plant backend (`plant`)
+    was chosen when the scenario was loaded.
+    """
+    check(cfg)
+    dt = cfg.dt
+    plan = p.plan
+    meas = measure(p, s.plant)  # exact, at the point the model takes for the COM
     # Environment on the true tool; the sensor reads it with noise.
-    tpos, tquat, ttwist, _ = tool_in_surface(params, params.plant, state.plant)
-    h_env_c = environment.wrench(cfg.environment, params.material, tpos, ttwist[:3])
-    if cfg.noise:
-        # A fresh sample every `noise_hold` steps, else the held one. The step count is the same for
-        # every sample of a batch (not batched under vmap), so this stays a real branch.
-        draw = lambda: tuple(x.astype(dt.dtype) for x in noise.sample(
-            key, state.step, cfg.noise_hold, cfg.noise_sample_time, params.noise, n))
-        held = jax.lax.cond(state.step % cfg.noise_hold == 0, draw, lambda: state.noise)
+    tpos, tquat, ttwist, _ = tool_in_surface(p, p.plant, s.plant)
+    h_env_c = environment.wrench(cfg.environment, p.material, tpos, ttwist[:3])
+    h_obj = h_arm = None
+    h_meas_c = la.vadd(h_env_c, p.sensor_bias)
+    if held is not None:
         n_s, h_obj, h_arm = held
-    else:
-        n_s, h_obj, h_arm = jnp.zeros(6, dt.dtype), None, None
-        held = state.noise
-    h_meas_c = h_env_c + n_s + params.sensor_bias
-    h_meas = _to_world(params, h_meas_c)
+        h_meas_c = la.vadd(la.vadd(h_env_c, n_s), p.sensor_bias)
+    h_meas = _to_world(p, h_meas_c)
     # HIC on the measured (or reference) tool state, with the controller's model of the tool.
-    src = meas if cfg.feedback == "measured" else state.ref
-    mpos, mquat, mtwist, r_t_src = tool_in_surface(params, params.model, src)
-    plan = params.plan
-    a_tool_c = hic.accel(gains, plan.selection, mpos, mquat, mtwist, plan.pos, plan.quat, state.phase.hd, h_meas_c)
-    a_obj = hic.tool_to_object(_to_world(params, a_tool_c), src.twist[3:], r_t_src)
+    src = meas if cfg.feedback == "measured" else s.ref
+    mpos, mquat, mtwist, r_t_src = tool_in_surface(p, p.model, src)
+    a_tool_c = hic.accel(gains, plan.selection, mpos, mquat, mtwist, plan.pos, plan.quat, s.phase.hd, h_meas_c)
+    a_obj = hic.tool_to_object(_to_world(p, a_tool_c), src.twist[3:], r_t_src)
     # Inverse dynamics (eq. 22) and allocation (eq. 23) on the measured state and the model.
-    model = params.model
-    r_hat = quat.rotate(meas.quat, model.grasp_pos)
-    r_t_hat = quat.rotate(meas.quat, model.tool_pos)
-    h_obj_des = (
-        ops.mv(dynamics.mass_matrix(model, meas.quat, ops), a_obj)
-        + dynamics.bias(model, meas.quat, meas.twist[3:], ops)
-        - dynamics.gravity_wrench(model, params.gravity)
-        + grasp.wrench_to_origin(r_t_hat, h_meas)
-    )
-    h_des = allocation.split(r_hat, h_obj_des, ops)
+    model = p.model
+    jw = dynamics.inertia_world(dynamics.rotation_of(meas.quat), model.inertia)
+    h_obj_des = (la.vsub(la.scale(model.mass, a_obj[:3]), la.scale(model.mass, p.gravity))
+                 + la.vadd(la.mv(jw, a_obj[3:]), dynamics.gyro(meas.twist[3:], jw)))
+    h_obj_des = la.vadd(h_obj_des, grasp.wrench_to_origin(quat.rotate(meas.quat, model.tool_pos), h_meas))
+    h_des = allocation.split([quat.rotate(meas.quat, g) for g in model.grasp_pos], h_obj_des)
     # Arm references from the reference object (eq. 24), then the plant.
-    targets = dynamics.arm_targets(model, state.ref, a_obj, h_des)
-    h_env = _to_world(params, h_env_c)
-    arm_error = jnp.zeros((n, 6), dt.dtype) if h_arm is None else h_arm
-    joint_pos = joint_torque = jnp.zeros((0,), dt.dtype)
-    arms_state = state.arms
-    if cfg.backend == "arms":
-        r_t = quat.rotate(state.plant.quat, params.plant.tool_pos)
-        w_obj = -grasp.wrench_to_origin(r_t, h_env)
-        if h_obj is not None:
-            w_obj = w_obj + h_obj
-        arms_state, h_arm_out, arm_error, joint_pos, joint_torque = articulated.step(
-            params.mjx, params.arms, state.arms, targets, w_obj, h_arm, cfg.arm_law)
-        plant = articulated.object_state(params.mjx, arms_state[0], arms_state[1], dt.dtype)
-    elif cfg.backend == "mjx":
-        from coopctl import mjxplant
-
-        plant, a_plant, h_arm_out = mjxplant.step(
-            params.mjx, params.plant, params.arms, params.gravity, state.plant, targets, h_env, h_obj, h_arm, dt)
-    else:
-        a_plant, h_arm_out = dynamics.acceleration(
-            params.plant, params.arms, params.gravity, state.plant, targets, h_env, h_obj, h_arm, ops
-        )
-        plant = dynamics.integrate(state.plant, a_plant, dt)
-    r_true = quat.rotate(state.plant.quat, params.plant.grasp_pos)
-    f_int, t_int = allocation.internal_norms(r_true, h_arm_out, ops)
-    ref = dynamics.integrate(state.ref, a_obj, dt)
-    new_pos_c = tool_in_surface(params, params.model, measure(params, plant))[0]
-    phase = schedule.advance(cfg.schedule, plan, state.phase, new_pos_c, dt)
-    log = Log(
-        tpos, tquat, ttwist, h_env_c, h_meas_c, state.phase.hd, h_arm_out, f_int, t_int,
-        state.plant.pos, state.plant.quat, state.plant.twist, state.phase.phase, arm_error, joint_pos,
-        joint_torque,
-    )
-    return State(plant, ref, phase, state.step + 1, held, arms_state), log
+    targets = dynamics.arm_targets(model, s.ref, a_obj, h_des)
+    out = plant.step(p, s.backend, s.plant, targets, _to_world(p, h_env_c), h_obj, h_arm, dt)
+    f_int, t_int = allocation.internal_norms([quat.rotate(s.plant.quat, g) for g in p.plant.grasp_pos], out.arm_wrench)
+    ref = dynamics.integrate(s.ref, a_obj, dt)
+    new_pos_c = tool_in_surface(p, model, measure(p, out.obj))[0]
+    phase = schedule.advance(cfg.schedule, plan, s.phase, new_pos_c, dt)
+    log = Log(tpos, tquat, ttwist, h_env_c, h_meas_c, s.phase.hd, out.arm_wrench, f_int, t_int,
+              s.plant.pos, s.plant.quat, s.plant.twist, s.phase.phase, out.arm_error, out.joint_pos, out.joint_torque)
+    return State(out.obj, ref, phase, s.step + 1, out.state), log
 
 
-def run(cfg: Config, params: Params, gains: hic.Gains, key, state: State, n_steps: int, log_every: int = 1):
-    """Scan `n_steps` steps from `state`; log every `log_every`-th. Returns (final state, stacked `Log`)."""
+def hold_noise(cfg: Config, p: Params, key, index, dtype):
+    """The noise held over hold `index` (`noise.draw`) of one sample's key, or None with noise off."""
+    if not cfg.noise:
+        return None
+    return noise.draw(key, index, cfg.noise_sample_time, p.noise, len(p.plant.grasp_pos), dtype)
+
+
+def run(cfg: Config, plant, p: Params, gains, key, state: State, n_steps: int, log_every: int = 1):
+    """Scan `n_steps` steps of one sample from `state` (tuple form); log every `log_every`-th row
+    (arrays). Returns (final state, stacked `Log`)."""
     if n_steps % log_every:
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of log_every ({log_every})")
+    dtype = state.phase.z_mark.dtype
+    hold = cfg.noise_hold
 
-    def one(s, _):
-        return step(cfg, params, gains, s, key)
-
-    if log_every == 1:
-        return jax.lax.scan(one, state, None, length=n_steps)
-
-    def quiet(s, _):
-        return step(cfg, params, gains, s, key)[0], None
+    def one(s):
+        held = hold_noise(cfg, p, key, s.step // hold, dtype)
+        s2, row = step(cfg, plant, p, gains, s, held)
+        return _like(s2, s), row
 
     def block(s, _):
-        s1, row = step(cfg, params, gains, s, key)
-        return jax.lax.scan(quiet, s1, None, length=log_every - 1)[0], row
+        s1, row = one(s)
+        if log_every > 1:
+            s1 = jax.lax.scan(lambda c, _: (one(c)[0], None), s1, None, length=log_every - 1)[0]
+        return s1, join_log(row)
 
     return jax.lax.scan(block, state, None, length=n_steps // log_every)
+
+
+def _like(new, old):
+    """`new` with every leaf an array of its leaf's dtype in `old` (known floats made arrays)."""
+    return jax.tree.map(lambda a, b: jnp.asarray(a, jnp.result_type(b)) if jnp.ndim(a) == jnp.ndim(b) else
+                        jnp.broadcast_to(jnp.asarray(a, jnp.result_type(b)), jnp.shape(b)), new, old)
 
 
 class Trajectory(NamedTuple):
@@ -290,14 +305,23 @@ def cast(tree, dtype=None):
         x = jnp.asarray(x)
         return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
 
-    if isinstance(tree, Params) and tree.mjx is not None:  # MJX keeps its own dtypes
-        return jax.tree.map(one, tree._replace(mjx=None))._replace(mjx=tree.mjx)
     return jax.tree.map(one, tree)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "n_steps", "log_every"))
-def _run(cfg, params, gains, key, state, n_steps, log_every):
-    return run(cfg, params, gains, key, state, n_steps, log_every)
+def _run(cfg, plant, params, gains, key, state, n_steps, log_every):
+    g = tuple(la.split(x, "v") for x in gains)
+    return run(cfg, plant, split(params), g, key, state, n_steps, log_every)
+
+
+@jax.jit
+def _init(plant, params):
+    return init(plant, split(params), params.gravity.dtype)
+
+
+def initial_state(scenario, dtype=None) -> State:
+    """`init` of a scenario's plant and parameters (arrays, cast to `dtype`)."""
+    return _init(scenario.plant, cast(scenario.params, dtype))
 
 
 def n_steps_of(scenario, duration=None) -> int:
@@ -317,8 +341,8 @@ def n_steps_of(scenario, duration=None) -> int:
 def row_bytes(scenario, log_every: int = 1) -> int:
     """Bytes of one logged row of `simulate` (every `Trajectory` field, in the run's dtype)."""
     params, gains = cast(scenario.params), cast(scenario.gains)
-    log = jax.eval_shape(lambda p, g: run(scenario.config, p, g, jax.random.key(0), init(p), log_every, log_every)[1],
-                         params, gains)
+    log = jax.eval_shape(lambda p, g: _run(scenario.config, scenario.plant, p, g, jax.random.key(0),
+                                           _init(scenario.plant, p), log_every, log_every)[1], params, gains)
     return int(sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(log))) + np.dtype(float_dtype()).itemsize
 
 
@@ -363,9 +387,10 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
     _check_gains(gains)
     gains = cast(gains)
     key = jax.random.key(0) if key is None else jax.random.key(key) if isinstance(key, int) else key
-    state = init(params)
+    plant = scenario.plant
+    state = _init(plant, params)
     if progress is None and on_chunk is None and resume is None:
-        _, log = _run(cfg, params, gains, key, state, n, log_every)
+        _, log = _run(cfg, plant, params, gains, key, state, n, log_every)
     else:
         chunk = max(log_every, (min(n, chunk_steps) // log_every) * log_every)
         done, parts = 0, []
@@ -374,7 +399,7 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
             parts = list(parts)
         while done < n:
             m = min(chunk, n - done)
-            state, part = jax.block_until_ready(_run(cfg, params, gains, key, state, m, log_every))
+            state, part = jax.block_until_ready(_run(cfg, plant, params, gains, key, state, m, log_every))
             parts.append(part)
             done += m
             if on_chunk is not None:

@@ -88,6 +88,7 @@ class Scenario:
     scene: str = dataclasses.field(default="", metadata=dict(static=True))  # the MJCF file
     files: tuple = dataclasses.field(default=(), metadata=dict(static=True))  # the TOML files it was read from
     body: str = dataclasses.field(default="", metadata=dict(static=True))  # the object's body in it
+    plant: object = dynamics.Plant()  # the physics backend (`dynamics.Plant`, `mjxplant.Plant`, `arms.Plant`)
 
     @property
     def n_arms(self) -> int:
@@ -467,18 +468,20 @@ def with_backend(sc: Scenario, backend: str) -> Scenario:
     """The scenario stepped by another physics backend ("analytic", "mjx" or "arms")."""
     if backend not in rollout.BACKENDS:
         raise ConfigError([(sc.source, "backend", f"expected one of {list(rollout.BACKENDS)}, got {backend!r}")])
-    params = sc.params._replace(mjx=None)
+    plant = dynamics.Plant()
     if backend == "arms":
         from coopctl import arms
 
         p = sc.params
-        params = params._replace(mjx=arms.build(sc.scene, sc.grasps, sc.body, jax.tree.map(np.asarray, p.init),
-                                                float(p.plant.mass), np.asarray(p.gravity), sc.config.dt))
+        rig = arms.build(sc.scene, sc.grasps, sc.body, jax.tree.map(np.asarray, p.init), float(p.plant.mass),
+                         np.asarray(p.gravity), sc.config.dt)
+        plant = arms.Plant(rig, sc.config.arm_law)
     elif backend == "mjx":
         from coopctl import mjxplant
 
-        params = params._replace(mjx=mjxplant.build(params.plant, params.arms, params.gravity, sc.config.dt))
-    return dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, backend=backend))
+        p = sc.params
+        plant = mjxplant.Plant(mjxplant.build(p.plant, p.arms, p.gravity, sc.config.dt))
+    return dataclasses.replace(sc, plant=plant, config=dataclasses.replace(sc.config, backend=backend))
 
 
 def default_gains(scenario: Scenario) -> hic.Gains:

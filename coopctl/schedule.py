@@ -5,6 +5,7 @@ phase 1 `h^d_z = -F` until the tool has gone `step` down in z; phase 2 `h^d_x = 
 `x_t >= x_start`; phase 3 as phase 1; then phase 0 again. Phases switch on the measured tool
 position. `constant` holds a fixed desired wrench. The desired wrench passes a first-order
 filter, `hd <- hd + (1 - exp(-dt / tau_h)) (target - hd)`, starting from zero.
+Written on tuples (`coopctl.linalg`): `pos_c` and `hd` are tuples of scalars.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from coopctl import linalg as la
 
 KINDS = ("raster", "constant")
 
@@ -32,42 +35,55 @@ class Plan(NamedTuple):
 
 
 class Phase(NamedTuple):
-    """Schedule state: raster phase (0-3), z where the current down-step began, filtered h^d."""
+    """Schedule state: raster phase (0-3), z where the current down-step began, filtered h^d (6)."""
 
     phase: jax.Array
     z_mark: jax.Array
-    hd: jax.Array
+    hd: tuple
 
 
-def init(plan, pos_c):
-    """Phase 0 at the initial tool position pos_c (3,), the filter at zero."""
-    return Phase(jnp.zeros((), jnp.int32), pos_c[2], jnp.zeros_like(plan.wrench))
+def check(kind: str) -> None:
+    """Raise ValueError for a schedule this module does not define (a static choice)."""
+    if kind not in KINDS:
+        raise ValueError(f"schedule must be one of {KINDS}, got {kind!r}")
+
+
+def init(plan, pos_c, dtype):
+    """Phase 0 at the initial tool position pos_c (3), the filter at zero."""
+    z = jnp.zeros(jnp.shape(pos_c[2]), dtype)
+    return Phase(jnp.zeros(jnp.shape(pos_c[2]), jnp.int32), jnp.asarray(pos_c[2], dtype), (z,) * 6)
 
 
 def target(kind: str, plan, phase):
-    """The unfiltered desired wrench (6,) in {C} of a phase."""
+    """The unfiltered desired wrench (6) in {C} of a phase."""
+    check(kind)
     if kind == "constant":
-        return plan.wrench
+        return tuple(plan.wrench)
     f = plan.force
-    zero = jnp.zeros_like(f)
-    fx = jnp.where(phase == 0, -f, jnp.where(phase == 2, f, zero))
-    fz = jnp.where((phase == 1) | (phase == 3), -f, zero)
-    return jnp.stack([fx, zero, fz, zero, zero, zero])
+    fx = jnp.where(phase == 0, -f, jnp.where(phase == 2, f, 0.0))
+    fz = jnp.where((phase == 1) | (phase == 3), -f, 0.0)
+    return (fx, 0.0, fz, 0.0, 0.0, 0.0)
 
 
-def advance(kind: str, plan, ph, pos_c, dt: float):
+def gain(plan, dt: float, dtype):
+    """The filter's step gain 1 - exp(-dt / tau_h) (folded to a number when tau_h is known)."""
+    tau = plan.tau_h
+    if la.known(tau):  # evaluated now, in the run's dtype (Pallas lowers exp of a 0-d f64 as f32)
+        with jax.ensure_compile_time_eval():
+            return float(1.0 - jnp.exp(jnp.asarray(-dt, dtype) / tau))
+    return 1.0 - jnp.exp(-dt / tau)
+
+
+def advance(kind: str, plan, ph: Phase, pos_c, dt: float) -> Phase:
     """Next schedule state: filter toward this phase's target, then switch on the tool position."""
-    alpha = 1.0 - jnp.exp(-dt / plan.tau_h)
-    hd = ph.hd + alpha * (target(kind, plan, ph.phase) - ph.hd)
+    alpha = gain(plan, dt, ph.hd[0].dtype)
+    hd = tuple(la.add(h, la.mul(alpha, la.sub(t, h))) for h, t in zip(ph.hd, target(kind, plan, ph.phase)))
     if kind == "constant":
         return Phase(ph.phase, ph.z_mark, hd)
     x, z = pos_c[0], pos_c[2]
     p = ph.phase
-    done = jnp.select(
-        [p == 0, p == 2],
-        [x <= plan.x_start - plan.pass_length, x >= plan.x_start],
-        z <= ph.z_mark - plan.step,
-    )
+    done = jnp.where(p == 0, x <= plan.x_start - plan.pass_length,
+                     jnp.where(p == 2, x >= plan.x_start, z <= ph.z_mark - plan.step))
     new = jnp.where(done, (p + 1) % 4, p)
     z_mark = jnp.where(done & ((p == 0) | (p == 2)), z, ph.z_mark)
     return Phase(new.astype(p.dtype), z_mark, hd)

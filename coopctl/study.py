@@ -70,7 +70,7 @@ STUDY_FIELDS = {  # field -> (default, kind)
     "samples": (1000, "count"),
     "seed": (0, "seed"),
     "duration": (10.0, "pos"),
-    "chunk": (1000, "count"),
+    "chunk": (0, "seed"),  # samples per batch; 0: `kernel.default_batch` for the device
     "noise": (True, "bool"),
     "settle": (0.0, "nonneg"),
     "w_motion": (1e3, "nonneg"),

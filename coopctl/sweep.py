@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import hic, loss, rollout
+from coopctl import engine, hic, loss, rollout
 from coopctl.errors import ConfigError
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -137,7 +137,7 @@ def size(ranges: list[Range], mode: str, n: int = 0) -> int:
 
 
 def evaluate(scenario, gain_sets: np.ndarray, keys, chunk: int, *, duration=None, weights=loss.W_MOTION,
-             noise=True) -> loss.Metrics:
+             noise=True, impl=None) -> loss.Metrics:
     """Metrics (B, S) of gain sets (B, 3, 6), B <= `chunk`, every one against the S noise `keys`.
 
     The batch is padded to `chunk` gain sets (repeating the last), so every chunk of a sweep runs
@@ -145,8 +145,8 @@ def evaluate(scenario, gain_sets: np.ndarray, keys, chunk: int, *, duration=None
     """
     b = len(gain_sets)
     pad = np.concatenate([gain_sets, np.repeat(gain_sets[-1:], chunk - b, 0)])
-    m = loss.metrics(scenario, hic.Gains(*np.moveaxis(pad, 1, 0)), keys, duration=duration,
-                     weights=np.broadcast_to(np.asarray(weights, float), (6,)), noise=noise, fast=True)
+    m = engine.metrics(scenario, hic.Gains(*np.moveaxis(pad, 1, 0)), keys, duration=duration,
+                       weights=np.broadcast_to(np.asarray(weights, float), (6,)), noise=noise, impl=impl)
     return loss.Metrics(*(np.asarray(x)[:b] for x in m))
 
 
@@ -165,32 +165,37 @@ class Row(NamedTuple):
 
 
 def rows(m: loss.Metrics, alpha: float = 0.1) -> list[Row]:
-    """Per gain set statistics from Metrics of shape (B, S)."""
+    """Per gain set statistics from Metrics of shape (B, S) (diverged seeds left out; NaN where all did)."""
     m = loss.Metrics(*(np.asarray(x) for x in m))
-    out = []
-    for b in range(m.objective.shape[0]):
-        ok = ~m.diverged[b]
-        j = m.objective[b][ok]
-        if ok.any():
-            k = max(1, math.ceil(alpha * len(j)))
-            stats = (float(j.mean()), float(j.std()), float(np.sort(j)[::-1][:k].mean()),
-                     float(m.rms_force[b][ok].mean()), float(m.rms_depth[b][ok].mean()),
-                     float(m.internal_max[b][ok].max()))
-        else:
-            stats = (math.nan,) * 6
-        out.append(Row(*stats, int((~ok).sum()), int((~ok & m.nonfinite[b]).sum()), int(len(ok))))
-    return out
+    ok = ~m.diverged
+    cnt = ok.sum(1)
+    some = cnt > 0
+    n = np.maximum(cnt, 1)
+    mean = lambda x: np.where(ok, x, 0.0).sum(1) / n
+    j = m.objective.astype(np.float64)
+    mu = mean(j)
+    sd = np.sqrt(np.maximum(mean((j - mu[:, None]) ** 2), 0.0))
+    k = np.maximum(1, np.ceil(alpha * cnt)).astype(int)
+    worst = -np.sort(-np.where(ok, j, -np.inf), axis=1)  # descending, diverged seeds last
+    top = np.arange(j.shape[1])[None] < k[:, None]
+    cvar = np.where(top & np.isfinite(worst), worst, 0.0).sum(1) / k
+    imax = np.where(ok, m.internal_max, -np.inf).max(1)
+    nan = lambda x: np.where(some, x, np.nan).tolist()
+    cols = [nan(mu), nan(sd), nan(cvar), nan(mean(m.rms_force)), nan(mean(m.rms_depth)), nan(imax),
+            (~ok).sum(1).tolist(), (~ok & m.nonfinite).sum(1).tolist(), [ok.shape[1]] * ok.shape[0]]
+    return [Row(*r) for r in zip(*cols)]
 
 
 def table(gain_sets: np.ndarray, stats: list[Row], stable=None) -> tuple[list[str], list[list]]:
     """CSV header and rows: index, the 18 gains, the statistics, and (given `hic.Stability` of the
     gain sets) the `hurwitz` and `discrete_stable` flags (1 or 0)."""
     header = ["index", *[n.replace(".", "_") for n in NAMES], *Row._fields]
-    flags = []
+    g = np.asarray(gain_sets).reshape(len(gain_sets), -1).tolist()
+    body = [[i, *gi, *r] for i, (gi, r) in enumerate(zip(g, stats))]
     if stable is not None:
         header += ["hurwitz", "discrete_stable"]
         flags = np.stack([np.asarray(stable.hurwitz), np.asarray(stable.discrete)], -1).astype(int).tolist()
-    body = [[i, *gain_sets[i].reshape(-1).tolist(), *stats[i], *(flags[i] if flags else [])] for i in range(len(stats))]
+        body = [row + f for row, f in zip(body, flags)]
     return header, body
 
 

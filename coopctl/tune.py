@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
-from coopctl import hic, loss, rollout
+from coopctl import engine, hic, kernel, loss, rollout
 from coopctl.errors import ConfigError
 
 
@@ -70,8 +70,14 @@ class Settings:
     duration: float | None = None
     alpha: float | None = None
     grad: str = "reverse"
-    segment: int | None = None  # checkpointed segment, steps (default ~sqrt(T))
+    segment: int | None = None  # checkpointed segment, steps, rounded to noise holds (default ~sqrt(T))
     window: int = 1000  # truncated mode: gradient stopped every `window` steps
+    impl: str | None = None  # driver (`kernel.choose`); forward and truncated modes run "xla"
+
+    def driver(self) -> str:
+        """The driver this gradient mode runs on: Pallas (custom VJP) only for reverse mode."""
+        impl = kernel.choose(self.impl)
+        return impl if self.grad == "reverse" else "xla"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,27 +91,32 @@ class Problem:
 
 
 def objective_at(settings: Settings, scenario, keys, weights, theta: Theta):
-    """(J, per-seed Metrics) at log-gains theta."""
+    """(J, per-seed Metrics) at log-gains theta, on the engine (`engine.metrics`)."""
     gains = decode(theta, scenario.params.plan.selection, rollout.cast(scenario.gains))
-    m = loss.metrics(scenario, gains, keys, duration=settings.duration, weights=weights,
-                     segment=settings.segment, window=settings.window if settings.grad == "truncated" else None)
+    m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights, impl=settings.driver(),
+                       checkpoint=settings.grad != "forward", segment=settings.segment,
+                       window=settings.window if settings.grad == "truncated" else None)
     return loss.reduce(m, settings.alpha), m
 
 
 def value_and_grad(problem: Problem, theta: Theta):
     """(J, dJ/dtheta as a Theta, per-seed Metrics) with the problem's gradient mode."""
+    return step_function(problem)(theta)
+
+
+def step_function(problem: Problem):
+    """`theta -> (J, dJ/dtheta, per-seed Metrics)`, jitted once for the problem: the scenario is
+    compiled in as constants (`kernel.Const`)."""
     st = problem.settings
     if st.grad not in loss.GRAD_MODES:
         raise ConfigError([("tune", "grad", f"expected one of {list(loss.GRAD_MODES)}, got {st.grad!r}")])
-    w = loss.default_weights(problem.scenario) if problem.weights is None else problem.weights
-    w = rollout.cast(jnp.broadcast_to(jnp.asarray(w, float), (6,)))
-    return _value_and_grad(st, problem.scenario, problem.keys, w, theta)
+    w = engine.weights_of(problem.scenario, problem.weights)
+    f = functools.partial(objective_at, st, problem.scenario, problem.keys, w)
+    return jax.jit(functools.partial(_value_and_grad, st.grad, f))
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _value_and_grad(settings: Settings, scenario, keys, weights, theta: Theta):
-    f = functools.partial(objective_at, settings, scenario, keys, weights)
-    if settings.grad == "forward":
+def _value_and_grad(grad: str, f, theta: Theta):
+    if grad == "forward":
         flat, unravel = ravel_pytree(theta)
         basis = jnp.eye(flat.size, dtype=flat.dtype)
         jvp = lambda v: jax.jvp(lambda x: f(unravel(x)), (flat,), (v,), has_aux=True)
@@ -135,10 +146,11 @@ def run(problem: Problem, theta: Theta, steps: int, opt: optax.GradientTransform
     diverged sample) leaves theta unchanged. Returns (theta, opt_state, [Record])."""
     opt_state = opt.init(theta) if opt_state is None else opt_state
     update = jax.jit(lambda g, s, t: _apply(opt, g, s, t))
+    vg = step_function(problem)
     sel, template = problem.scenario.params.plan.selection, rollout.cast(problem.scenario.gains)
     history = []
     for k in range(start, steps):
-        val, g, _ = value_and_grad(problem, theta)
+        val, g, _ = vg(theta)
         gnorm = float(jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(g))))
         rec = Record(k, float(val), gnorm, jax.tree.map(np.asarray, decode(theta, sel, template)))
         if np.isfinite(gnorm) and np.isfinite(rec.loss):
@@ -181,7 +193,8 @@ def report(scenario, settings: dict, theta0: Theta, theta: Theta, keys, fresh, w
     sel = scenario.params.plan.selection
     start, tuned = (jax.tree.map(np.asarray, decode(t, sel, rollout.cast(scenario.gains))) for t in (theta0, theta))
     alpha = settings["alpha"] or None
-    ev = lambda g, k: float(loss.objective(scenario, g, k, duration=settings["duration"], weights=weights, alpha=alpha))
+    ev = lambda g, k: float(engine.objective(scenario, g, k, duration=settings["duration"], weights=weights, alpha=alpha,
+                                             impl=settings.get("impl")))
     rep = {"train_before": ev(start, keys), "train_after": ev(tuned, keys),
            "fresh_before": ev(start, fresh), "fresh_after": ev(tuned, fresh),
            "steps": settings["steps"], "settings": dict(settings),

@@ -25,7 +25,7 @@ def arms_sc():
 def test_one_free_arm_follows_the_commanded_impedance(arms_sc):
     """Welds off: a 1 cm step of arm 1's target along x under law "sensor" (h = 0: the sensor is exact)
     against the semi-implicit Euler solution of m e'' + d e' + k e = 0."""
-    rig = arms_sc.params.mjx
+    rig = arms_sc.plant.rig
     m = rig.model
     rig = dataclasses.replace(rig, model=m.replace(eq_active0=np.zeros_like(np.asarray(m.eq_active0))))
     mass, damp, stiff = 1.2, 12.0, 100.0
@@ -76,7 +76,7 @@ def test_arms_track_like_the_analytic_plant(arms_sc):
     h = np.linalg.norm(np.asarray(b.arm_wrench)[..., :3], axis=-1)
     assert np.sqrt(np.mean(err ** 2)) < 0.02 * np.sqrt(np.mean(h ** 2))
     assert b.joint_pos.shape == (1000, 3, 6) and a.joint_pos.shape == (1000, 0)
-    limit = np.asarray(arms_sc.params.mjx.model.actuator_ctrlrange)[np.asarray(arms_sc.params.mjx.act), 1]
+    limit = np.asarray(arms_sc.plant.rig.model.actuator_ctrlrange)[np.asarray(arms_sc.plant.rig.act), 1]
     tau = np.abs(np.asarray(b.joint_torque))
     assert tau.shape == (1000, 3, 6) and np.all(tau < limit) and tau.max() > 1.0  # loaded, not clipped
 

@@ -55,8 +55,14 @@ def test_fused_linear_algebra_matches_lapack():
         r = offsets(n)
         h = jnp.asarray(rng.normal(size=(4, 6)))
         gram = grasp.gram(r)
-        np.testing.assert_allclose(linalg.solve6(gram, h), jnp.linalg.solve(gram, h.T).T, rtol=2e-4, atol=1e-5)
+        solve6 = linalg.lift("mv->v")(linalg.solve6)
+        np.testing.assert_allclose(solve6(gram, h), jnp.linalg.solve(gram, h.T).T, rtol=2e-4, atol=1e-5)
     a = jnp.asarray(rng.normal(size=(5, 3, 3)))
-    np.testing.assert_allclose(linalg.inv3(a) @ a, np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-4)
+    inv3, mm = linalg.lift("m->m")(linalg.inv3), linalg.lift("mm->m")(linalg.mm)
+    np.testing.assert_allclose(inv3(a) @ a, np.broadcast_to(np.eye(3), (5, 3, 3)), atol=1e-4)
     b = jnp.asarray(rng.normal(size=(5, 3, 3)))
-    np.testing.assert_allclose(linalg.mm(a, b), a @ b, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(mm(a, b), a @ b, rtol=1e-5, atol=1e-5)
+    # known zeros and ones fold while tracing: R(identity) v is v itself, no arithmetic
+    v = (jnp.float32(1.0), jnp.float32(2.0), jnp.float32(3.0))
+    from coopctl import quat
+    assert all(x is y for x, y in zip(quat.rotate((1.0, 0.0, 0.0, 0.0), v), v))

@@ -1,4 +1,5 @@
-"""The struct-of-arrays fast path (`kernel`) against the reference path, and Pallas against XLA."""
+"""The drivers of the one step (`kernel`): Pallas against XLA, constants against traced
+parameters, per-sample plants against one plant at a time, refusals, gradients."""
 
 import dataclasses
 
@@ -7,20 +8,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from coopctl import hic, kernel, loss, rollout
+from coopctl import dynamics, hic, kernel, loss, rollout
 from coopctl.errors import ConfigError
+
+PLANT = dynamics.Plant()
 
 
 def _batch(scenario, b, seed=0):
     g = np.stack([np.asarray(x) for x in scenario.gains])
     gb = np.repeat(g[None], b, 0) * np.exp(np.random.default_rng(seed).normal(0, 0.15, (b, 3, 6)))
     return rollout.cast(hic.Gains(*np.moveaxis(gb, 1, 0))), jax.random.split(jax.random.key(seed), b)
-
-
-def _reference(cfg, params, gains, keys, n, w, skip=0, batched_params=False):
-    cfg = dataclasses.replace(cfg, impl="reference")
-    f = lambda p, g, k: loss.evaluate(cfg, p, g, k, n, w, skip=skip)
-    return jax.jit(jax.vmap(f, in_axes=(0 if batched_params else None, 0, 0)))(params, gains, keys)
 
 
 # Absolute floors: float32 rounding of the ~100 N wrenches the sums are made of (an internal force
@@ -36,18 +33,18 @@ def _close(a, b, rtol):
     np.testing.assert_array_equal(np.asarray(a.nonfinite), np.asarray(b.nonfinite))
 
 
-def test_fast_path_matches_reference_with_perturbed_plants(scenario):
-    """Per-sample plants (mass, grasp offsets, sensor bias, COM offset, arm noise) and gains, noise
-    on, a settling time, a horizon ending inside a noise hold: the metrics of the elementwise step
-    equal the 6x6/LAPACK path's to float32 rounding. Sample 1 (negative target mass) diverges:
-    flagged, its sums finite, the others untouched."""
+def test_per_sample_plants_match_one_plant_at_a_time(scenario):
+    """Per-sample plants (mass, grasp offsets, sensor bias, COM offset, arm noise) in one batch
+    (traced parameters with a batch axis) against each plant compiled in alone (`Const`), noise
+    on, a settling time, a horizon ending inside a noise hold. Sample 1 (negative target mass)
+    diverges: flagged, its sums finite, the others untouched."""
     b, n = 5, 305
     gains, keys = _batch(scenario, b)
     gains = gains._replace(M=gains.M.at[1].set(-gains.M[1]))
     base = rollout.cast(scenario.params)
     rng = np.random.default_rng(1)
     rep = lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x))
-    params = jax.tree.map(rep, base._replace(mjx=None))
+    params = jax.tree.map(rep, base)
     plant = params.plant._replace(
         mass=params.plant.mass * jnp.asarray(rng.uniform(0.8, 1.3, b), jnp.float32),
         grasp_pos=params.plant.grasp_pos + jnp.asarray(rng.normal(0, 0.01, (b, 3, 3)), jnp.float32))
@@ -56,12 +53,15 @@ def test_fast_path_matches_reference_with_perturbed_plants(scenario):
         meas_offset=jnp.asarray(rng.normal(0, 0.01, (b, 3)), jnp.float32),
         noise=params.noise._replace(arm=jnp.full((b,), 0.05, jnp.float32)))
     w = loss.default_weights(scenario)
-    ref = _reference(scenario.config, params, gains, keys, n, w, skip=50, batched_params=True)
-    fast = kernel.metrics(scenario.config, params, gains, keys, w, n, skip=50)
-    assert np.asarray(fast.diverged).tolist() == [False, True, False, False, False]
-    assert np.all(np.isfinite(np.asarray(fast.objective)))
-    _close(fast, ref, 2e-4)
-    assert len(set(np.round(np.asarray(fast.rms_force), 3))) == b  # the samples really differ
+    batched = kernel.metrics(scenario.config, PLANT, params, gains, keys, w, n, skip=50)
+    one = [kernel.metrics(scenario.config, PLANT, kernel.Const(jax.tree.map(lambda x: x[i], params), w),
+                          jax.tree.map(lambda x: x[i:i + 1], gains), keys[i:i + 1], n_steps=n, skip=50)
+           for i in range(b)]
+    alone = loss.Metrics(*(np.concatenate([np.asarray(getattr(m, f)) for m in one]) for f in loss.Metrics._fields))
+    assert np.asarray(batched.diverged).tolist() == [False, True, False, False, False]
+    assert np.all(np.isfinite(np.asarray(batched.objective)))
+    _close(batched, alone, 2e-4)
+    assert len(set(np.round(np.asarray(batched.rms_force), 3))) == b  # the samples really differ
 
 
 def test_pallas_kernel_and_constants_match_xla_path(scenario):
@@ -71,38 +71,11 @@ def test_pallas_kernel_and_constants_match_xla_path(scenario):
     gains, keys = _batch(scenario, 5, seed=2)
     params = rollout.cast(scenario.params)
     w = loss.default_weights(scenario)
-    xla = kernel.metrics(scenario.config, params, gains, keys, w, 23)
-    pal = kernel.metrics(scenario.config, kernel.Const(params, w), gains, keys, n_steps=23, impl="pallas", block=4)
+    xla = kernel.metrics(scenario.config, PLANT, params, gains, keys, w, 23, impl="xla")
+    pal = kernel.metrics(scenario.config, PLANT, kernel.Const(params, w), gains, keys, n_steps=23, impl="pallas", block=4)
     _close(pal, xla, 1e-4)
     assert kernel.Const(params, w) == kernel.Const(params, w) and hash(kernel.Const(params, w))
     assert kernel.Const(params, w) != kernel.Const(params, w * 2)
-
-
-def _final_plant(cfg, params, gains, keys, n):
-    """The reference path's plant (pos, quat, twist) (B, 13) after `n` steps (`rollout.run`)."""
-    cfg = dataclasses.replace(cfg, impl="reference")
-
-    def one(g, k):
-        s = rollout.run(cfg, params, g, k, rollout.init(params), n, log_every=n)[0]
-        return jnp.concatenate([s.plant.pos, s.plant.quat, s.plant.twist])
-
-    return np.asarray(jax.jit(jax.vmap(one))(gains, keys))
-
-
-def test_fast_path_trajectory_matches_reference(scenario):
-    """The object's state after 400 steps (0.4 s: contact made, the first pass under way), scene
-    compiled in, noise on: position, orientation and twist of every sample equal the reference
-    path's to float32 rounding, and the object has really moved."""
-    gains, keys = _batch(scenario, 4, seed=5)
-    params = rollout.cast(scenario.params)
-    w = loss.default_weights(scenario)
-    const = kernel.Const(params, w)
-    g = tuple(tuple(x[:, j] for j in range(6)) for x in gains)
-    s = kernel.rollout_state(scenario.config, const.p, g, keys, kernel.init(params, (4,)), 400)
-    fast = np.concatenate([np.stack(s.pos, -1), np.stack(s.quat, -1), np.stack(s.twist, -1)], -1)
-    ref = _final_plant(scenario.config, params, gains, keys, 400)
-    np.testing.assert_allclose(fast, ref, atol=2e-5)
-    assert np.abs(ref[:, :3] - np.asarray(params.init.pos)).max() > 1e-3
 
 
 def test_constants_fold_isotropy_only_where_it_holds(scenario):
@@ -118,8 +91,8 @@ def test_constants_fold_isotropy_only_where_it_holds(scenario):
         arms=base.arms._replace(D=base.arms.D.at[1].set(jnp.diag(jnp.asarray([9.0, 12.0, 15.0, 8.0, 10.0, 12.0])))))
     objective = []
     for params in (base, aniso):
-        traced = kernel.metrics(scenario.config, params, gains, keys, w, 120)
-        const = kernel.metrics(scenario.config, kernel.Const(params, w), gains, keys, n_steps=120)
+        traced = kernel.metrics(scenario.config, PLANT, params, gains, keys, w, 120, impl="xla")
+        const = kernel.metrics(scenario.config, PLANT, kernel.Const(params, w), gains, keys, n_steps=120, impl="xla")
         _close(const, traced, 1e-4)
         objective.append(np.asarray(const.objective))
     assert not np.allclose(*objective, rtol=1e-3)  # the anisotropy changes the run
@@ -128,28 +101,45 @@ def test_constants_fold_isotropy_only_where_it_holds(scenario):
 def test_unsupported_configurations_are_refused(scenario):
     params = rollout.cast(scenario.params)
     full = params.arms.M.at[0, 0, 1].set(0.1)
-    with pytest.raises(ConfigError, match="diagonal"):
-        kernel.check(scenario.config, params._replace(arms=params.arms._replace(M=full)))
-    with pytest.raises(ConfigError, match="analytic"):
-        kernel.check(dataclasses.replace(scenario.config, backend="mjx"), params)
-    for field in ("environment", "schedule", "feedback"):  # a model the path does not know: refused, never approximated
-        with pytest.raises(ConfigError, match=field):
-            kernel.check(dataclasses.replace(scenario.config, **{field: "something_new"}), params)
     gains, keys = _batch(scenario, 2)
-    with pytest.raises(ValueError, match="impl"):
-        kernel.metrics(scenario.config, params, gains, keys, loss.default_weights(scenario), 5, impl="cuda")
-
-
-@pytest.mark.slow
-def test_other_models_match_reference(scenario):
-    """Wall contact, constant schedule, reference feedback, noise off."""
-    cfg = dataclasses.replace(scenario.config, environment="wall", schedule="constant", feedback="reference", noise=False)
-    params = rollout.cast(scenario.params)
-    params = params._replace(plan=params.plan._replace(wrench=jnp.asarray([-50.0, 0, 0, 0, 0, 0], jnp.float32)),
-                             material=params.material._replace(k_w=jnp.float32(2e4), c_w=jnp.float32(300.0), mu=jnp.float32(0.3)))
-    gains, keys = _batch(scenario, 3, seed=4)
     w = loss.default_weights(scenario)
-    _close(kernel.metrics(cfg, params, gains, keys, w, 300), _reference(cfg, params, gains, keys, 300, w), 2e-4)
+    with pytest.raises(ValueError, match="diagonal"):
+        kernel.metrics(scenario.config, PLANT, params._replace(arms=params.arms._replace(M=full)), gains, keys, w, 5)
+    with pytest.raises(ConfigError, match="analytic"):
+        kernel.check(scenario.config, type("P", (), {"name": "mjx"})(), "pallas")
+    for field in ("environment", "schedule", "feedback"):  # a model nobody wrote: refused, never approximated
+        with pytest.raises(ConfigError, match=field):
+            kernel.check(dataclasses.replace(scenario.config, **{field: "something_new"}), PLANT, "xla")
+    with pytest.raises(ValueError, match="impl"):
+        kernel.metrics(scenario.config, PLANT, params, gains, keys, w, 5, impl="cuda")
+    with pytest.raises(ValueError, match="one plant"):
+        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (2,) + jnp.shape(x)), params)
+        kernel.metrics(scenario.config, PLANT, batched, gains, keys, w, 5, impl="pallas")
+
+
+def test_checkpointed_gradient_matches_plain_and_finite_differences(scenario):
+    """Reverse mode through the XLA driver, per-step remat and hold/segment remat, equals reverse
+    mode without remat, and central differences (float64)."""
+    with jax.enable_x64(True):
+        params = rollout.cast(scenario.params)
+        w = loss.default_weights(scenario)
+        const = kernel.Const(params, w)
+        gains, keys = _batch(scenario, 2, seed=6)
+        gains = rollout.cast(gains)
+        f = lambda g, **kw: jnp.sum(kernel.metrics(scenario.config, PLANT, const, g, keys, n_steps=57, impl="xla",
+                                                   **kw).objective)
+        plain = jax.grad(f)(gains)
+        for kw in (dict(checkpoint=True), dict(checkpoint=True, segment=20)):
+            got = jax.grad(lambda g: f(g, **kw))(gains)
+            for a, b in zip(got, plain):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+        h = 1e-5
+        for part, j in ((1, 0), (2, 1), (0, 3)):
+            e = jnp.zeros_like(gains[part]).at[0, j].set(h * gains[part][0, j])
+            up, dn = (f(gains._replace(**{gains._fields[part]: gains[part] + s * e})) for s in (1, -1))
+            np.testing.assert_allclose(float(plain[part][0, j]), float((up - dn) / (2 * h * gains[part][0, j])),
+                                       rtol=1e-5)
+        assert float(jnp.abs(plain.D).max()) > 0
 
 
 @pytest.mark.slow
@@ -165,7 +155,7 @@ def test_pallas_gradient_matches_finite_differences(scenario):
         const = kernel.Const(params, w)
         g32, keys = _batch(scenario, 2, seed=3)
         gains = rollout.cast(hic.Gains(*(np.asarray(x, np.float64) for x in g32)))
-        run = lambda g, k: kernel.metrics(scenario.config, const, g, k, n_steps=33, impl="pallas", block=32).objective
+        run = lambda g, k: kernel.metrics(scenario.config, PLANT, const, g, k, n_steps=33, impl="pallas", block=32).objective
         grad = jax.jit(jax.grad(lambda g: jnp.sum(run(g, keys))))(gains)
         coords = [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3)]  # (M, D or K; axis): force and motion axes
         h = 1e-4

@@ -83,10 +83,11 @@ def test_com_offset_moves_the_mass_not_the_body(scenario):
     world = lambda params, body: params.init.pos + quat.rotate(params.init.quat, body.tool_pos)
     np.testing.assert_allclose(world(q, q.plant), world(p, p.plant), atol=1e-6)
     assert np.linalg.norm(q.init.pos - p.init.pos) > 0.05
-    m = rollout.measure(q, q.init)
-    np.testing.assert_allclose(m.pos, p.init.pos, atol=1e-6)
-    s0 = rollout.init(q)
-    np.testing.assert_allclose(s0.ref.pos, p.init.pos, atol=1e-6)
+    qt = rollout.split(q)
+    m = rollout.measure(qt, qt.init)
+    np.testing.assert_allclose(np.stack(m.pos), p.init.pos, atol=1e-6)
+    s0 = rollout.init(scenario.plant, qt)
+    np.testing.assert_allclose(np.stack(s0.ref.pos), p.init.pos, atol=1e-6)
 
 
 def test_draws_do_not_depend_on_chunking_or_other_parameters(scenario):
@@ -155,9 +156,9 @@ def test_no_perturbation_is_the_batched_objective(scenario):
 
 
 def coopctl_metrics(scenario, keys):
-    from coopctl import loss
+    from coopctl import engine
 
-    return loss.metrics(scenario, scenario.gains, keys, duration=0.3)
+    return engine.metrics(scenario, scenario.gains, keys, duration=0.3)
 
 
 def test_wilson_interval_solves_the_score_equation_and_covers():

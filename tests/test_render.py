@@ -71,7 +71,7 @@ def test_render_draws_the_arms_and_takes_another_scene(tmp_path):
     sc = coopctl.load_scenario("peel_off_arms")
     run = tmp_path / "run.npz"
     _fake_run(sc, run, rows=2)
-    rig = sc.params.mjx
+    rig = sc.plant.rig
     with np.load(run) as z:
         arrays = dict(z)
     q = np.asarray(rig.qpos0)[np.asarray(rig.qadr)]

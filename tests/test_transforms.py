@@ -6,20 +6,26 @@ import numpy as np
 import pytest
 
 import coopctl
+from coopctl import linalg as la
 from coopctl import rollout
 
 
-def test_jit_equals_plain_python(scenario):
+def _split(scenario):
     params = rollout.cast(scenario.params)
-    gains = rollout.cast(scenario.gains)
+    return rollout.split(params), tuple(la.split(x, "v") for x in rollout.cast(scenario.gains))
+
+
+def test_jit_equals_plain_python(scenario):
+    p, gains = _split(scenario)
     cfg = scenario.config
     key = jax.random.key(1)
-    s = rollout.init(params)
+    s = rollout.init(scenario.plant, p)
     with jax.disable_jit():
         plain = []
         for _ in range(4):
-            s, row = rollout.step(cfg, params, gains, s, key)
-            plain.append(row)
+            held = rollout.hold_noise(cfg, p, key, s.step // cfg.noise_hold, s.phase.z_mark.dtype)
+            s, row = rollout.step(cfg, scenario.plant, p, gains, s, held)
+            plain.append(rollout.join_log(row))
     tr = coopctl.simulate(scenario, key=key, duration=0.004)
     for name in ("obj_pos", "obj_twist", "arm_wrench", "wrench_env_meas_c"):
         np.testing.assert_allclose(np.stack([getattr(r, name) for r in plain]), getattr(tr, name), rtol=1e-5, atol=1e-5)
@@ -27,13 +33,13 @@ def test_jit_equals_plain_python(scenario):
 
 def test_vmap_over_gains_and_keys(scenario):
     cfg = scenario.config
-    params = rollout.cast(scenario.params)
+    p, _ = _split(scenario)
     g0 = rollout.cast(scenario.gains)
     g1 = g0._replace(D=g0.D * 1.5)
     gains = jax.tree.map(lambda a, b: jnp.stack([a, b]), g0, g1)
     keys = jax.random.split(jax.random.key(0), 2)
-    state = rollout.init(params)
-    f = lambda g, k: rollout.run(cfg, params, g, k, state, 200)[1]
+    state = rollout.init(scenario.plant, p)
+    f = lambda g, k: rollout.run(cfg, scenario.plant, p, tuple(la.split(x, "v") for x in g), k, state, 200)[1]
     batched = jax.jit(jax.vmap(f))(gains, keys)
     for i, (g, k) in enumerate(((g0, keys[0]), (g1, keys[1]))):
         single = coopctl.simulate(scenario, g, k, duration=0.2)
@@ -52,17 +58,6 @@ def test_chunked_progress_and_log_every(scenario):
     assert thin.t.shape == (100,)
     np.testing.assert_allclose(thin.obj_pos, whole.obj_pos[::4], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(thin.t, whole.t[::4], atol=1e-6)
-
-
-def test_fused_kernels_match_the_reference_path(scenario):
-    import dataclasses
-
-    ref = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, impl="reference"))
-    a = coopctl.simulate(scenario, key=jax.random.key(2), duration=1.0)
-    b = coopctl.simulate(ref, key=jax.random.key(2), duration=1.0)
-    for name in ("obj_pos", "tool_pos_c", "obj_twist"):
-        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-4, atol=2e-5)
-    np.testing.assert_allclose(a.arm_wrench, b.arm_wrench, rtol=1e-3, atol=2e-3)
 
 
 def test_simulate_validates_its_arguments(scenario):

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import coopctl
-from coopctl import loss, rollout, runs, tune
+from coopctl import engine, loss, rollout, runs, tune
+from coopctl import linalg as la
 
 DUR = 0.3  # 300 steps, noise on: long enough that every gain matters
 
@@ -72,13 +73,13 @@ def test_diverged_samples_are_flagged_and_never_poison_the_mean(scenario):
     bad = g._replace(M=g.M.at[1].set(1e-4))  # depth axis far too light for dt
     gains = jax.tree.map(lambda a, b: jnp.stack([a, b]), g, bad)
     keys = jax.random.split(jax.random.key(0), 2)
-    m = loss.metrics(scenario, gains, keys, duration=0.2)
+    m = engine.metrics(scenario, gains, keys, duration=0.2)
     assert not m.diverged[0].any() and m.diverged[1].all()
     assert np.all(np.isfinite(np.asarray(m.objective)))
-    j = loss.objective(scenario, gains, keys, duration=0.2)
+    j = engine.objective(scenario, gains, keys, duration=0.2)
     assert np.isfinite(j[0]) and np.isnan(j[1])
     # a gradient through a batch that mixes both stays finite
-    mix = lambda d: loss.reduce(loss.Metrics(*(x.reshape(-1) for x in loss.metrics(
+    mix = lambda d: loss.reduce(loss.Metrics(*(x.reshape(-1) for x in engine.metrics(
         scenario, gains._replace(D=gains.D * d), keys, duration=0.2))))
     assert np.isfinite(float(jax.grad(mix)(1.0)))
 
@@ -112,16 +113,17 @@ def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
 
 def test_divergence_cause_is_recorded(scenario):
     """A state that turns NaN is flagged non-finite; one thrown far away is out of bounds only."""
-    params = rollout.cast(scenario.params)
-    gains = rollout.cast(scenario.gains)
-    w = loss.default_weights(scenario)
-    s = rollout.init(params)
-    step = jax.jit(lambda c: loss.guarded_step(scenario.config, params, gains, w, jax.random.key(0), c))
-    nan = s._replace(plant=s.plant._replace(twist=s.plant.twist.at[0].set(jnp.nan)))
-    far = s._replace(plant=s.plant._replace(pos=s.plant.pos + 1e3))
-    _, a = step((nan, loss.zeros(params.gravity.dtype)))
-    _, b = step((far, loss.zeros(params.gravity.dtype)))
-    _, c = step((s, loss.zeros(params.gravity.dtype)))
+    p = rollout.split(rollout.cast(scenario.params))
+    gains = tuple(la.split(x, "v") for x in rollout.cast(scenario.gains))
+    w = la.split(loss.default_weights(scenario), "v")
+    s = rollout.init(scenario.plant, p)
+    step = jax.jit(lambda c: loss.guarded_step(scenario.config, scenario.plant, p, gains, w, None, c))
+    nan = s._replace(plant=s.plant._replace(twist=(jnp.float32(jnp.nan),) + s.plant.twist[1:]))
+    far = s._replace(plant=s.plant._replace(pos=tuple(x + 1e3 for x in s.plant.pos)))
+    z = loss.zeros(jnp.float32)
+    _, a = step((nan, z))
+    _, b = step((far, z))
+    _, c = step((s, z))
     assert bool(a.diverged) and bool(a.nonfinite)
     assert bool(b.diverged) and not bool(b.nonfinite)
     assert not bool(c.diverged) and not bool(c.nonfinite)

@@ -1,0 +1,75 @@
+"""The one engine every command runs on: a scenario's per-sample metrics and objective over
+gain sets and seeds, through the driver of `coopctl.kernel` chosen once (Pallas on a GPU, XLA
+on a CPU, or `impl`), with one plant compiled in as constants where the batch shares it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coopctl import hic, kernel, loss, rollout
+
+
+def weights_of(scenario, weights=None):
+    """Motion weights (6,) in the run's dtype (default `loss.W_MOTION` on every axis)."""
+    dt = np.dtype(rollout.float_dtype())
+    if weights is None:
+        return np.full((6,), loss.W_MOTION, dt)
+    try:  # NumPy while concrete, so that the scene can be compiled in under a trace of the gains
+        return np.broadcast_to(np.asarray(weights, dt), (6,))
+    except jax.errors.TracerArrayConversionError:
+        return jnp.broadcast_to(jnp.asarray(weights, dt), (6,))
+
+
+def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, impl=None, skip: int = 0,
+            checkpoint: bool = False, segment: int | None = None, window: int | None = None) -> loss.Metrics:
+    """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}) over seeds `keys` (S,):
+    shape (S,) or (B, S). Every gain set sees the same S seeds (common random numbers).
+
+    impl: "xla", "pallas" or None (`kernel.choose`: Pallas on a GPU). The scenario's plant is
+    compiled in (`kernel.Const`) where the parameters are concrete; under a trace of the
+    parameters (e.g. a gradient in them) they travel as arrays. `checkpoint`, `segment` and
+    `window`: reverse-mode memory and truncation (`kernel.run`). Differentiable in the gains.
+    """
+    n = rollout.n_steps_of(scenario, duration)
+    cfg = dataclasses.replace(scenario.config, noise=bool(noise))
+    impl = kernel.choose(impl)
+    gains = rollout.cast(hic.Gains(*gains))
+    w = weights_of(scenario, weights)
+    b = gains.M.shape[:-1]
+    s = keys.shape[0]
+    flat = hic.Gains(*(jnp.repeat(jnp.reshape(x, (-1, 6)), s, 0) for x in gains))
+    ks = jnp.tile(keys, int(np.prod(b, dtype=int)))
+    try:  # concrete parameters (even under a trace of the gains): compiled in
+        params = kernel.Const(scenario.params, np.asarray(w))
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        params = rollout.cast(scenario.params)
+    opts = dict(n_steps=n, skip=skip, impl=impl, checkpoint=checkpoint and impl == "xla", segment=segment,
+                window=window)
+    m = kernel.metrics(cfg, scenario.plant, params, flat, ks, w, **opts)
+    return loss.Metrics(*(x.reshape(b + (s,)) for x in m))
+
+
+def objective(scenario, gains, keys, *, duration=None, weights=None, alpha=None, noise=True, impl=None):
+    """The tuning objective J: (B,) for gains leaves (B, 6), a scalar for (6,).
+
+    Each value is the mean over the same S seeds `keys` (S,) (or CVaR at level `alpha`),
+    leaving diverged samples out (NaN if every seed diverged). Differentiable in the gains.
+    `weights` (6,) or a scalar: motion-axis weights, N/m or N/rad (default 1e3).
+    """
+    m = metrics(scenario, gains, keys, duration=duration, weights=weights, noise=noise, impl=impl)
+    return loss.reduce(m, alpha)
+
+
+def evaluate(scenario, gains, key, *, duration=None, weights=None, noise=True, skip: int = 0) -> loss.Metrics:
+    """`loss.Metrics` of one rollout (scalars) of gains (6,) with one key (XLA driver, traced plant)."""
+    n = rollout.n_steps_of(scenario, duration)
+    cfg = dataclasses.replace(scenario.config, noise=bool(noise))
+    g = rollout.cast(hic.Gains(*(jnp.asarray(x)[None] for x in gains)))
+    m = kernel.metrics(cfg, scenario.plant, rollout.cast(scenario.params), g, key[None], weights_of(scenario, weights),
+                       n, skip=skip, impl="xla")
+    return loss.Metrics(*(x[0] for x in m))
