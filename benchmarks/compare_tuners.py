@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import coopctl
-from coopctl import hic, loss, rollout, sweep, tune
+from coopctl import engine, hic, loss, rollout, sweep, tune
 
 
 def main():
@@ -56,7 +56,7 @@ def main():
     def score(g_batch, ks):
         """Objective (B,) of a batch of gains (B, 3, 6) over seeds ks."""
         g = hic.Gains(*np.moveaxis(np.asarray(g_batch), 1, 0))
-        return np.asarray(loss.objective(sc, g, ks, duration=a.duration))
+        return np.asarray(engine.objective(sc, g, ks, duration=a.duration))
 
     stack = lambda gs: np.stack([np.stack(g) for g in gs])
     j0_train = float(score(stack([g0]), keys)[0])

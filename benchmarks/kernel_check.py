@@ -1,16 +1,16 @@
-"""The fast paths against the reference, on whatever device JAX has:
+"""The drivers against each other, on whatever device JAX has:
 
-    python benchmarks/kernel_check.py [--batch 1024] [--steps 2000] [--impls xla,pallas]
+    python benchmarks/kernel_check.py [--batch 1024] [--steps 2000] [--impls pallas,xla-const,pallas-const]
 
-Per-sample metrics of `kernel.metrics` (impl xla and pallas) against `loss.evaluate` under
-`vmap` with `impl = "reference"` (full 6x6 matrices, LAPACK), same gains and noise keys;
-prints the largest relative difference of each metric and whether any sample diverged.
+Per-sample metrics of `kernel.metrics` (impl xla and pallas, the scene traced or compiled in
+with `-const`) against the XLA driver with the scene traced, same gains and noise keys;
+prints the largest relative difference of each metric and whether any sample diverged. (The
+model itself is checked against an independent float64 NumPy loop in tests/test_reference.py.)
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
 import jax
@@ -25,7 +25,7 @@ def main():
     ap.add_argument("--scenario", default="peel_off")
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=2000)
-    ap.add_argument("--impls", default="xla,pallas,xla-const,pallas-const")
+    ap.add_argument("--impls", default="pallas,xla-const,pallas-const")
     ap.add_argument("--block", type=int, default=128)
     a = ap.parse_args()
     sc = coopctl.load_scenario(a.scenario)
@@ -35,12 +35,11 @@ def main():
     gains = rollout.cast(hic.Gains(*np.moveaxis(gb, 1, 0)))
     keys = jax.random.split(jax.random.key(0), a.batch)
     w = loss.default_weights(sc)
-    cfg_ref = dataclasses.replace(sc.config, impl="reference")
-    ref = jax.jit(jax.vmap(lambda gi, ki: loss.evaluate(cfg_ref, params, gi, ki, a.steps, w)))(gains, keys)
+    ref = kernel.metrics(sc.config, sc.plant, params, gains, keys, w, a.steps, impl="xla")
     out = {"device": str(jax.devices()[0].device_kind), "batch": a.batch, "steps": a.steps}
     for impl in a.impls.split(","):
-        p = kernel.Const(params, w) if impl.endswith("-const") else params
-        m = kernel.metrics(sc.config, p, gains, keys, w, a.steps, impl=impl.removesuffix("-const"), block=a.block)
+        p = kernel.Const(sc.params, w) if impl.endswith("-const") else params
+        m = kernel.metrics(sc.config, sc.plant, p, gains, keys, w, a.steps, impl=impl.removesuffix("-const"), block=a.block)
         rel = {}
         for f in ("objective", "rms_force", "rms_depth", "internal_max"):
             x, y = np.asarray(getattr(m, f), float), np.asarray(getattr(ref, f), float)

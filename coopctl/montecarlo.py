@@ -168,10 +168,21 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     return (0.0 if k == 0 else max(0.0, centre - half), 1.0 if k == n else min(1.0, centre + half))
 
 
+def t975(df: int) -> float:
+    """The 0.975 quantile of Student's t with `df` degrees of freedom: the Cornish-Fisher series
+    in 1/df from 40 on (error below 1e-8 there), SciPy below (importing it takes seconds)."""
+    if df < 40:
+        from scipy import stats
+
+        return float(stats.t.ppf(0.975, df))
+    z, v = Z95, float(df)
+    return (z + (z ** 3 + z) / (4 * v) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * v ** 2)
+            + (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / (384 * v ** 3)
+            + (79 * z ** 9 + 776 * z ** 7 + 1482 * z ** 5 - 1920 * z ** 3 - 945 * z) / (92160 * v ** 4))
+
+
 def describe(x) -> dict:
     """mean, std, q05, q50, q95 and a 95 % interval of the mean (Student t) of finite values."""
-    from scipy import stats
-
     x = np.asarray(x, np.float64)
     x = x[np.isfinite(x)]
     n = len(x)
@@ -180,7 +191,7 @@ def describe(x) -> dict:
         return dict(n=0, mean=nan, std=nan, q05=nan, q50=nan, q95=nan, mean_ci95=[nan, nan])
     mean = float(np.mean(x))
     std = float(np.std(x, ddof=1)) if n > 1 else 0.0
-    half = float(stats.t.ppf(0.975, n - 1) * std / math.sqrt(n)) if n > 1 else math.nan
+    half = t975(n - 1) * std / math.sqrt(n) if n > 1 else math.nan
     q05, q50, q95 = (float(v) for v in np.quantile(x, [0.05, 0.5, 0.95]))
     return dict(n=n, mean=mean, std=std, q05=q05, q50=q50, q95=q95, mean_ci95=[mean - half, mean + half])
 

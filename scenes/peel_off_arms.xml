@@ -34,7 +34,7 @@
     <body name="object" pos="2 -2 -2">
       <freejoint name="object"/>
       <inertial pos="0 0 0" mass="10" diaginertia="8 8 8"/>
-      <geom name="holder" type="box" pos="-0.5 1 1" size="1.6 1.6 0.3" rgba="0.3 0.4 0.7 0.6"/>
+      <geom name="holder" type="box" pos="-0.5 0.75 1" size="1.6 1.85 0.3" rgba="0.3 0.4 0.7 0.6"/>  <!-- reaches every grasp site: the arms hold it -->
       <geom name="arm_link" type="capsule" fromto="-2 1 1.3 -2 4 2" size="0.1" rgba="0.3 0.4 0.7 1"/>
       <geom name="tool_disk" type="cylinder" pos="-2 3.95 2" euler="90 0 0" size="0.1 0.05" rgba="0.8 0.6 0.2 1"/>
       <site name="grasp1" pos="1 -1 1" euler="30 -30 20"/>

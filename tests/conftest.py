@@ -73,3 +73,17 @@ def _free_compiled_code():
 
     jax.clear_caches()
     gc.collect()
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_compile_cache():
+    """CLI commands run in-process here: keep JAX's persistent compilation cache out of the tests."""
+    import os
+
+    old = os.environ.get("COOPCTL_COMPILE_CACHE")
+    os.environ["COOPCTL_COMPILE_CACHE"] = "0"
+    yield
+    if old is None:
+        os.environ.pop("COOPCTL_COMPILE_CACHE", None)
+    else:
+        os.environ["COOPCTL_COMPILE_CACHE"] = old

@@ -359,3 +359,10 @@ def test_resume_after_kill_matches(tmp_path):
     other = _study(tmp_path, text.replace("sigma = 0.2", "sigma = 0.3"), "other.toml")
     r = CliRunner().invoke(main, ["montecarlo", "--study", str(other), "--out", str(cut), "--resume"])
     assert r.exit_code == 2 and "differs" in r.output
+
+
+def test_student_t_quantile_series_matches_scipy():
+    from scipy import stats
+
+    for df in (1, 5, 29, 30, 45, 200, 9999):
+        assert abs(mc.t975(df) - stats.t.ppf(0.975, df)) < 1e-8
