@@ -93,17 +93,18 @@ def _batch(per: int) -> int:
 
 
 def _impl(sc, batched_plants: bool = False, needs: str = "") -> str:
-    """The driver this command runs (`kernel.choose`, or what --impl asks), printed. Pallas runs one
-    analytic plant for the whole batch; auto falls back to XLA otherwise, an explicit --impl pallas
-    is refused."""
+    """The driver this command runs (`kernel.choose`, or what --impl asks), printed. Pallas runs the
+    analytic plant only (`needs`: another reason it cannot run): --impl pallas is refused there.
+    With per-sample plants, auto picks XLA: the Pallas kernel runs them (each varying parameter
+    a row) but has not been timed on a GPU against XLA yet; --impl pallas asks for it."""
     import jax
 
     from coopctl import kernel
 
     asked = click.get_current_context().obj.get("impl", "auto")
     impl = kernel.choose(asked)
-    why = ("per-sample plants" if batched_plants else f"the {sc.config.backend} backend"
-           if sc.config.backend != "analytic" else needs)
+    cannot = f"the {sc.config.backend} backend" if sc.config.backend != "analytic" else needs
+    why = cannot or ("per-sample plants" if batched_plants and asked == "auto" else "")
     if impl == "pallas" and why:
         if asked == "pallas":
             raise ConfigError([("--impl", "--impl", f"the Pallas driver cannot run {why}; use --impl xla or auto")])

@@ -179,26 +179,29 @@ def _flag(carry, dtype):
 
 def _pallas_steps(cfg, plant, scene, gains, carry, held, length, skip: int, block: int, interpret: bool):
     """`length` steps of every sample in one Pallas kernel: the state stays in registers.
-    The scene (`(p, weights)`) is compiled in (`Const`) or travels as traced scalars."""
+    Each leaf of the scene (`(p, weights)`) is compiled in (a known float, `Const`), travels as
+    a traced scalar (one value for the batch) or, batched (B,), as one more row per sample."""
     leaves, tree = jax.tree.flatten(_flag(carry, jnp.int32))
     p_leaves, p_tree = jax.tree.flatten(scene)
     h_leaves, h_tree = jax.tree.flatten(held)
-    if any(jnp.ndim(x) for x in p_leaves):
-        raise ValueError("impl='pallas' runs unbatched scenario parameters only (one plant for the batch)")
-    const = all(la.known(x) for x in p_leaves)  # `Const`: compiled into the kernel
-    n_state = len(leaves)
+    kind = ["known" if la.known(x) else "row" if jnp.ndim(x) else "scalar" for x in p_leaves]
+    scalars = [x for x, k in zip(p_leaves, kind) if k == "scalar"]
+    rows = [x for x, k in zip(p_leaves, kind) if k == "row"]
+    n_state, n_held = len(leaves), len(h_leaves)
     dtype = carry[1].force_sq.dtype
 
     def body(count, pv, vals):
-        p, w = scene if const else jax.tree.unflatten(p_tree, pv[:len(p_leaves)])
+        it_s, it_r = iter(pv[:len(scalars)]), iter(vals[n_state + 18 + n_held:])
+        p, w = jax.tree.unflatten(p_tree, [x if k == "known" else next(it_s) if k == "scalar" else next(it_r)
+                                           for x, k in zip(p_leaves, kind)])
         st = _flag(jax.tree.unflatten(tree, vals[:n_state]), bool)
         gn = _gains_of(vals[n_state:n_state + 18])
-        hv = jax.tree.unflatten(h_tree, vals[n_state + 18:])
+        hv = jax.tree.unflatten(h_tree, vals[n_state + 18:n_state + 18 + n_held])
         st = jax.lax.fori_loop(0, count, lambda _, c: loss.guarded_step(cfg, plant, p, gn, w, hv, c, skip), st)
         return jax.tree.leaves(_flag(st, jnp.int32))
 
-    ins = leaves + _gain_leaves(gains) + h_leaves
-    p_vec = None if const else jnp.stack([jnp.asarray(x, dtype) for x in p_leaves])
+    ins = leaves + _gain_leaves(gains) + h_leaves + rows
+    p_vec = jnp.stack([jnp.asarray(x, dtype) for x in scalars]) if scalars else None
     out = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, dtype, p_vec)
     return _flag(jax.tree.unflatten(tree, out), bool)
 
@@ -323,10 +326,13 @@ def _pallas_rollout(cfg, plant, scene, n_steps: int, skip: int, block: int, inte
 
 
 def _draw(cfg, p, keys, idx, dtype):
-    """The noise of hold `idx` for each sample's key (B,): `rollout.hold_noise` under vmap."""
+    """The noise of hold `idx` for each sample's key (B,) (and noise powers, if batched):
+    `rollout.hold_noise` under vmap."""
     if not cfg.noise:
         return None
-    return jax.vmap(lambda k: rollout.hold_noise(cfg, p, k, idx, dtype))(keys)
+    axes = type(p.noise)(*(0 if jnp.ndim(x) else None for x in p.noise))
+    return jax.vmap(lambda k, pw: rollout.hold_noise(cfg, p._replace(noise=pw), k, idx, dtype),
+                    in_axes=(0, axes))(keys, p.noise)
 
 
 def _pallas_state(cfg, plant, scene, gains, keys, carry, n_steps, *, skip, block):
@@ -407,8 +413,6 @@ def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, 
         dynamics.check_diagonal(params.arms)  # concrete here; under the jit below it could not be read
     if impl == "pallas" and (window or unroll != 1):
         raise ValueError("window and unroll are options of impl='xla'")
-    if impl == "pallas" and not isinstance(params, Const) and jnp.ndim(params.gravity) != 1:
-        raise ValueError("impl='pallas' runs one plant for the batch (Const, or unbatched parameters)")
     opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint,
                 segment=segment, window=window)
     if isinstance(params, Const):
@@ -448,8 +452,8 @@ def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, 
     b = gains.M.shape[0]
     g = tuple(la.split(x, "v") for x in gains)
     if impl == "pallas":
-        carry = start(plant, scene[0], dtype)
-        carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + jnp.shape(x)), carry)
+        carry = start(plant, scene[0], dtype)  # leaves () or, from batched parameters, (B,)
+        carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,)), carry)
         out = _pallas_state(cfg, plant, scene, g, keys, carry, n_steps, skip=skip, block=block)
         acc = out[1]
     else:

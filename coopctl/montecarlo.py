@@ -91,13 +91,29 @@ def evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx
     values, p, kn, bad = jax.vmap(lambda i: draw_sample(draws, params, seed, i))(idx)
     c, g = idx.shape[0], gains.M.shape[0]
     rep = lambda x: jnp.repeat(x, g, 0)  # sample-major: (C * G,)
-    p = jax.tree.map(rep, p)
-    scene = (rollout.split(p), la.split(weights, "v"))
+    p = rollout.split(jax.tree.map(rep, p))
+    if impl == "pallas":  # the parameters no draw touches stay one value for the batch (fewer kernel rows)
+        moved = _depends(lambda i: jax.tree.leaves(rollout.split(draw_sample(draws, params, seed, i)[1])), idx[0])
+        leaves, tree = jax.tree.flatten(p)
+        p = jax.tree.unflatten(tree, [x if d else b for x, d, b in zip(leaves, moved, jax.tree.leaves(rollout.split(params)))])
+    scene = (p, la.split(weights, "v"))
     flat = hic.Gains(*(jnp.tile(x, (c, 1)) for x in gains))
     met = kernel.evaluate(cfg, plant, scene, True, params.plan, flat, rep(kn), n_steps=n_steps, skip=skip, impl=impl)
     met = loss.Metrics(*(x.reshape(c, g) for x in met))
     bad = bad[:, None]  # counted as a failure of its own kind (non-finite), never as a valid plant
     return values, met._replace(diverged=met.diverged | bad, nonfinite=met.nonfinite | bad)
+
+
+def _depends(f, x) -> list[bool]:
+    """Which outputs of `f(x)` (a list of arrays) depend on `x`, from the jaxpr (static)."""
+    from jax.extend import core
+
+    jaxpr = jax.make_jaxpr(f)(x).jaxpr
+    dep = set(jaxpr.invars)
+    for eqn in jaxpr.eqns:
+        if any(not isinstance(v, core.Literal) and v in dep for v in eqn.invars):
+            dep.update(eqn.outvars)
+    return [not isinstance(v, core.Literal) and v in dep for v in jaxpr.outvars]
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "draws", "n_steps", "skip", "impl"))

@@ -76,14 +76,21 @@ def _free_compiled_code():
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _no_compile_cache():
-    """CLI commands run in-process here: keep JAX's persistent compilation cache out of the tests."""
+def _compile_cache(tmp_path_factory):
+    """One persistent compilation cache for the session, in a temporary folder: the same program
+    compiled again after `jax.clear_caches` (each module) or by a CLI subprocess loads from it.
+    The user's own cache folder is never touched."""
     import os
 
-    old = os.environ.get("COOPCTL_COMPILE_CACHE")
-    os.environ["COOPCTL_COMPILE_CACHE"] = "0"
+    import jax
+
+    cache = tmp_path_factory.mktemp("xdg-cache")
+    old = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(cache)  # the CLI (in-process and subprocesses) puts its cache here
+    jax.config.update("jax_compilation_cache_dir", str(cache / "coopctl" / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     yield
     if old is None:
-        os.environ.pop("COOPCTL_COMPILE_CACHE", None)
+        os.environ.pop("XDG_CACHE_HOME", None)
     else:
-        os.environ["COOPCTL_COMPILE_CACHE"] = old
+        os.environ["XDG_CACHE_HOME"] = old

@@ -112,9 +112,6 @@ def test_unsupported_configurations_are_refused(scenario):
             kernel.check(dataclasses.replace(scenario.config, **{field: "something_new"}), PLANT, "xla")
     with pytest.raises(ValueError, match="impl"):
         kernel.metrics(scenario.config, PLANT, params, gains, keys, w, 5, impl="cuda")
-    with pytest.raises(ValueError, match="one plant"):
-        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (2,) + jnp.shape(x)), params)
-        kernel.metrics(scenario.config, PLANT, batched, gains, keys, w, 5, impl="pallas")
 
 
 def test_checkpointed_gradient_matches_plain_and_finite_differences(scenario):

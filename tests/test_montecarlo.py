@@ -366,3 +366,16 @@ def test_student_t_quantile_series_matches_scipy():
 
     for df in (1, 5, 29, 30, 45, 200, 9999):
         assert abs(mc.t975(df) - stats.t.ppf(0.975, df)) < 1e-8
+
+
+def test_pallas_driver_runs_per_sample_plants(scenario):
+    """Monte Carlo through the Pallas kernel (interpreted on a CPU): the perturbed parameters
+    that vary are rows of the kernel, the rest one value; the metrics equal the XLA driver's."""
+    st = study.load(Path(__file__).parents[1] / "tuning" / "peel_off_robustness.toml", 3)._replace(
+        duration=0.03, settle=0.0, chunk=5)
+    a = mc.run_blocks(scenario, st, scenario.gains, [np.arange(5)], "xla")[0][1]
+    b = mc.run_blocks(scenario, st, scenario.gains, [np.arange(5)], "pallas")[0][1]
+    for f in ("objective", "rms_force", "rms_depth", "internal_max"):
+        np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)), rtol=2e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(b.diverged), np.asarray(a.diverged))
+    assert len(set(np.round(np.asarray(a.objective).ravel(), 3))) == 5  # the plants really differ
