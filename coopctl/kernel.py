@@ -57,8 +57,9 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
     `checkpoint`, reverse mode keeps each step's carry and recomputes the step (one level of
     remat: XLA compiles it in seconds, where nested remat takes minutes on a CPU); with
     `segment` too, it keeps one carry per hold and per segment of `segment` steps (rounded to
-    whole holds) instead, for horizons whose per-step carries would not fit; with `window`, the gradient is stopped at the first hold start of every `window` steps
-    (truncated backpropagation through time).
+    whole holds) instead, for horizons whose per-step carries would not fit; with `window`,
+    the gradient is stopped at the first hold start of every `window` steps (truncated
+    backpropagation through time).
     """
     hold = _hold_of(cfg, n_steps, checkpoint)
     dtype = carry[1].force_sq.dtype
@@ -364,28 +365,23 @@ def check(cfg, plant, impl: str) -> None:
                                            f"{plant.name!r}; use --impl xla")])
 
 
-class Const:
+class Const(rollout.Known):
     """Scenario parameters and motion weights to be compiled in as constants (hashable, so a
-    static argument). Products with their zeros and ones fold away while tracing, as do the
-    rotations of isotropic arm impedances and inertias, and XLA folds the rest: the program is
-    specialised to one plant. `metrics(cfg, plant, Const(params, w), ...)`."""
+    static argument): `rollout.Known` with the weights. The program is specialised to one
+    plant. `metrics(cfg, plant, Const(params, w), ...)`."""
 
     def __init__(self, params: rollout.Params, weights):
-        dt = np.dtype(rollout.float_dtype())
-        host = jax.tree.map(lambda x: np.asarray(x, dt) if np.issubdtype(np.asarray(x).dtype, np.floating) else np.asarray(x),
-                            params)  # NumPy only: under a trace, jnp would stage these
-        if host.gravity.ndim != 1:
+        if np.ndim(params.gravity) != 1:
             raise ValueError("Const takes one plant (unbatched parameters)")
-        self.params = host
-        self.scene = jax.tree.map(float, (rollout.split(host), la.split(np.asarray(weights), "v")))
+        super().__init__(params)
+        self.scene = (self.p, tuple(float(x) for x in np.broadcast_to(np.asarray(weights, np.float64), (6,))))
         leaves, tree = jax.tree.flatten(self.scene)
         self._key = (tuple(leaves), str(tree))
 
-    def __hash__(self):
-        return hash(self._key)
-
     def __eq__(self, other):
         return isinstance(other, Const) and self._key == other._key
+
+    __hash__ = rollout.Known.__hash__
 
 
 def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, skip: int = 0, impl: str | None = None,

@@ -319,9 +319,40 @@ def _init(plant, params):
     return init(plant, split(params), params.gravity.dtype)
 
 
-def initial_state(scenario, dtype=None) -> State:
-    """`init` of a scenario's plant and parameters (arrays, cast to `dtype`)."""
-    return _init(scenario.plant, cast(scenario.params, dtype))
+class Known:
+    """A scenario's parameters compiled in as constants: NumPy floats in the tuple form of
+    `split`, hashable (a static argument). Products with their zeros and ones fold away while
+    tracing, as do the rotations of isotropic impedances and inertias."""
+
+    def __init__(self, params: Params):
+        dt = np.dtype(float_dtype())
+        floating = lambda x: np.issubdtype(np.asarray(x).dtype, np.floating)
+        self.params = jax.tree.map(lambda x: np.asarray(x, dt) if floating(x) else np.asarray(x), params)
+        self.p = jax.tree.map(float, split(self.params))  # NumPy only: under a trace, jnp would stage these
+        leaves, tree = jax.tree.flatten(self.p)
+        self._key = (tuple(leaves), str(tree))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, Known) and self._key == other._key
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "known", "n_steps", "log_every"))
+def _run_known(cfg, plant, known, gains, key, state, n_steps, log_every):
+    g = tuple(la.split(x, "v") for x in gains)
+    return run(cfg, plant, known.p, g, key, state, n_steps, log_every)
+
+
+@functools.partial(jax.jit, static_argnames=("known",))
+def _init_known(plant, known):
+    return init(plant, known.p)
+
+
+def initial_state(scenario) -> State:
+    """`init` of a scenario's plant and parameters, as `simulate` starts (its dtype)."""
+    return _init_known(scenario.plant, Known(scenario.params))
 
 
 def n_steps_of(scenario, duration=None) -> int:
@@ -388,9 +419,15 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
     gains = cast(gains)
     key = jax.random.key(0) if key is None else jax.random.key(key) if isinstance(key, int) else key
     plant = scenario.plant
-    state = _init(plant, params)
+    try:  # the scene compiled in: a third of the compile time, and faster steps
+        known = Known(scenario.params)
+        state = _init_known(plant, known)
+        _step = lambda st, m: _run_known(cfg, plant, known, gains, key, st, m, log_every)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        state = _init(plant, params)
+        _step = lambda st, m: _run(cfg, plant, params, gains, key, st, m, log_every)
     if progress is None and on_chunk is None and resume is None:
-        _, log = _run(cfg, plant, params, gains, key, state, n, log_every)
+        _, log = _step(state, n)
     else:
         chunk = max(log_every, (min(n, chunk_steps) // log_every) * log_every)
         done, parts = 0, []
@@ -399,7 +436,7 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
             parts = list(parts)
         while done < n:
             m = min(chunk, n - done)
-            state, part = jax.block_until_ready(_run(cfg, plant, params, gains, key, state, m, log_every))
+            state, part = jax.block_until_ready(_step(state, m))
             parts.append(part)
             done += m
             if on_chunk is not None:
