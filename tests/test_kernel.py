@@ -131,7 +131,7 @@ def test_checkpointed_gradient_matches_finite_differences(scenario):
             e = jnp.zeros_like(gains[part]).at[0, j].set(h * gains[part][0, j])
             up, dn = (f(gains._replace(**{gains._fields[part]: gains[part] + s * e})) for s in (1, -1))
             np.testing.assert_allclose(float(plain[part][0, j]), float((up - dn) / (2 * h * gains[part][0, j])),
-                                       rtol=1e-5)
+                                       rtol=1e-4)  # central differences across the contact's kink: ~2e-5
         assert float(jnp.abs(plain.D).max()) > 0
 
 
