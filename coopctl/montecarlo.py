@@ -143,6 +143,8 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
     w = rollout.cast(jnp.full((6,), st.w_motion))
     m = mesh()
     n_dev, b = m.devices.size, st.chunk
+    if b < 1:
+        raise ValueError(f"run_blocks needs a chunk of at least 1 sample, got {b}")
     sharding = jax.sharding.NamedSharding(m, jax.sharding.PartitionSpec("samples"))
     results = []
     for start in range(0, len(blocks), n_dev):
@@ -165,7 +167,7 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
 def run_chunk(scenario, st: study.Study, gains: hic.Gains, idx):
     """Samples `idx` (C,) in blocks of `st.chunk`: ({name: (C, ...)}, `loss.Metrics` of (C, G))."""
     idx = np.asarray(idx)
-    st = st._replace(chunk=min(st.chunk, len(idx)))
+    st = st._replace(chunk=min(st.chunk or len(idx), len(idx)))  # chunk 0: the study leaves it to the device
     parts = run_blocks(scenario, st, gains, [idx[i:i + st.chunk] for i in range(0, len(idx), st.chunk)])
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 

@@ -207,7 +207,7 @@ def test_failures_count_diverged_samples_and_keep_them_out_of_the_statistics():
     ('[perturb]\nsensor_bias = { dist = "normal", mean = 0.0, std = [1.0, 2.0] }', "perturb.sensor_bias.std"),
     ('[perturb]\narm_M_scale = { dist = "uniform", low = 0.9, high = 1.1, apply = "model" }', "perturb.arm_M_scale.apply"),
     ("[study]\nsamples = 0", "study.samples"),
-    ("[study]\nchunk = 0", "study.chunk"),
+    ("[study]\nchunk = -1", "study.chunk"),
     ("[study]\nduration = 1.0\nsettle = 2.0", "study.settle"),
     ("[limits]\nrms_forse = 1.0", "limits.rms_forse"),
     ("[limits]\nrms_force = -1.0", "limits.rms_force"),
