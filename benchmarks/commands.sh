@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Whole commands, cold (empty compilation cache) then warm (the same command again), timed from
 # the shell: Python and JAX start, scene load, compile, run and writing files all count.
-#   bash benchmarks/commands.sh [sweep] [montecarlo] [tune] [tune-cpu]   (default: sweep montecarlo tune)
+#   bash benchmarks/commands.sh [sweep] [montecarlo[-xla|-pallas]] [tune] [tune-cpu]   (default: sweep montecarlo tune)
 # Prints one JSON line per run; set CACHE to choose the cache folder (emptied first).
 set -u
 CACHE=${CACHE:-$(mktemp -d)/coopctl-cache}
@@ -26,6 +26,8 @@ for t in $todo; do
   case $t in
     sweep) run sweep sweep peel_off --random 65536 --seeds 1 --duration 200 ;;
     montecarlo) run montecarlo montecarlo --study tuning/peel_off_robustness.toml ;;
+    montecarlo-xla) run montecarlo-xla montecarlo --study tuning/peel_off_robustness.toml --impl xla ;;
+    montecarlo-pallas) run montecarlo-pallas montecarlo --study tuning/peel_off_robustness.toml --impl pallas ;;
     tune) run tune tune peel_off --duration 20 --seeds 16 --steps 6 --eval-seeds 16 ;;
     tune-cpu) run tune-cpu tune peel_off --duration 20 --seeds 16 --steps 3 --eval-seeds 16 ;;
   esac

@@ -4,8 +4,8 @@
 
 For each horizon T (steps) and mode it prints compile time, the time of one gradient (after
 compilation), and XLA's peak temporary memory for the compiled program (memory_analysis),
-per sample. `reverse (no checkpoints)` is reverse mode over one segment, i.e. every step's
-residuals kept: the memory the sqrt(T) segments avoid.
+per sample. Reverse mode on the XLA driver keeps each step's carry and recomputes the step;
+`--impl pallas` (GPU) times the Pallas custom VJP instead.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from coopctl import rollout, tune
 
 MODES = [
     ("reverse", dict(grad="reverse")),
-    ("reverse (no checkpoints)", dict(grad="reverse", segment=-1)),
     ("forward", dict(grad="forward")),
     ("truncated (window 250)", dict(grad="truncated", window=250)),
 ]
@@ -32,22 +31,19 @@ def main():
     ap.add_argument("--scenario", default="peel_off")
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--horizons", default="1000,4000")
+    ap.add_argument("--impl", default="xla", choices=["xla", "pallas"])
     ap.add_argument("--out")
     a = ap.parse_args()
     sc = coopctl.load_scenario(a.scenario)
     keys = jax.random.split(jax.random.key(0), a.seeds)
     theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
-    w = rollout.cast(jax.numpy.full(6, 1e3))
     rows = []
     print(f"device: {jax.devices()[0].device_kind}, {a.seeds} seeds, scenario {a.scenario}")
     print(f"{'T':>6} {'mode':<26} {'compile s':>9} {'grad s':>8} {'peak MiB':>9} {'KiB/sample':>10}")
     for t in (int(x) for x in a.horizons.split(",")):
         for name, kw in MODES:
-            kw = dict(kw)
-            if kw.get("segment") == -1:
-                kw["segment"] = t
-            st = tune.Settings(duration=t * sc.config.dt, **kw)
-            fn = jax.jit(lambda th: tune._value_and_grad(st, sc, keys, w, th)[:2])
+            st = tune.Settings(duration=t * sc.config.dt, impl=a.impl, **kw)
+            fn = tune.step_function(tune.Problem(sc, keys, 1e3, st))
             t0 = time.perf_counter()
             comp = fn.lower(theta).compile()
             t_comp = time.perf_counter() - t0
@@ -57,7 +53,7 @@ def main():
             t0 = time.perf_counter()
             jax.block_until_ready(comp(theta))
             t_run = time.perf_counter() - t0
-            rows.append(dict(T=t, mode=name, compile_s=t_comp, grad_s=t_run, peak_bytes=peak, seeds=a.seeds,
+            rows.append(dict(T=t, mode=name, impl=st.driver(), compile_s=t_comp, grad_s=t_run, peak_bytes=peak, seeds=a.seeds,
                              device=jax.devices()[0].device_kind))
             print(f"{t:>6} {name:<26} {t_comp:>9.1f} {t_run:>8.3f} {peak / 2**20:>9.1f} {peak / a.seeds / 1024:>10.1f}", flush=True)
     if a.out:

@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import coopctl  # noqa: E402
-from coopctl import engine, hic, kernel, loss, rollout, tune  # noqa: E402
+from coopctl import engine, hic, kernel, rollout, tune  # noqa: E402
 
 
 def _peak():
@@ -91,9 +91,9 @@ def forward(sc, b, steps, noise, impl="objective", block=128):
 
 def gradient_soa(sc, b, steps, impl="xla", block=128, compile_only=False, check=False):
     """Value and reverse-mode gradient of the summed objective of B gain sets (one seed each)
-    through `kernel.metrics` with the scene compiled in: impl "xla" (holds and segments of
-    holds rematerialised) or "pallas" (the kernel's custom VJP). compile_only: XLA's memory
-    estimate, no run. check: also the reference gradient (`loss.evaluate` under vmap)."""
+    through `kernel.metrics` with the scene compiled in: impl "xla" (each step recomputed from
+    its kept carry) or "pallas" (the kernel's custom VJP). compile_only: XLA's memory
+    estimate, no run. check: also the XLA driver's gradient, as the reference."""
     keys = jax.random.split(jax.random.key(0), b)
     w = engine.weights_of(sc)
     const = kernel.Const(sc.params, w)

@@ -92,26 +92,16 @@ def _batch(per: int) -> int:
     return max(1, kernel.default_batch() // max(1, per))
 
 
-def _impl(sc, batched_plants: bool = False, needs: str = "") -> str:
-    """The driver this command runs (`kernel.choose`, or what --impl asks), printed. Pallas runs the
-    analytic plant only (`needs`: another reason it cannot run): --impl pallas is refused there.
-    With per-sample plants, auto picks XLA: the Pallas kernel runs them (each varying parameter
-    a row) but has not been timed on a GPU against XLA yet; --impl pallas asks for it."""
+def _impl(sc, needs: str = "", grad: str = "reverse") -> str:
+    """The driver this command runs (`kernel.driver` of --impl), printed."""
     import jax
 
     from coopctl import kernel
 
-    asked = click.get_current_context().obj.get("impl", "auto")
-    impl = kernel.choose(asked)
-    cannot = f"the {sc.config.backend} backend" if sc.config.backend != "analytic" else needs
-    why = cannot or ("per-sample plants" if batched_plants and asked == "auto" else "")
-    if impl == "pallas" and why:
-        if asked == "pallas":
-            raise ConfigError([("--impl", "--impl", f"the Pallas driver cannot run {why}; use --impl xla or auto")])
-        impl = "xla"
+    impl, why = kernel.driver(click.get_current_context().obj.get("impl", "auto"), sc.config.backend, grad, needs)
     dev = jax.devices()[0]
     err.print(f"driver: {impl} on {dev.platform} ({getattr(dev, 'device_kind', dev.platform)})"
-              + (f"; {why}" if why and asked == "auto" and jax.default_backend() == "gpu" else ""), highlight=False)
+              + (f"; Pallas cannot run {why}" if why and jax.default_backend() == "gpu" else ""), highlight=False)
     return impl
 
 
@@ -161,7 +151,7 @@ def _compile_cache():
     except OSError:
         return  # no cache folder: compile every time
     jax.config.update("jax_compilation_cache_dir", str(base))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 class _Lines:
@@ -502,16 +492,14 @@ def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, durati
     free = ("steps", "eval_seeds", "checkpoint_every")  # may change between a run and its resume
     total = opts["steps"]
     runs.check_work(_limits(), "tune", sample_steps=(3 * total + 4) * opts["seeds"] * n + 4 * opts["eval_seeds"] * n,
-                    memory=opts["seeds"] * (n ** 0.5) * 20_000 + (opts["seeds"] + opts["eval_seeds"]) * 20_000 + 2e8,
+                    memory=opts["seeds"] * n * 400 + (opts["seeds"] + opts["eval_seeds"]) * 20_000 + 2e8,
                     disk=1e6)
     key = jax.random.key(opts["seed"])
     keys = jax.random.split(key, opts["seeds"])
     fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), opts["eval_seeds"])
     weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
     settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
-                           segment=opts["segment"] or None, window=opts["window"], impl=_impl(sc))
-    if settings.driver() != settings.impl:
-        err.print(f"driver: {settings.driver()} for the {settings.grad} gradient (the Pallas VJP is reverse mode)")
+                           window=opts["window"], impl=_impl(sc, grad=opts["grad"]))
     opts["impl"] = settings.driver()
     problem = tn.Problem(sc, keys, weights, settings)
     theta0 = tn.encode(rollout.cast(start_gains), sel)
@@ -635,7 +623,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.config.backend} backend builds its bodies from the scene once; "
                                 "perturb masses, inertias and grasp geometry with --backend analytic")])
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk or _batch(len(gains_files) or 1))
-    impl = _impl(sc, batched_plants=True)
+    impl = _impl(sc)
     steps = rollout.n_steps_of(sc, st.duration)
     sets = _gain_sets(gains_files) or [("scenario", sc.gains)]
     gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in sets]) for f in hic.Gains._fields))

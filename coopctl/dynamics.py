@@ -247,6 +247,14 @@ class Step(NamedTuple):
     joint_pos: jax.Array
     joint_torque: jax.Array
 
+    @classmethod
+    def rigid(cls, state, obj, arm_wrench, h_arm, dtype) -> "Step":
+        """The step of a plant without joints whose arms obey eq. 7 exactly: the departure is
+        the disturbance `h_arm` (zero where None); no joint angles or torques ((0,))."""
+        err = h_arm if h_arm is not None else [(0.0,) * 6 for _ in arm_wrench]
+        none = jnp.zeros((0,), dtype)
+        return cls(state, obj, arm_wrench, err, none, none)
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -262,9 +270,7 @@ class Plant:
     def step(self, params, state, obj, targets, h_env, h_obj, h_arm, dt):
         """One step: `Step` (tuple form)."""
         a, h = acceleration(params.plant, params.arms, params.gravity, obj, targets, h_env, h_obj, h_arm)
-        zero = jnp.zeros((0,), jnp.result_type(dt))
-        err = h_arm if h_arm is not None else [(0.0,) * 6 for _ in h]
-        return Step((), integrate(obj, a, dt), h, err, zero, zero)
+        return Step.rigid((), integrate(obj, a, dt), h, h_arm, jnp.result_type(dt))
 
 
 # -- array forms for the backends that step arrays (MJX, articulated arms) ------------------------

@@ -26,14 +26,14 @@ def weights_of(scenario, weights=None):
 
 
 def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, impl=None, skip: int = 0,
-            checkpoint: bool = False, segment: int | None = None, window: int | None = None) -> loss.Metrics:
+            checkpoint: bool = False, window: int | None = None) -> loss.Metrics:
     """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}) over seeds `keys` (S,):
     shape (S,) or (B, S). Every gain set sees the same S seeds (common random numbers).
 
     impl: "xla", "pallas" or None (`kernel.choose`: Pallas on a GPU). The scenario's plant is
     compiled in (`kernel.Const`) where the parameters are concrete; under a trace of the
-    parameters (e.g. a gradient in them) they travel as arrays. `checkpoint`, `segment` and
-    `window`: reverse-mode memory and truncation (`kernel.run`). Differentiable in the gains.
+    parameters (e.g. a gradient in them) they travel as arrays. `checkpoint` and `window`:
+    reverse-mode memory and truncation (`kernel.run`). Differentiable in the gains.
     """
     n = rollout.n_steps_of(scenario, duration)
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
@@ -48,8 +48,7 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
         params = kernel.Const(scenario.params, np.asarray(w))
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         params = rollout.cast(scenario.params)
-    opts = dict(n_steps=n, skip=skip, impl=impl, checkpoint=checkpoint and impl == "xla", segment=segment,
-                window=window)
+    opts = dict(n_steps=n, skip=skip, impl=impl, checkpoint=checkpoint and impl == "xla", window=window)
     m = kernel.metrics(cfg, scenario.plant, params, flat, ks, w, **opts)
     return loss.Metrics(*(x.reshape(b + (s,)) for x in m))
 
@@ -63,13 +62,3 @@ def objective(scenario, gains, keys, *, duration=None, weights=None, alpha=None,
     """
     m = metrics(scenario, gains, keys, duration=duration, weights=weights, noise=noise, impl=impl)
     return loss.reduce(m, alpha)
-
-
-def evaluate(scenario, gains, key, *, duration=None, weights=None, noise=True, skip: int = 0) -> loss.Metrics:
-    """`loss.Metrics` of one rollout (scalars) of gains (6,) with one key (XLA driver, traced plant)."""
-    n = rollout.n_steps_of(scenario, duration)
-    cfg = dataclasses.replace(scenario.config, noise=bool(noise))
-    g = rollout.cast(hic.Gains(*(jnp.asarray(x)[None] for x in gains)))
-    m = kernel.metrics(cfg, scenario.plant, rollout.cast(scenario.params), g, key[None], weights_of(scenario, weights),
-                       n, skip=skip, impl="xla")
-    return loss.Metrics(*(x[0] for x in m))

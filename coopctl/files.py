@@ -181,15 +181,16 @@ def save_json(path, obj) -> None:
         f.write("\n")
 
 
-def save_csv(path, header, rows) -> None:
-    """A CSV table (header, then rows) to `path` atomically."""
-    import csv
+def save_csv(path, header, table, ints=()) -> None:
+    """A CSV table to `path` atomically: `header`, then the rows of `table` (2-D numbers; the
+    columns in `ints` as whole numbers, the rest with 17 significant digits, so float64 round-trips)."""
     import io
 
+    table = np.asarray(table, np.float64).reshape(-1, len(header))
+    fmt = ["%d" if i in set(ints) else "%.17g" for i in range(len(header))]
     buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(header)
-    w.writerows(rows)
+    buf.write(",".join(header) + "\n")
+    np.savetxt(buf, table, fmt=fmt, delimiter=",")
     with atomic(path, "w") as f:
         f.write(buf.getvalue())
 

@@ -4,7 +4,7 @@ compiled and launched, never a second copy of the model.
 - `xla`: a `lax.scan` over noise holds and, within a hold, over its steps, `vmap`ped over the
   samples. The step is written on tuples of scalars (`coopctl.linalg`), so under `vmap` it is
   a struct of arrays: one elementwise graph per step that XLA fuses into a few loops. Reverse
-  mode rematerialises holds and segments of holds (`checkpoint`).
+  mode recomputes each step from its kept carry (`checkpoint`).
 - `pallas` (GPU): the same step inside a Pallas kernel that keeps every sample's state in
   registers across the steps of a noise hold; reverse mode through a custom VJP.
 - `Const`: one plant compiled in as constants; products with its zeros and ones fold away
@@ -37,6 +37,21 @@ def choose(impl: str | None = None) -> str:
     return impl
 
 
+def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
+    """(driver, why not Pallas): the one place a command's driver is decided. `choose(asked)`,
+    except that Pallas runs the analytic plant only and differentiates in reverse mode only
+    (`needs`: another thing it cannot run). Where Pallas cannot, "auto" takes XLA and says why;
+    an explicit "pallas" is refused."""
+    impl = choose(asked)
+    why = (f"the {backend} backend" if backend != "analytic" else needs
+           or (f"{grad}-mode gradients (the Pallas VJP is reverse mode)" if grad != "reverse" else ""))
+    if impl == "pallas" and why:
+        if asked == "pallas":
+            raise ConfigError([("--impl", "--impl", f"the Pallas driver cannot run {why}; use --impl xla or auto")])
+        return "xla", why
+    return impl, ""
+
+
 def default_batch() -> int:
     """Samples per launch that keep the device busy: 65,536 on a GPU, 1,024 elsewhere."""
     return 65536 if jax.default_backend() == "gpu" else 1024
@@ -44,25 +59,17 @@ def default_batch() -> int:
 
 # -- XLA ----------------------------------------------------------------------------------------
 
-def _hold_of(cfg, n_steps: int, checkpoint: bool) -> int:
-    """Steps per unit of the loop: a noise hold, or without noise the whole run (10 when checkpointed)."""
-    return cfg.noise_hold if cfg.noise else (min(10, n_steps) if checkpoint else n_steps)
-
-
 def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 0, checkpoint: bool = False,
-        segment: int | None = None, window: int | None = None, unroll: int = 1):
+        window: int | None = None, unroll: int = 1):
     """`n_steps` guarded steps of one sample (tuple form) from `carry` = (state, `loss.Acc`).
 
     The noise is drawn once per hold from the sample's key, exactly as `noise.sample`. With
-    `checkpoint`, reverse mode keeps each step's carry and recomputes the step (one level of
-    remat: XLA compiles it in seconds, where nested remat takes minutes on a CPU); with
-    `segment` too, it keeps one carry per hold and per segment of `segment` steps (rounded to
-    whole holds) instead, for horizons whose per-step carries would not fit; with `window`,
-    the gradient is stopped at the first hold start of every `window` steps (truncated
-    backpropagation through time).
+    `checkpoint`, reverse mode keeps each step's carry (a few dozen scalars a sample) and
+    recomputes the step: one level of remat, which XLA compiles in seconds where nested remat
+    takes minutes on a CPU. With `window`, the gradient is stopped at the first hold start of
+    every `window` steps (truncated backpropagation through time).
     """
-    hold = _hold_of(cfg, n_steps, checkpoint)
-    dtype = carry[1].force_sq.dtype
+    hold = cfg.noise_hold if cfg.noise else n_steps
 
     def steps(c, idx, length):
         held = rollout.hold_noise(cfg, p, key, idx, dtype)
@@ -70,31 +77,14 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
             cut = (idx * hold) % window < hold
             c = (jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c[0]), c[1])
         body = lambda c: loss.guarded_step(cfg, plant, p, gains, weights, held, c, skip)
-        if checkpoint and not segment:  # keep each step's carry (a few dozen scalars a sample), recompute the rest
+        if checkpoint:
             body = jax.checkpoint(body, prevent_cse=False)
         return jax.lax.scan(lambda c, _: (body(c), None), c, None, length=length, unroll=unroll)[0]
 
+    dtype = carry[1].force_sq.dtype
     full, rem = divmod(n_steps, hold)
-    if not checkpoint or not segment:  # one loop over the whole holds, then the short one (static: reverse mode)
-        carry = jax.lax.scan(lambda c, idx: (steps(c, idx, hold), None), carry, jnp.arange(full))[0] if full else carry
-        return steps(carry, full, rem) if rem else carry
-    one_hold = jax.checkpoint(lambda c, idx: (steps(c, idx, hold), None), prevent_cse=False)
-    if segment <= hold:
-        carry = jax.lax.scan(one_hold, carry, jnp.arange(full))[0]
-    else:
-        seg = min(full, max(1, round(segment / hold)))
-        outer, tail = divmod(full, seg)
-
-        @functools.partial(jax.checkpoint, prevent_cse=False)
-        def segment_(c, first):
-            return jax.lax.scan(one_hold, c, first + jnp.arange(seg))[0], None
-
-        carry = jax.lax.scan(segment_, carry, jnp.arange(outer) * seg)[0]
-        if tail:
-            carry = jax.lax.scan(one_hold, carry, outer * seg + jnp.arange(tail))[0]
-    if rem:
-        carry = jax.checkpoint(lambda c: steps(c, full, rem), prevent_cse=False)(carry)
-    return carry
+    carry = jax.lax.scan(lambda c, idx: (steps(c, idx, hold), None), carry, jnp.arange(full))[0] if full else carry
+    return steps(carry, full, rem) if rem else carry
 
 
 def start(plant, p, dtype):
@@ -385,7 +375,7 @@ class Const(rollout.Known):
 
 
 def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, skip: int = 0, impl: str | None = None,
-            block: int = 128, unroll: int = 1, checkpoint: bool = False, segment: int | None = None,
+            block: int = 128, unroll: int = 1, checkpoint: bool = False,
             window: int | None = None) -> loss.Metrics:
     """Per-sample `loss.Metrics` (B,) of one guarded rollout each.
 
@@ -400,8 +390,8 @@ def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, 
         mode in the gains (a custom VJP: segment checkpoints; per noise hold, `jax.vjp` of one
         step at a time in a kernel, each step's state recomputed from the hold's start). On a
         CPU Pallas runs interpreted (for tests only).
-      checkpoint, window: for impl "xla", rematerialise holds and segments of holds (reverse
-        mode); stop the gradient every `window` steps.
+      checkpoint, window: for impl "xla", recompute each step in reverse mode (`run`); stop the
+        gradient every `window` steps.
     """
     impl = choose(impl)
     check(cfg, plant, impl)
@@ -409,14 +399,13 @@ def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, 
         dynamics.check_diagonal(params.arms)  # concrete here; under the jit below it could not be read
     if impl == "pallas" and (window or unroll != 1):
         raise ValueError("window and unroll are options of impl='xla'")
-    opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint,
-                segment=segment, window=window)
+    opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint, window=window)
     if isinstance(params, Const):
         return _metrics_const(cfg, plant, params, gains, keys, **opts)
     return _metrics(cfg, plant, params, gains, keys, weights, **opts)
 
 
-_STATIC = ("cfg", "n_steps", "skip", "impl", "block", "unroll", "checkpoint", "segment", "window")
+_STATIC = ("cfg", "n_steps", "skip", "impl", "block", "unroll", "checkpoint", "window")
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC + ("const",))
@@ -434,16 +423,15 @@ def _metrics(cfg, plant, params, gains, keys, weights, **opts):
 
 
 def evaluate(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip=0, impl="xla", block=128, unroll=1,
-             checkpoint=False, segment=None, window=None):
+             checkpoint=False, window=None):
     """`metrics` inside a caller's trace: `scene` = (`rollout.split` params, weights (6)) in tuple
     form, with a leading batch axis on the params' leaves if `batched`; plan (arrays) for the
     averages. Returns `loss.Metrics` (B,)."""
     return _run(cfg, plant, scene, batched, plan, gains, keys, n_steps=n_steps, skip=skip, impl=impl, block=block,
-                unroll=unroll, checkpoint=checkpoint, segment=segment, window=window)
+                unroll=unroll, checkpoint=checkpoint, window=window)
 
 
-def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, block, unroll, checkpoint, window,
-         segment=None):
+def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, block, unroll, checkpoint, window):
     dtype = rollout.float_dtype()
     b = gains.M.shape[0]
     g = tuple(la.split(x, "v") for x in gains)
@@ -456,8 +444,8 @@ def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, 
         def one(sc, gi, key):
             p, w = sc
             carry = start(plant, p, dtype)
-            return run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, checkpoint=checkpoint, segment=segment,
-                       window=window, unroll=unroll)[1]
+            return run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, checkpoint=checkpoint, window=window,
+                       unroll=unroll)[1]
 
         if batched:  # per-sample plants
             acc = jax.vmap(one, in_axes=((0, None), 0, 0))(scene, g, keys)

@@ -106,6 +106,4 @@ class Plant:
         b = grasp.accel_at(r, jnp.zeros_like(nu), nu[3:])
         h = explicit - dynamics.apply_in_frame(dm, q_i, b + grasp.twist_at(r, a_o))
         nxt = dynamics.split(dynamics.ObjectState(out.qpos[:3].astype(dtype), q2, twist))
-        err = h_arm if h_arm is not None else [(0.0,) * 6] * n
-        none = jnp.zeros((0,), dtype)
-        return dynamics.Step(out, nxt, la.split(h, "V"), err, none, none)
+        return dynamics.Step.rigid(out, nxt, la.split(h, "V"), h_arm, dtype)

@@ -240,21 +240,26 @@ def metric_stats(met: loss.Metrics) -> dict:
     return {name: describe(np.asarray(getattr(met, name))[ok]) for name in study.METRICS}
 
 
-def spearman(x, y) -> float:
-    """Spearman rank correlation of two vectors (NaN if either is constant)."""
+def spearman(x, y) -> np.ndarray:
+    """Spearman rank correlations (cx, cy) of each column of x (n, cx) with each of y (n, cy):
+    Pearson correlation of average ranks (NaN where a column is constant or n < 3)."""
     from scipy import stats
 
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return math.nan
-    return float(stats.spearmanr(x, y).statistic)
+    x, y = (np.asarray(a, np.float64).reshape(len(a), -1) for a in (x, y))
+    if len(x) < 3:
+        return np.full((x.shape[1], y.shape[1]), np.nan)
+    rx, ry = (stats.rankdata(a, axis=0) for a in (x, y))
+    rx, ry = rx - rx.mean(0), ry - ry.mean(0)
+    den = np.sqrt(np.outer((rx * rx).sum(0), (ry * ry).sum(0)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, rx.T @ ry / np.where(den > 0, den, 1.0), np.nan)
 
 
 def sensitivity(table: np.ndarray, names: list[str], met: loss.Metrics) -> dict:
     """{metric: {column: Spearman rho}} of each drawn column against each metric (samples that did not diverge)."""
     ok = ~np.asarray(met.diverged, bool)
-    return {m: {c: spearman(table[ok, j], np.asarray(getattr(met, m))[ok]) for j, c in enumerate(names)}
-            for m in study.METRICS}
+    rho = spearman(table[ok], np.stack([np.asarray(getattr(met, m))[ok] for m in study.METRICS], 1))
+    return {m: {c: float(rho[j, i]) for j, c in enumerate(names)} for i, m in enumerate(study.METRICS)}
 
 
 def paired(a: loss.Metrics, b: loss.Metrics, limits: dict) -> dict:
@@ -313,19 +318,19 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list) -> S
     return Study(by, per, table, names, summary)
 
 
-def samples_table(res: Study) -> tuple[list, list]:
-    """CSV header and rows of a study: index, drawn values, each gain set's metrics (flags as 0/1)."""
+def samples_table(res: Study) -> tuple[list, np.ndarray, list[int]]:
+    """CSV header, table and whole-number columns (`files.save_csv`) of a study: index, drawn
+    values, each gain set's metrics (flags as 0/1)."""
     labels = list(res.by)
     suffix = (lambda l: "") if len(labels) == 1 else (lambda l: f"@{l}")
     header = ["index", *res.names, *[f"{f}{suffix(l)}" for l in labels for f in loss.Metrics._fields]]
     n = len(res.table)
-    cols = [np.arange(n)[:, None], res.table] + [
+    cols = [np.arange(n)[:, None], np.asarray(res.table, np.float64).reshape(n, -1)] + [
         np.stack([np.asarray(getattr(res.by[l], f), np.float64) for f in loss.Metrics._fields], 1) for l in labels]
     nf = len(loss.Metrics._fields)
     flag_at = [loss.Metrics._fields.index(f) for f in ("diverged", "nonfinite")]
-    int_cols = {0} | {len(res.names) + 1 + j * nf + k for j in range(len(labels)) for k in flag_at}
-    rows = ([int(x) if i in int_cols else repr(float(x)) for i, x in enumerate(r)] for r in np.concatenate(cols, 1))
-    return header, rows
+    ints = [0] + [len(res.names) + 1 + j * nf + k for j in range(len(labels)) for k in flag_at]
+    return header, np.concatenate(cols, 1), ints
 
 
 def worst(res: Study, k: int) -> list[int]:

@@ -308,17 +308,6 @@ def cast(tree, dtype=None):
     return jax.tree.map(one, tree)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "n_steps", "log_every"))
-def _run(cfg, plant, params, gains, key, state, n_steps, log_every):
-    g = tuple(la.split(x, "v") for x in gains)
-    return run(cfg, plant, split(params), g, key, state, n_steps, log_every)
-
-
-@jax.jit
-def _init(plant, params):
-    return init(plant, split(params), params.gravity.dtype)
-
-
 class Known:
     """A scenario's parameters compiled in as constants: NumPy floats in the tuple form of
     `split`, hashable (a static argument). Products with their zeros and ones fold away while
@@ -339,20 +328,25 @@ class Known:
         return isinstance(other, Known) and self._key == other._key
 
 
+def _scene(known, params):
+    """The parameters in tuple form: `known.p` (compiled in) or, without it, the traced `params`."""
+    return known.p if known is not None else split(params)
+
+
 @functools.partial(jax.jit, static_argnames=("cfg", "known", "n_steps", "log_every"))
-def _run_known(cfg, plant, known, gains, key, state, n_steps, log_every):
+def _run(cfg, plant, known, params, gains, key, state, n_steps, log_every):
     g = tuple(la.split(x, "v") for x in gains)
-    return run(cfg, plant, known.p, g, key, state, n_steps, log_every)
+    return run(cfg, plant, _scene(known, params), g, key, state, n_steps, log_every)
 
 
 @functools.partial(jax.jit, static_argnames=("known",))
-def _init_known(plant, known):
-    return init(plant, known.p)
+def _init(plant, known, params):
+    return init(plant, _scene(known, params), float_dtype() if known is not None else params.gravity.dtype)
 
 
 def initial_state(scenario) -> State:
     """`init` of a scenario's plant and parameters, as `simulate` starts (its dtype)."""
-    return _init_known(scenario.plant, Known(scenario.params))
+    return _init(scenario.plant, Known(scenario.params), None)
 
 
 def n_steps_of(scenario, duration=None) -> int:
@@ -372,8 +366,8 @@ def n_steps_of(scenario, duration=None) -> int:
 def row_bytes(scenario, log_every: int = 1) -> int:
     """Bytes of one logged row of `simulate` (every `Trajectory` field, in the run's dtype)."""
     params, gains = cast(scenario.params), cast(scenario.gains)
-    log = jax.eval_shape(lambda p, g: _run(scenario.config, scenario.plant, p, g, jax.random.key(0),
-                                           _init(scenario.plant, p), log_every, log_every)[1], params, gains)
+    log = jax.eval_shape(lambda p, g: _run(scenario.config, scenario.plant, None, p, g, jax.random.key(0),
+                                           _init(scenario.plant, None, p), log_every, log_every)[1], params, gains)
     return int(sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(log))) + np.dtype(float_dtype()).itemsize
 
 
@@ -420,12 +414,11 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
     key = jax.random.key(0) if key is None else jax.random.key(key) if isinstance(key, int) else key
     plant = scenario.plant
     try:  # the scene compiled in: a third of the compile time, and faster steps
-        known = Known(scenario.params)
-        state = _init_known(plant, known)
-        _step = lambda st, m: _run_known(cfg, plant, known, gains, key, st, m, log_every)
+        known, traced = Known(scenario.params), None
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        state = _init(plant, params)
-        _step = lambda st, m: _run(cfg, plant, params, gains, key, st, m, log_every)
+        known, traced = None, params
+    state = _init(plant, known, traced)
+    _step = lambda st, m: _run(cfg, plant, known, traced, gains, key, st, m, log_every)
     if progress is None and on_chunk is None and resume is None:
         _, log = _step(state, n)
     else:

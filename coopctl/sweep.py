@@ -186,17 +186,17 @@ def rows(m: loss.Metrics, alpha: float = 0.1) -> list[Row]:
     return [Row(*r) for r in zip(*cols)]
 
 
-def table(gain_sets: np.ndarray, stats: list[Row], stable=None) -> tuple[list[str], list[list]]:
-    """CSV header and rows: index, the 18 gains, the statistics, and (given `hic.Stability` of the
-    gain sets) the `hurwitz` and `discrete_stable` flags (1 or 0)."""
+def table(gain_sets: np.ndarray, stats: list[Row], stable=None) -> tuple[list[str], np.ndarray, list[int]]:
+    """CSV header, table and whole-number columns (`files.save_csv`): index, the 18 gains, the
+    statistics, and (given `hic.Stability` of the gain sets) the `hurwitz` and `discrete_stable` flags (1 or 0)."""
     header = ["index", *[n.replace(".", "_") for n in NAMES], *Row._fields]
-    g = np.asarray(gain_sets).reshape(len(gain_sets), -1).tolist()
-    body = [[i, *gi, *r] for i, (gi, r) in enumerate(zip(g, stats))]
+    cols = [np.arange(len(gain_sets))[:, None], np.asarray(gain_sets, np.float64).reshape(len(gain_sets), -1),
+            np.asarray(stats, np.float64).reshape(len(gain_sets), len(Row._fields))]
     if stable is not None:
         header += ["hurwitz", "discrete_stable"]
-        flags = np.stack([np.asarray(stable.hurwitz), np.asarray(stable.discrete)], -1).astype(int).tolist()
-        body = [row + f for row, f in zip(body, flags)]
-    return header, body
+        cols.append(np.stack([np.asarray(stable.hurwitz), np.asarray(stable.discrete)], -1))
+    ints = [0] + [header.index(f) for f in ("diverged", "nonfinite", "seeds", "hurwitz", "discrete_stable") if f in header]
+    return header, np.concatenate(cols, 1), ints
 
 
 def best(gain_sets: np.ndarray, stats: list[Row]) -> int | None:

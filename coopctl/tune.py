@@ -5,7 +5,8 @@ only acts on motion axes; on force axes it is held at the starting value (its gr
 zero), and on motion axes it must start positive.
 
 Gradient modes (`grad`):
-- `reverse`: reverse mode through checkpointed segments of the scan (memory ~ sqrt(T) states);
+- `reverse`: reverse mode; the XLA driver keeps each step's carry and recomputes the step
+  (memory ~ T carries of a few dozen scalars), the Pallas driver runs its custom VJP;
 - `forward`: forward-mode sensitivities, one `jvp` per parameter (memory flat in T);
 - `truncated`: reverse mode with the gradient stopped every `window` steps (biased; it keeps
   long horizons from exploding the gradient).
@@ -70,14 +71,12 @@ class Settings:
     duration: float | None = None
     alpha: float | None = None
     grad: str = "reverse"
-    segment: int | None = None  # checkpointed segment, steps, rounded to noise holds (default ~sqrt(T))
     window: int = 1000  # truncated mode: gradient stopped every `window` steps
     impl: str | None = None  # driver (`kernel.choose`); forward and truncated modes run "xla"
 
     def driver(self) -> str:
-        """The driver this gradient mode runs on: Pallas (custom VJP) only for reverse mode."""
-        impl = kernel.choose(self.impl)
-        return impl if self.grad == "reverse" else "xla"
+        """The driver this gradient mode runs on (`kernel.driver`: Pallas only for reverse mode)."""
+        return kernel.driver(self.impl, grad=self.grad)[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +93,7 @@ def objective_at(settings: Settings, scenario, keys, weights, theta: Theta):
     """(J, per-seed Metrics) at log-gains theta, on the engine (`engine.metrics`)."""
     gains = decode(theta, scenario.params.plan.selection, rollout.cast(scenario.gains))
     m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights, impl=settings.driver(),
-                       checkpoint=settings.grad != "forward", segment=settings.segment,
+                       checkpoint=settings.grad != "forward",
                        window=settings.window if settings.grad == "truncated" else None)
     return loss.reduce(m, settings.alpha), m
 
@@ -204,10 +203,12 @@ def report(scenario, settings: dict, theta0: Theta, theta: Theta, keys, fresh, w
     return rep, start, tuned
 
 
-def history_table(history) -> tuple[list, list]:
-    """CSV header and rows of a tuning history: step, loss, gradient norm, the 18 gains."""
+def history_table(history) -> tuple[list, np.ndarray, list[int]]:
+    """CSV header, table and whole-number columns (`files.save_csv`) of a tuning history: step,
+    loss, gradient norm, the 18 gains."""
     header = ["step", "loss", "grad_norm", *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]]
-    return header, [[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history]
+    body = np.asarray([[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history], np.float64)
+    return header, body.reshape(len(history), len(header)), [0]
 
 
 RECIPE = {  # field: (default, check)
@@ -220,7 +221,6 @@ RECIPE = {  # field: (default, check)
     "clip": (1.0, "pos"),
     "grad": ("reverse", loss.GRAD_MODES),
     "window": (1000, "count"),
-    "segment": (0, "nonneg_int"),
     "seed": (0, "nonneg_int"),
     "alpha": (0.0, "unit"),
     "w_motion": (loss.W_MOTION, "weights"),
@@ -239,6 +239,9 @@ def check_recipe(values: dict, where: str) -> dict:
     pb = Problems(where)
     out = {}
     for key, v in values.items():
+        if key == "segment":
+            pb.add("tune.segment", "removed: reverse mode keeps each step's carry (one level of remat); delete the field")
+            continue
         if key not in RECIPE:
             pb.add(f"tune.{key}", f"unknown field; expected one of {sorted(RECIPE)}")
             continue

@@ -1,7 +1,6 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from coopctl import allocation, dynamics, grasp, quat
 

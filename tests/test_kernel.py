@@ -115,8 +115,7 @@ def test_unsupported_configurations_are_refused(scenario):
 
 def test_checkpointed_gradient_matches_finite_differences(scenario):
     """Reverse mode through the XLA driver with per-step remat (what `tune` runs) against central
-    differences (float64; a horizon ending inside a hold). The hold/segment remat of `segment`
-    is left out: its CPU compile takes minutes."""
+    differences (float64; a horizon ending inside a hold)."""
     with jax.enable_x64(True):
         params = rollout.cast(scenario.params)
         w = loss.default_weights(scenario)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import coopctl
-from coopctl import loss, scenario as scn, tune
+from coopctl import scenario as scn, tune
 from coopctl.errors import ConfigError
 from conftest import scenario_file
 

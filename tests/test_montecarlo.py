@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from coopctl import hic, montecarlo as mc, quat, rollout, study
+from coopctl import montecarlo as mc, quat, rollout, study
 from coopctl.cli import main
 from coopctl.errors import ConfigError
 
@@ -366,6 +366,21 @@ def test_student_t_quantile_series_matches_scipy():
 
     for df in (1, 5, 29, 30, 45, 200, 9999):
         assert abs(mc.t975(df) - stats.t.ppf(0.975, df)) < 1e-8
+
+
+def test_spearman_matrix_matches_scipy_pairwise():
+    """One rank pass for every (column, metric) pair gives scipy's pairwise rho, ties and constant columns included."""
+    from scipy import stats
+
+    r = np.random.default_rng(0)
+    x = r.normal(size=(300, 4))
+    x[:, 2], x[:, 3] = 1.0, np.round(x[:, 3])
+    y = np.stack([x[:, 0] + r.normal(size=300), r.integers(0, 3, 300)], 1)
+    got = mc.spearman(x, y)
+    assert np.isnan(got[2]).all()
+    for i in (0, 1, 3):
+        for j in range(2):
+            assert abs(got[i, j] - stats.spearmanr(x[:, i], y[:, j]).statistic) < 1e-12
 
 
 def test_pallas_driver_runs_per_sample_plants(scenario):

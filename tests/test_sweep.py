@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 import coopctl
-from coopctl import gainfile, hic, loss, quat, sweep
+from coopctl import gainfile, hic, quat, sweep
 from coopctl.cli import main
 
 

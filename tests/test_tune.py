@@ -8,6 +8,7 @@ import pytest
 import coopctl
 from coopctl import engine, loss, rollout, runs, tune
 from coopctl import linalg as la
+from coopctl.errors import ConfigError
 
 DUR = 0.3  # 300 steps, noise on: long enough that every gain matters
 
@@ -129,3 +130,9 @@ def test_divergence_cause_is_recorded(scenario):
     assert not bool(c.diverged) and not bool(c.nonfinite)
     _, a2 = step((far, a))  # the cause is the first one: a sample stays non-finite
     assert bool(a2.nonfinite)
+
+
+def test_recipe_segment_field_is_refused_by_name():
+    """The two-level remat is gone: a recipe that still sets `segment` is told so, not silently ignored."""
+    with pytest.raises(ConfigError, match="tune.segment.*removed"):
+        tune.check_recipe({"segment": 100}, "recipe.toml")
