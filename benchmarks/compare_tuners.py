@@ -1,29 +1,33 @@
-"""Gradient tuning against random search and CMA-ES at an equal budget of rollouts.
+"""The tuners of `coopctl tune` against each other, each run to the end of its budget on the
+same objective, bounds, stability margin, training seeds and device.
 
-    pip install '.[bench]'
     python benchmarks/compare_tuners.py [--scenario peel_off_short] [--duration 5] [--seeds 4]
-                                        [--budget 40] [--eval-seeds 16] [--out FILE.json]
+        [--eval-seeds 16] [--runs adam:100,cma:400,hybrid:100] [--starts 1] [--popsize 12]
+        [--tag cpu] [--out-dir benchmarks/results] [--figures docs/figures]
 
-Every method starts from (or around) the scenario's gains, searches the same log-gain space
-(M_t, D_t on every axis, K_t on motion axes: 16 parameters), sees the same training seeds, and
-may spend `budget x seeds` rollouts: `budget` Adam steps (one gradient over the seeds each),
-`budget` random gain sets (log-uniform in [x/3, 3x]), or `budget` CMA-ES candidates. A
-gradient costs more than a forward rollout, so wall time is reported beside the budget. Each
-method's final gains are then scored on fresh seeds none of them saw.
+`--runs` lists method:iterations (Adam steps or CMA-ES generations); `cma` with popsize 12
+and sigma 0.3 is stock pycma (400 generations x 12 x 4 seeds = 19,200 rollouts; it passes
+4,800 at generation 100). For each run it records the best training J so far against
+rollouts and wall time (compile included: `tune.run` starts its clock before the first
+call), then scores each best-so-far point on fresh seeds none of the tuners saw (one batch,
+not counted). It writes `tuners_{tag}.json`, the figures `tuners_{tag}_rollouts.png` and
+`tuners_{tag}_seconds.png`, and prints the rollouts and seconds each run took to reach
+given fresh-seed objectives.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import time
+from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import coopctl
-from coopctl import engine, hic, loss, rollout, sweep, tune
+from coopctl import tune
+
+TARGETS = (10.0, 5.0, 4.0, 3.5, 3.0, 2.8, 2.66)
 
 
 def main():
@@ -31,84 +35,87 @@ def main():
     ap.add_argument("--scenario", default="peel_off_short")
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--seeds", type=int, default=4)
-    ap.add_argument("--budget", type=int, default=40)
     ap.add_argument("--eval-seeds", type=int, default=16)
-    ap.add_argument("--popsize", type=int, default=8)
-    ap.add_argument("--out")
+    ap.add_argument("--runs", default="adam:100,cma:400,hybrid:100")
+    ap.add_argument("--starts", type=int, default=1)
+    ap.add_argument("--popsize", type=int, default=12)
+    ap.add_argument("--lr", type=float, default=tune.Options().lr)
+    ap.add_argument("--impl", default=None)
+    ap.add_argument("--tag", default="cpu")
+    ap.add_argument("--out-dir", default="benchmarks/results")
+    ap.add_argument("--figures", default="docs/figures")
     a = ap.parse_args()
-    import cma
 
     sc = coopctl.load_scenario(a.scenario)
     sel = sc.params.plan.selection
     key = jax.random.key(0)
     keys = jax.random.split(key, a.seeds)
-    fresh = jax.random.split(jax.random.fold_in(key, 99), a.eval_seeds)
-    g0 = rollout.cast(sc.gains)
-    theta0 = tune.encode(g0, sel)
-    flat0, unravel = jax.flatten_util.ravel_pytree(theta0)
-    active = np.concatenate([np.ones(12, bool), np.asarray(sel) > 0.5])
-
-    def gains_of(x):
-        full = np.asarray(flat0).copy()
-        full[active] = x
-        return jax.tree.map(np.asarray, tune.decode(unravel(jnp.asarray(full)), sel, g0))
-
-    def score(g_batch, ks):
-        """Objective (B,) of a batch of gains (B, 3, 6) over seeds ks."""
-        g = hic.Gains(*np.moveaxis(np.asarray(g_batch), 1, 0))
-        return np.asarray(engine.objective(sc, g, ks, duration=a.duration))
-
-    stack = lambda gs: np.stack([np.stack(g) for g in gs])
-    j0_train = float(score(stack([g0]), keys)[0])
-    j0_fresh = float(score(stack([g0]), fresh)[0])
-    results = {}
-
-    # Gradient: Adam on log-gains, `budget` steps.
-    t0 = time.perf_counter()
-    pb = tune.Problem(sc, keys, settings=tune.Settings(duration=a.duration))
-    theta, _, hist = tune.run(pb, theta0, a.budget, tune.optimizer(0.05, 1.0))
-    g_grad = jax.tree.map(np.asarray, tune.decode(theta, sel, g0))
-    results["gradient (Adam)"] = dict(gains=g_grad, wall=time.perf_counter() - t0, rollouts=a.budget * a.seeds)
-
-    # Random search: `budget` log-uniform gain sets in [x/3, 3x], all at once.
-    t0 = time.perf_counter()
-    rs = sweep.default_ranges(sc.gains, sel)
-    cand = sweep.design(sc.gains, rs, "random", a.budget, seed=1)
-    j = score(cand, keys)
-    best = int(np.nanargmin(j))
-    results["random search"] = dict(gains=hic.Gains(*cand[best]), wall=time.perf_counter() - t0,
-                                    rollouts=a.budget * a.seeds)
-
-    # CMA-ES on the active log-gains, sigma 0.3 (a factor of about 1.35).
-    t0 = time.perf_counter()
-    es = cma.CMAEvolutionStrategy(np.asarray(flat0)[active], 0.3, {"popsize": a.popsize, "seed": 1, "verbose": -9})
-    used, best_x, best_j = 0, np.asarray(flat0)[active], np.inf
-    while used < a.budget:
-        xs = es.ask()[: a.budget - used]
-        js = score(stack([gains_of(x) for x in xs]), keys)
-        js = np.where(np.isfinite(js), js, 1e9)
-        if len(xs) == a.popsize:
-            es.tell(xs, js.tolist())
-        i = int(np.argmin(js))
-        if js[i] < best_j:
-            best_j, best_x = js[i], xs[i]
-        used += len(xs)
-    results["CMA-ES"] = dict(gains=gains_of(best_x), wall=time.perf_counter() - t0, rollouts=used * a.seeds)
-
+    fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), a.eval_seeds)
+    x0 = tune.flat(tune.encode(sc.gains, sel))
+    b = tune.bounds(x0, sel, sc.config.dt)
+    st = tune.Settings(duration=a.duration, impl=a.impl)
+    train = tune.Problem(sc, keys, 1e3, st)
+    score = tune.value_function(tune.Problem(sc, fresh, 1e3, st))
+    j0_train, j0_fresh = (float(tune.value_function(p)(tune.unflat(x0))) for p in (train, tune.Problem(sc, fresh, 1e3, st)))
+    print(f"{a.scenario}, {a.duration:g} s, {a.seeds} training seeds, {a.eval_seeds} fresh seeds, "
+          f"{jax.devices()[0].device_kind}; start: train {j0_train:.3f}, fresh {j0_fresh:.3f}", flush=True)
     rows = []
-    print(f"{a.scenario}, {a.duration:g} s, {a.seeds} training seeds, budget {a.budget} x {a.seeds} rollouts, "
-          f"{a.eval_seeds} fresh seeds; start: train {j0_train:.3f}, fresh {j0_fresh:.3f}")
-    print(f"{'method':<18} {'rollouts':>8} {'wall s':>8} {'J train':>9} {'J fresh':>9} {'fresh vs start':>15}")
-    for name, r in results.items():
-        jt = float(score(stack([r["gains"]]), keys)[0])
-        jf = float(score(stack([r["gains"]]), fresh)[0])
-        rows.append(dict(method=name, rollouts=r["rollouts"], wall_s=r["wall"], train=jt, fresh=jf,
-                         gains={k: np.asarray(v).tolist() for k, v in hic.Gains(*r["gains"])._asdict().items()}))
-        print(f"{name:<18} {r['rollouts']:>8} {r['wall']:>8.1f} {jt:>9.3f} {jf:>9.3f} {100 * (jf - j0_fresh) / j0_fresh:>+14.1f}%")
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(dict(args=vars(a), start_train=j0_train, start_fresh=j0_fresh, rows=rows,
-                           device=jax.devices()[0].device_kind), f, indent=2)
+    for spec in a.runs.split(","):
+        method, steps = spec.split(":")
+        opt = tune.Options(method=method, steps=int(steps), starts=a.starts, popsize=a.popsize, lr=a.lr)
+        res = tune.run(train, b, x0, opt)
+        h = res.history
+        x = np.log(np.stack([np.stack(r.gains).reshape(-1) for r in h]))
+        uniq, inv = np.unique(x, axis=0, return_inverse=True)
+        jf = np.asarray(score(tune.unflat(uniq)), float)[inv.reshape(-1)]
+        name = f"{method} ({opt.starts} start{'s' * (opt.starts > 1)})" if method == "adam" else \
+            f"{method} (popsize {opt.popsize})" if method == "cma" else f"hybrid (popsize {opt.popsize}, {opt.starts} start)"
+        row = dict(method=method, name=name, steps=int(steps), rollouts=[r.rollouts for r in h],
+                   seconds=[r.seconds for r in h], train=[r.loss for r in h], fresh=jf.tolist(),
+                   rejected=res.rejected, final_train=h[-1].loss, final_fresh=float(jf[-1]),
+                   total_rollouts=res.rollouts, total_seconds=res.seconds,
+                   margins=tune.margins(x[-1], sc.config.dt))
+        rows.append(row)
+        print(f"{name:<28} {res.rollouts:>7,} rollouts {res.seconds:>7.1f} s  train {h[-1].loss:.3f}  "
+              f"fresh {jf[-1]:.3f}  rejected {res.rejected}", flush=True)
+    print("\nrollouts / seconds to reach a fresh-seed J (best-so-far point):")
+    print(f"{'run':<28}" + "".join(f"{t:>16g}" for t in TARGETS))
+    for r in rows:
+        cells = []
+        for t in TARGETS:
+            i = next((i for i, v in enumerate(r["fresh"]) if v <= t), None)
+            cells.append("-" if i is None else f"{r['rollouts'][i]:,} / {r['seconds'][i]:.0f}s")
+            r.setdefault("reach", {})[str(t)] = None if i is None else dict(rollouts=r["rollouts"][i], seconds=r["seconds"][i])
+        print(f"{r['name']:<28}" + "".join(f"{c:>16}" for c in cells))
+    out = Path(a.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"tuners_{a.tag}.json", "w") as f:
+        json.dump(dict(args=vars(a), device=jax.devices()[0].device_kind, start_train=j0_train,
+                       start_fresh=j0_fresh, rows=rows), f, indent=1)
+    _figures(rows, j0_fresh, Path(a.figures), a.tag, f"{a.scenario}, {a.duration:g} s, {a.seeds} seeds, "
+             f"{jax.devices()[0].device_kind}")
+
+
+def _figures(rows, j0, folder, tag, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for what in ("rollouts", "seconds"):
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        for r in rows:
+            line, = ax.plot(r[what], r["train"], lw=1, ls="--", alpha=0.7)
+            ax.plot(r[what], r["fresh"], lw=1.6, color=line.get_color(), label=r["name"])
+        ax.axhline(j0, color="grey", lw=0.8, ls=":", label="start (fresh)")
+        ax.set(xscale="log", yscale="log", xlabel=what + (" (compile included)" if what == "seconds" else ""),
+               ylabel="best-so-far J (solid: fresh seeds, dashed: training)", title=title)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(folder / f"tuners_{tag}_{what}.png", dpi=110)
+        plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -453,111 +453,186 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 @click.argument("scenario", required=False)
 @click.option("--recipe", type=click.Path(dir_okay=False), help="Tuning recipe TOML ([tune] table); options override it.")
 @click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Starting gains TOML (default: the scenario's).")
-@click.option("--steps", type=click.IntRange(min=1), help="Optimiser steps [100].")
-@click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam step on log-gains [0.05].")
+@click.option("--method", type=click.Choice(["auto", "adam", "cma", "hybrid"]),
+              help="Search: gradient steps, CMA-ES, or both [auto: adam on a CPU, cma on a GPU].")
+@click.option("--starts", type=_INT32(0), help="Gradient starts in one batch [0: 64 on a GPU, 1 on a CPU].")
+@click.option("--steps", type=click.IntRange(min=1), help="Iterations (Adam steps or CMA-ES generations) [100].")
+@click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam's first step on log-gains [0.1].")
 @click.option("--clip", type=_Finite(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
+@click.option("--popsize", type=_INT32(2), help="CMA-ES population [48 on a GPU, 12 on a CPU].")
+@click.option("--seconds", type=_Finite(min=0), help="Stop the search after this many seconds (0: no limit) [0].")
+@click.option("--box", type=_Finite(min=1), help="Each gain stays within this factor of its start [100].")
+@click.option("--margin", type=_Finite(min=0, min_open=True), help="Keep dt D/M and dt^2 K/M at most this [1].")
 @click.option("--seeds", type=_INT32(1), help="Training seeds [16].")
-@click.option("--eval-seeds", type=_INT32(1), help="Fresh seeds for the final check [64].")
+@click.option("--eval-seeds", type=_INT32(1), help="Fresh seeds for choosing a start and for the final check [64].")
+@click.option("--robustness", help="Study whose failure rates the report gives for the start and tuned gains, or 'none' "
+                                   "[peel_off_robustness].")
+@click.option("--robust-samples", type=_INT32(0), help="Its samples [0: 10,000 on a GPU, 1,000 on a CPU].")
 @click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds [20].")
 @click.option("--grad", type=click.Choice(["reverse", "forward", "truncated"]), help="Gradient mode [reverse].")
 @click.option("--window", type=click.IntRange(min=1), help="Truncated mode: steps between gradient stops [1000].")
 @click.option("--alpha", type=_Finite(min=0, max=1, max_open=True), help="CVaR level (0: the mean) [0].")
 @click.option("--w-motion", type=_Finite(min=0), help="Motion-error weight, N/m [1000].")
-@click.option("--seed", type=_INT32(0), help="Seed of the training seeds [0].")
-@click.option("--checkpoint-every", type=click.IntRange(min=1), help="Steps between checkpoints [5].")
+@click.option("--seed", type=_INT32(0), help="Seed of the training seeds, the starts and CMA-ES [0].")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), help="Iterations between checkpoints [5].")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/tune].")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in --out.")
 @_guard
-def tune(scenario, recipe, init_file, steps, lr, clip, seeds, eval_seeds, duration, grad, window, alpha,
-         w_motion, seed, checkpoint_every, out, resume):
-    """Tune M_t, D_t, K_t by gradient descent (optax Adam) on the force-tracking objective."""
+def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, seconds, box, margin, seeds, eval_seeds, robustness,
+         robust_samples, duration, grad, window, alpha, w_motion, seed, checkpoint_every, out, resume):
+    """Tune M_t, D_t, K_t on the force-tracking objective: multi-start Adam with step control
+    (optax), CMA-ES (pycma), or a hybrid, inside a box and a discrete-stability margin."""
     import jax
     import numpy as np
 
-    from coopctl import gainfile, plots as figs, rollout, runs, tune as tn
+    from coopctl import gainfile, kernel, plots as figs, rollout, runs, tune as tn
 
     opts = tn.recipe_defaults()
     if recipe:
         opts.update(tn.load_recipe(recipe))
-    given = dict(scenario=scenario, steps=steps, lr=lr, clip=clip, seeds=seeds, eval_seeds=eval_seeds,
-                 duration=duration, grad=grad, window=window, alpha=alpha, w_motion=w_motion, seed=seed,
-                 checkpoint_every=checkpoint_every)
+    given = dict(scenario=scenario, method=method, starts=starts, steps=steps, lr=lr, clip=clip, popsize=popsize,
+                 seconds=seconds, box=box,
+                 margin=margin, seeds=seeds, eval_seeds=eval_seeds, robustness=robustness, robust_samples=robust_samples,
+                 duration=duration, grad=grad, window=window, alpha=alpha,
+                 w_motion=w_motion, seed=seed, checkpoint_every=checkpoint_every)
     opts.update({k: v for k, v in given.items() if v is not None})
+    gpu = kernel.default_batch() > 1024
+    if opts["method"] == "auto":  # what won benchmarks/compare_tuners.py on each device (README)
+        opts["method"] = "cma" if gpu else "adam"
+    if not opts["starts"]:
+        opts["starts"] = 64 if gpu else 1
+    if not opts["popsize"]:
+        opts["popsize"] = 48 if gpu else 12
+    if opts["method"] == "hybrid" and not opts["cma_steps"]:
+        opts["cma_steps"] = max(1, opts["steps"] // 2)  # recorded: a resume with more steps keeps the split
+    if opts["method"] == "cma":
+        opts["starts"] = 1
+    if not opts["robust_samples"]:
+        opts["robust_samples"] = 10_000 if kernel.default_batch() > 1024 else 1_000
+    if opts["robustness"] != "none":
+        from coopctl import study
+
+        opts["robustness"] = str(study.resolve(opts["robustness"]))  # before any work: a bad name fails now
     sc = _load(opts["scenario"])
     start_gains = gainfile.load_gains(init_file) if init_file else sc.gains
     sel = sc.params.plan.selection
     tn.check_start(start_gains, sel, init_file or sc.source)
+    x0 = tn.flat(tn.encode(start_gains, sel))
+    b = tn.bounds(x0, sel, sc.config.dt, opts["box"], opts["margin"])
+    if not np.allclose(tn.project(b, x0), x0):
+        err.print(f"[yellow]the start is outside the margin (dt D/M, dt^2 K/M <= {opts['margin']:g}): "
+                  f"{tn.margins(x0, sc.config.dt)}; it starts from its projection[/]")
     n = rollout.n_steps_of(sc, opts["duration"])
     out = Path(out or Path("runs") / sc.name / "tune")
-    free = ("steps", "eval_seeds", "checkpoint_every")  # may change between a run and its resume
-    total = opts["steps"]
-    runs.check_work(_limits(), "tune", sample_steps=(3 * total + 4) * opts["seeds"] * n + 4 * opts["eval_seeds"] * n,
-                    memory=opts["seeds"] * n * 400 + (opts["seeds"] + opts["eval_seeds"]) * 20_000 + 2e8,
+    free = ("steps", "seconds", "eval_seeds", "checkpoint_every", "robustness", "robust_samples")  # may change on a resume
+    total, k = opts["steps"], opts["starts"]
+    per_iter = max(k, opts["popsize"] if opts["method"] != "adam" else 0)
+    runs.check_work(_limits(), "tune", sample_steps=(3 * total + 4) * per_iter * opts["seeds"] * n
+                    + (k + 8) * opts["eval_seeds"] * n,
+                    memory=per_iter * opts["seeds"] * n * 400 + (k * opts["seeds"] + opts["eval_seeds"]) * 20_000 + 2e8,
                     disk=1e6)
     key = jax.random.key(opts["seed"])
     keys = jax.random.split(key, opts["seeds"])
     fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), opts["eval_seeds"])
+    held = jax.random.split(jax.random.fold_in(key, 2_000_003), opts["eval_seeds"])  # for choosing among starts
     weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
     settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
                            window=opts["window"], impl=_impl(sc, grad=opts["grad"]))
     opts["impl"] = settings.driver()
     problem = tn.Problem(sc, keys, weights, settings)
-    theta0 = tn.encode(rollout.cast(start_gains), sel)
-    opt = tn.optimizer(opts["lr"], opts["clip"])
+    search = tn.Options(**{f: opts[f] for f in tn.Options._fields if f in opts})
     inputs = runs.scenario_files(sc) | {"init": init_file, "recipe": recipe}
     ident = runs.identity("tune", inputs=inputs, arrays={"start_gains": list(start_gains)},
                           settings={k: v for k, v in opts.items() if k not in (*free, "scenario")}  # its files are hashed
                           | {"backend": sc.config.backend})
     targets = ["gains.toml", "history.csv", "report.json", *figs.TUNING_FIGURES]
     with runs.folder_run(out, "tune", ident, inputs, resume=resume, targets=targets) as run:
-        theta, opt_state, history, start = theta0, None, [], 0
+        saved = None
         if resume:
-            z = run.load("checkpoint")
-            if z is None:
+            saved = run.load("checkpoint")
+            if saved is None:
                 what = f"{run.state / 'checkpoint.npz'} is damaged" if run.damaged else "no checkpoint was saved"
                 raise ConfigError([(str(out), "--resume", f"{what}; run without --resume to start afresh")])
-            start, theta, opt_state, history = tn.from_checkpoint(z, theta0, opt)
-            if start > total:
-                raise ConfigError([(str(out), "--steps", f"the saved run is at step {start}; expected --steps >= {start} "
-                                                         "to resume it (or run without --resume)")])
-            err.print(f"resuming at step {start} of {total}")
+            saved = dict(saved)
+            if int(saved["step"]) > total:
+                raise ConfigError([(str(out), "--steps", f"the saved run is at step {int(saved['step'])}; expected "
+                                                         f"--steps >= {int(saved['step'])} to resume it (or run without --resume)")])
+            err.print(f"resuming at step {int(saved['step'])} of {total}")
         every = opts["checkpoint_every"]
+        what = {"adam": f"{k} start(s)", "cma": f"population {opts['popsize']}",
+                "hybrid": f"population {opts['popsize']}, then {k} start(s)"}[opts["method"]]
         with _progress() as bar:
-            task = bar.add_task(f"tune ({opts['grad']})", total=total, completed=start, info="compiling")
+            task = bar.add_task(f"tune ({opts['method']}, {what})", total=total, completed=saved and int(saved["step"]) or 0,
+                                info="compiling")
 
-            def report(rec, th, st):
-                history.append(rec)
-                bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  |g| = {rec.grad_norm:.3g}")
+            def report(rec, arrays):
+                bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  {rec.rollouts:,} rollouts"
+                                                              + (f"  {rec.rejected} rejected" if rec.rejected else ""))
                 if (rec.step + 1) % every == 0 or rec.step + 1 == total:
-                    run.save("checkpoint", tn.checkpoint_arrays(rec.step + 1, th, st, history))
+                    run.save("checkpoint", arrays)
 
-            theta, opt_state, _ = tn.run(problem, theta, total, opt, opt_state=opt_state, start=start, callback=report)
-        _tune_finish(sc, out, opts, theta, theta0, keys, fresh, weights, history, run)
+            res = tn.run(problem, b, x0, search, saved=saved, callback=report)
+        i, j_held = (0, None) if len(res.x) == 1 else tn.select(tn.Problem(sc, held, weights, settings), res)
+        if j_held is not None:
+            err.print(f"start {i} of {len(res.x)} chosen on {len(held)} held-out seeds (J {j_held[i]:.4g}; "
+                      f"median of the starts {np.nanmedian(j_held):.4g})")
+        _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run)
 
 
-def _tune_finish(sc, out, opts, theta, theta0, keys, fresh, weights, history, run):
+def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run):
+    import numpy as np
+
     from coopctl import files, gainfile, plots as figs, rollout, tune as tn
 
-    err.print("evaluating on the training seeds and on fresh ones")
-    rep, start_g, tuned = tn.report(sc, opts, theta0, theta, keys, fresh, weights)
+    err.print("evaluating on the training seeds and on fresh ones, and at dt/2")
+    rep, start_g, tuned = tn.report(sc, opts, x0, res.x[i], keys, fresh, weights, res)
+    rep["search"] |= {"method": opts["method"], "chosen": i, "train_j": res.j.tolist(),
+                      "held_out_j": None if j_held is None else np.asarray(j_held).tolist()}
     if not all(rep["stability_after"].values()):
         err.print(f"[yellow]the tuned gains are outside the stable region: {rep['stability_after']}[/]")
+    if rep["dt_half"]["flagged"]:
+        err.print(f"[yellow]at dt/2 the tuned gains' fresh-seed J changes by {100 * rep['dt_half']['change']:+.1f}% "
+                  "(> 5%): they lean on the integrator[/]")
     gainfile.save_gains(tuned, out / "gains.toml", meta={"source": "coopctl tune", "scenario": sc.name,
                                                          "objective_train": rep["train_after"],
                                                          "objective_fresh": rep["fresh_after"]})
-    files.save_csv(out / "history.csv", *tn.history_table(history))
-    files.save_json(out / "report.json", rep | {"provenance": files.provenance(sc),
-                                                "run": {"identity": run.identity, "inputs": run.inputs}})
+    files.save_csv(out / "history.csv", *tn.history_table(res.history))
     before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
     after = rollout.simulate(sc, tuned, fresh[0], duration=opts["duration"])
-    figs.tuning_figures(history, before, after, out)
-    t = Table(title=f"tune {sc.name}: {opts['steps']} steps, {opts['seeds']} training seeds, {opts['duration']:g} s")
+    figs.tuning_figures(res.history, before, after, out)
+    t = Table(title=f"tune {sc.name} ({opts['method']}): {len(res.history)} iterations, {res.rollouts:,} rollouts in "
+                    f"{res.seconds:.1f} s, {opts['seeds']} training seeds, {opts['duration']:g} s")
     for c in ("objective J", "start", "tuned", "change"):
         t.add_column(c, justify="right")
     for name, a, b in (("training seeds", rep["train_before"], rep["train_after"]),
-                       (f"{opts['eval_seeds']} fresh seeds", rep["fresh_before"], rep["fresh_after"])):
-        t.add_row(name, f"{a:.4g}", f"{b:.4g}", f"{100 * (b - a) / a:+.1f}%")
+                       (f"{opts['eval_seeds']} fresh seeds", rep["fresh_before"], rep["fresh_after"]),
+                       ("fresh seeds at dt/2", None, rep["dt_half"]["fresh_after"])):
+        t.add_row(name, "" if a is None else f"{a:.4g}", f"{b:.4g}",
+                  f"{100 * (b - rep['fresh_after']) / rep['fresh_after']:+.1f}% vs dt" if a is None else f"{100 * (b - a) / a:+.1f}%")
     console.print(t)
+    if opts["robustness"] != "none":
+        err.print(f"Monte Carlo of both gain sets under {opts['robustness']} ({opts['robust_samples']:,} samples)")
+        rb = rep["robustness"] = tn.robustness(opts["robustness"], start_g, tuned, opts["robust_samples"])
+        t = Table(title=f"failure rates, {rb['samples']:,} samples of {Path(rb['study']).name} (95 % Wilson intervals)")
+        for c in ("failure", "start", "tuned", "only start", "only tuned"):
+            t.add_column(c, justify="right")
+        cell = lambda r: f"{100 * r['p']:.2f}% [{100 * r['ci95'][0]:.2f}, {100 * r['ci95'][1]:.2f}]"
+        for kind in rb["start"]:
+            pr = rb["paired"].get(kind, {})
+            t.add_row(kind, cell(rb["start"][kind]), cell(rb["tuned"][kind]), str(pr.get("only_a", "")), str(pr.get("only_b", "")))
+        console.print(t)
+    rep["robustness"] = rep.get("robustness")
+    torques = rep["arm_torques"] = tn.arm_torques(sc, start_g, tuned, fresh[0], opts["duration"])
+    if torques is None:
+        err.print("no articulated arms in this scene: joint torques not checked")
+    else:
+        err.print(f"articulated arms: peak joint torque / limit {torques['start']['peak_over_limit']:.2f} (start), "
+                  f"{torques['tuned']['peak_over_limit']:.2f} (tuned)")
+    files.save_json(out / "report.json", rep | {"provenance": files.provenance(sc),
+                                                "run": {"identity": run.identity, "inputs": run.inputs}})
+    mg = rep["margins_after"]
+    err.print(f"margins: dt D/M {mg['dt_D_over_M']:.3g}, dt^2 K/M {mg['dt2_K_over_M']:.3g} (limit {opts['margin']:g}); "
+              f"{res.rejected} step(s) rejected and retried smaller")
     err.print(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png in {out}/")
 
 

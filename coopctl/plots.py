@@ -175,10 +175,16 @@ def tuning_figures(history, before, after, outdir) -> list[Path]:
     """Loss curve, and force tracking in x and z before and after tuning (one fresh seed)."""
     plt = _plt()
     outdir = Path(outdir)
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    ax.plot([r.step for r in history], [r.loss for r in history], marker=".")
-    ax.set(xlabel="step", ylabel="objective J (training seeds)", title="tuning loss")
-    ax.grid(alpha=0.3)
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    j = np.asarray([r.loss for r in history], float)
+    for ax, what, label in ((axs[0], "rollouts", "rollouts"), (axs[1], "seconds", "seconds (search only)")):
+        ax.plot([getattr(r, what) for r in history], j, marker=".", ms=3)
+        ax.set(xlabel=label, title=f"best training J against {what}")
+        ax.grid(alpha=0.3, which="both")
+    if np.isfinite(j).any() and np.nanmin(j) > 0:
+        axs[0].set_yscale("log")
+    axs[0].set_ylabel("objective J (training seeds)")
+    fig.tight_layout()
     written = []
     _emit(fig, outdir / "loss.png", written)
     fig, axs = plt.subplots(2, 2, figsize=(12, 6), sharex=True)

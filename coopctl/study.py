@@ -267,6 +267,22 @@ def parse(doc: dict, n_arms: int, source: str = "study") -> Study:
     return Study(limits=lim, draws=draws, source=source, **vals)
 
 
+STUDY_DIRS = (Path(__file__).parent / "tuning", Path(__file__).parent.parent / "tuning")
+
+
+def resolve(name_or_path) -> Path:
+    """A study file: an existing path, or the name of a bundled one (`peel_off_robustness`)."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    for d in STUDY_DIRS:
+        cand = d / f"{name_or_path}.toml"
+        if cand.is_file():
+            return cand
+    known = sorted({f.stem for d in STUDY_DIRS if d.is_dir() for f in d.glob("*.toml")})
+    raise ConfigError([(str(name_or_path), "--study", f"no such file or bundled study; bundled: {known}")])
+
+
 def load(path, n_arms: int) -> Study:
     """Read and validate a study TOML file."""
     from coopctl.scenario import read_toml

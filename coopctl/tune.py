@@ -1,4 +1,5 @@
-"""Gradient-based tuning of the target impedance (M_t, D_t, K_t) with optax.
+"""Tuning the target impedance (M_t, D_t, K_t): multi-start Adam with step control (optax),
+CMA-ES (pycma) or both (`run`), inside a box and a discrete-stability margin (`Bounds`).
 
 Parameterisation: `theta = (log M_t, log D_t, log K_t)`, so every gain stays positive. K_t
 only acts on motion axes; on force axes it is held at the starting value (its gradient is
@@ -17,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
@@ -115,100 +117,442 @@ def step_function(problem: Problem):
 
 
 def _value_and_grad(grad: str, f, theta: Theta):
+    """(J, dJ/dtheta, m): theta's leaves may carry a leading axis of starts (K, 6), J then (K,);
+    the starts are independent, so the gradient of their sum is each one's own."""
+    total = lambda th: (lambda j, m: (jnp.sum(j), (j, m)))(*f(th))
     if grad == "forward":
         flat, unravel = ravel_pytree(theta)
         basis = jnp.eye(flat.size, dtype=flat.dtype)
-        jvp = lambda v: jax.jvp(lambda x: f(unravel(x)), (flat,), (v,), has_aux=True)
-        val, tangents, m = jax.vmap(jvp, out_axes=(None, 0, None))(basis)
+        jvp = lambda v: jax.jvp(lambda x: total(unravel(x)), (flat,), (v,), has_aux=True)
+        _, tangents, (val, m) = jax.vmap(jvp, out_axes=(None, 0, None))(basis)
         return val, unravel(tangents), m
-    (val, m), g = jax.value_and_grad(f, has_aux=True)(theta)
+    (_, (val, m)), g = jax.value_and_grad(total, has_aux=True)(theta)
     return val, g, m
 
 
-def optimizer(lr: float = 0.05, clip: float = 1.0) -> optax.GradientTransformation:
-    """Adam on log-gains after clipping the gradient's global norm."""
-    return optax.chain(optax.clip_by_global_norm(clip), optax.adam(lr))
+def value_function(problem: Problem):
+    """`theta -> J` (no gradient; leaves (K, 6) give J (K,)), jitted once for the problem."""
+    w = engine.weights_of(problem.scenario, problem.weights)  # (remat marks do nothing without a gradient)
+    return jax.jit(lambda th: objective_at(problem.settings, problem.scenario, problem.keys, w, th)[0])
 
+
+# -- the search space: log-gains as vectors x (..., 18) = (log M, log D, log K) -------------------
+
+def flat(theta: Theta) -> np.ndarray:
+    """Log-gains as a vector (..., 18): log M, log D, log K."""
+    return np.concatenate([np.asarray(x, np.float64) for x in theta], -1)
+
+
+def unflat(x) -> Theta:
+    """`Theta` from vectors (..., 18)."""
+    x = jnp.asarray(x, rollout.float_dtype())
+    return Theta(x[..., :6], x[..., 6:12], x[..., 12:])
+
+
+class Bounds(NamedTuple):
+    """The feasible set in log-gains: a box lo <= x <= hi (18,) and the discrete-stability
+    margin log D - log M <= log_d and log K - log M <= log_k on motion axes (dt D/M <= margin,
+    dt^2 K/M <= margin); `active` (18,) marks the tuned entries (K_t on force axes is not)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    active: np.ndarray
+    motion: np.ndarray
+    log_d: float
+    log_k: float
+
+
+def bounds(x0, selection, dt: float, box: float = 100.0, margin: float = 1.0) -> Bounds:
+    """`Bounds` of a box of a factor `box` about the start x0 (18,) and the stability `margin`;
+    raises `ConfigError` if the set is empty."""
+    motion = np.asarray(selection) > 0.5
+    active = np.concatenate([np.ones(12, bool), motion])
+    x0 = np.asarray(x0, np.float64)
+    w = math.log(box)
+    lo, hi = np.where(active, x0 - w, x0), np.where(active, x0 + w, x0)
+    b = Bounds(lo, hi, active, motion, math.log(margin / dt), math.log(margin / dt ** 2))
+    short = [(f"D_t[{i}]", "dt D/M") for i in range(6) if lo[6 + i] - lo[i] > b.log_d] + [
+        (f"K_t[{i}]", "dt^2 K/M") for i in range(6) if motion[i] and lo[12 + i] - lo[i] > b.log_k]
+    if short:
+        raise ConfigError([("tune", "box/margin", f"the box's lowest {n} already has {what} > margin {margin:g}; "
+                            "widen tune.box or raise tune.margin") for n, what in short])
+    return b
+
+
+def project(b: Bounds, x) -> np.ndarray:
+    """The feasible point near x (..., 18): clipped to the box, then each margin violation split
+    between log M (up) and log D or log K (down), a few rounds, then D and K capped exactly."""
+    x = np.array(x, np.float64)
+    m, d, k = x[..., :6], x[..., 6:12], x[..., 12:]
+    for _ in range(4):
+        x[:] = np.clip(x, b.lo, b.hi)
+        v = np.maximum(d - m - b.log_d, 0.0)
+        d -= v / 2
+        m += v / 2
+        v = np.where(b.motion, np.maximum(k - m - b.log_k, 0.0), 0.0)
+        k -= v / 2
+        m += v / 2
+    x[:] = np.clip(x, b.lo, b.hi)
+    d[:] = np.minimum(d, m + b.log_d)
+    k[:] = np.where(b.motion, np.minimum(k, m + b.log_k), k)
+    return x
+
+
+def margins(x, dt: float) -> dict:
+    """The largest dt D/M and dt^2 K/M (motion axes with K > 0) of log-gains x (18,)."""
+    g = np.exp(np.asarray(x, np.float64))
+    m, d, k = g[:6], g[6:12], g[12:]
+    return {"dt_D_over_M": float(np.max(dt * d / m)), "dt2_K_over_M": float(np.max(dt * dt * k / m))}
+
+
+def starts(b: Bounds, x0, k: int, spread: float = 3.0, seed: int = 0) -> np.ndarray:
+    """k starting points (k, 18): x0 first, then a scrambled Sobol design over a factor `spread`
+    about x0 on the tuned entries, projected onto the feasible set."""
+    from scipy.stats import qmc
+
+    x = np.repeat(np.asarray(x0, np.float64)[None], k, 0)
+    if k > 1:
+        u = qmc.Sobol(int(b.active.sum()), scramble=True, seed=seed).random_base2(max(0, k - 2).bit_length())[:k - 1]
+        x[1:, b.active] += (2 * u - 1) * math.log(spread)
+    return project(b, x)
+
+
+# -- the tuners ----------------------------------------------------------------------------------
 
 class Record(NamedTuple):
-    """One tuning step: step index, objective before the update, gradient norm, gains."""
+    """One tuning iteration: its index, the best training J so far (over starts or the
+    population), that point's gains, gradient norm (NaN for CMA-ES), the rollouts and seconds
+    spent so far, and the steps rejected in this iteration."""
 
     step: int
     loss: float
-    grad_norm: float
     gains: hic.Gains
+    grad_norm: float
+    rollouts: int
+    seconds: float
+    rejected: int
 
 
-def run(problem: Problem, theta: Theta, steps: int, opt: optax.GradientTransformation, *,
-        opt_state=None, start: int = 0, callback: Callable[[Record, Theta, object], None] | None = None):
-    """Run `steps - start` optimiser steps from theta. A step whose gradient is not finite (a
-    diverged sample) leaves theta unchanged. Returns (theta, opt_state, [Record])."""
-    opt_state = opt.init(theta) if opt_state is None else opt_state
-    update = jax.jit(lambda g, s, t: _apply(opt, g, s, t))
-    vg = step_function(problem)
-    sel, template = problem.scenario.params.plan.selection, rollout.cast(problem.scenario.gains)
-    history = []
-    for k in range(start, steps):
-        val, g, _ = vg(theta)
-        gnorm = float(jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(g))))
-        rec = Record(k, float(val), gnorm, jax.tree.map(np.asarray, decode(theta, sel, template)))
-        if np.isfinite(gnorm) and np.isfinite(rec.loss):
-            theta, opt_state = update(g, opt_state, theta)
-        history.append(rec)
-        if callback is not None:
-            callback(rec, theta, opt_state)
-    return theta, opt_state, history
+class Adam(NamedTuple):
+    """Multi-start Adam with step control: K points x (K, 18) with their training J (K,) and
+    gradient (K, 18), optax state (leaves (K, ...)), step sizes lr (K,), and counts of accepted
+    and rejected steps (K,)."""
+
+    x: np.ndarray
+    j: np.ndarray
+    g: np.ndarray
+    opt: object
+    lr: np.ndarray
+    accepted: np.ndarray
+    rejected: np.ndarray
 
 
-def _apply(opt, g, state, theta):
-    updates, state = opt.update(g, state, theta)
-    return optax.apply_updates(theta, updates), state
+def adam_transform(clip: float = 1.0) -> optax.GradientTransformation:
+    """The direction of a step (per start): Adam's scaled moments after clipping the gradient's norm."""
+    return optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam())
 
 
-def checkpoint_arrays(step: int, theta: Theta, opt_state, history) -> dict:
-    """Tuning state as arrays (for `runs.Run.save`): theta, optimiser leaves, history."""
-    arrays = {f"opt_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(opt_state))}
-    arrays.update({f"theta_{k}": np.asarray(v) for k, v in theta._asdict().items()})
-    arrays["step"] = np.asarray(step)
-    arrays["hist_loss"] = np.asarray([r.loss for r in history])
-    arrays["hist_grad_norm"] = np.asarray([r.grad_norm for r in history])
-    arrays["hist_gains"] = np.asarray([np.stack(r.gains) for r in history]).reshape(len(history), 3, 6)
-    return arrays
+def _vg(problem: Problem):
+    """x (K, 18) -> (J (K,), dJ/dx (K, 18)) as NumPy, on the problem's jitted step."""
+    f = step_function(problem)
+
+    def vg(x):
+        j, g, _ = f(unflat(x))
+        return np.asarray(j, np.float64), flat(g)
+
+    return vg
 
 
-def from_checkpoint(z: dict, theta_like: Theta, opt):
-    """(step, theta, opt_state, history) from `checkpoint_arrays`' arrays."""
-    theta = Theta(*(jnp.asarray(z[f"theta_{k}"]) for k in Theta._fields))
-    treedef = jax.tree.structure(opt.init(theta_like))
-    opt_state = jax.tree.unflatten(treedef, [jnp.asarray(z[f"opt_{i}"]) for i in range(treedef.num_leaves)])
-    hist = [Record(i, float(l), float(gn), hic.Gains(*g))
-            for i, (l, gn, g) in enumerate(zip(z["hist_loss"], z["hist_grad_norm"], z["hist_gains"]))]
-    return int(z["step"]), theta, opt_state, hist
+def adam_init(problem: Problem, b: Bounds, x0, lr: float, clip: float = 1.0, vg=None) -> Adam:
+    """The search at the starts x0 (K, 18), projected onto `b`: one value and gradient."""
+    x = project(b, x0)
+    j, g = (vg or _vg(problem))(x)
+    opt = jax.vmap(adam_transform(clip).init)(jnp.asarray(x))
+    k = len(x)
+    return Adam(x, j, g, opt, np.full(k, lr), np.zeros(k, int), np.zeros(k, int))
 
 
-def report(scenario, settings: dict, theta0: Theta, theta: Theta, keys, fresh, weights) -> tuple[dict, hic.Gains, hic.Gains]:
-    """The tuning report: the objective of the start and tuned gains on the training `keys` and on
-    `fresh` seeds, both gain sets and the tuned gains' stability; and (start, tuned) `Gains`."""
+def adam_step(b: Bounds, s: Adam, vg, *, clip: float = 1.0, lr_max: float = 0.1, grow: float = 1.2,
+              shrink: float = 0.5, tol: float = 0.02) -> Adam:
+    """One step of every start: x' = project(x - lr * Adam direction). A start whose J at x' is
+    not finite, or above (1 + tol) J, keeps x and its Adam state and halves its lr (`shrink`);
+    one that improves takes x' and grows its lr by `grow`, up to lr_max. Costs one batched value
+    and gradient. A rejected start's J never enters: the run cannot end in NaN."""
+    g = np.where(np.isfinite(s.g), s.g, 0.0) * b.active
+    upd, opt = jax.vmap(adam_transform(clip).update)(jnp.asarray(g), s.opt)
+    prop = project(b, s.x - s.lr[:, None] * np.asarray(upd, np.float64))
+    j, g_new = vg(prop)
+    ok = np.isfinite(j) & np.all(np.isfinite(g_new), -1) & (j <= s.j + tol * np.abs(s.j))
+    keep = lambda new, old: jnp.where(jnp.reshape(ok, (-1,) + (1,) * (jnp.ndim(old) - 1)), new, old)
+    return Adam(np.where(ok[:, None], prop, s.x), np.where(ok, j, s.j), np.where(ok[:, None], g_new, s.g),
+                jax.tree.map(keep, opt, s.opt), np.where(ok, np.minimum(s.lr * grow, lr_max), s.lr * shrink),
+                s.accepted + ok, s.rejected + ~ok)
+
+
+class CMA:
+    """CMA-ES (pycma) over the tuned entries of x, its samples drawn from an explicit NumPy
+    generator (no global state); each generation's candidates are projected onto the feasible
+    set and scored there, with the squared projection distance added so the search stays inside."""
+
+    def __init__(self, b: Bounds, x0, sigma: float, popsize: int, seed: int):
+        import cma
+
+        self.b, self.x0 = b, np.asarray(x0, np.float64)
+        rng = np.random.default_rng(seed)
+        opts = {"popsize": popsize, "bounds": [b.lo[b.active].tolist(), b.hi[b.active].tolist()],
+                "verbose": -9, "seed": seed + 1, "randn": lambda *shape: rng.standard_normal(shape),
+                "tolfun": 0, "tolx": 0, "tolfunhist": 0, "tolflatfitness": 10 ** 9, "tolstagnation": 10 ** 9}
+        self.es = cma.CMAEvolutionStrategy(self.x0[b.active], sigma, opts)
+
+    def ask(self):
+        """(raw candidates (P, n), their feasible points x (P, 18))."""
+        raw = np.asarray(self.es.ask())
+        x = np.repeat(self.x0[None], len(raw), 0)
+        x[:, self.b.active] = raw
+        return raw, project(self.b, x)
+
+    def fitness(self, raw, x, j) -> np.ndarray:
+        """What CMA-ES ranks: J at the feasible point (non-finite ones last), plus the squared
+        distance the projection moved the candidate."""
+        big = 10 * np.nanmax(np.where(np.isfinite(j), j, np.nan)) if np.isfinite(j).any() else 1e30
+        return np.where(np.isfinite(j), j, big) + np.sum((x[:, self.b.active] - raw) ** 2, -1)
+
+    def tell(self, raw, f):
+        self.es.tell(list(raw), list(np.asarray(f, np.float64)))
+
+
+METHODS = ("adam", "cma", "hybrid")
+
+
+class Options(NamedTuple):
+    """How a tuning run searches (`run`); see RECIPE for each field's meaning."""
+
+    method: str = "adam"
+    steps: int = 100
+    starts: int = 1
+    lr: float = 0.1
+    lr_max: float = 0.2
+    clip: float = 1.0
+    tol: float = 0.02
+    spread: float = 3.0
+    popsize: int = 12
+    sigma: float = 0.3
+    seed: int = 0
+    seconds: float = 0.0  # stop after the iteration that passes this many seconds (0: no limit)
+    cma_steps: int = 0  # hybrid: CMA-ES generations before the gradient steps (0: half of `steps`)
+
+
+class Result(NamedTuple):
+    """A finished search: candidates x (K, 18) with training J (K,) (one per start; CMA-ES: its
+    best point), the history, rollouts and seconds spent, steps accepted and rejected."""
+
+    x: np.ndarray
+    j: np.ndarray
+    history: list
+    rollouts: int
+    seconds: float
+    accepted: int
+    rejected: int
+
+
+def _best(x, j):
+    """(x, J) of the lowest finite J (the first row if none is finite)."""
+    i = int(np.nanargmin(np.where(np.isfinite(j), j, np.nan))) if np.isfinite(j).any() else 0
+    return x[i], float(j[i])
+
+
+def _top(x, j, k: int):
+    """The k distinct points of lowest finite J, best first: (x (k', 18), J (k',)), k' <= k
+    (a non-finite J ranks last)."""
+    order = np.argsort(np.where(np.isfinite(j), j, np.inf), kind="stable")
+    picked = []
+    for i in order:
+        if not any(np.allclose(x[i], x[p], rtol=0, atol=1e-12) for p in picked):
+            picked.append(i)
+        if len(picked) == k:
+            break
+    return x[picked], j[picked]
+
+
+def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = None,
+        callback: Callable[[Record, dict], None] | None = None) -> Result:
+    """Search the log-gains from x0 (18,) within `b` by `opt.method`, `opt.steps` iterations:
+
+    - "adam": `opt.starts` starts (`starts`) each taking `adam_step`s, all in one batch;
+    - "cma": CMA-ES, a population of `opt.popsize` per generation, one batch each;
+    - "hybrid": CMA-ES for `opt.cma_steps` iterations (default half), then Adam from the
+      `opt.starts` best distinct points it evaluated.
+
+    `callback(record, arrays)` after each iteration gets the state as arrays (`runs.Run.save`);
+    `saved` (those arrays) resumes from them, replaying CMA-ES's generations without
+    re-running them. Every candidate is feasible; a non-finite J is never kept."""
+    if opt.method not in METHODS:
+        raise ConfigError([("tune", "method", f"expected one of {list(METHODS)}, got {opt.method!r}")])
+    s = problem.keys.shape[0]
+    x0 = project(b, np.asarray(x0, np.float64))
+    n_cma = 0 if opt.method == "adam" else opt.steps if opt.method == "cma" else opt.cma_steps or max(1, opt.steps // 2)
+    vg = _vg(problem)
+    vf = value_function(problem) if n_cma else None
+    saved = dict(saved or {})
+    history = _history_of(saved)
+    step, rollouts, spent = int(saved.get("step", 0)), int(saved.get("rollouts", 0)), float(saved.get("seconds", 0.0))
+    t0 = time.perf_counter() - spent
+    keep = {k: saved[k] for k in ("cma_f", "cma_last", "cma_top_x", "cma_top_j") if k in saved}  # CMA-ES's state
+    if n_cma:
+        es = CMA(b, x0, opt.sigma, opt.popsize, opt.seed)
+        fs = list(keep.get("cma_f", ()))
+        raw = None
+        for f_g in fs:  # replay the saved generations: the same draws, told the same fitness
+            raw, _ = es.ask()
+            es.tell(raw, f_g)
+        if fs and (raw.shape != keep["cma_last"].shape or not np.allclose(raw, keep["cma_last"], rtol=0, atol=1e-12)):
+            raise ConfigError([("tune", "--resume", "the saved CMA-ES generations do not replay; run without --resume")])
+        top_x, top_j = keep.get("cma_top_x", x0[None]), keep.get("cma_top_j", np.asarray([np.inf]))
+        while step < n_cma and not _out_of_time(opt, t0):
+            raw, x = es.ask()
+            j = np.asarray(vf(unflat(x)), np.float64)
+            f = es.fitness(raw, x, j)
+            es.tell(raw, f)
+            fs.append(f)
+            top_x, top_j = _top(np.concatenate([top_x, x]), np.concatenate([top_j, j]), max(opt.starts, 1))
+            rollouts += len(x) * s
+            step += 1
+            keep = {"cma_f": np.stack(fs), "cma_last": raw, "cma_top_x": top_x, "cma_top_j": top_j}
+            _record(history, step, top_j[0], top_x[0], math.nan, rollouts, t0, 0, keep, callback)
+        if opt.method == "cma" or _out_of_time(opt, t0):
+            return Result(top_x[:1], top_j[:1], history, rollouts, time.perf_counter() - t0, 0, 0)
+        x_start = top_x
+    else:
+        x_start = starts(b, x0, opt.starts, opt.spread, opt.seed)
+    if "adam_x" in saved:
+        st = Adam(saved["adam_x"], saved["adam_j"], saved["adam_g"], None, saved["adam_lr"],
+                  saved["adam_accepted"], saved["adam_rejected"])
+        like = jax.vmap(adam_transform(opt.clip).init)(jnp.asarray(st.x))
+        tree = jax.tree.structure(like)
+        st = st._replace(opt=jax.tree.unflatten(tree, [jnp.asarray(saved[f"adam_opt_{i}"]) for i in range(tree.num_leaves)]))
+    else:
+        st = adam_init(problem, b, x_start, opt.lr, opt.clip, vg)
+        rollouts += len(st.x) * s
+    while step < opt.steps and not _out_of_time(opt, t0):
+        before = st.rejected.sum()
+        st = adam_step(b, st, vg, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
+        rollouts += len(st.x) * s
+        step += 1
+        bx, bj = _best(st.x, st.j)
+        i = int(np.argmin(np.where(np.isfinite(st.j), st.j, np.inf)))
+        arrays = keep | {"adam_x": st.x, "adam_j": st.j, "adam_g": st.g, "adam_lr": st.lr, "adam_accepted": st.accepted,
+                         "adam_rejected": st.rejected} | {f"adam_opt_{k}": np.asarray(v) for k, v in enumerate(jax.tree.leaves(st.opt))}
+        _record(history, step, bj, bx, float(np.linalg.norm(st.g[i])), rollouts, t0, int(st.rejected.sum() - before),
+                arrays, callback)
+    return Result(st.x, st.j, history, rollouts, time.perf_counter() - t0, int(st.accepted.sum()), int(st.rejected.sum()))
+
+
+def _out_of_time(opt: Options, t0: float) -> bool:
+    return bool(opt.seconds) and time.perf_counter() - t0 >= opt.seconds
+
+
+def _record(history, step, j, x, gnorm, rollouts, t0, rejected, arrays, callback):
+    rec = Record(step - 1, float(j), tuple(np.exp(x).reshape(3, 6)), gnorm, rollouts, time.perf_counter() - t0, rejected)
+    history.append(rec)
+    if callback is not None:
+        callback(rec, arrays | _history_arrays(history) | {"step": np.asarray(step), "rollouts": np.asarray(rollouts),
+                                                           "seconds": np.asarray(rec.seconds)})
+
+
+def _history_arrays(history) -> dict:
+    return {"hist_" + f: np.asarray([np.stack(r.gains) if f == "gains" else getattr(r, f) for r in history])
+            for f in Record._fields}
+
+
+def _history_of(saved: dict) -> list:
+    if "hist_step" not in saved:
+        return []
+    cols = [saved["hist_" + f] for f in Record._fields]
+    return [Record(int(r[0]), float(r[1]), tuple(np.asarray(r[2])), float(r[3]), int(r[4]), float(r[5]), int(r[6]))
+            for r in zip(*cols)]
+
+
+def select(problem: Problem, res: Result) -> tuple[int, np.ndarray]:
+    """(index of the best candidate, J (K,) of every candidate) on the problem's seeds (held-out
+    ones: the caller's), forward only, one batch."""
+    j = np.asarray(value_function(problem)(unflat(res.x)), np.float64)
+    return int(np.argmin(np.where(np.isfinite(j), j, np.inf))), j
+
+
+def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | None = None) -> tuple[dict, hic.Gains, hic.Gains]:
+    """The tuning report: the objective of the start and tuned gains (log-gains x0, x (18,)) on
+    the training `keys` and on `fresh` seeds, and at dt/2 on the fresh seeds (`dt_half`, flagged
+    past 5 %), both gain sets, their stability margins, and what the search spent; and (start,
+    tuned) `Gains`."""
     sel = scenario.params.plan.selection
-    start, tuned = (jax.tree.map(np.asarray, decode(t, sel, rollout.cast(scenario.gains))) for t in (theta0, theta))
+    start, tuned = (jax.tree.map(np.asarray, decode(unflat(v), sel, rollout.cast(scenario.gains))) for v in (x0, x))
     alpha = settings["alpha"] or None
-    ev = lambda g, k: float(engine.objective(scenario, g, k, duration=settings["duration"], weights=weights, alpha=alpha,
-                                             impl=settings.get("impl")))
-    rep = {"train_before": ev(start, keys), "train_after": ev(tuned, keys),
-           "fresh_before": ev(start, fresh), "fresh_after": ev(tuned, fresh),
+    ev = lambda sc, g, k: float(engine.objective(sc, g, k, duration=settings["duration"], weights=weights, alpha=alpha,
+                                                 impl=settings.get("impl")))
+    half = _half_dt(scenario)
+    rep = {"train_before": ev(scenario, start, keys), "train_after": ev(scenario, tuned, keys),
+           "fresh_before": ev(scenario, start, fresh), "fresh_after": ev(scenario, tuned, fresh),
            "steps": settings["steps"], "settings": dict(settings),
            "gains_before": {k: np.asarray(v).tolist() for k, v in start._asdict().items()},
            "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
-           "stability_after": hic.stable(tuned, sel, scenario.config.dt)}
+           "stability_after": hic.stable(tuned, sel, scenario.config.dt),
+           "margins_before": margins(x0, scenario.config.dt), "margins_after": margins(x, scenario.config.dt)}
+    rep["dt_half"] = {"dt": half.config.dt, "fresh_after": ev(half, tuned, fresh)}
+    rep["dt_half"]["change"] = rep["dt_half"]["fresh_after"] / rep["fresh_after"] - 1
+    rep["dt_half"]["flagged"] = not abs(rep["dt_half"]["change"]) <= 0.05
+    if res is not None:
+        rep["search"] = {"rollouts": res.rollouts, "seconds": res.seconds, "accepted_steps": res.accepted,
+                         "rejected_steps": res.rejected, "candidates": len(res.x)}
     return rep, start, tuned
+
+
+def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> dict:
+    """Monte Carlo failure rates of the start and the tuned gains on the same `samples` draws of
+    a study (its own scenario, duration and limits), with Wilson 95 % intervals, and the paired
+    counts (failures only one of them has)."""
+    from coopctl import montecarlo as mc, scenario as scn, study
+
+    study_path = study.resolve(study_path)
+    sc = scn.load_scenario(study.scenario_of(study_path))
+    st = study.load(study_path, sc.n_arms)._replace(samples=samples, chunk=0)
+    g = hic.Gains(*(np.stack([np.asarray(getattr(x, f), np.float64) for x in (start, tuned)]) for f in hic.Gains._fields))
+    _, m = mc.run_chunk(sc, st, g, np.arange(samples))
+    a, b = (loss.Metrics(*(np.asarray(x)[:, i] for x in m)) for i in (0, 1))
+    ra, rb = mc.failures(a, st.limits), mc.failures(b, st.limits)
+    return {"study": str(study_path), "samples": samples, "limits": dict(st.limits),
+            "start": ra, "tuned": rb, "paired": mc.paired(a, b, st.limits)["failures"]}
+
+
+def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> dict | None:
+    """Peak joint torque of each arm on the articulated-arms backend (one rollout each of the
+    start and tuned gains), against the actuators' limits; None where the scene has no arms."""
+    from coopctl import scenario as scn
+
+    try:
+        sa = scn.with_backend(scenario, "arms")
+    except ConfigError:
+        return None
+    lim = np.abs(np.asarray(sa.plant.rig.model.actuator_ctrlrange)[np.asarray(sa.plant.rig.act)]).max(-1)
+    out = {"limit": lim.reshape(-1).tolist()}
+    for name, g in (("start", start), ("tuned", tuned)):
+        tau = np.abs(np.asarray(rollout.simulate(sa, g, key, duration=duration).joint_torque)).max(0)
+        out[name] = {"peak": tau.reshape(-1).tolist(), "peak_over_limit": float(np.max(tau.reshape(-1) / lim.reshape(-1)))}
+    return out
+
+
+def _half_dt(scenario):
+    """The scenario stepped at dt/2 (the noise held for the same time)."""
+    return dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / 2))
 
 
 def history_table(history) -> tuple[list, np.ndarray, list[int]]:
     """CSV header, table and whole-number columns (`files.save_csv`) of a tuning history: step,
-    loss, gradient norm, the 18 gains."""
-    header = ["step", "loss", "grad_norm", *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]]
-    body = np.asarray([[r.step, r.loss, r.grad_norm, *np.stack(r.gains).reshape(-1).tolist()] for r in history], np.float64)
-    return header, body.reshape(len(history), len(header)), [0]
+    best training J, gradient norm, rollouts, seconds, rejected steps, the 18 gains."""
+    header = ["step", "loss", "grad_norm", "rollouts", "seconds", "rejected",
+              *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]]
+    body = np.asarray([[r.step, r.loss, r.grad_norm, r.rollouts, r.seconds, r.rejected,
+                        *np.stack(r.gains).reshape(-1).tolist()] for r in history], np.float64)
+    return header, body.reshape(len(history), len(header)), [0, 3, 5]
 
 
 RECIPE = {  # field: (default, check)
@@ -217,8 +561,21 @@ RECIPE = {  # field: (default, check)
     "seeds": (16, "count"),
     "eval_seeds": (64, "count"),
     "steps": (100, "count"),
-    "lr": (0.05, "pos"),
+    "method": ("auto", ("auto",) + METHODS),  # auto: adam on a CPU, cma on a GPU (benchmarks/compare_tuners.py)
+    "starts": (1, "count"),
+    "lr": (0.1, "pos"),
+    "lr_max": (0.2, "pos"),
     "clip": (1.0, "pos"),
+    "tol": (0.02, "nonneg"),
+    "spread": (3.0, "factor"),
+    "popsize": (0, "nonneg_int"),  # 0: 48 on a GPU, 12 on a CPU
+    "seconds": (0.0, "nonneg"),
+    "cma_steps": (0, "nonneg_int"),  # hybrid: CMA-ES generations first (0: half the steps)
+    "sigma": (0.3, "pos"),
+    "box": (100.0, "factor"),
+    "margin": (1.0, "pos"),
+    "robustness": ("peel_off_robustness", "str"),  # a study (file or bundled name), or "none"
+    "robust_samples": (0, "nonneg_int"),  # 0: 10,000 on a GPU, 1,000 on a CPU
     "grad": ("reverse", loss.GRAD_MODES),
     "window": (1000, "count"),
     "seed": (0, "nonneg_int"),
@@ -253,6 +610,8 @@ def check_recipe(values: dict, where: str) -> dict:
             "count": isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= rollout.INT32_MAX,
             "nonneg_int": isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= rollout.INT32_MAX,
             "unit": num and 0 <= v < 1,
+            "nonneg": num and math.isfinite(v) and v >= 0,
+            "factor": num and math.isfinite(v) and v >= 1,
             "weights": (num and math.isfinite(v) and v >= 0) or (
                 isinstance(v, list) and len(v) == 6 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                             and math.isfinite(x) and x >= 0 for x in v)),
@@ -261,6 +620,7 @@ def check_recipe(values: dict, where: str) -> dict:
             expect = {
                 "str": "a non-empty string", "pos": f"a positive number that {np.dtype(rollout.float_dtype()).name} can hold",
                 "count": "a whole number in [1, 2^31 - 1]", "nonneg_int": "a whole number in [0, 2^31 - 1]", "unit": "a number in [0, 1)",
+                "nonneg": "a finite number >= 0", "factor": "a finite factor >= 1",
                 "weights": "a number >= 0 or a list of 6 (N/m, N/rad)",
             }.get(kind, f"one of {list(kind) if isinstance(kind, tuple) else kind}")
             pb.add(f"tune.{key}", f"expected {expect}, got {v!r}")

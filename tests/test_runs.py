@@ -352,7 +352,7 @@ def test_reproduce_takes_the_summary_file_too(tmp_path):
 
 def test_a_damaged_tune_checkpoint_is_refused_by_name(tmp_path):
     out = tmp_path / "tu"
-    args = ["tune", "peel_off", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.05", "--steps", "1", "--out", out]
+    args = ["tune", "peel_off", "--robustness", "none", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.05", "--steps", "1", "--out", out]
     assert _run(args).exit_code == 0
     ck = out / ".coopctl" / "tune" / "checkpoint.npz"
     ck.write_bytes(ck.read_bytes()[:-50])
@@ -381,7 +381,7 @@ def test_one_folder_holds_one_command(tmp_path):
 
 def test_tune_resume_needs_at_least_the_saved_steps(tmp_path):
     out = tmp_path / "tu"
-    args = ["tune", "peel_off", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.02", "--checkpoint-every", "2",
+    args = ["tune", "peel_off", "--robustness", "none", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.02", "--checkpoint-every", "2",
             "--out", out]
     assert _run(args + ["--steps", "4"]).exit_code == 0
     _refused(args + ["--steps", "2", "--resume"], "--steps", "at step 4")

@@ -93,7 +93,7 @@ def test_sweep_bad_input_exits_2(tmp_path, args, words):
 def test_tune_cli_end_to_end_with_resume(tmp_path):
     out = tmp_path / "tu"
     common = ["tune", "--seeds", "2", "--eval-seeds", "2", "--duration", "0.2", "--out", str(out),
-              "--checkpoint-every", "1"]
+              "--checkpoint-every", "1", "--starts", "2", "--robust-samples", "3"]
     res = CliRunner().invoke(main, common + ["--steps", "2"])
     assert res.exit_code == 0, res.output
     res = CliRunner().invoke(main, common + ["--steps", "3", "--resume"])
@@ -105,13 +105,19 @@ def test_tune_cli_end_to_end_with_resume(tmp_path):
     assert rep["train_after"] < rep["train_before"]
     assert {"fresh_before", "fresh_after"} <= set(rep)
     assert rep["stability_after"] == {"hurwitz": True, "discrete_stable": True}
+    assert rep["search"]["rollouts"] == 2 * 2 * 4 and rep["search"]["seconds"] > 0  # 2 starts x 2 seeds x (1 + 3 steps)
+    assert len(rep["search"]["held_out_j"]) == 2 and rep["margins_after"]["dt_D_over_M"] <= 1
+    assert abs(rep["dt_half"]["change"]) < 0.05 and rep["dt_half"]["dt"] == 5e-4
+    rb = rep["robustness"]
+    assert rb["samples"] == 3 and {"start", "tuned", "paired"} <= set(rb) and rb["start"]["any"]["n"] == 3
+    assert rep["arm_torques"] is None  # the analytic scene has no arms
     g = gainfile.load_gains(out / "gains.toml")
     assert np.all(np.asarray(g.M) > 0)
     for f in ("loss.png", "force_before_after.png", ".coopctl/tune/checkpoint.npz"):
         assert (out / f).is_file()
     # a changed setting refuses the old checkpoint
-    res = CliRunner().invoke(main, common + ["--steps", "3", "--resume", "--lr", "0.1"])
-    assert res.exit_code == 2 and "setting lr (0.05 -> 0.1)" in res.output
+    res = CliRunner().invoke(main, common + ["--steps", "3", "--resume", "--lr", "0.3"])
+    assert res.exit_code == 2 and "setting lr (0.1 -> 0.3)" in res.output
 
 
 def test_tune_bad_input(tmp_path):
@@ -125,6 +131,10 @@ def test_tune_bad_input(tmp_path):
     gainfile.save_gains(hic.Gains(np.full(6, 1.0), np.full(6, 1.0), np.zeros(6)), g)
     res = CliRunner().invoke(main, ["tune", "--init", str(g), "--steps", "1"])
     assert res.exit_code == 2 and "motion axis" in res.output
+    res = CliRunner().invoke(main, ["tune", "--steps", "1", "--robustness", "no_such_study"])
+    assert res.exit_code == 2 and "no such file or bundled study" in res.output
+    res = CliRunner().invoke(main, ["tune", "--steps", "1", "--box", "1.5", "--margin", "0.001"])
+    assert res.exit_code == 2 and "widen tune.box" in res.output
 
 
 def test_gains_file_round_trip(tmp_path):

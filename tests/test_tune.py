@@ -85,31 +85,80 @@ def test_diverged_samples_are_flagged_and_never_poison_the_mean(scenario):
     assert np.isfinite(float(jax.grad(mix)(1.0)))
 
 
-def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
+def _search(scenario, **kw):
     keys = jax.random.split(jax.random.key(1), 2)
     pb = tune.Problem(scenario, keys, settings=tune.Settings(duration=0.3))
-    theta0 = tune.encode(rollout.cast(scenario.gains), scenario.params.plan.selection)
-    opt = tune.optimizer(0.05, 1.0)
-    theta4, _, hist = tune.run(pb, theta0, 4, opt)
-    losses = [r.loss for r in hist]
-    assert losses[-1] < losses[0] and all(b < a for a, b in zip(losses, losses[1:]))
-    final = float(tune.value_and_grad(pb, theta4)[0])
-    assert final < losses[0]
-    # interrupted after 2 steps, resumed from the checkpoint
-    theta2, st2, hist2 = tune.run(pb, theta0, 2, opt)
+    sel = scenario.params.plan.selection
+    x0 = tune.flat(tune.encode(scenario.gains, sel))
+    return pb, tune.bounds(x0, sel, scenario.config.dt), x0, tune.Options(**kw)
+
+
+def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
+    """Two Adam starts in one batch: the best J never rises, and a run stopped after 2 of 4
+    steps and resumed from its checkpoint ends on the same log-gains, bit for bit."""
+    pb, b, x0, opt = _search(scenario, method="adam", steps=4, starts=2)
+    saved = {}
+    res = tune.run(pb, b, x0, opt, callback=lambda r, a: saved.setdefault(r.step, a))
+    losses = [r.loss for r in res.history]
+    assert losses[-1] < losses[0] and all(b_ <= a_ for a_, b_ in zip(losses, losses[1:]))
+    assert res.rollouts == 2 * 2 * 5 and res.x.shape == (2, 18)
     inputs = {"scenario": scenario.source}
     ident = runs.identity("tune", inputs=inputs, settings={"a": 1})
     with runs.folder_run(tmp_path / "t", "tune", ident, inputs, resume=False) as run:
-        run.save("checkpoint", tune.checkpoint_arrays(2, theta2, st2, hist2))
+        run.save("checkpoint", saved[1])
     with runs.folder_run(tmp_path / "t", "tune", ident, inputs, resume=True) as run:
-        start, th, st, h = tune.from_checkpoint(run.load("checkpoint"), theta0, opt)
-    assert start == 2 and len(h) == 2
-    theta_r, _, _ = tune.run(pb, th, 4, opt, opt_state=st, start=start)
-    for a, b in zip(theta_r, theta4):
-        np.testing.assert_array_equal(a, b)
+        z = dict(run.load("checkpoint"))
+    again = tune.run(pb, b, x0, opt, saved=z)
+    np.testing.assert_array_equal(again.x, res.x)
+    assert [r.loss for r in again.history] == losses and again.rollouts == res.rollouts
     other = runs.identity("tune", inputs=inputs, settings={"a": 2})
     with pytest.raises(coopctl.ConfigError, match="setting a"):
         runs.folder_run(tmp_path / "t", "tune", other, inputs, resume=True)
+
+
+def test_cma_resume_replays_its_generations(scenario):
+    """CMA-ES draws from its own generator: a resumed run replays the saved generations without
+    rolling them out again and continues exactly as the unbroken run."""
+    pb, b, x0, opt = _search(scenario, method="cma", steps=3, popsize=4)
+    saved = {}
+    res = tune.run(pb, b, x0, opt, callback=lambda r, a: saved.setdefault(r.step, a))
+    again = tune.run(pb, b, x0, opt, saved=saved[1])
+    np.testing.assert_array_equal(again.x, res.x)
+    assert again.rollouts == res.rollouts == 3 * 4 * 2
+    assert [r.loss for r in again.history] == [r.loss for r in res.history]
+    bad = dict(saved[1], cma_last=saved[1]["cma_last"] + 1e-3)
+    with pytest.raises(ConfigError, match="do not replay"):
+        tune.run(pb, b, x0, opt, saved=bad)
+
+
+def test_steps_that_blow_up_are_rejected_and_nothing_ends_in_nan(scenario):
+    """At a step size 100x the default every start overshoots: those steps are rejected and
+    retried smaller, the kept J stays finite and never rises, and every point stays feasible."""
+    pb, b, x0, opt = _search(scenario, method="adam", steps=4, starts=3, lr=20.0, lr_max=40.0)
+    res = tune.run(pb, b, x0, opt)
+    assert res.rejected > 0 and np.all(np.isfinite(res.j))
+    losses = [r.loss for r in res.history]
+    assert all(np.isfinite(losses)) and all(b_ <= a_ for a_, b_ in zip(losses, losses[1:]))
+    assert np.all(res.x >= b.lo - 1e-9) and np.all(res.x <= b.hi + 1e-9)
+    m = tune.margins(res.x[0], scenario.config.dt)
+    assert m["dt_D_over_M"] <= 1 + 1e-9 and m["dt2_K_over_M"] <= 1 + 1e-9
+
+
+def test_projection_lands_in_the_box_and_the_margin():
+    """Random points far outside: the projection satisfies every bound, moves feasible points
+    not at all, and leaves K_t on force axes where it was."""
+    sel = np.array([0, 1, 0, 1, 1, 1], float)
+    x0 = np.log(np.array([20, 20, 20, 5, 5, 5, 100, 126, 100, 30, 30, 30, 1, 200, 1, 45, 45, 45], float))
+    b = tune.bounds(x0, sel, 1e-3, box=1e4, margin=1.0)
+    x = x0 + np.random.default_rng(0).normal(scale=8.0, size=(500, 18))
+    p = tune.project(b, x)
+    assert np.all(p >= b.lo - 1e-12) and np.all(p <= b.hi + 1e-12)
+    assert np.all(p[:, 6:12] - p[:, :6] <= b.log_d + 1e-12)
+    assert np.all((p[:, 12:] - p[:, :6])[:, sel > 0] <= b.log_k + 1e-12)
+    assert np.all(p[:, 12:][:, sel == 0] == x0[12:][sel == 0])
+    np.testing.assert_array_equal(tune.project(b, x0), x0)
+    with pytest.raises(ConfigError, match="margin"):
+        tune.bounds(x0, sel, 1e-3, box=1e4, margin=1e-3)
 
 
 def test_divergence_cause_is_recorded(scenario):
