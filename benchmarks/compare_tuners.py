@@ -55,8 +55,9 @@ def main():
     b = tune.bounds(x0, sel, sc.config.dt)
     st = tune.Settings(duration=a.duration, impl=a.impl)
     train = tune.Problem(sc, keys, 1e3, st)
-    score = tune.value_function(tune.Problem(sc, fresh, 1e3, st))
-    j0_train, j0_fresh = (float(tune.value_function(p)(tune.unflat(x0))) for p in (train, tune.Problem(sc, fresh, 1e3, st)))
+    score = tune.value_function(tune.Problem(sc, fresh, 1e3, st), strict=False)  # diverged fresh seeds left out
+    j0_train, j0_fresh = (float(tune.value_function(p, strict=False)(tune.unflat(x0)))
+                          for p in (train, tune.Problem(sc, fresh, 1e3, st)))
     print(f"{a.scenario}, {a.duration:g} s, {a.seeds} training seeds, {a.eval_seeds} fresh seeds, "
           f"{jax.devices()[0].device_kind}; start: train {j0_train:.3f}, fresh {j0_fresh:.3f}", flush=True)
     rows = []
@@ -65,7 +66,8 @@ def main():
         opt = tune.Options(method=method, steps=int(steps), starts=a.starts, popsize=a.popsize, lr=a.lr)
         res = tune.run(train, b, x0, opt)
         h = res.history
-        x = np.log(np.stack([np.stack(r.gains).reshape(-1) for r in h]))
+        g = np.stack([np.stack(r.gains).reshape(-1) for r in h])
+        x = np.log(np.where(g > 0, g, 1.0))  # K_t on force axes (0) is not a parameter
         uniq, inv = np.unique(x, axis=0, return_inverse=True)
         jf = np.asarray(score(tune.unflat(uniq)), float)[inv.reshape(-1)]
         name = f"{method} ({opt.starts} start{'s' * (opt.starts > 1)})" if method == "adam" else \

@@ -495,7 +495,7 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
                  margin=margin, seeds=seeds, eval_seeds=eval_seeds, robustness=robustness, robust_samples=robust_samples,
                  duration=duration, grad=grad, window=window, alpha=alpha,
                  w_motion=w_motion, seed=seed, checkpoint_every=checkpoint_every)
-    opts.update({k: v for k, v in given.items() if v is not None})
+    opts.update(tn.check_recipe({k: v for k, v in given.items() if v is not None}, "tune"))
     gpu = kernel.default_batch() > 1024
     if opts["method"] == "auto":  # what won benchmarks/compare_tuners.py on each device (README)
         opts["method"] = "cma" if gpu else "adam"
@@ -503,8 +503,6 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
         opts["starts"] = 64 if gpu else 1
     if not opts["popsize"]:
         opts["popsize"] = 48 if gpu else 12
-    if opts["method"] == "hybrid" and not opts["cma_steps"]:
-        opts["cma_steps"] = max(1, opts["steps"] // 2)  # recorded: a resume with more steps keeps the split
     if opts["method"] == "cma":
         opts["starts"] = 1
     if not opts["robust_samples"]:

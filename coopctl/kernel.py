@@ -69,7 +69,7 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
     takes minutes on a CPU. With `window`, the gradient is stopped at the first hold start of
     every `window` steps (truncated backpropagation through time).
     """
-    hold = cfg.noise_hold if cfg.noise else n_steps
+    hold = cfg.noise_hold if cfg.noise else min(window or n_steps, n_steps)  # truncation cuts at hold starts
 
     def steps(c, idx, length):
         held = rollout.hold_noise(cfg, p, key, idx, dtype)

@@ -245,7 +245,7 @@ def spearman(x, y) -> np.ndarray:
     Pearson correlation of average ranks (NaN where a column is constant or n < 3)."""
     from scipy import stats
 
-    x, y = (np.asarray(a, np.float64).reshape(len(a), -1) for a in (x, y))
+    x, y = (a if a.ndim == 2 else a.reshape(len(a), -1) for a in (np.asarray(x, np.float64), np.asarray(y, np.float64)))
     if len(x) < 3:
         return np.full((x.shape[1], y.shape[1]), np.nan)
     rx, ry = (stats.rankdata(a, axis=0) for a in (x, y))

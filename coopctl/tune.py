@@ -130,10 +130,16 @@ def _value_and_grad(grad: str, f, theta: Theta):
     return val, g, m
 
 
-def value_function(problem: Problem):
-    """`theta -> J` (no gradient; leaves (K, 6) give J (K,)), jitted once for the problem."""
+def value_function(problem: Problem, strict: bool = True):
+    """`theta -> J` (no gradient; leaves (K, 6) give J (K,)), jitted once for the problem;
+    `strict`: NaN where any seed diverged (what the tuners see), else the mean over the rest."""
     w = engine.weights_of(problem.scenario, problem.weights)  # (remat marks do nothing without a gradient)
-    return jax.jit(lambda th: objective_at(problem.settings, problem.scenario, problem.keys, w, th)[0])
+
+    def f(th):
+        j, m = objective_at(problem.settings, problem.scenario, problem.keys, w, th)
+        return jnp.where(jnp.any(m.diverged, -1), jnp.nan, j) if strict else j
+
+    return jax.jit(f)
 
 
 # -- the search space: log-gains as vectors x (..., 18) = (log M, log D, log K) -------------------
@@ -171,11 +177,11 @@ def bounds(x0, selection, dt: float, box: float = 100.0, margin: float = 1.0) ->
     w = math.log(box)
     lo, hi = np.where(active, x0 - w, x0), np.where(active, x0 + w, x0)
     b = Bounds(lo, hi, active, motion, math.log(margin / dt), math.log(margin / dt ** 2))
-    short = [(f"D_t[{i}]", "dt D/M") for i in range(6) if lo[6 + i] - lo[i] > b.log_d] + [
-        (f"K_t[{i}]", "dt^2 K/M") for i in range(6) if motion[i] and lo[12 + i] - lo[i] > b.log_k]
+    short = [(f"D_t[{i}]", "dt D/M") for i in range(6) if lo[6 + i] - hi[i] > b.log_d] + [
+        (f"K_t[{i}]", "dt^2 K/M") for i in range(6) if motion[i] and lo[12 + i] - hi[i] > b.log_k]
     if short:
-        raise ConfigError([("tune", "box/margin", f"the box's lowest {n} already has {what} > margin {margin:g}; "
-                            "widen tune.box or raise tune.margin") for n, what in short])
+        raise ConfigError([("tune", "box/margin", f"even the box's lowest {n} over its highest M_t has {what} > "
+                            f"margin {margin:g}; widen tune.box or raise tune.margin") for n, what in short])
     return b
 
 
@@ -193,6 +199,8 @@ def project(b: Bounds, x) -> np.ndarray:
         k -= v / 2
         m += v / 2
     x[:] = np.clip(x, b.lo, b.hi)
+    need = np.maximum(b.lo[6:12] - b.log_d, np.where(b.motion, b.lo[12:] - b.log_k, -np.inf))
+    m[:] = np.minimum(np.maximum(m, need), b.hi[:6])  # so that D and K can be capped inside their box
     d[:] = np.minimum(d, m + b.log_d)
     k[:] = np.where(b.motion, np.minimum(k, m + b.log_k), k)
     return x
@@ -235,8 +243,8 @@ class Record(NamedTuple):
 
 class Adam(NamedTuple):
     """Multi-start Adam with step control: K points x (K, 18) with their training J (K,) and
-    gradient (K, 18), optax state (leaves (K, ...)), step sizes lr (K,), and counts of accepted
-    and rejected steps (K,)."""
+    gradient (K, 18), optax state (leaves (K, ...)), step sizes lr (K,), counts of accepted
+    and rejected steps (K,), and each start's best point so far, best_x (K, 18), best_j (K,)."""
 
     x: np.ndarray
     j: np.ndarray
@@ -245,6 +253,8 @@ class Adam(NamedTuple):
     lr: np.ndarray
     accepted: np.ndarray
     rejected: np.ndarray
+    best_x: np.ndarray
+    best_j: np.ndarray
 
 
 def adam_transform(clip: float = 1.0) -> optax.GradientTransformation:
@@ -253,12 +263,14 @@ def adam_transform(clip: float = 1.0) -> optax.GradientTransformation:
 
 
 def _vg(problem: Problem):
-    """x (K, 18) -> (J (K,), dJ/dx (K, 18)) as NumPy, on the problem's jitted step."""
+    """x (K, 18) -> (J (K,), dJ/dx (K, 18)) as NumPy, on the problem's jitted step; J is NaN
+    where any training seed diverged (the mean leaves diverged seeds out, so a search must not
+    be rewarded for making seeds diverge)."""
     f = step_function(problem)
 
     def vg(x):
-        j, g, _ = f(unflat(x))
-        return np.asarray(j, np.float64), flat(g)
+        j, g, m = f(unflat(x))
+        return np.where(np.asarray(m.diverged).any(-1), np.nan, np.asarray(j, np.float64)), flat(g)
 
     return vg
 
@@ -269,24 +281,27 @@ def adam_init(problem: Problem, b: Bounds, x0, lr: float, clip: float = 1.0, vg=
     j, g = (vg or _vg(problem))(x)
     opt = jax.vmap(adam_transform(clip).init)(jnp.asarray(x))
     k = len(x)
-    return Adam(x, j, g, opt, np.full(k, lr), np.zeros(k, int), np.zeros(k, int))
+    return Adam(x, j, g, opt, np.full(k, lr), np.zeros(k, int), np.zeros(k, int), x, np.where(np.isfinite(j), j, np.inf))
 
 
 def adam_step(b: Bounds, s: Adam, vg, *, clip: float = 1.0, lr_max: float = 0.1, grow: float = 1.2,
               shrink: float = 0.5, tol: float = 0.02) -> Adam:
     """One step of every start: x' = project(x - lr * Adam direction). A start whose J at x' is
-    not finite, or above (1 + tol) J, keeps x and its Adam state and halves its lr (`shrink`);
-    one that improves takes x' and grows its lr by `grow`, up to lr_max. Costs one batched value
-    and gradient. A rejected start's J never enters: the run cannot end in NaN."""
+    not finite (or a seed diverged), or above (1 + tol) J, keeps x and its Adam state and halves
+    its lr (`shrink`); one that improves takes x' and grows its lr by `grow`, up to lr_max.
+    Each start's best point so far is kept beside it. Costs one batched value and gradient. A
+    rejected start's J never enters: the run cannot end in NaN."""
     g = np.where(np.isfinite(s.g), s.g, 0.0) * b.active
     upd, opt = jax.vmap(adam_transform(clip).update)(jnp.asarray(g), s.opt)
     prop = project(b, s.x - s.lr[:, None] * np.asarray(upd, np.float64))
     j, g_new = vg(prop)
-    ok = np.isfinite(j) & np.all(np.isfinite(g_new), -1) & (j <= s.j + tol * np.abs(s.j))
+    ref = np.where(np.isfinite(s.j), s.j, np.inf)  # a start at a non-finite J takes any finite step
+    ok = np.isfinite(j) & np.all(np.isfinite(g_new), -1) & (j <= ref + tol * np.abs(np.where(np.isfinite(ref), ref, 0)))
     keep = lambda new, old: jnp.where(jnp.reshape(ok, (-1,) + (1,) * (jnp.ndim(old) - 1)), new, old)
+    better = ok & (j < s.best_j)
     return Adam(np.where(ok[:, None], prop, s.x), np.where(ok, j, s.j), np.where(ok[:, None], g_new, s.g),
                 jax.tree.map(keep, opt, s.opt), np.where(ok, np.minimum(s.lr * grow, lr_max), s.lr * shrink),
-                s.accepted + ok, s.rejected + ~ok)
+                s.accepted + ok, s.rejected + ~ok, np.where(better[:, None], prop, s.best_x), np.where(better, j, s.best_j))
 
 
 class CMA:
@@ -298,9 +313,11 @@ class CMA:
         import cma
 
         self.b, self.x0 = b, np.asarray(x0, np.float64)
+        if np.any(b.hi[b.active] <= b.lo[b.active]):
+            raise ConfigError([("tune", "box", "CMA-ES needs room: expected a box factor > 1")])
         rng = np.random.default_rng(seed)
         opts = {"popsize": popsize, "bounds": [b.lo[b.active].tolist(), b.hi[b.active].tolist()],
-                "verbose": -9, "seed": seed + 1, "randn": lambda *shape: rng.standard_normal(shape),
+                "verbose": -9, "randn": lambda *shape: rng.standard_normal(shape),
                 "tolfun": 0, "tolx": 0, "tolfunhist": 0, "tolflatfitness": 10 ** 9, "tolstagnation": 10 ** 9}
         self.es = cma.CMAEvolutionStrategy(self.x0[b.active], sigma, opts)
 
@@ -339,7 +356,7 @@ class Options(NamedTuple):
     sigma: float = 0.3
     seed: int = 0
     seconds: float = 0.0  # stop after the iteration that passes this many seconds (0: no limit)
-    cma_steps: int = 0  # hybrid: CMA-ES generations before the gradient steps (0: half of `steps`)
+    cma_steps: int = 50  # hybrid: CMA-ES generations before the gradient steps
 
 
 class Result(NamedTuple):
@@ -380,8 +397,8 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
 
     - "adam": `opt.starts` starts (`starts`) each taking `adam_step`s, all in one batch;
     - "cma": CMA-ES, a population of `opt.popsize` per generation, one batch each;
-    - "hybrid": CMA-ES for `opt.cma_steps` iterations (default half), then Adam from the
-      `opt.starts` best distinct points it evaluated.
+    - "hybrid": CMA-ES for `opt.cma_steps` iterations, then Adam from the `opt.starts` best
+      distinct points it evaluated.
 
     `callback(record, arrays)` after each iteration gets the state as arrays (`runs.Run.save`);
     `saved` (those arrays) resumes from them, replaying CMA-ES's generations without
@@ -390,7 +407,11 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
         raise ConfigError([("tune", "method", f"expected one of {list(METHODS)}, got {opt.method!r}")])
     s = problem.keys.shape[0]
     x0 = project(b, np.asarray(x0, np.float64))
-    n_cma = 0 if opt.method == "adam" else opt.steps if opt.method == "cma" else opt.cma_steps or max(1, opt.steps // 2)
+    template = (b.motion, problem.scenario.gains)
+    n_cma = 0 if opt.method == "adam" else opt.steps if opt.method == "cma" else opt.cma_steps
+    if opt.method == "hybrid" and not 1 <= opt.cma_steps < opt.steps:
+        raise ConfigError([("tune", "cma_steps", f"expected 1 <= cma_steps < steps ({opt.steps}) for the hybrid, "
+                                                 f"got {opt.cma_steps}")])
     vg = _vg(problem)
     vf = value_function(problem) if n_cma else None
     saved = dict(saved or {})
@@ -418,7 +439,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
             rollouts += len(x) * s
             step += 1
             keep = {"cma_f": np.stack(fs), "cma_last": raw, "cma_top_x": top_x, "cma_top_j": top_j}
-            _record(history, step, top_j[0], top_x[0], math.nan, rollouts, t0, 0, keep, callback)
+            _record(history, step, top_j[0], top_x[0], math.nan, rollouts, t0, 0, keep, callback, template)
         if opt.method == "cma" or _out_of_time(opt, t0):
             return Result(top_x[:1], top_j[:1], history, rollouts, time.perf_counter() - t0, 0, 0)
         x_start = top_x
@@ -426,7 +447,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
         x_start = starts(b, x0, opt.starts, opt.spread, opt.seed)
     if "adam_x" in saved:
         st = Adam(saved["adam_x"], saved["adam_j"], saved["adam_g"], None, saved["adam_lr"],
-                  saved["adam_accepted"], saved["adam_rejected"])
+                  saved["adam_accepted"], saved["adam_rejected"], saved["adam_best_x"], saved["adam_best_j"])
         like = jax.vmap(adam_transform(opt.clip).init)(jnp.asarray(st.x))
         tree = jax.tree.structure(like)
         st = st._replace(opt=jax.tree.unflatten(tree, [jnp.asarray(saved[f"adam_opt_{i}"]) for i in range(tree.num_leaves)]))
@@ -438,21 +459,26 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
         st = adam_step(b, st, vg, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
         rollouts += len(st.x) * s
         step += 1
-        bx, bj = _best(st.x, st.j)
-        i = int(np.argmin(np.where(np.isfinite(st.j), st.j, np.inf)))
+        bx, bj = _best(st.best_x, st.best_j)
+        i = int(np.argmin(st.best_j))
         arrays = keep | {"adam_x": st.x, "adam_j": st.j, "adam_g": st.g, "adam_lr": st.lr, "adam_accepted": st.accepted,
-                         "adam_rejected": st.rejected} | {f"adam_opt_{k}": np.asarray(v) for k, v in enumerate(jax.tree.leaves(st.opt))}
+                         "adam_rejected": st.rejected, "adam_best_x": st.best_x, "adam_best_j": st.best_j} | {
+            f"adam_opt_{k}": np.asarray(v) for k, v in enumerate(jax.tree.leaves(st.opt))}
         _record(history, step, bj, bx, float(np.linalg.norm(st.g[i])), rollouts, t0, int(st.rejected.sum() - before),
-                arrays, callback)
-    return Result(st.x, st.j, history, rollouts, time.perf_counter() - t0, int(st.accepted.sum()), int(st.rejected.sum()))
+                arrays, callback, template)
+    return Result(st.best_x, st.best_j, history, rollouts, time.perf_counter() - t0, int(st.accepted.sum()),
+                  int(st.rejected.sum()))
 
 
 def _out_of_time(opt: Options, t0: float) -> bool:
     return bool(opt.seconds) and time.perf_counter() - t0 >= opt.seconds
 
 
-def _record(history, step, j, x, gnorm, rollouts, t0, rejected, arrays, callback):
-    rec = Record(step - 1, float(j), tuple(np.exp(x).reshape(3, 6)), gnorm, rollouts, time.perf_counter() - t0, rejected)
+def _record(history, step, j, x, gnorm, rollouts, t0, rejected, arrays, callback, template=None):
+    g = np.exp(x).reshape(3, 6)
+    if template is not None:  # K_t on force axes is not a parameter: the template's
+        g[2] = np.where(np.asarray(template[0]), g[2], np.asarray(template[1].K, np.float64))
+    rec = Record(step - 1, float(j), tuple(g), gnorm, rollouts, time.perf_counter() - t0, rejected)
     history.append(rec)
     if callback is not None:
         callback(rec, arrays | _history_arrays(history) | {"step": np.asarray(step), "rollouts": np.asarray(rollouts),
@@ -541,8 +567,12 @@ def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> 
 
 
 def _half_dt(scenario):
-    """The scenario stepped at dt/2 (the noise held for the same time)."""
-    return dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / 2))
+    """The scenario stepped at dt/2 (the noise held for the same time; a MuJoCo plant rebuilt
+    with the smaller timestep)."""
+    from coopctl import scenario as scn
+
+    half = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / 2))
+    return half if scenario.config.backend == "analytic" else scn.with_backend(half, scenario.config.backend)
 
 
 def history_table(history) -> tuple[list, np.ndarray, list[int]]:
@@ -562,7 +592,7 @@ RECIPE = {  # field: (default, check)
     "eval_seeds": (64, "count"),
     "steps": (100, "count"),
     "method": ("auto", ("auto",) + METHODS),  # auto: adam on a CPU, cma on a GPU (benchmarks/compare_tuners.py)
-    "starts": (1, "count"),
+    "starts": (0, "nonneg_int"),  # 0: 64 on a GPU, 1 on a CPU
     "lr": (0.1, "pos"),
     "lr_max": (0.2, "pos"),
     "clip": (1.0, "pos"),
@@ -570,10 +600,10 @@ RECIPE = {  # field: (default, check)
     "spread": (3.0, "factor"),
     "popsize": (0, "nonneg_int"),  # 0: 48 on a GPU, 12 on a CPU
     "seconds": (0.0, "nonneg"),
-    "cma_steps": (0, "nonneg_int"),  # hybrid: CMA-ES generations first (0: half the steps)
+    "cma_steps": (50, "count"),  # hybrid: CMA-ES generations first
     "sigma": (0.3, "pos"),
     "box": (100.0, "factor"),
-    "margin": (1.0, "pos"),
+    "margin": (1.0, "margin"),
     "robustness": ("peel_off_robustness", "str"),  # a study (file or bundled name), or "none"
     "robust_samples": (0, "nonneg_int"),  # 0: 10,000 on a GPU, 1,000 on a CPU
     "grad": ("reverse", loss.GRAD_MODES),
@@ -612,6 +642,7 @@ def check_recipe(values: dict, where: str) -> dict:
             "unit": num and 0 <= v < 1,
             "nonneg": num and math.isfinite(v) and v >= 0,
             "factor": num and math.isfinite(v) and v >= 1,
+            "margin": num and 0 < v < 4 / 3,
             "weights": (num and math.isfinite(v) and v >= 0) or (
                 isinstance(v, list) and len(v) == 6 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                                             and math.isfinite(x) and x >= 0 for x in v)),
@@ -621,6 +652,7 @@ def check_recipe(values: dict, where: str) -> dict:
                 "str": "a non-empty string", "pos": f"a positive number that {np.dtype(rollout.float_dtype()).name} can hold",
                 "count": "a whole number in [1, 2^31 - 1]", "nonneg_int": "a whole number in [0, 2^31 - 1]", "unit": "a number in [0, 1)",
                 "nonneg": "a finite number >= 0", "factor": "a finite factor >= 1",
+                "margin": "a number in (0, 4/3): at dt D/M = dt^2 K/M = 4/3 semi-implicit Euler is unstable",
                 "weights": "a number >= 0 or a list of 6 (N/m, N/rad)",
             }.get(kind, f"one of {list(kind) if isinstance(kind, tuple) else kind}")
             pb.add(f"tune.{key}", f"expected {expect}, got {v!r}")

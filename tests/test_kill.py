@@ -96,5 +96,7 @@ def test_tune_killed_then_resumed_equals_uninterrupted(tmp_path):
     assert not (cut / "gains.toml").exists()
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
     assert r.exit_code == 0, r.output
-    assert (cut / "history.csv").read_bytes() == (whole / "history.csv").read_bytes()
+    rows = lambda f: [[c for c, h in zip(r.split(","), head.split(",")) if h != "seconds"]  # wall time differs
+                      for head in [f.read_text().splitlines()[0]] for r in f.read_text().splitlines()]
+    assert rows(cut / "history.csv") == rows(whole / "history.csv")
     assert (cut / "gains.toml").read_text() == (whole / "gains.toml").read_text()

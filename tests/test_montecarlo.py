@@ -378,6 +378,7 @@ def test_spearman_matrix_matches_scipy_pairwise():
     y = np.stack([x[:, 0] + r.normal(size=300), r.integers(0, 3, 300)], 1)
     got = mc.spearman(x, y)
     assert np.isnan(got[2]).all()
+    assert mc.spearman(np.zeros((0, 4)), np.zeros((0, 2))).shape == (4, 2)  # every sample diverged: NaN, no crash
     for i in (0, 1, 3):
         for j in range(2):
             assert abs(got[i, j] - stats.spearmanr(x[:, i], y[:, j]).statistic) < 1e-12

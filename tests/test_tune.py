@@ -157,8 +157,12 @@ def test_projection_lands_in_the_box_and_the_margin():
     assert np.all((p[:, 12:] - p[:, :6])[:, sel > 0] <= b.log_k + 1e-12)
     assert np.all(p[:, 12:][:, sel == 0] == x0[12:][sel == 0])
     np.testing.assert_array_equal(tune.project(b, x0), x0)
-    with pytest.raises(ConfigError, match="margin"):
-        tune.bounds(x0, sel, 1e-3, box=1e4, margin=1e-3)
+    with pytest.raises(ConfigError, match="margin"):  # even D_t / 1.5 over M_t * 1.5 has dt D/M > 1e-3
+        tune.bounds(x0, sel, 1e-3, box=1.5, margin=1e-3)
+    tight = tune.bounds(x0, sel, 1e-3, box=100.0, margin=1e-3)  # the start is outside; its projection is not
+    p0 = tune.project(tight, x0)
+    assert np.all(p0 >= tight.lo - 1e-12) and np.all(p0 <= tight.hi + 1e-12)
+    assert tune.margins(p0, 1e-3)["dt_D_over_M"] <= 1e-3 * (1 + 1e-9)
 
 
 def test_divergence_cause_is_recorded(scenario):
