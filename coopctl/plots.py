@@ -183,6 +183,8 @@ def tuning_figures(history, before, after, outdir) -> list[Path]:
         ax.grid(alpha=0.3, which="both")
     if np.isfinite(j).any() and np.nanmin(j) > 0:
         axs[0].set_yscale("log")
+        for f in (axs[0].yaxis.set_major_formatter, axs[0].yaxis.set_minor_formatter):  # plain numbers, not 1.3x10^1
+            f(plt.FuncFormatter(lambda v, _: f"{v:g}"))
     axs[0].set_ylabel("objective J (training seeds)")
     fig.tight_layout()
     written = []

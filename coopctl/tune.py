@@ -372,12 +372,6 @@ class Result(NamedTuple):
     rejected: int
 
 
-def _best(x, j):
-    """(x, J) of the lowest finite J (the first row if none is finite)."""
-    i = int(np.nanargmin(np.where(np.isfinite(j), j, np.nan))) if np.isfinite(j).any() else 0
-    return x[i], float(j[i])
-
-
 def _top(x, j, k: int):
     """The k distinct points of lowest finite J, best first: (x (k', 18), J (k',)), k' <= k
     (a non-finite J ranks last)."""
@@ -459,7 +453,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
         st = adam_step(b, st, vg, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
         rollouts += len(st.x) * s
         step += 1
-        bx, bj = _best(st.best_x, st.best_j)
+        (bx,), (bj,) = _top(st.best_x, st.best_j, 1)
         i = int(np.argmin(st.best_j))
         arrays = keep | {"adam_x": st.x, "adam_j": st.j, "adam_g": st.g, "adam_lr": st.lr, "adam_accepted": st.accepted,
                          "adam_rejected": st.rejected, "adam_best_x": st.best_x, "adam_best_j": st.best_j} | {
