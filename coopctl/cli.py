@@ -259,6 +259,8 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
         summ = metrics.summary(traj, sc.params.plan.selection, float(sc.params.plan.pos[1]))
         div = metrics.divergence(traj, sc.params.init.pos)
         summ |= div
+        if sc.metrics:  # the scenario asks for the study metrics of this run (e.g. a falsification's worst case)
+            summ |= study_metrics(sc, g_used, seed, n * dt, not no_noise)
         table = Table(title=f"{sc.name}: {n * dt:g} s, seed {seed}, noise {'off' if no_noise else 'on'}")
         table.add_column("metric")
         table.add_column("value", justify="right")
@@ -282,6 +284,19 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
         err.print(f"[bold yellow]warning:[/] the run diverged at t = {div['diverged_at']:g} s ({why}); its metrics are "
                   "not meaningful")
         sys.exit(1)
+
+
+def study_metrics(sc, gains, seed: int, duration: float, noise: bool) -> dict:
+    """The study metrics (`loss.Metrics`: J, RMS force and depth errors, largest internal force)
+    of one rollout of seed `seed`, with the scenario's [metrics] settle and w_motion, on the engine."""
+    import jax
+
+    from coopctl import engine
+
+    settle, w = sc.metrics
+    m = engine.metrics(sc, gains, jax.random.key(seed)[None], duration=duration, weights=w, noise=noise,
+                       impl="xla", skip=round(settle / sc.config.dt))
+    return {f"study_{f}": (bool(x[0]) if x.dtype == bool else float(x[0])) for f, x in m._asdict().items()}
 
 
 def _bounds() -> str:
@@ -468,6 +483,11 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 @click.option("--robustness", help="Study whose failure rates the report gives for the start and tuned gains, or 'none' "
                                    "[peel_off_robustness].")
 @click.option("--robust-samples", type=_INT32(0), help="Its samples [0: 10,000 on a GPU, 1,000 on a CPU].")
+@click.option("--study", "study_file", help="Robust tuning: each training seed runs on a plant drawn from this study's "
+              "[perturb] (a fixed training set); its duration, settle and limits apply [none].")
+@click.option("--objective", type=click.Choice(["auto", "mean", "failure"]),
+              help="mean (CVaR with --alpha) of J, or a smooth 'any failure' rate against the study's limits [auto: "
+                   "failure with --study].")
 @click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds [20].")
 @click.option("--grad", type=click.Choice(["reverse", "forward", "truncated"]), help="Gradient mode [reverse].")
 @click.option("--window", type=click.IntRange(min=1), help="Truncated mode: steps between gradient stops [1000].")
@@ -479,7 +499,7 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in --out.")
 @_guard
 def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, seconds, box, margin, seeds, eval_seeds, robustness,
-         robust_samples, duration, grad, window, alpha, w_motion, seed, checkpoint_every, out, resume):
+         robust_samples, study_file, objective, duration, grad, window, alpha, w_motion, seed, checkpoint_every, out, resume):
     """Tune M_t, D_t, K_t on the force-tracking objective: multi-start Adam with step control
     (optax), CMA-ES (pycma), or a hybrid, inside a box and a discrete-stability margin."""
     import jax
@@ -493,12 +513,22 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
     given = dict(scenario=scenario, method=method, starts=starts, steps=steps, lr=lr, clip=clip, popsize=popsize,
                  seconds=seconds, box=box,
                  margin=margin, seeds=seeds, eval_seeds=eval_seeds, robustness=robustness, robust_samples=robust_samples,
-                 duration=duration, grad=grad, window=window, alpha=alpha,
+                 duration=duration, grad=grad, window=window, alpha=alpha, study=study_file, objective=objective,
                  w_motion=w_motion, seed=seed, checkpoint_every=checkpoint_every)
+    set_here = {k for k, v in given.items() if v is not None} | set(tn.load_recipe(recipe) if recipe else {})
     opts.update(tn.check_recipe({k: v for k, v in given.items() if v is not None}, "tune"))
     gpu = kernel.default_batch() > 1024
-    if opts["method"] == "auto":  # what won benchmarks/compare_tuners.py on each device (README)
-        opts["method"] = "cma" if gpu else "adam"
+    st = None
+    if opts["study"] != "none":
+        from coopctl import study
+
+        opts["study"] = str(study.resolve(opts["study"]))
+        if opts["scenario"] == tn.RECIPE["scenario"][0] and "scenario" not in set_here:
+            opts["scenario"] = study.scenario_of(opts["study"])
+    if opts["objective"] == "auto":
+        opts["objective"] = "failure" if opts["study"] != "none" else "mean"
+    if opts["method"] == "auto":  # what won benchmarks/compare_tuners.py on each device (README); per-sample
+        opts["method"] = "cma" if gpu or opts["study"] != "none" else "adam"  # plants: forward only (a gradient through them is slow)
     if not opts["starts"]:
         opts["starts"] = 64 if gpu else 1
     if not opts["popsize"]:
@@ -512,6 +542,10 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
 
         opts["robustness"] = str(study.resolve(opts["robustness"]))  # before any work: a bad name fails now
     sc = _load(opts["scenario"])
+    if opts["study"] != "none":
+        st = _tune_study(sc, opts, set_here)
+    elif opts["objective"] == "failure":
+        raise ConfigError([("tune", "--objective", "failure needs a study's [limits]: give --study")])
     start_gains = gainfile.load_gains(init_file) if init_file else sc.gains
     sel = sc.params.plan.selection
     tn.check_start(start_gains, sel, init_file or sc.source)
@@ -535,11 +569,19 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
     held = jax.random.split(jax.random.fold_in(key, 2_000_003), opts["eval_seeds"])  # for choosing among starts
     weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
     settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
-                           window=opts["window"], impl=_impl(sc, grad=opts["grad"]))
-    opts["impl"] = settings.driver()
-    problem = tn.Problem(sc, keys, weights, settings)
+                           window=opts["window"], impl=_impl(sc, grad=opts["grad"]), objective=opts["objective"],
+                           limits=tuple(sorted(st.limits.items())) if st else (),
+                           skip=round(st.settle / sc.config.dt) if st else 0)
+    opts["impl"] = settings.driver(st is not None)
+    sets = {}  # robust tuning: the plants of the training, held-out and fresh seeds (three streams of the study)
+    if st is not None:
+        base = (st.seed + 7_000_003 + 3 * opts["seed"]) % 2 ** 31
+        sets = {name: tn.plants(sc, st, (base + i) % 2 ** 31, len(k)) for i, (name, k) in
+                enumerate((("train", keys), ("held", held), ("fresh", fresh)))}
+    problem = tn.Problem(sc, keys, weights, settings, sets.get("train"))
     search = tn.Options(**{f: opts[f] for f in tn.Options._fields if f in opts})
-    inputs = runs.scenario_files(sc) | {"init": init_file, "recipe": recipe}
+    inputs = runs.scenario_files(sc) | {"init": init_file, "recipe": recipe} | (
+        {"study": opts["study"]} if st is not None else {})
     ident = runs.identity("tune", inputs=inputs, arrays={"start_gains": list(start_gains)},
                           settings={k: v for k, v in opts.items() if k not in (*free, "scenario")}  # its files are hashed
                           | {"backend": sc.config.backend})
@@ -570,20 +612,47 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
                     run.save("checkpoint", arrays)
 
             res = tn.run(problem, b, x0, search, saved=saved, callback=report)
-        i, j_held = (0, None) if len(res.x) == 1 else tn.select(tn.Problem(sc, held, weights, settings), res)
+        i, j_held = (0, None) if len(res.x) == 1 else tn.select(tn.Problem(sc, held, weights, settings, sets.get("held")), res)
         if j_held is not None:
             err.print(f"start {i} of {len(res.x)} chosen on {len(held)} held-out seeds (J {j_held[i]:.4g}; "
                       f"median of the starts {np.nanmedian(j_held):.4g})")
-        _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run)
+        robust = None if st is None else {
+            name: {"start": float(f(tn.unflat(x0))), "tuned": float(f(tn.unflat(res.x[i])))}
+            for name, f in ((n, tn.value_function(tn.Problem(sc, k, weights, settings, sets[n]), strict=False))
+                            for n, k in (("train", keys), ("fresh", fresh)))}
+        _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust)
 
 
-def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run):
+def _tune_study(sc, opts, set_here):
+    """The study of robust tuning, checked; its duration, w_motion (unless set) and limits apply."""
+    from coopctl import study
+
+    st = study.load(opts["study"], sc.n_arms)
+    if not st.draws or all(d.dist == "constant" for d in st.draws):
+        raise ConfigError([(st.source, "perturb", "robust tuning needs at least one random perturbation")])
+    if opts["objective"] == "failure" and not st.limits:
+        raise ConfigError([(st.source, "limits", "--objective failure needs at least one limit")])
+    if sc.config.backend != "analytic":
+        raise ConfigError([(sc.source, "sim.backend", "robust tuning draws plants of the analytic backend; expected \"analytic\"")])
+    for k, v in (("duration", st.duration), ("w_motion", st.w_motion)):
+        if k not in set_here:
+            opts[k] = v
+    if "robustness" not in set_here:
+        opts["robustness"] = opts["study"]
+    return st
+
+
+def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust=None):
     import numpy as np
 
     from coopctl import files, gainfile, plots as figs, rollout, tune as tn
 
     err.print("evaluating on the training seeds and on fresh ones, and at dt/2")
     rep, start_g, tuned = tn.report(sc, opts, x0, res.x[i], keys, fresh, weights, res)
+    if robust is not None:
+        rep["robust_objective"] = robust | {"objective": opts["objective"], "study": opts["study"]}
+        err.print(f"{opts['objective']} objective on the study's plants: training {robust['train']['start']:.4g} -> "
+                  f"{robust['train']['tuned']:.4g}, fresh plants {robust['fresh']['start']:.4g} -> {robust['fresh']['tuned']:.4g}")
     rep["search"] |= {"method": opts["method"], "chosen": i, "train_j": res.j.tolist(),
                       "held_out_j": None if j_held is None else np.asarray(j_held).tolist()}
     if not all(rep["stability_after"].values()):
@@ -674,12 +743,20 @@ def _gain_sets(files_):
 @click.option("--resume", is_flag=True, help="Keep the finished chunks in --out and run the rest.")
 @click.option("--worst", type=click.IntRange(min=0), default=0, show_default=True,
               help="Re-run the K worst samples (by J) with full logs: worst/sample_I.npz and figures.")
+@click.option("--until-ci", type=_Finite(min=0, max=1, min_open=True), help="Stop once every failure rate's 95% interval "
+              "is narrower than this (checked after each chunk); --samples is then the budget.")
+@click.option("--estimator", type=click.Choice(["plain", "importance"]), default="plain", show_default=True,
+              help="importance: sample a mean-shifted proposal found by the cross-entropy method, weight the samples.")
+@click.option("--event", default="any", show_default=True,
+              help="Importance sampling: the failure the proposal aims at ('any' or a limited metric).")
+@click.option("--ce-samples", type=_INT32(10), default=1000, show_default=True,
+              help="Importance sampling: samples per cross-entropy stage (at most 10 stages).")
 @click.option("--coordinator", help="jax.distributed: host:port of process 0 (with --num-processes, --process-id).")
 @click.option("--num-processes", type=click.IntRange(min=1), help="jax.distributed: number of processes.")
 @click.option("--process-id", type=click.IntRange(min=0), help="jax.distributed: this process's rank.")
 @_guard
-def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, worst, coordinator, num_processes,
-               process_id):
+def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, worst, until_ci, estimator, event, ce_samples,
+               coordinator, num_processes, process_id):
     """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
     _distributed(coordinator, num_processes, process_id)
     import jax
@@ -696,6 +773,9 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.config.backend} backend builds its bodies from the scene once; "
                                 "perturb masses, inertias and grasp geometry with --backend analytic")])
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk or _batch(len(gains_files) or 1))
+    importance = estimator == "importance"
+    if importance:
+        _check_importance(st, event, len(gains_files), coordinator)
     impl = _impl(sc)
     steps = rollout.n_steps_of(sc, st.duration)
     sets = _gain_sets(gains_files) or [("scenario", sc.gains)]
@@ -710,7 +790,8 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                           disk=n * (len(sets) * 150 + 25 * cols))
     inputs = runs.scenario_files(sc) | {"study": study_file} | {f"gains {l}": f for (l, _), f in zip(sets, gains_files)}
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
-                          settings={"backend": sc.config.backend, "impl": impl, "samples": n, "chunk": c, "steps": steps})
+                          settings={"backend": sc.config.backend, "impl": impl, "samples": n, "chunk": c, "steps": steps}
+                          | ({"estimator": estimator, "event": event, "ce_samples": ce_samples} if importance else {}))
     targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES,  # and the last run's worst samples
                *(str(p.relative_to(out)) for p in (out / "worst").rglob("*") if p.is_file() and not files.in_mark(p))]
     run, refused = None, None
@@ -731,14 +812,16 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                   f"on {jax.device_count()} device(s), {jax.process_count()} process(es): {est}")
     t0 = time.perf_counter()
     with (run or contextlib.nullcontext()), (_progress() if lead else _Quiet()) as bar:
+        shift, ce_log = (_shift(sc, st, gains, impl, event, ce_samples, run, bar) if importance else (None, None))
         task = bar.add_task("montecarlo", total=n, info="compiling")
         vals, mets = [None] * n_chunks, [None] * n_chunks
-        keys = ["index", *(f"v_{d.name}" for d in st.draws), *(f"m_{f}" for f in loss.Metrics._fields)]
+        extra = ["log_weight"] if importance else []
+        keys = ["index", *(f"v_{d.name}" for d in st.draws), *extra, *(f"m_{f}" for f in loss.Metrics._fields)]
         have = np.zeros(n_chunks, bool)
         for k in range(n_chunks):
             z = run.load(f"chunk_{k:05d}", keys) if (lead and resume) else None
             if z is not None and np.array_equal(z["index"], np.arange(k * c, min(n, (k + 1) * c))):
-                vals[k] = {d.name: z[f"v_{d.name}"] for d in st.draws}
+                vals[k] = {d.name: z[f"v_{d.name}"] for d in st.draws} | {x: z[x] for x in extra}
                 mets[k] = loss.Metrics(*(z[f"m_{f}"] for f in loss.Metrics._fields))
                 have[k] = True
                 bar.update(task, advance=len(z["index"]), info="resumed")
@@ -748,41 +831,133 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             have = np.asarray(multihost_utils.broadcast_one_to_all(have))
         if lead:
             _note_damaged(run)
-        todo = [(k, np.arange(k * c, min(n, (k + 1) * c))) for k in range(n_chunks) if not have[k]]
         group = jax.device_count()  # one chunk a device per call
-        done = 0
-        for start in range(0, len(todo), group):
+        done, stop = 0, _stopped(vals, mets, st.limits, until_ci, have)
+        todo = [(k, np.arange(k * c, min(n, (k + 1) * c))) for k in range(n_chunks) if not have[k]]
+        for start in range(0, len(todo) if stop is None else 0, group):
             part = todo[start:start + group]
-            for (k, idx), (v, m) in zip(part, mc.run_blocks(sc, st._replace(chunk=c), gains, [x for _, x in part], impl)):
+            for (k, idx), (v, m) in zip(part, mc.run_blocks(sc, st._replace(chunk=c), gains, [x for _, x in part], impl, shift)):
                 m = loss.Metrics(*m)
                 if lead:
-                    run.save(f"chunk_{k:05d}", {"index": idx, **{f"v_{a}": b for a, b in v.items()},
-                                                **{f"m_{a}": b for a, b in m._asdict().items()}})
+                    run.save(f"chunk_{k:05d}", {"index": idx, **{f"v_{a}": b for a, b in v.items() if a not in ("log_weight", "z")},
+                                                **{x: v[x] for x in extra}, **{f"m_{a}": b for a, b in m._asdict().items()}})
                 vals[k], mets[k] = v, m
+                have[k] = True
                 done += len(idx)
             rate = done * steps * len(sets) / (time.perf_counter() - t0)
             bar.update(task, advance=sum(len(x) for _, x in part),
                        info=f"chunk {part[-1][0] + 1}/{n_chunks}, {rate:.3g} sample-steps/s")
+            if (stop := _stopped(vals, mets, st.limits, until_ci, have)) is not None:
+                break
         if lead:
-            _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, run, t0)
+            kept = [k for k in range(n_chunks) if have[k]]
+            stopping = None if until_ci is None else {
+                "rule": "every failure rate's 95% interval narrower than until_ci", "until_ci": until_ci,
+                "interval": "normal, importance weights" if importance else "Wilson", "budget": n,
+                "samples": int(sum(len(mets[k].objective) for k in kept)),
+                "stopped_by": "width" if stop is not None else "budget", "widest": stop or _widest(vals, mets, st.limits, have)}
+            imp = None if not importance else {"event": event, "shift": shift.tolist(), "cross_entropy": ce_log,
+                                                "ce_samples": ce_samples}
+            _montecarlo_finish(sc, st._replace(samples=stopping["samples"] if stopping else n), study_file, out, sets, gains,
+                               [vals[k] for k in kept], [mets[k] for k in kept], worst, run, t0, stopping, imp)
 
 
-def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, run, t0):
+def _check_importance(st, event, n_gains, coordinator):
+    """Importance sampling needs limits, one gain set, an event that names a limit, one process."""
+    if not st.limits:
+        raise ConfigError([(st.source, "limits", "--estimator importance needs at least one limit to aim at")])
+    if event != "any" and event not in st.limits:
+        raise ConfigError([("montecarlo", "--event", f"expected 'any' or one of the study's limits {sorted(st.limits)}, got {event!r}")])
+    if n_gains > 1:
+        raise ConfigError([("montecarlo", "--gains", "--estimator importance aims its proposal at one gain set; give one")])
+    if coordinator:
+        raise ConfigError([("montecarlo", "--coordinator", "--estimator importance runs in one process")])
+    if not st.draws or all(d.dist == "constant" for d in st.draws):
+        raise ConfigError([(st.source, "perturb", "--estimator importance needs at least one random perturbation")])
+
+
+def _shift(sc, st, gains, impl, event, ce_samples, run, bar):
+    """The importance-sampling mean shift (saved in the run, so a resume reuses it) and the
+    cross-entropy log."""
+    import json
+
+    import numpy as np
+
+    from coopctl import montecarlo as mc, study
+
+    z = run.load("shift", ["shift", "log"])
+    if z is not None:
+        return np.asarray(z["shift"], np.float64), json.loads(str(z["log"]))
+    dim = study.dims(st.draws, sc.n_arms)
+    task = bar.add_task("cross-entropy", total=10 * ce_samples, info="compiling")
+
+    def sample(shift, stage):  # each stage its own stream (seed + 1 + stage); none of them enter the estimate
+        s = st._replace(seed=(st.seed + 1 + stage) % 2 ** 31, chunk=min(st.chunk, ce_samples))
+        v, m = mc.run_chunk(sc, s, gains, np.arange(ce_samples), impl, shift)
+        bar.update(task, advance=ce_samples, info=f"stage {stage + 1}")
+        return v["z"], v["log_weight"], _first(m)
+
+    shift, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples)
+    bar.update(task, completed=10 * ce_samples, info=f"{len(log)} stage(s), |shift| {np.linalg.norm(shift):.3g}")
+    run.save("shift", {"shift": shift, "log": np.asarray(json.dumps(log))})
+    return shift, log
+
+
+def _first(m):
+    """The first gain set's `loss.Metrics` of Metrics (C, G)."""
+    from coopctl import loss
+
+    return loss.Metrics(*(x[:, 0] for x in m))
+
+
+def _rates(vals, mets, limits, have):
+    """Failure rates of the finished chunks (weighted where they carry importance weights)."""
+    import numpy as np
+
+    from coopctl import loss, montecarlo as mc
+
+    ks = [k for k in range(len(have)) if have[k]]
+    if not ks:
+        return None
+    m = _first(loss.Metrics(*(np.concatenate(x) for x in zip(*[mets[k] for k in ks]))))
+    if "log_weight" in vals[ks[0]]:
+        return mc.weighted_failures(m, limits, np.concatenate([vals[k]["log_weight"] for k in ks]))
+    return mc.failures(m, limits)
+
+
+def _widest(vals, mets, limits, have) -> dict:
+    from coopctl import montecarlo as mc
+
+    r = _rates(vals, mets, limits, have)
+    return {} if r is None else {k: mc.width(d["ci95"]) for k, d in r.items()}
+
+
+def _stopped(vals, mets, limits, until_ci, have):
+    """The interval widths where every one is below `until_ci` (the run stops), else None."""
+    if until_ci is None:
+        return None
+    w = _widest(vals, mets, limits, have)
+    return w if w and max(w.values()) < until_ci else None
+
+
+def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, run, t0, stopping=None, imp=None):
     import dataclasses
 
     import numpy as np
 
     from coopctl import files, hic, montecarlo as mc, plots as figs, rollout
 
-    res = mc.summarize(sc, st, sets, vals, mets)
-    summary = res.summary | {"study": str(Path(study_file).resolve()), "scenario": str(Path(sc.source).resolve()),
+    log_w = np.concatenate([v["log_weight"] for v in vals]) if imp else None
+    res = mc.summarize(sc, st, sets, vals, mets, log_w)
+    summary = res.summary | {"estimator": "importance" if imp else "plain"} | ({"importance": imp} if imp else {}) | (
+        {"stopping": stopping} if stopping else {}) | {"study": str(Path(study_file).resolve()), "scenario": str(Path(sc.source).resolve()),
                              "chunk": min(st.chunk, st.samples), "backend": sc.config.backend,
                              "run": {"identity": run.identity, "inputs": run.inputs}, "provenance": files.provenance(sc)}
     files.save_json(out / "summary.json", summary)
     files.save_csv(out / "samples.csv", *mc.samples_table(res))
     written = ["samples.csv", "summary.json"]
     written += [p.name for p in figs.montecarlo_figures(res.by, st.limits, summary["sensitivity"], out)]
-    _print_study(res.per, list(res.by), summary.get("paired", {}), st.limits)
+    _print_study(res.per, list(res.by), summary.get("paired", {}), st.limits, imp is not None)
     for i in mc.worst(res, worst):
         params, key, _ = mc.sample_params(sc, st, i)
         one = dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, noise=st.noise))
@@ -796,6 +971,96 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
                   f"{fl['out_of_bounds']} out of bounds): counted as failures, left out of the metric statistics[/]")
     err.print(f"{st.samples:,} samples in {time.perf_counter() - t0:.1f} s; wrote {', '.join(written[:4])}"
               f"{' ...' if len(written) > 4 else ''} in {out}/")
+
+
+@main.command()
+@click.argument("scenario", required=False)
+@click.option("--study", "study_file", required=True, type=click.Path(dir_okay=False),
+              help="Study TOML whose [perturb] support is searched and whose [limits] are the target.")
+@click.option("--gains", "gains_file", required=True, type=click.Path(dir_okay=False), help="Gains TOML under test.")
+@click.option("--target", default="any", show_default=True,
+              help="'any' (the worst limit), or a metric (objective, rms_force, rms_depth, internal_max).")
+@click.option("--budget", type=_INT32(1), default=2000, show_default=True, help="Rollouts each method may spend.")
+@click.option("--restarts", type=_INT32(1), default=16, show_default=True, help="Gradient restarts in one batch.")
+@click.option("--lr", type=_Finite(min=0, min_open=True), default=0.1, show_default=True, help="Adam's step on y (z = 4 tanh y).")
+@click.option("--methods", default="gradient,montecarlo,cma", show_default=True, help="Which searches to run, comma-separated.")
+@click.option("--seed", type=_INT32(0), default=0, show_default=True, help="Seed of the starts, draws and noise seeds.")
+@click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/falsify].")
+@_guard
+def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, methods, seed, out):
+    """Search the study's support for the plant and noise seed that break a limit worst: gradient
+    ascent from batched restarts, beside plain Monte Carlo and CMA-ES on the same budget."""
+    from coopctl import falsify as fz, files, gainfile, hic, plots as figs, runs, scenario as scn, study
+
+    study_file = str(study.resolve(study_file))
+    sc = _load(scenario or study.scenario_of(study_file))
+    if sc.config.backend != "analytic":
+        raise ConfigError([(sc.source, "sim.backend", "falsify differentiates the analytic plant; expected \"analytic\"")])
+    st = study.load(study_file, sc.n_arms)
+    gains = gainfile.load_gains(gains_file)
+    flags = hic.stable(gains, sc.params.plan.selection, sc.config.dt)
+    if not all(flags.values()):
+        raise ConfigError([(gains_file, "gains", f"fails the stability flags {flags}: falsifying an unstable gain set "
+                                                  "finds nothing a stable one would not")])
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    bad = [m for m in chosen if m not in fz.METHODS]
+    if bad or not chosen:
+        raise ConfigError([("falsify", "--methods", f"expected a comma-separated subset of {list(fz.METHODS)}, got {methods!r}")])
+    s = fz.setup(sc, st, gains, target)
+    impl = _impl(sc)
+    steps = s.n_steps
+    est = runs.check_work(_limits(), "falsify", sample_steps=budget * len(chosen) * steps * 4, memory=2e8 + restarts * steps * 400,
+                          disk=1e6)
+    out = Path(out or Path("runs") / sc.name / "falsify")
+    inputs = runs.scenario_files(sc) | {"study": study_file, "gains": gains_file}
+    ident = runs.identity("falsify", inputs=inputs, arrays={"gains": list(gains)},
+                          settings={"target": target, "budget": budget, "restarts": restarts, "lr": lr, "methods": chosen,
+                                    "seed": seed, "impl": impl})
+    err.print(f"falsify {Path(gains_file).name} on {Path(study_file).name}: {s.dim} perturbation numbers, target {target}, "
+              f"{budget:,} rollouts a method of {steps:,} steps: {est}")
+    with runs.folder_run(out, "falsify", ident, inputs, resume=False, targets=["worst.toml", "summary.json", "falsify.png"]) as run, \
+            _progress() as bar:
+        found = []
+        for m in chosen:
+            task = bar.add_task(m, total=budget, info="compiling")
+            show = lambda n, best, task=task: bar.update(task, completed=n, info=f"best {best:.4g}")
+            if m == "gradient":
+                found.append(fz.gradient(s, budget, restarts, lr, seed, show))
+            elif m == "montecarlo":
+                found.append(fz.montecarlo(s, budget, seed, min(budget, _batch(1)), impl, show))
+            else:
+                found.append(fz.cma(s, budget, seed, 0, impl, show))
+        worst = max(found, key=lambda r: r.best)
+        values = fz.values_of(s, worst.z, sc.n_arms)
+        cmd = f"coopctl simulate worst.toml --seed {worst.seed}{'' if st.noise else ' --no-noise'}"
+        text = fz.worst_toml(str(Path(sc.source).resolve()), st, gains, values, worst.seed,
+                             f"The worst case that `coopctl falsify` found ({worst.method}, score {worst.best:.6g}).\n"
+                             f"Re-run: {cmd}")
+        with files.atomic(out / "worst.toml", "w") as f:
+            f.write(text)
+        again = study_metrics(scn.load_scenario(out / "worst.toml"), gains, worst.seed, st.duration, st.noise)
+        limited = target == "any" or target in st.limits
+        summary = {
+            "target": target, "limits": st.limits, "k_sigma": fz.K_SIGMA, "dims": s.dim, "budget": budget,
+            "restarts": restarts, "seed": seed, "study": study_file, "gains": str(Path(gains_file).resolve()),
+            "methods": {r.method: {"best": r.best, "violated": bool(limited and r.best >= 0),
+                                   "rollouts_to_first_violation": r.first, "rollouts": r.spent, "seconds": r.seconds,
+                                   "noise_seed": r.seed, "z": r.z.tolist(),
+                                   "values": {k: v.tolist() for k, v in fz.values_of(s, r.z, sc.n_arms).items()}}
+                        for r in found},
+            "worst": {"method": worst.method, "score": worst.best, "noise_seed": worst.seed, "command": cmd,
+                      "values": {k: v.tolist() for k, v in values.items()}, "reproduced": again},
+            "run": {"identity": run.identity, "inputs": run.inputs}, "provenance": files.provenance(sc),
+        }
+        files.save_json(out / "summary.json", summary)
+        figs.falsify_figure(found, limited, out)
+    t = Table(title=f"falsification: best score log(metric / limit) ({target}); >= 0 breaks a limit")
+    for col in ("method", "best", "first violation at", "rollouts", "seconds"):
+        t.add_column(col, justify="right")
+    for r in found:
+        t.add_row(r.method, f"{r.best:.4g}", "-" if r.first is None else f"{r.first:,}", f"{r.spent:,}", f"{r.seconds:.1f}")
+    console.print(t)
+    err.print(f"worst case ({worst.method}) in {out}/worst.toml; re-run it with: {cmd}")
 
 
 @main.command()
@@ -951,7 +1216,7 @@ class _Quiet(_Lines):
         pass
 
 
-def _print_study(per, labels, paired, limits):
+def _print_study(per, labels, paired, limits, weighted=False):
     from coopctl import plots as figs
 
     for l in labels:
@@ -964,12 +1229,13 @@ def _print_study(per, labels, paired, limits):
             t.add_row(u, f(d["mean"]), f"[{f(d['mean_ci95'][0])}, {f(d['mean_ci95'][1])}]", f(d["std"]),
                       f(d["q05"]), f(d["q50"]), f(d["q95"]))
         console.print(t)
-        t = Table(title="failures (Wilson 95% interval)")
-        for col in ("kind", "limit", "count", "rate", "95% CI"):
+        t = Table(title="failures (importance sampling: weighted rate, normal 95% interval, effective samples)"
+                  if weighted else "failures (Wilson 95% interval)")
+        for col in ("kind", "limit", "count", "rate", "95% CI", *(("ESS",) if weighted else ())):
             t.add_column(col, justify="right")
         for kind, d in per[l]["failures"].items():
             t.add_row(kind, f"{limits[kind]:g}" if kind in limits else "-", f"{d['count']}/{d['n']}", f"{d['p']:.4g}",
-                      f"[{d['ci95'][0]:.4g}, {d['ci95'][1]:.4g}]")
+                      f"[{d['ci95'][0]:.4g}, {d['ci95'][1]:.4g}]", *((f"{d['ess']:.4g}",) if weighted else ()))
         console.print(t)
     for name, d in paired.items():
         t = Table(title=f"paired differences {name} (same samples)")

@@ -26,9 +26,11 @@ def weights_of(scenario, weights=None):
 
 
 def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, impl=None, skip: int = 0,
-            checkpoint: bool = False, window: int | None = None) -> loss.Metrics:
+            checkpoint: bool = False, window: int | None = None, plants=None) -> loss.Metrics:
     """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}) over seeds `keys` (S,):
-    shape (S,) or (B, S). Every gain set sees the same S seeds (common random numbers).
+    shape (S,) or (B, S). Every gain set sees the same S seeds (common random numbers), and with
+    `plants` (`rollout.Params` with leaves (S, ...), e.g. perturbed plants of a study) seed i
+    runs on plant i.
 
     impl: "xla", "pallas" or None (`kernel.choose`: Pallas on a GPU). The scenario's plant is
     compiled in (`kernel.Const`) where the parameters are concrete; under a trace of the
@@ -44,10 +46,14 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
     s = keys.shape[0]
     flat = hic.Gains(*(jnp.repeat(jnp.reshape(x, (-1, 6)), s, 0) for x in gains))
     ks = jnp.tile(keys, int(np.prod(b, dtype=int)))
-    try:  # concrete parameters (even under a trace of the gains): compiled in
-        params = kernel.Const(scenario.params, np.asarray(w))
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        params = rollout.cast(scenario.params)
+    if plants is not None:  # one plant a seed, the same for every gain set
+        nb = int(np.prod(b, dtype=int))
+        params = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (nb,) + (1,) * (jnp.ndim(x) - 1)), rollout.cast(plants))
+    else:
+        try:  # concrete parameters (even under a trace of the gains): compiled in
+            params = kernel.Const(scenario.params, np.asarray(w))
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            params = rollout.cast(scenario.params)
     opts = dict(n_steps=n, skip=skip, impl=impl, checkpoint=checkpoint and impl == "xla", window=window)
     m = kernel.metrics(cfg, scenario.plant, params, flat, ks, w, **opts)
     return loss.Metrics(*(x.reshape(b + (s,)) for x in m))

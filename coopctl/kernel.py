@@ -447,8 +447,15 @@ def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, 
             return run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, checkpoint=checkpoint, window=window,
                        unroll=unroll)[1]
 
-        if batched:  # per-sample plants
-            acc = jax.vmap(one, in_axes=((0, None), 0, 0))(scene, g, keys)
+        if batched:  # per-sample plants; entries known while tracing (Python floats) stay compiled in
+            leaves, tree = jax.tree.flatten(scene[0])
+            mapped = [not la.known(x) for x in leaves]
+
+            def one_of(arrays, gi, key):
+                it = iter(arrays)
+                return one((jax.tree.unflatten(tree, [next(it) if m else x for x, m in zip(leaves, mapped)]), scene[1]), gi, key)
+
+            acc = jax.vmap(one_of)([x for x, m in zip(leaves, mapped) if m], g, keys)
         else:  # one plant, closed over (a `Const` stays known)
             acc = jax.vmap(functools.partial(one, scene))(g, keys)
     return jax.vmap(loss.finish, in_axes=(0, None))(acc, plan)

@@ -82,6 +82,7 @@ UNITS = {
     "depth_settling_time": ("s", 1.0), "depth_overshoot": ("mm", 1e3),
     "max_internal_force": ("N", 1.0), "max_internal_torque": ("N m", 1.0),
     "path_length_xz": ("m", 1.0), "phase_switches": ("", 1.0), "finite": ("", 1.0),
+    "study_rms_force": ("N", 1.0), "study_rms_depth": ("mm", 1e3), "study_internal_max": ("N", 1.0),
 }
 
 

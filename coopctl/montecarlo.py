@@ -88,20 +88,54 @@ def draw_sample(draws, params, seed, i):
 def evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl="xla"):
     """Samples `idx` (C,): (drawn values {name: (C, ...)}, `loss.Metrics` (C, G)) for gain sets
     (G, 6), on the engine's driver (`kernel.evaluate`) with one perturbed plant per sample."""
-    values, p, kn, bad = jax.vmap(lambda i: draw_sample(draws, params, seed, i))(idx)
-    c, g = idx.shape[0], gains.M.shape[0]
+    values, _, kn, bad = jax.vmap(lambda i: draw_sample(draws, params, seed, i))(idx)
+    return values, _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, kn, bad, impl)
+
+
+def evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, z, keys, impl="xla", checkpoint=False):
+    """Plants from standard-normal vectors z (C, `study.dims`) (`study.from_normal`) and noise
+    `keys` (C,): (values {name: (C, ...)}, `loss.Metrics` (C, G)). Differentiable in z on the
+    XLA driver (`checkpoint`: recompute each step in reverse mode). `params` may be a
+    `rollout.Known` (static): on XLA what no draw moves is then compiled in."""
+    n_arms = (params.params if isinstance(params, rollout.Known) else params).plant.grasp_pos.shape[0]
+    values = jax.vmap(lambda x: study.from_normal(draws, x, n_arms))(z)
+    bad = jax.vmap(lambda v: study.invalid(draws, v))(values)
+    return values, _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, keys, bad, impl, checkpoint)
+
+
+def _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, kn, bad, impl, checkpoint=False):
+    """`loss.Metrics` (C, G) of gain sets (G, 6) on the plants of per-sample `values`."""
+    c, g = kn.shape[0], gains.M.shape[0]
     rep = lambda x: jnp.repeat(x, g, 0)  # sample-major: (C * G,)
-    p = rollout.split(jax.tree.map(rep, p))
+    if isinstance(params, rollout.Known) and impl == "xla":  # what no draw moves stays compiled in
+        p = _mixed(params.params, values, draws, rep)
+    else:
+        p = rollout.split(jax.tree.map(rep, jax.vmap(lambda v: perturb(params, v, draws))(values)))
     if impl == "pallas":  # the parameters no draw touches stay one value for the batch (fewer kernel rows)
-        moved = _depends(lambda i: jax.tree.leaves(rollout.split(draw_sample(draws, params, seed, i)[1])), idx[0])
+        one = jax.tree.map(lambda x: x[0], values)
+        moved = _depends(lambda v: jax.tree.leaves(rollout.split(perturb(params, v, draws))), one)
         leaves, tree = jax.tree.flatten(p)
         p = jax.tree.unflatten(tree, [x if d else b for x, d, b in zip(leaves, moved, jax.tree.leaves(rollout.split(params)))])
     scene = (p, la.split(weights, "v"))
     flat = hic.Gains(*(jnp.tile(x, (c, 1)) for x in gains))
-    met = kernel.evaluate(cfg, plant, scene, True, params.plan, flat, rep(kn), n_steps=n_steps, skip=skip, impl=impl)
+    plan = params.params.plan if isinstance(params, rollout.Known) else params.plan
+    met = kernel.evaluate(cfg, plant, scene, True, plan, flat, rep(kn), n_steps=n_steps, skip=skip, impl=impl,
+                          checkpoint=checkpoint)
     met = loss.Metrics(*(x.reshape(c, g) for x in met))
     bad = bad[:, None]  # counted as a failure of its own kind (non-finite), never as a valid plant
-    return values, met._replace(diverged=met.diverged | bad, nonfinite=met.nonfinite | bad)
+    return met._replace(diverged=met.diverged | bad, nonfinite=met.nonfinite | bad)
+
+
+def _mixed(params, values, draws, rep):
+    """The perturbed plants in tuple form: Python floats where no draw moves a parameter (they
+    fold while tracing, as `kernel.Const`), arrays (C * G,) where one does."""
+    one = jax.tree.map(lambda x: x[0], values)
+    moved = _depends(lambda v: jax.tree.leaves(perturb(params, v, draws)), one)
+    pick = lambda v: [x for x, d in zip(jax.tree.leaves(perturb(params, v, draws)), moved) if d]
+    it = iter(jax.vmap(pick)(values))
+    leaves, tree = jax.tree.flatten(params)
+    p = rollout.split(jax.tree.unflatten(tree, [rep(next(it)) if d else x for x, d in zip(leaves, moved)]))
+    return jax.tree.map(lambda x: float(x) if isinstance(x, (np.ndarray, np.generic)) and np.ndim(x) == 0 else x, p)
 
 
 def _depends(f, x) -> list[bool]:
@@ -116,9 +150,28 @@ def _depends(f, x) -> list[bool]:
     return [not isinstance(v, core.Literal) and v in dep for v in jaxpr.outvars]
 
 
+DEFENSIVE = 0.1  # the share of importance samples drawn from the study itself (bounds every weight by 10)
+
+
+def shifted_sample(draws, params, seed, i, shift):
+    """Sample `i` of the importance-sampling stream (keys fold 2 and 3 of the sample's): z from
+    the defensive mixture (1 - DEFENSIVE) N(shift, I) + DEFENSIVE N(0, I), its noise key (as
+    plain sampling's), and log w = log N(z; 0, I) - log(mixture density at z), w <= 1 / DEFENSIVE."""
+    k = jax.random.fold_in(jax.random.key(seed), i)
+    e = jax.random.normal(jax.random.fold_in(k, 2), shift.shape, shift.dtype)
+    near = jax.random.uniform(jax.random.fold_in(k, 3), (), shift.dtype) < DEFENSIVE
+    z = jnp.where(near, e, shift + e)
+    lr = jnp.dot(shift, z) - 0.5 * jnp.dot(shift, shift)  # log N(z; shift, I) / N(z; 0, I)
+    return z, jax.random.fold_in(k, 1), -jnp.logaddexp(jnp.log1p(-DEFENSIVE) + lr, jnp.log(DEFENSIVE))
+
+
 @functools.partial(jax.jit, static_argnames=("cfg", "draws", "n_steps", "skip", "impl"))
-def _chunk(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl="xla"):
-    return evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl)
+def _chunk(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl="xla", shift=None):
+    if shift is None:
+        return evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl)
+    z, kn, lw = jax.vmap(lambda i: shifted_sample(draws, params, seed, i, shift))(idx)
+    values, met = evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, z, kn, impl)
+    return values | {"log_weight": lw, "z": z}, met
 
 
 def mesh():
@@ -126,8 +179,11 @@ def mesh():
     return jax.sharding.Mesh(np.array(jax.devices()), ("samples",))
 
 
-def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndarray], impl: str = "xla"):
+def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndarray], impl: str = "xla", shift=None):
     """Evaluate blocks of sample indices (each at most `st.chunk` long) for gain sets `gains` (leaves (G, 6)).
+
+    `shift` (`study.dims`,): draw from the importance-sampling proposal N(shift, I) in z instead
+    (`shifted_sample`); the values then carry each sample's `log_weight`.
 
     Every device evaluates one block of exactly `st.chunk` samples per call (short blocks and a
     short group are padded), so a sample is computed by the same compiled program at the same
@@ -152,7 +208,8 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
         group += [group[-1]] * (n_dev - len(group))
         pad = np.concatenate([np.concatenate([x, np.repeat(x[-1:], b - len(x))]) for x in group]).astype(np.int32)
         arr = jax.make_array_from_callback(pad.shape, sharding, lambda s: pad[s])
-        out = _chunk(cfg, scenario.plant, st.draws, n_steps, skip, params, g, w, np.int32(st.seed), arr, impl)
+        mu = None if shift is None else jnp.asarray(shift, rollout.float_dtype())
+        out = _chunk(cfg, scenario.plant, st.draws, n_steps, skip, params, g, w, np.int32(st.seed), arr, impl, mu)
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 
@@ -164,11 +221,11 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
     return results
 
 
-def run_chunk(scenario, st: study.Study, gains: hic.Gains, idx):
+def run_chunk(scenario, st: study.Study, gains: hic.Gains, idx, impl: str = "xla", shift=None):
     """Samples `idx` (C,) in blocks of `st.chunk`: ({name: (C, ...)}, `loss.Metrics` of (C, G))."""
     idx = np.asarray(idx)
     st = st._replace(chunk=min(st.chunk or len(idx), len(idx)))  # chunk 0: the study leaves it to the device
-    parts = run_blocks(scenario, st, gains, [idx[i:i + st.chunk] for i in range(0, len(idx), st.chunk)])
+    parts = run_blocks(scenario, st, gains, [idx[i:i + st.chunk] for i in range(0, len(idx), st.chunk)], impl, shift)
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
 
@@ -234,6 +291,65 @@ def failures(met: loss.Metrics, limits: dict) -> dict:
     return out
 
 
+def width(ci) -> float:
+    """Width of an interval [lo, hi] (inf where it is not known)."""
+    lo, hi = ci
+    return float(hi - lo) if math.isfinite(lo) and math.isfinite(hi) else math.inf
+
+
+def scores(met: loss.Metrics, limits: dict, event: str = "any") -> np.ndarray:
+    """How far each sample is past the limits of `event` ("any": every limit; else one metric):
+    the largest log(metric / limit), so >= 0 where it failed; +inf where it diverged."""
+    names = list(limits) if event == "any" else [event]
+    s = np.max(np.stack([np.log(np.maximum(np.asarray(getattr(met, n), np.float64), 1e-300) / limits[n]) for n in names]), 0)
+    return np.where(np.asarray(met.diverged, bool) | ~np.isfinite(s), np.inf, s)
+
+
+def weighted_failures(met: loss.Metrics, limits: dict, log_w) -> dict:
+    """Importance-sampling estimates {kind: {count, n, p, se, ci95, ess}} of every failure rate
+    from samples of a proposal with log-likelihood ratios `log_w` (C,) to the study: p = mean(w f),
+    a normal 95 % interval from the sample variance of w f, and the effective sample size of the
+    failures (sum w f)^2 / sum (w f)^2."""
+    w = np.exp(np.asarray(log_w, np.float64))
+    out = {}
+    for kind, f in failure_flags(met, limits).items():
+        n, wf = int(f.size), w * f
+        p = float(np.mean(wf)) if n else math.nan
+        se = float(np.std(wf, ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+        k = int(np.sum(f))
+        ci = [max(0.0, p - Z95 * se), p + Z95 * se] if k else [0.0, math.nan]  # no failure seen: no interval
+        ess = float(np.sum(wf) ** 2 / np.sum(wf * wf)) if k else 0.0
+        out[kind] = dict(count=k, n=n, p=p, se=se, ci95=ci, ess=ess)
+    return out
+
+
+def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1000, rho: float = 0.1,
+                  stages: int = 10) -> tuple[np.ndarray, list]:
+    """A mean shift (dim,) for importance sampling towards the failures of `event`, by the
+    multilevel cross-entropy method: from shift 0, each stage draws `n` samples of N(shift, I)
+    (`sample(shift, stage)` -> (z (n, dim), log w (n,), Metrics (n,))), takes as elite the samples
+    whose score (`scores`) is at least min(0, its 1 - rho quantile), and moves the shift to their
+    likelihood-weighted mean z, keeping only the entries more than 3 standard errors from 0 (the
+    rest are noise of a finite elite, which would only spread the weights); it stops at the stage
+    whose level reaches 0 (then the elite are the failures). Returns (shift, [{stage, level, failures, shift_norm}])."""
+    shift, log = np.zeros(dim), []
+    for stage in range(stages):
+        z, lw, met = sample(shift, stage)
+        s = scores(met, limits, event)
+        level = min(0.0, float(np.quantile(s, 1 - rho)))
+        elite = s >= level
+        w = np.exp(np.asarray(lw, np.float64) - np.max(np.asarray(lw, np.float64)[elite]))[elite]
+        w = w / np.sum(w)
+        ze = np.asarray(z, np.float64)[elite]
+        mean = w @ ze
+        se = np.sqrt(np.maximum(w @ (ze - mean) ** 2, 0) * np.sum(w * w))  # of the weighted mean, per entry
+        shift = np.where(np.abs(mean) > 3 * se, mean, 0.0)  # entries the elite do not move are noise: keep them 0
+        log.append(dict(stage=stage, level=level, failures=int(np.sum(s >= 0)), shift_norm=float(np.linalg.norm(shift))))
+        if level >= 0:
+            break
+    return shift, log
+
+
 def metric_stats(met: loss.Metrics) -> dict:
     """{metric: describe(...)} over the samples that did not diverge."""
     ok = ~np.asarray(met.diverged, bool)
@@ -292,11 +408,14 @@ class Study(NamedTuple):
     table: np.ndarray
     names: list
     summary: dict
+    log_w: np.ndarray | None = None  # importance-sampling log weights (S,)
 
 
-def summarize(scenario, st: study.Study, sets, values: list, metrics: list) -> Study:
+def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_w=None) -> Study:
     """Statistics of a study from its chunks: `sets` [(label, Gains)], per chunk drawn `values`
-    ({name: (C, ...)}) and `metrics` (Metrics of (C, G)); the first gain set is the base of paired differences."""
+    ({name: (C, ...)}) and `metrics` (Metrics of (C, G)); the first gain set is the base of paired
+    differences. `log_w` (S,): importance-sampling log weights; the failure rates are then
+    weighted estimates (`weighted_failures`), the metric statistics those of the proposal."""
     labels = [x for x, _ in sets]
     n = st.samples
     names = study.columns(st.draws, scenario.n_arms)
@@ -304,7 +423,8 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list) -> S
              if st.draws else np.zeros((n, 0)))
     met = loss.Metrics(*(np.concatenate(x) for x in zip(*metrics)))  # leaves (S, G)
     by = {l: loss.Metrics(*(x[:, j] for x in met)) for j, l in enumerate(labels)}
-    per = {l: {"metrics": metric_stats(m), "failures": failures(m, st.limits)} for l, m in by.items()}
+    rates = (lambda m: failures(m, st.limits)) if log_w is None else (lambda m: weighted_failures(m, st.limits, log_w))
+    per = {l: {"metrics": metric_stats(m), "failures": rates(m)} for l, m in by.items()}
     base = labels[0]
     stab = lambda g: hic.stable(g, scenario.params.plan.selection, scenario.config.dt)
     summary = {"samples": n, "gains": labels, "limits": st.limits, "seed": st.seed,
@@ -315,7 +435,7 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list) -> S
     if len(labels) > 1:
         summary["by_gains"] = per
         summary["paired"] = {f"{l} - {base}": paired(by[base], by[l], st.limits) for l in labels[1:]}
-    return Study(by, per, table, names, summary)
+    return Study(by, per, table, names, summary, None if log_w is None else np.asarray(log_w, np.float64))
 
 
 def samples_table(res: Study) -> tuple[list, np.ndarray, list[int]]:
@@ -330,6 +450,8 @@ def samples_table(res: Study) -> tuple[list, np.ndarray, list[int]]:
     nf = len(loss.Metrics._fields)
     flag_at = [loss.Metrics._fields.index(f) for f in ("diverged", "nonfinite")]
     ints = [0] + [len(res.names) + 1 + j * nf + k for j in range(len(labels)) for k in flag_at]
+    if res.log_w is not None:
+        header, cols = header + ["log_weight"], cols + [res.log_w[:, None]]
     return header, np.concatenate(cols, 1), ints
 
 

@@ -255,3 +255,26 @@ def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir) -> list[
         fig.tight_layout()
         _emit(fig, outdir / "sensitivity.png", written)
     return written
+
+
+def falsify_figure(searches, limited: bool, outdir) -> list[Path]:
+    """Best score found so far against rollouts, one line per method (`falsify.Search`); the
+    limit (score 0) dashed where the target has one."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    for s in searches:
+        y = np.asarray(s.curve, float)
+        ax.step(s.rollouts, np.where(np.isfinite(y), y, np.nan), where="post", label=s.method)
+        inf = np.isposinf(y)
+        if inf.any():
+            ax.plot(s.rollouts[np.argmax(inf)], np.nanmax(np.where(np.isfinite(y), y, np.nan), initial=0), "x", ms=9,
+                    label=f"{s.method}: diverged")
+    if limited:
+        ax.axhline(0.0, ls="--", c="k", lw=0.8, label="limit")
+    ax.set(xscale="log", xlabel="rollouts", ylabel="best log(metric / limit) so far", title="falsification")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    written = []
+    _emit(fig, Path(outdir) / "falsify.png", written)
+    return written

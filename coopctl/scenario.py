@@ -63,6 +63,10 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "arm": (0.0, "nonneg"),
     },
     "gains": {"M": (_REQ, "vec6"), "D": (_REQ, "vec6"), "K": (_REQ, "vec6")},
+    "metrics": {  # present: `simulate` also reports the study metrics (`loss.Metrics`) of its run
+        "settle": (0.0, "nonneg"),  # s left out of the metrics
+        "w_motion": (1e3, "nonneg"),  # N/m, the objective's motion weight
+    },
     "model": {  # what the controller believes, where it differs from the plant
         "mass": (None, "pos"),
         "inertia": (None, "vec3"),
@@ -89,6 +93,7 @@ class Scenario:
     files: tuple = dataclasses.field(default=(), metadata=dict(static=True))  # the TOML files it was read from
     body: str = dataclasses.field(default="", metadata=dict(static=True))  # the object's body in it
     plant: object = dynamics.Plant()  # the physics backend (`dynamics.Plant`, `mjxplant.Plant`, `arms.Plant`)
+    metrics: tuple = dataclasses.field(default=(), metadata=dict(static=True))  # ([metrics] settle s, w_motion) or ()
 
     @property
     def n_arms(self) -> int:
@@ -375,6 +380,7 @@ def load_scenario(name_or_path) -> Scenario:
     except (RuntimeError, OSError) as e:  # a symbolic-link loop
         raise ConfigError([(str(name_or_path), "scenario", f"cannot be read: {e}")]) from None
     pb = Problems(str(path))
+    perturb = doc.pop("perturb", None) if isinstance(doc, dict) else None
     v = _check_fields(pb, doc)
     if pb:
         raise pb.error()
@@ -452,6 +458,8 @@ def load_scenario(name_or_path) -> Scenario:
         plant, model, arms, geo["gravity"], geo["surface_pos"], geo["surface_quat"],
         material, power, plan, init, np.zeros(6), np.zeros(3),
     )
+    if perturb is not None:
+        params = _perturbed(pb, params, perturb, n, sim["backend"])
     cfg = rollout.Config(
         dt=dt, noise_sample_time=nz["sample_time"], environment=env["model"],
         schedule=sch["kind"], feedback=sim["feedback"], arm_law=sim["arm_law"],
@@ -460,8 +468,59 @@ def load_scenario(name_or_path) -> Scenario:
     sc = Scenario(
         jax.tree.map(to_np, params), hic.Gains(*map(to_np, gains)), cfg, float(sim["duration"]),
         name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(mjcf), body=sc["object"], files=read,
+        metrics=(float(v["metrics"]["settle"]), float(v["metrics"]["w_motion"])) if "metrics" in doc else (),
     )
     return with_backend(sc, sim["backend"]) if sim["backend"] != "analytic" else sc
+
+
+BODY_DRAWS = ("mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale")
+
+
+def _perturbed(pb, params, table, n_arms: int, backend: str):
+    """Params with a `[perturb]` table applied: `name = value` (a number, a list along the last
+    axis, or the whole array of `study.PARAMS`' shape) or `name = {value = ..., apply = "plant" |
+    "model" | "both"}`, as one study sample (`montecarlo.perturb`); what `coopctl falsify` writes."""
+    from coopctl import montecarlo, study
+
+    if not isinstance(table, dict):
+        pb.add("perturb", "expected a table of name = value")
+        raise pb.error()
+    draws, values = [], {}
+    for name, v in table.items():
+        field = f"perturb.{name}"
+        spec = v if isinstance(v, dict) else {"value": v}
+        if name not in study.PARAMS:
+            pb.add(field, f"unknown parameter; expected one of {sorted(study.PARAMS)}")
+            continue
+        if set(spec) - {"value", "apply"} or "value" not in spec:
+            pb.add(field, "expected a value or {value = ..., apply = ...} (a scenario's perturbation is one sample)")
+            continue
+        p, shape, apply = study.PARAMS[name], study.shape_of(name, n_arms), spec.get("apply", "plant")
+        if apply not in study.APPLY or (apply != "plant" and not p.model_too):
+            pb.add(f"{field}.apply", f"expected {list(study.APPLY) if p.model_too else ['plant']}, got {apply!r}")
+            continue
+        try:
+            x = np.asarray(spec["value"], np.float64)
+            x = np.broadcast_to(x, shape) if x.shape in ((), shape[-1:], shape) else None
+        except (ValueError, TypeError):
+            x = None
+        if x is None or not np.all(np.isfinite(x)):
+            pb.add(f"{field}", f"expected finite numbers of shape {shape} (or one number, or a list along the last axis), "
+                               f"got {spec['value']!r}")
+            continue
+        if (p.support == "pos" and not np.all(x > 0)) or (p.support == "nonneg" and not np.all(x >= 0)):
+            pb.add(field, f"expected values {'> 0' if p.support == 'pos' else '>= 0'}, got {x.tolist()}")
+            continue
+        if backend != "analytic" and name in BODY_DRAWS:
+            pb.add(field, f"the {backend} backend builds its bodies from the scene; use sim.backend = \"analytic\"")
+            continue
+        draws.append(study.Draw(name, "constant", ((0.0,),), apply))
+        values[name] = x
+    if pb:
+        raise pb.error()
+    with jax.enable_x64(True):  # applied in float64, like the rest of a scenario's parameters
+        out = montecarlo.perturb(jax.tree.map(jax.numpy.asarray, params), values, tuple(draws))
+    return jax.tree.map(lambda x: np.asarray(x, np.float64), out)
 
 
 def with_backend(sc: Scenario, backend: str) -> Scenario:

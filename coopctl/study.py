@@ -343,3 +343,38 @@ def draw(draws, key, n_arms: int, dtype) -> dict:
     """Every perturbation of one sample from its key: {name: array of `shape_of(name)`}."""
     order = list(PARAMS)
     return {d.name: _one(jax.random.fold_in(key, order.index(d.name)), d, shape_of(d.name, n_arms), dtype) for d in draws}
+
+
+def dims(draws, n_arms: int) -> int:
+    """Length of the standard-normal vector z that `from_normal` maps onto the draws (a
+    constant takes none)."""
+    return sum(int(np.prod(shape_of(d.name, n_arms), dtype=int)) for d in draws if d.dist != "constant")
+
+
+def from_normal(draws, z, n_arms: int) -> dict:
+    """Every perturbation from a standard-normal vector z (`dims`,): {name: array}, each with its
+    study distribution when z ~ N(0, I) (uniform and truncnormal through the normal CDF). Smooth
+    in z, so falsification and importance sampling work in z (`montecarlo.evaluate_z`)."""
+    from jax.scipy.special import ndtr, ndtri
+
+    out, at = {}, 0
+    for d in draws:
+        shape = shape_of(d.name, n_arms)
+        a = [jnp.asarray(x if len(x) > 1 else x[0], z.dtype) for x in d.args]
+        if d.dist == "constant":
+            out[d.name] = jnp.broadcast_to(a[0], shape)
+            continue
+        size = int(np.prod(shape, dtype=int))
+        e = jnp.reshape(z[at:at + size], shape)
+        at += size
+        if d.dist == "normal":
+            v = a[0] + a[1] * e
+        elif d.dist == "lognormal":
+            v = a[0] * jnp.exp(a[1] * e)
+        elif d.dist == "uniform":
+            v = a[0] + (a[1] - a[0]) * ndtr(e)
+        else:  # truncnormal: the normal's quantile of u, u uniform between the CDF at the bounds
+            lo, hi = ndtr((a[2] - a[0]) / a[1]), ndtr((a[3] - a[0]) / a[1])
+            v = jnp.clip(a[0] + a[1] * ndtri(lo + (hi - lo) * ndtr(e)), a[2], a[3])
+        out[d.name] = v
+    return out

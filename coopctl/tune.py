@@ -75,29 +75,54 @@ class Settings:
     grad: str = "reverse"
     window: int = 1000  # truncated mode: gradient stopped every `window` steps
     impl: str | None = None  # driver (`kernel.choose`); forward and truncated modes run "xla"
+    objective: str = "mean"  # "mean" (or CVaR at alpha) of J, or "failure": a smooth failure rate against `limits`
+    limits: tuple = ()  # ((metric, limit), ...) of a study, for objective "failure"
+    skip: int = 0  # steps left out of the metrics (a study's settle)
+    temperature: float = 0.1  # "failure": a sample past a limit by a factor e^t counts sigmoid(1)
 
-    def driver(self) -> str:
-        """The driver this gradient mode runs on (`kernel.driver`: Pallas only for reverse mode)."""
-        return kernel.driver(self.impl, grad=self.grad)[0]
+    def driver(self, plants: bool = False) -> str:
+        """The driver this gradient mode runs on (`kernel.driver`: Pallas only for reverse mode in
+        the gains of one compiled-in plant)."""
+        return kernel.driver(self.impl, grad=self.grad, needs="per-sample plants in a gradient" if plants else "")[0]
+
+
+OBJECTIVES = ("mean", "failure")
 
 
 @dataclasses.dataclass(frozen=True)
 class Problem:
-    """What is tuned: a scenario, training seeds `keys` (S,), motion weights, and `Settings`."""
+    """What is tuned: a scenario, training seeds `keys` (S,), motion weights, `Settings`, and
+    optionally one perturbed plant per seed (`plants`: `rollout.Params` with leaves (S, ...))."""
 
     scenario: object
     keys: jax.Array
     weights: object = None
     settings: Settings = Settings()
+    plants: object = None
 
 
-def objective_at(settings: Settings, scenario, keys, weights, theta: Theta):
+def soft_failure(m: loss.Metrics, limits: tuple, temperature: float):
+    """A smooth stand-in (..., S) for "any failure" of each sample: sigmoid(max log(metric /
+    limit) / temperature); 1 where the sample diverged."""
+    s = jnp.max(jnp.stack([jnp.log(jnp.maximum(getattr(m, n), 1e-30) / v) for n, v in limits]), 0)
+    ok = ~m.diverged & jnp.isfinite(s)
+    return jnp.where(ok, jax.nn.sigmoid(jnp.where(ok, s, 0.0) / temperature), 1.0)
+
+
+def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plants=None):
     """(J, per-seed Metrics) at log-gains theta, on the engine (`engine.metrics`)."""
     gains = decode(theta, scenario.params.plan.selection, rollout.cast(scenario.gains))
-    m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights, impl=settings.driver(),
-                       checkpoint=settings.grad != "forward",
-                       window=settings.window if settings.grad == "truncated" else None)
+    m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights,
+                       impl=settings.driver(plants is not None), checkpoint=settings.grad != "forward",
+                       window=settings.window if settings.grad == "truncated" else None, plants=plants, skip=settings.skip)
+    if settings.objective == "failure":
+        return jnp.mean(soft_failure(m, settings.limits, settings.temperature), -1), m
     return loss.reduce(m, settings.alpha), m
+
+
+def _strict(settings: Settings, j, diverged):
+    """J as the tuners see it: NaN where a seed diverged, except for the failure objective (which counts it)."""
+    return j if settings.objective == "failure" else jnp.where(jnp.any(diverged, -1), jnp.nan, j)
 
 
 def value_and_grad(problem: Problem, theta: Theta):
@@ -111,8 +136,11 @@ def step_function(problem: Problem):
     st = problem.settings
     if st.grad not in loss.GRAD_MODES:
         raise ConfigError([("tune", "grad", f"expected one of {list(loss.GRAD_MODES)}, got {st.grad!r}")])
+    if st.objective not in OBJECTIVES or (st.objective == "failure" and not st.limits):
+        raise ConfigError([("tune", "objective", f"expected one of {list(OBJECTIVES)} (failure needs a study's limits), "
+                                                 f"got {st.objective!r}")])
     w = engine.weights_of(problem.scenario, problem.weights)
-    f = functools.partial(objective_at, st, problem.scenario, problem.keys, w)
+    f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants)
     return jax.jit(functools.partial(_value_and_grad, st.grad, f))
 
 
@@ -136,8 +164,8 @@ def value_function(problem: Problem, strict: bool = True):
     w = engine.weights_of(problem.scenario, problem.weights)  # (remat marks do nothing without a gradient)
 
     def f(th):
-        j, m = objective_at(problem.settings, problem.scenario, problem.keys, w, th)
-        return jnp.where(jnp.any(m.diverged, -1), jnp.nan, j) if strict else j
+        j, m = objective_at(problem.settings, problem.scenario, problem.keys, w, th, problem.plants)
+        return _strict(problem.settings, j, m.diverged) if strict else j
 
     return jax.jit(f)
 
@@ -270,7 +298,7 @@ def _vg(problem: Problem):
 
     def vg(x):
         j, g, m = f(unflat(x))
-        return np.where(np.asarray(m.diverged).any(-1), np.nan, np.asarray(j, np.float64)), flat(g)
+        return np.asarray(_strict(problem.settings, j, m.diverged), np.float64), flat(g)
 
     return vg
 
@@ -560,6 +588,19 @@ def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> 
     return out
 
 
+def plants(scenario, st, seed: int, n: int):
+    """n perturbed plants of study `st` (`rollout.Params` with leaves (n, ...)), sample i of a
+    study seeded `seed` (`montecarlo.draw_sample`); refuses a draw that is not a valid plant."""
+    from coopctl import montecarlo as mc
+
+    params = rollout.cast(scenario.params)
+    _, p, _, bad = jax.jit(jax.vmap(lambda i: mc.draw_sample(st.draws, params, np.int32(seed), i)))(jnp.arange(n))
+    if bool(np.any(bad)):
+        raise ConfigError([(st.source, "perturb", f"a drawn plant of seed {seed} leaves its support in "
+                                                  f"{np.dtype(rollout.float_dtype()).name}; use a different tune seed")])
+    return p
+
+
 def _half_dt(scenario):
     """The scenario stepped at dt/2 (the noise held for the same time; a MuJoCo plant rebuilt
     with the smaller timestep)."""
@@ -600,6 +641,8 @@ RECIPE = {  # field: (default, check)
     "margin": (1.0, "margin"),
     "robustness": ("peel_off_robustness", "str"),  # a study (file or bundled name), or "none"
     "robust_samples": (0, "nonneg_int"),  # 0: 10,000 on a GPU, 1,000 on a CPU
+    "study": ("none", "str"),  # robust tuning: a study whose [perturb] plants train beside the seeds, or "none"
+    "objective": ("auto", ("auto",) + OBJECTIVES),  # auto: failure with a study (its [limits]), else mean
     "grad": ("reverse", loss.GRAD_MODES),
     "window": (1000, "count"),
     "seed": (0, "nonneg_int"),

@@ -1,0 +1,235 @@
+"""Falsification: the plant (and noise seed) within a study's support that does a gain set the
+most harm, by gradient ascent from R batched restarts, beside plain Monte Carlo and CMA-ES on
+the same budget of rollouts.
+
+The search space is the study's standard-normal vector z (`study.from_normal`: z ~ N(0, I) is
+the study's distribution), held within `K_SIGMA` of the centre by the smooth map
+z = K_SIGMA tanh(y), y free: a normal draw stays within 4 standard deviations of its mean, a
+lognormal within exp(+-4 sigma) of its median, a uniform or truncated normal inside its bounds
+(through the normal CDF). The score of a sample is `violation`: >= 0 where a limit is broken.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from coopctl import hic, loss, montecarlo as mc, rollout, study
+from coopctl.errors import ConfigError
+
+K_SIGMA = 4.0
+METHODS = ("gradient", "montecarlo", "cma")
+
+
+def violation(met: loss.Metrics, limits: tuple, target: str):
+    """Per-sample score (C,) of `loss.Metrics` (C,): log(metric / limit) of the target metric
+    ("any": the largest over `limits`, ((name, limit), ...)); a metric without a limit scores
+    log(metric). A diverged sample scores +inf (divergence is always a failure)."""
+    lim = dict(limits)
+    names = list(lim) if target == "any" else [target]
+    s = jnp.max(jnp.stack([jnp.log(jnp.maximum(getattr(met, n), 1e-30) / lim.get(n, 1.0)) for n in names]), 0)
+    return jnp.where(met.diverged | ~jnp.isfinite(s), jnp.inf, s)
+
+
+class Setup(NamedTuple):
+    """What one search evaluates: the study's static configuration and the arrays it runs on."""
+
+    cfg: object
+    plant: object
+    draws: tuple
+    n_steps: int
+    skip: int
+    params: rollout.Known  # compiled in: what no draw moves folds while tracing
+    gains: hic.Gains
+    weights: object
+    limits: tuple
+    target: str
+    dim: int
+
+
+def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> Setup:
+    """A search of study `st` against one gain set (leaves (6,)) for `target` ("any" or a metric)."""
+    if target != "any" and target not in study.METRICS:
+        raise ConfigError([("falsify", "--target", f"expected 'any' or one of {list(study.METRICS)}, got {target!r}")])
+    if target == "any" and not st.limits:
+        raise ConfigError([(st.source, "limits", "--target any needs at least one limit; give one or name a metric")])
+    dim = study.dims(st.draws, scenario.n_arms)
+    if dim == 0:
+        raise ConfigError([(st.source, "perturb", "expected at least one random perturbation to search over")])
+    cfg = dataclasses.replace(scenario.config, noise=st.noise)
+    g = rollout.cast(hic.Gains(*(np.atleast_2d(np.asarray(x, np.float64)) for x in gains)))
+    return Setup(cfg, scenario.plant, st.draws, rollout.n_steps_of(scenario, st.duration),
+                 round(st.settle / scenario.config.dt), rollout.Known(scenario.params), g,
+                 rollout.cast(jnp.full((6,), st.w_motion)), tuple(sorted(st.limits.items())), target, dim)
+
+
+_STATIC = ("cfg", "draws", "n_steps", "skip", "params", "limits", "target", "impl")
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _score(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, z, seeds, impl="xla"):
+    keys = jax.vmap(jax.random.key)(seeds)
+    _, m = mc.evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, z, keys, impl)
+    m = loss.Metrics(*(x[:, 0] for x in m))
+    return violation(m, limits, target), m
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC[:-1])
+def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
+    def total(y):
+        keys = jax.vmap(jax.random.key)(seeds)
+        _, m = mc.evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, K_SIGMA * jnp.tanh(y), keys,
+                             "xla", checkpoint=True)
+        v = violation(loss.Metrics(*(x[:, 0] for x in m)), limits, target)
+        return jnp.sum(jnp.where(jnp.isfinite(v), v, 0.0)), v
+
+    g, v = jax.grad(total, has_aux=True)(y)
+    return v, jnp.where(jnp.isfinite(g), g, 0.0)
+
+
+def score(s: Setup, z, seeds, impl: str = "xla", size: int = 0) -> tuple[np.ndarray, loss.Metrics]:
+    """Scores (C,) and `loss.Metrics` (C,) of plants z (C, dim) with noise seeds (C,) (`jax.random.key(seed)`),
+    evaluated as a batch of `size` (padded; one compiled program for every batch of a search)."""
+    c = len(z)
+    pad = max(size - c, 0)
+    z = np.concatenate([np.asarray(z, np.float64), np.zeros((pad, s.dim))])
+    seeds = np.concatenate([np.asarray(seeds), np.zeros(pad, int)])
+    v, m = _score(s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target,
+                  jnp.asarray(z, rollout.float_dtype()), jnp.asarray(seeds, jnp.int32), impl)
+    return np.asarray(v, np.float64)[:c], jax.tree.map(lambda x: np.asarray(x)[:c], m)
+
+
+class Search(NamedTuple):
+    """One method's search: the best score and its z (dim,) and noise seed, the best-so-far
+    curve against rollouts, the rollouts to the first violation (None: none found), what it spent."""
+
+    method: str
+    best: float
+    z: np.ndarray
+    seed: int
+    rollouts: np.ndarray
+    curve: np.ndarray
+    first: int | None
+    spent: int
+    seconds: float
+
+
+class _Best:
+    """Best-so-far bookkeeping of a search."""
+
+    def __init__(self, dim):
+        self.best, self.z, self.seed, self.first, self.n = -math.inf, np.zeros(dim), 0, None, 0
+        self.rollouts, self.curve = [], []
+
+    def add(self, v, z, seeds, limited: bool):
+        v = np.asarray(v, np.float64)
+        if limited and self.first is None and np.any(v >= 0):
+            self.first = self.n + int(np.argmax(v >= 0)) + 1
+        i = int(np.argmax(np.where(np.isnan(v), -np.inf, v)))
+        if v[i] > self.best:
+            self.best, self.z, self.seed = float(v[i]), np.asarray(z[i], np.float64), int(seeds[i])
+        self.n += len(v)
+        self.rollouts.append(self.n)
+        self.curve.append(self.best)
+
+    def result(self, method, t0):
+        return Search(method, self.best, self.z, self.seed, np.asarray(self.rollouts), np.asarray(self.curve), self.first,
+                      self.n, time.perf_counter() - t0)
+
+
+def _limited(s: Setup) -> bool:
+    return s.target == "any" or s.target in dict(s.limits)
+
+
+def gradient(s: Setup, budget: int, restarts: int = 16, lr: float = 0.1, seed: int = 0, progress=None) -> Search:
+    """Gradient ascent (Adam on y, z = K_SIGMA tanh y) from `restarts` random starts in one batch,
+    each with its own noise seed (seed + r), until `budget` rollouts (one per restart per step)."""
+    t0, b = time.perf_counter(), _Best(s.dim)
+    z0 = np.asarray(jax.random.normal(jax.random.key(seed), (restarts, s.dim)), np.float64)
+    y = jnp.asarray(np.arctanh(np.clip(z0 / K_SIGMA, -0.95, 0.95)), rollout.float_dtype())
+    seeds = jnp.asarray(seed + np.arange(restarts), jnp.int32)
+    opt = optax.adam(lr)
+    state = opt.init(y)
+    for _ in range(max(1, budget // restarts)):
+        v, g = _ascent(s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target, y, seeds)
+        b.add(v, K_SIGMA * np.tanh(np.asarray(y, np.float64)), np.asarray(seeds), _limited(s))
+        upd, state = opt.update(-g, state)
+        y = optax.apply_updates(y, upd)
+        if progress:
+            progress(b.n, b.best)
+    return b.result("gradient", t0)
+
+
+def montecarlo(s: Setup, budget: int, seed: int = 0, chunk: int = 1024, impl: str = "xla", progress=None) -> Search:
+    """Plain Monte Carlo: `budget` plants drawn from the study (z ~ N(0, I)), noise seeds
+    seed + 1_000_000 + i, in batches of `chunk`."""
+    t0, b = time.perf_counter(), _Best(s.dim)
+    key = jax.random.fold_in(jax.random.key(seed), 1)
+    for start in range(0, budget, chunk):
+        c = min(chunk, budget - start)
+        z = np.asarray(jax.random.normal(jax.random.fold_in(key, start // chunk), (c, s.dim)), np.float64)
+        seeds = seed + 1_000_000 + start + np.arange(c)
+        v, _ = score(s, z, seeds, impl, chunk)
+        b.add(v, z, seeds, _limited(s))
+        if progress:
+            progress(b.n, b.best)
+    return b.result("montecarlo", t0)
+
+
+def cma(s: Setup, budget: int, seed: int = 0, popsize: int = 0, impl: str = "xla", progress=None) -> Search:
+    """CMA-ES (pycma) over z in [-K_SIGMA, K_SIGMA]^dim from z = 0, step 1, a generation per batch,
+    each candidate its own noise seed (seed + 2_000_000 + i), until `budget` rollouts."""
+    import cma as pycma
+
+    t0, b = time.perf_counter(), _Best(s.dim)
+    rng = np.random.default_rng(seed)
+    opts = {"bounds": [-K_SIGMA, K_SIGMA], "verbose": -9, "randn": lambda *shape: rng.standard_normal(shape),
+            "tolfun": 0, "tolx": 0, "tolfunhist": 0, "tolflatfitness": 10 ** 9, "tolstagnation": 10 ** 9}
+    if popsize:
+        opts["popsize"] = popsize
+    es = pycma.CMAEvolutionStrategy(np.zeros(s.dim), 1.0, opts)
+    while b.n < budget:
+        z = np.asarray(es.ask())[:budget - b.n]
+        seeds = seed + 2_000_000 + b.n + np.arange(len(z))
+        v, _ = score(s, z, seeds, impl, es.popsize)
+        b.add(v, z, seeds, _limited(s))
+        if len(z) < es.popsize:
+            break
+        big = 10 * np.nanmax(np.abs(np.where(np.isfinite(v), v, np.nan))) if np.isfinite(v).any() else 1e30
+        es.tell(list(z), list(-np.where(np.isfinite(v), v, big)))  # pycma minimises; a divergence ranks best
+        if progress:
+            progress(b.n, b.best)
+    return b.result("cma", t0)
+
+
+def values_of(s: Setup, z, n_arms: int) -> dict:
+    """The perturbation values {name: NumPy array} of a plant z (dim,)."""
+    return {k: np.asarray(v, np.float64) for k, v in study.from_normal(s.draws, jnp.asarray(z, rollout.float_dtype()),
+                                                                       n_arms).items()}
+
+
+def worst_toml(scenario_path: str, st: study.Study, gains: hic.Gains, values: dict, seed: int, header: str) -> str:
+    """A scenario TOML of the worst case: it extends the scenario, runs the study's duration,
+    holds the gains, the study metrics' settle and w_motion, and the perturbation values."""
+    fmt = lambda x: repr(float(x)) if np.ndim(x) == 0 else "[" + ", ".join(fmt(v) for v in x) + "]"
+    apply = {d.name: d.apply for d in st.draws}
+    lines = [*(f"# {h}" for h in header.splitlines()), f"extends = {_q(scenario_path)}", "",
+             "[sim]", f"duration = {st.duration!r}", "", "[metrics]", f"settle = {st.settle!r}",
+             f"w_motion = {st.w_motion!r}", "", "[gains]", *(f"{f} = {fmt(np.asarray(g, np.float64))}" for f, g in
+                                                           zip("MDK", gains)), "", "[perturb]"]
+    for name, v in values.items():
+        val = fmt(v)
+        lines.append(f"{name} = {val}" if apply[name] == "plant" else f"{name} = {{ value = {val}, apply = {_q(apply[name])} }}")
+    return "\n".join(lines) + "\n"
+
+
+def _q(s: str) -> str:
+    return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'

@@ -1,0 +1,290 @@
+"""Beyond plain Monte Carlo: the study in standard-normal coordinates, importance sampling against
+closed forms, sequential stopping, scenario perturbations, falsification and robust tuning."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from scipy import stats
+
+from coopctl import falsify as fz, loss, montecarlo as mc, scenario as scn, study
+from coopctl.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = """
+[study]
+scenario = "{scenario}"
+samples = 120
+duration = 0.3
+settle = 0.1
+chunk = 40
+[limits]
+objective = {limit}
+[perturb]
+A_f_scale = {{ dist = "truncnormal", mean = 1.0, std = 0.2, low = 0.5, high = 1.5 }}
+sensor_bias = {{ dist = "normal", mean = 0.0, std = [1.0, 1.0, 1.0, 0.1, 0.1, 0.1] }}
+mass_scale = {{ dist = "lognormal", median = 1.0, sigma = 0.1 }}
+arm_K_scale = {{ dist = "uniform", low = 0.8, high = 1.2 }}
+"""
+
+
+def _study(tmp_path, limit=1e6, name="study.toml"):
+    p = tmp_path / name
+    p.write_text(TINY.format(scenario=ROOT / "scenes" / "peel_off_short.toml", limit=limit))
+    return p
+
+
+def _gains(tmp_path, gains=None, name="gains.toml"):
+    g = gains or scn.load_scenario("peel_off_short").gains
+    p = tmp_path / name
+    p.write_text("[gains]\n" + "".join(f"{k} = {[float(x) for x in v]}\n" for k, v in zip("MDK", g)))
+    return p
+
+
+def _metrics(**kw):
+    n = len(next(iter(kw.values())))
+    base = {f: np.zeros(n) for f in loss.Metrics._fields} | {f: np.zeros(n, bool) for f in ("diverged", "nonfinite")}
+    return loss.Metrics(**(base | kw))
+
+
+# ------------------------------------------------------------------------------- z coordinates
+
+
+def test_from_normal_gives_each_distribution_its_law():
+    spec = {"com_offset": {"dist": "normal", "mean": 2.0, "std": 0.5},
+            "mass_scale": {"dist": "lognormal", "median": 3.0, "sigma": 0.2},
+            "init_pos_error": {"dist": "truncnormal", "mean": 0.0, "std": 1.0, "low": -1.0, "high": 2.0},
+            "sensor_bias": {"dist": "uniform", "low": -1.0, "high": 3.0},
+            "A_f_scale": {"dist": "constant", "value": 0.7}}
+    st = study.parse({"perturb": spec}, 3)
+    assert study.dims(st.draws, 3) == 3 + 1 + 3 + 6
+    z = jax.random.normal(jax.random.key(3), (40000, study.dims(st.draws, 3)))
+    v = jax.vmap(lambda x: study.from_normal(st.draws, x, 3))(z)
+    laws = {"com_offset": stats.norm(2.0, 0.5), "mass_scale": stats.lognorm(0.2, scale=3.0),
+            "init_pos_error": stats.truncnorm(-1.0, 2.0), "sensor_bias": stats.uniform(-1.0, 4.0)}
+    for name, law in laws.items():
+        x = np.asarray(v[name], np.float64).ravel()
+        assert stats.kstest(x, law.cdf).statistic < 0.01, name
+    assert np.all(np.asarray(v["A_f_scale"]) == np.float32(0.7))
+
+
+# ------------------------------------------------------------------------------- importance sampling
+
+
+def _linear_event(a, level):
+    """Samples of a linear limit state: objective = exp(a . z), failure when a . z > level."""
+
+    def metrics_of(z):
+        return _metrics(objective=np.exp(np.asarray(z, np.float64) @ a))
+
+    return metrics_of, {"objective": math.exp(level)}
+
+
+def test_importance_sampling_matches_the_closed_form_of_a_rare_linear_event():
+    dim, level = 12, 4.0  # P(N(0, 1) > 4) = 3.2e-5
+    a = np.zeros(dim)
+    a[[1, 5]] = [0.6, 0.8]
+    metrics_of, limits = _linear_event(a, level)
+    draw = jax.jit(jax.vmap(lambda i, s, mu: mc.shifted_sample((), None, s, i, mu)[::2], in_axes=(0, None, None)))
+
+    def sample(shift, stage, n=2000, seed=None):
+        z, lw = draw(jnp.arange(n), 100 + stage if seed is None else seed, jnp.asarray(shift, jnp.float32))
+        return np.asarray(z, np.float64), np.asarray(lw, np.float64), metrics_of(z)
+
+    shift, log = mc.cross_entropy(sample, dim, limits, n=2000)
+    assert log[-1]["level"] == 0 and len(log) < 10
+    assert np.linalg.norm(shift[[0, 2, 3, 4, 6, 7, 8, 9, 10, 11]]) < 0.5  # the directions that do not matter stay put
+    z, lw, m = sample(shift, 0, n=4000, seed=0)
+    est = mc.weighted_failures(m, limits, lw)["objective"]
+    exact = stats.norm.sf(level)
+    assert est["ci95"][0] <= exact <= est["ci95"][1]
+    assert abs(est["p"] / exact - 1) < 0.2 and est["ess"] > 200
+    # plain sampling would need ~ 1 / p = 30,000 samples to see one failure; 4,000 + CE gave a 20 % estimate
+    z0, lw0, m0 = sample(np.zeros(dim), 0, n=4000, seed=0)
+    assert mc.weighted_failures(m0, limits, lw0)["objective"]["count"] <= 2
+
+
+def test_zero_log_weights_are_plain_monte_carlo():
+    m = _metrics(objective=np.array([1.0, 5.0, 2.0, 7.0]), diverged=np.array([False, False, True, False]))
+    lim = {"objective": 4.0}
+    w = mc.weighted_failures(m, lim, np.zeros(4))
+    p = mc.failures(m, lim)
+    for k in p:
+        assert w[k]["p"] == p[k]["p"] and w[k]["count"] == p[k]["count"]
+    assert mc.scores(m, lim)[2] == math.inf and mc.scores(m, lim)[3] == pytest.approx(math.log(7 / 4))
+
+
+def test_importance_cli_runs_cross_entropy_and_reports_weights(tmp_path):
+    p = _study(tmp_path, limit=1e6)
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--estimator", "importance", "--ce-samples", "40",
+                                  "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["estimator"] == "importance" and 1 <= len(s["importance"]["cross_entropy"]) <= 10
+    assert len(s["importance"]["shift"]) == 1 + 6 + 1 + 3
+    assert s["failures"]["any"]["count"] == 0 and "ess" in s["failures"]["any"]
+    header = (tmp_path / "o" / "samples.csv").read_text().splitlines()[0].split(",")
+    assert header[-1] == "log_weight"
+
+
+@pytest.mark.parametrize("args, field", [(["--event", "rms_depth"], "--event"),
+                                         (["--gains", "G", "--gains", "G"], "--gains")])
+def test_importance_refuses_what_it_cannot_aim_at(tmp_path, args, field):
+    p = _study(tmp_path)
+    g = str(_gains(tmp_path))
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--estimator", "importance",
+                                  *[g if a == "G" else a for a in args], "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and field in r.output
+
+
+# ------------------------------------------------------------------------------- sequential stopping
+
+
+def test_until_ci_stops_at_the_first_chunk_narrow_enough(tmp_path):
+    p = _study(tmp_path, limit=1e6)
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--until-ci", "0.1", "--out", str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    # no failure: the Wilson width after n samples is about z^2 / n = 3.84 / n, under 0.1 from n = 40 (one chunk)
+    assert s["stopping"]["stopped_by"] == "width" and s["samples"] == 40 == s["stopping"]["samples"]
+    assert max(s["stopping"]["widest"].values()) < 0.1
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--until-ci", "0.001", "--out", str(tmp_path / "b")])
+    s = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert s["stopping"]["stopped_by"] == "budget" and s["samples"] == 120
+
+
+# ------------------------------------------------------------------------------- scenario perturbations
+
+
+def test_scenario_perturb_table_is_one_study_sample(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('extends = "peel_off_short"\n[perturb]\nmass_scale = 1.25\n'
+                 'grasp_pos_error = { value = [[0.001, 0.0, 0.0], [0.0, 0.002, 0.0], [0.0, 0.0, 0.003]], apply = "both" }\n')
+    base, sc = scn.load_scenario("peel_off_short"), scn.load_scenario(p)
+    assert sc.params.plant.mass == pytest.approx(12.5) and sc.params.model.mass == base.params.model.mass
+    d = np.diag([0.001, 0.002, 0.003])
+    np.testing.assert_allclose(sc.params.plant.grasp_pos, base.params.plant.grasp_pos + d)
+    np.testing.assert_allclose(sc.params.model.grasp_pos, base.params.model.grasp_pos + d)
+
+
+@pytest.mark.parametrize("line, field", [("mass_scale = -1.0", "perturb.mass_scale"), ("nope = 1.0", "perturb.nope"),
+                                         ("arm_M_scale = [1.0, 2.0]", "perturb.arm_M_scale"),
+                                         ('sensor_bias = { value = 1.0, apply = "both" }', "perturb.sensor_bias.apply"),
+                                         ('mass_scale = { dist = "normal", mean = 1.0, std = 0.1 }', "perturb.mass_scale")])
+def test_bad_scenario_perturbation_names_the_field(tmp_path, line, field):
+    p = tmp_path / "s.toml"
+    p.write_text(f'extends = "peel_off_short"\n[perturb]\n{line}\n')
+    r = CliRunner().invoke(main, ["simulate", str(p), "--duration", "0.01", "--out", str(tmp_path / "r.npz")])
+    assert r.exit_code == 2 and field in r.output
+
+
+# ------------------------------------------------------------------------------- falsification
+
+
+@pytest.fixture(scope="module")
+def falsified(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("falsify")
+    base = scn.load_scenario("peel_off_short")
+    st = study.load(_study(tmp, limit=1e6), base.n_arms)
+    s = fz.setup(base, st, base.gains, "objective")
+    j0, _ = fz.score(s, np.zeros((64, s.dim)), np.arange(64))  # the objective is log J (no limit on 'objective' here)
+    limit = float(np.exp(np.quantile(j0, 0.9)))  # a limit a tenth of the plain samples break
+    p = _study(tmp, limit=limit)
+    out = tmp / "out"
+    r = CliRunner().invoke(main, ["falsify", "--study", str(p), "--gains", str(_gains(tmp)), "--budget", "48",
+                                  "--restarts", "4", "--lr", "0.3", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    return out, limit, json.loads((out / "summary.json").read_text())
+
+
+def test_falsify_writes_its_summary_figure_and_worst_case(falsified):
+    out, limit, s = falsified
+    assert set(s["methods"]) == {"gradient", "montecarlo", "cma"} and (out / "falsify.png").is_file()
+    assert all(m["rollouts"] == 48 for m in s["methods"].values())
+    best = max(m["best"] for m in s["methods"].values())
+    assert s["worst"]["score"] == best
+    assert s["methods"][s["worst"]["method"]]["violated"] == (best >= 0)
+    for m in s["methods"].values():  # every search stays in the support: |z| <= 4 for gradient and CMA-ES
+        if m is not s["methods"]["montecarlo"]:
+            assert np.max(np.abs(m["z"])) <= fz.K_SIGMA + 1e-6
+
+
+def test_gradient_ascent_raises_the_score_of_its_restarts(falsified):
+    _, _, s = falsified
+    g = s["methods"]["gradient"]
+    assert g["best"] > s["methods"]["montecarlo"]["best"] - 0.05  # 12 steps of 4 restarts vs 48 plain draws
+
+
+def test_worst_toml_reruns_to_the_same_numbers_with_simulate(falsified, tmp_path):
+    out, limit, s = falsified
+    w = s["worst"]
+    r = CliRunner().invoke(main, ["simulate", str(out / "worst.toml"), "--seed", str(w["noise_seed"]),
+                                  "--out", str(tmp_path / "run.npz")])
+    assert r.exit_code in (0, 1), r.output
+    got = json.loads((tmp_path / "summary.json").read_text())["metrics"]
+    assert got["study_objective"] == w["reproduced"]["study_objective"]
+    # the search ran the same plant in a batch of traced plants; the scenario compiles it in: float32 rounding only
+    assert math.log(got["study_objective"] / limit) == pytest.approx(w["score"], abs=1e-4)
+
+
+def test_falsify_bad_input_exits_2_naming_the_field(tmp_path):
+    g = str(_gains(tmp_path))
+    empty = tmp_path / "empty.toml"
+    empty.write_text('[study]\nscenario = "peel_off_short"\nduration = 0.1\n[limits]\nobjective = 10.0\n')
+    nolim = tmp_path / "nolim.toml"
+    nolim.write_text(TINY.format(scenario="peel_off_short", limit=1.0).replace("objective = 1.0", "nope = 1.0"))
+    bad = scn.load_scenario("peel_off_short").gains._replace(D=np.full(6, 3000.0), M=np.full(6, 1.0))
+    for args, field in (([str(empty), g], "perturb"), ([str(nolim), g], "limits.nope"),
+                        ([str(_study(tmp_path)), str(_gains(tmp_path, bad, "bad.toml"))], "gains")):
+        r = CliRunner().invoke(main, ["falsify", "--study", args[0], "--gains", args[1], "--out", str(tmp_path / "o")])
+        assert r.exit_code == 2 and field in r.output, r.output
+    r = CliRunner().invoke(main, ["falsify", "--study", str(_study(tmp_path)), "--gains", g, "--budget", "0"])
+    assert r.exit_code == 2 and "--budget" in r.output
+
+
+def test_falsify_gradient_matches_finite_differences(tmp_path):
+    base = scn.load_scenario("peel_off_short")
+    st = study.load(_study(tmp_path), base.n_arms)._replace(duration=0.05, settle=0.0)
+    s = fz.setup(base, st, base.gains, "objective")
+    y = jnp.asarray(np.random.default_rng(0).normal(size=(1, s.dim)) * 0.3, jnp.float32)
+    seeds = jnp.asarray([3], jnp.int32)
+    args = (s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target)
+    v, g = fz._ascent(*args, y, seeds)
+    f = lambda yy: float(fz._score(*args, fz.K_SIGMA * jnp.tanh(yy), seeds)[0][0])
+    for i in (0, 3, 7):  # A_f_scale, a sensor-bias axis, mass_scale
+        e = jnp.zeros_like(y).at[0, i].set(1e-2)
+        fd = (f(y + e) - f(y - e)) / 2e-2
+        assert float(g[0, i]) == pytest.approx(fd, rel=0.05, abs=1e-3), i
+
+
+# ------------------------------------------------------------------------------- robust tuning
+
+
+def test_robust_tuning_trains_on_the_studys_plants(tmp_path):
+    p = _study(tmp_path, limit=120.0)
+    out = tmp_path / "t"
+    r = CliRunner().invoke(main, ["tune", "--study", str(p), "--seeds", "3", "--eval-seeds", "3", "--steps", "2",
+                                  "--popsize", "4", "--robust-samples", "20", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((out / "report.json").read_text())
+    ro = rep["robust_objective"]
+    assert ro["objective"] == "failure" and 0 <= ro["train"]["tuned"] <= ro["train"]["start"] <= 1
+    assert rep["robustness"]["study"] == str(p.resolve()) and rep["robustness"]["samples"] == 20
+    assert rep["settings"]["method"] == "cma" and rep["settings"]["duration"] == 0.3
+
+
+def test_robust_tuning_bad_input(tmp_path):
+    empty = tmp_path / "empty.toml"
+    empty.write_text('[study]\nscenario = "peel_off_short"\n[limits]\nobjective = 10.0\n')
+    r = CliRunner().invoke(main, ["tune", "--study", str(empty), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "perturb" in r.output
+    r = CliRunner().invoke(main, ["tune", "peel_off_short", "--objective", "failure", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "--objective" in r.output
