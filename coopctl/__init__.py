@@ -17,7 +17,7 @@ from coopctl.scenario import Scenario, default_gains, load_scenario
 from coopctl.schedule import Phase, Plan
 from coopctl.tune import Theta
 
-from coopctl import engine, kernel, loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
+from coopctl import engine, falsify, kernel, loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
 
 __version__ = "0.1.0"
 

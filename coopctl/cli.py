@@ -776,6 +776,10 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     importance = estimator == "importance"
     if importance:
         _check_importance(st, event, len(gains_files), coordinator)
+        if worst:
+            raise ConfigError([("montecarlo", "--worst", "re-runs plain samples; it does not combine with --estimator importance")])
+    if until_ci is not None and coordinator:
+        raise ConfigError([("montecarlo", "--until-ci", "stops one process's loop; run it without --coordinator")])
     impl = _impl(sc)
     steps = rollout.n_steps_of(sc, st.duration)
     sets = _gain_sets(gains_files) or [("scenario", sc.gains)]
@@ -832,7 +836,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
         if lead:
             _note_damaged(run)
         group = jax.device_count()  # one chunk a device per call
-        done, stop = 0, _stopped(vals, mets, st.limits, until_ci, have)
+        done, stop = 0, _stopped(vals, mets, st.limits, until_ci, have, event)
         todo = [(k, np.arange(k * c, min(n, (k + 1) * c))) for k in range(n_chunks) if not have[k]]
         for start in range(0, len(todo) if stop is None else 0, group):
             part = todo[start:start + group]
@@ -847,7 +851,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             rate = done * steps * len(sets) / (time.perf_counter() - t0)
             bar.update(task, advance=sum(len(x) for _, x in part),
                        info=f"chunk {part[-1][0] + 1}/{n_chunks}, {rate:.3g} sample-steps/s")
-            if (stop := _stopped(vals, mets, st.limits, until_ci, have)) is not None:
+            if (stop := _stopped(vals, mets, st.limits, until_ci, have, event)) is not None:
                 break
         if lead:
             kept = [k for k in range(n_chunks) if have[k]]
@@ -855,7 +859,9 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                 "rule": "every failure rate's 95% interval narrower than until_ci", "until_ci": until_ci,
                 "interval": "normal, importance weights" if importance else "Wilson", "budget": n,
                 "samples": int(sum(len(mets[k].objective) for k in kept)),
-                "stopped_by": "width" if stop is not None else "budget", "widest": stop or _widest(vals, mets, st.limits, have)}
+                "stopped_by": "width" if stop is not None else "budget",
+                "widest": stop or _widest(vals, mets, st.limits, have, event),
+                "kinds": f"the {event} rate" if importance else "every failure rate of every gain set"}
             imp = None if not importance else {"event": event, "shift": shift.tolist(), "cross_entropy": ce_log,
                                                 "ce_samples": ce_samples}
             _montecarlo_finish(sc, st._replace(samples=stopping["samples"] if stopping else n), study_file, out, sets, gains,
@@ -910,33 +916,35 @@ def _first(m):
     return loss.Metrics(*(x[:, 0] for x in m))
 
 
-def _rates(vals, mets, limits, have):
-    """Failure rates of the finished chunks (weighted where they carry importance weights)."""
+def _widest(vals, mets, limits, have, event=None) -> dict:
+    """{kind: the widest 95 % interval over the gain sets} of the finished chunks' failure rates;
+    importance-weighted chunks: only the `event` kind (the one their proposal aims at)."""
     import numpy as np
 
     from coopctl import loss, montecarlo as mc
 
     ks = [k for k in range(len(have)) if have[k]]
     if not ks:
-        return None
-    m = _first(loss.Metrics(*(np.concatenate(x) for x in zip(*[mets[k] for k in ks]))))
-    if "log_weight" in vals[ks[0]]:
-        return mc.weighted_failures(m, limits, np.concatenate([vals[k]["log_weight"] for k in ks]))
-    return mc.failures(m, limits)
+        return {}
+    m = loss.Metrics(*(np.concatenate(x) for x in zip(*[mets[k] for k in ks])))
+    out = {}
+    for j in range(m.objective.shape[1]):
+        mj = loss.Metrics(*(x[:, j] for x in m))
+        if "log_weight" in vals[ks[0]]:
+            r = mc.weighted_failures(mj, limits, np.concatenate([vals[k]["log_weight"] for k in ks]))
+            r = {event: r[event]}
+        else:
+            r = mc.failures(mj, limits)
+        for kind, d in r.items():
+            out[kind] = max(out.get(kind, 0.0), mc.width(d["ci95"]))
+    return out
 
 
-def _widest(vals, mets, limits, have) -> dict:
-    from coopctl import montecarlo as mc
-
-    r = _rates(vals, mets, limits, have)
-    return {} if r is None else {k: mc.width(d["ci95"]) for k, d in r.items()}
-
-
-def _stopped(vals, mets, limits, until_ci, have):
+def _stopped(vals, mets, limits, until_ci, have, event=None):
     """The interval widths where every one is below `until_ci` (the run stops), else None."""
     if until_ci is None:
         return None
-    w = _widest(vals, mets, limits, have)
+    w = _widest(vals, mets, limits, have, event)
     return w if w and max(w.values()) < until_ci else None
 
 
@@ -990,7 +998,9 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
 def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, methods, seed, out):
     """Search the study's support for the plant and noise seed that break a limit worst: gradient
     ascent from batched restarts, beside plain Monte Carlo and CMA-ES on the same budget."""
-    from coopctl import falsify as fz, files, gainfile, hic, plots as figs, runs, scenario as scn, study
+    import numpy as np
+
+    from coopctl import falsify as fz, files, gainfile, hic, loss, plots as figs, runs, scenario as scn, study
 
     study_file = str(study.resolve(study_file))
     sc = _load(scenario or study.scenario_of(study_file))
@@ -1007,7 +1017,7 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
     if bad or not chosen:
         raise ConfigError([("falsify", "--methods", f"expected a comma-separated subset of {list(fz.METHODS)}, got {methods!r}")])
     s = fz.setup(sc, st, gains, target)
-    impl = _impl(sc)
+    impl = "xla"  # every search on the XLA driver with the unperturbed plant compiled in, as `simulate` re-runs it
     steps = s.n_steps
     est = runs.check_work(_limits(), "falsify", sample_steps=budget * len(chosen) * steps * 4, memory=2e8 + restarts * steps * 400,
                           disk=1e6)
@@ -1039,6 +1049,11 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
         with files.atomic(out / "worst.toml", "w") as f:
             f.write(text)
         again = study_metrics(scn.load_scenario(out / "worst.toml"), gains, worst.seed, st.duration, st.noise)
+        m_again = loss.Metrics(*(np.asarray([again[f"study_{f}"]]) for f in loss.Metrics._fields))
+        again["score"] = float(fz.violation(m_again, s.limits, target)[0])
+        if (again["score"] >= 0) != (worst.best >= 0):
+            err.print(f"[yellow]re-run from worst.toml, the score is {again['score']:.4g} against the search's {worst.best:.4g}: "
+                      "so near the limit, rounding decides whether it is broken[/]")
         limited = target == "any" or target in st.limits
         summary = {
             "target": target, "limits": st.limits, "k_sigma": fz.K_SIGMA, "dims": s.dim, "budget": budget,

@@ -92,7 +92,7 @@ def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, ta
         return jnp.sum(jnp.where(jnp.isfinite(v), v, 0.0)), v
 
     g, v = jax.grad(total, has_aux=True)(y)
-    return v, jnp.where(jnp.isfinite(g), g, 0.0)
+    return v, jnp.where(jnp.isfinite(g), g, 0.0), K_SIGMA * jnp.tanh(y)
 
 
 def score(s: Setup, z, seeds, impl: str = "xla", size: int = 0) -> tuple[np.ndarray, loss.Metrics]:
@@ -129,10 +129,12 @@ class _Best:
         self.best, self.z, self.seed, self.first, self.n = -math.inf, np.zeros(dim), 0, None, 0
         self.rollouts, self.curve = [], []
 
-    def add(self, v, z, seeds, limited: bool):
+    def add(self, v, z, seeds, limited: bool, batched: bool = False):
+        """Scores v of a batch; `batched`: its members ran together (a gradient step, a
+        generation), so a violation in it counts the whole batch's rollouts."""
         v = np.asarray(v, np.float64)
         if limited and self.first is None and np.any(v >= 0):
-            self.first = self.n + int(np.argmax(v >= 0)) + 1
+            self.first = self.n + (len(v) if batched else int(np.argmax(v >= 0)) + 1)
         i = int(np.argmax(np.where(np.isnan(v), -np.inf, v)))
         if v[i] > self.best:
             self.best, self.z, self.seed = float(v[i]), np.asarray(z[i], np.float64), int(seeds[i])
@@ -153,14 +155,15 @@ def gradient(s: Setup, budget: int, restarts: int = 16, lr: float = 0.1, seed: i
     """Gradient ascent (Adam on y, z = K_SIGMA tanh y) from `restarts` random starts in one batch,
     each with its own noise seed (seed + r), until `budget` rollouts (one per restart per step)."""
     t0, b = time.perf_counter(), _Best(s.dim)
+    restarts = min(restarts, budget)
     z0 = np.asarray(jax.random.normal(jax.random.key(seed), (restarts, s.dim)), np.float64)
     y = jnp.asarray(np.arctanh(np.clip(z0 / K_SIGMA, -0.95, 0.95)), rollout.float_dtype())
-    seeds = jnp.asarray(seed + np.arange(restarts), jnp.int32)
+    seeds = jnp.asarray((seed + np.arange(restarts)) % 2 ** 31, jnp.int32)
     opt = optax.adam(lr)
     state = opt.init(y)
     for _ in range(max(1, budget // restarts)):
-        v, g = _ascent(s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target, y, seeds)
-        b.add(v, K_SIGMA * np.tanh(np.asarray(y, np.float64)), np.asarray(seeds), _limited(s))
+        v, g, z = _ascent(s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target, y, seeds)
+        b.add(v, z, np.asarray(seeds), _limited(s), batched=True)
         upd, state = opt.update(-g, state)
         y = optax.apply_updates(y, upd)
         if progress:
@@ -176,7 +179,7 @@ def montecarlo(s: Setup, budget: int, seed: int = 0, chunk: int = 1024, impl: st
     for start in range(0, budget, chunk):
         c = min(chunk, budget - start)
         z = np.asarray(jax.random.normal(jax.random.fold_in(key, start // chunk), (c, s.dim)), np.float64)
-        seeds = seed + 1_000_000 + start + np.arange(c)
+        seeds = (seed + 1_000_000 + start + np.arange(c)) % 2 ** 31
         v, _ = score(s, z, seeds, impl, chunk)
         b.add(v, z, seeds, _limited(s))
         if progress:
@@ -198,9 +201,9 @@ def cma(s: Setup, budget: int, seed: int = 0, popsize: int = 0, impl: str = "xla
     es = pycma.CMAEvolutionStrategy(np.zeros(s.dim), 1.0, opts)
     while b.n < budget:
         z = np.asarray(es.ask())[:budget - b.n]
-        seeds = seed + 2_000_000 + b.n + np.arange(len(z))
+        seeds = (seed + 2_000_000 + b.n + np.arange(len(z))) % 2 ** 31
         v, _ = score(s, z, seeds, impl, es.popsize)
-        b.add(v, z, seeds, _limited(s))
+        b.add(v, z, seeds, _limited(s), batched=True)
         if len(z) < es.popsize:
             break
         big = 10 * np.nanmax(np.abs(np.where(np.isfinite(v), v, np.nan))) if np.isfinite(v).any() else 1e30

@@ -195,8 +195,9 @@ def falsified(tmp_path_factory):
     base = scn.load_scenario("peel_off_short")
     st = study.load(_study(tmp, limit=1e6), base.n_arms)
     s = fz.setup(base, st, base.gains, "objective")
-    j0, _ = fz.score(s, np.zeros((64, s.dim)), np.arange(64))  # the objective is log J (no limit on 'objective' here)
-    limit = float(np.exp(np.quantile(j0, 0.9)))  # a limit a tenth of the plain samples break
+    z0 = np.random.default_rng(1).normal(size=(64, s.dim))
+    j0, _ = fz.score(s, z0, np.arange(64))  # log(J / 1e6)
+    limit = 1e6 * float(np.exp(np.quantile(j0, 0.97)))  # a limit about 3 % of plain samples break
     p = _study(tmp, limit=limit)
     out = tmp / "out"
     r = CliRunner().invoke(main, ["falsify", "--study", str(p), "--gains", str(_gains(tmp)), "--budget", "48",
@@ -217,10 +218,12 @@ def test_falsify_writes_its_summary_figure_and_worst_case(falsified):
             assert np.max(np.abs(m["z"])) <= fz.K_SIGMA + 1e-6
 
 
-def test_gradient_ascent_raises_the_score_of_its_restarts(falsified):
+def test_gradient_ascent_breaks_the_limit_that_plain_sampling_rarely_breaks(falsified):
     _, _, s = falsified
     g = s["methods"]["gradient"]
-    assert g["best"] > s["methods"]["montecarlo"]["best"] - 0.05  # 12 steps of 4 restarts vs 48 plain draws
+    assert g["violated"] and g["rollouts_to_first_violation"] <= 48 and g["rollouts_to_first_violation"] % 4 == 0
+    assert g["best"] > s["methods"]["montecarlo"]["best"]  # 12 steps of 4 restarts against 48 plain draws
+    assert s["worst"]["reproduced"]["score"] == pytest.approx(s["worst"]["score"], abs=1e-4)
 
 
 def test_worst_toml_reruns_to_the_same_numbers_with_simulate(falsified, tmp_path):
@@ -230,7 +233,7 @@ def test_worst_toml_reruns_to_the_same_numbers_with_simulate(falsified, tmp_path
                                   "--out", str(tmp_path / "run.npz")])
     assert r.exit_code in (0, 1), r.output
     got = json.loads((tmp_path / "summary.json").read_text())["metrics"]
-    assert got["study_objective"] == w["reproduced"]["study_objective"]
+    assert got["study_objective"] == w["reproduced"]["study_objective"]  # simulate prints what the summary recorded
     # the search ran the same plant in a batch of traced plants; the scenario compiles it in: float32 rounding only
     assert math.log(got["study_objective"] / limit) == pytest.approx(w["score"], abs=1e-4)
 
@@ -257,7 +260,7 @@ def test_falsify_gradient_matches_finite_differences(tmp_path):
     y = jnp.asarray(np.random.default_rng(0).normal(size=(1, s.dim)) * 0.3, jnp.float32)
     seeds = jnp.asarray([3], jnp.int32)
     args = (s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target)
-    v, g = fz._ascent(*args, y, seeds)
+    v, g, _ = fz._ascent(*args, y, seeds)
     f = lambda yy: float(fz._score(*args, fz.K_SIGMA * jnp.tanh(yy), seeds)[0][0])
     for i in (0, 3, 7):  # A_f_scale, a sensor-bias axis, mass_scale
         e = jnp.zeros_like(y).at[0, i].set(1e-2)
