@@ -99,7 +99,7 @@ def evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, z, keys
     `rollout.Known` (static): on XLA what no draw moves is then compiled in."""
     n_arms = (params.params if isinstance(params, rollout.Known) else params).plant.grasp_pos.shape[0]
     values = jax.vmap(lambda x: study.from_normal(draws, x, n_arms))(z)
-    bad = jax.vmap(lambda v: study.invalid(draws, v))(values)
+    bad = jax.vmap(lambda v: study.invalid(draws, v), axis_size=z.shape[0])(values)
     return values, _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, keys, bad, impl, checkpoint)
 
 
@@ -108,9 +108,9 @@ def _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, k
     c, g = kn.shape[0], gains.M.shape[0]
     rep = lambda x: jnp.repeat(x, g, 0)  # sample-major: (C * G,)
     if isinstance(params, rollout.Known) and impl == "xla":  # what no draw moves stays compiled in
-        p = _mixed(params.params, values, draws, rep)
+        p = _mixed(params.params, values, draws, rep, c)
     else:
-        p = rollout.split(jax.tree.map(rep, jax.vmap(lambda v: perturb(params, v, draws))(values)))
+        p = rollout.split(jax.tree.map(rep, jax.vmap(lambda v: perturb(params, v, draws), axis_size=c)(values)))
     if impl == "pallas":  # the parameters no draw touches stay one value for the batch (fewer kernel rows)
         one = jax.tree.map(lambda x: x[0], values)
         moved = _depends(lambda v: jax.tree.leaves(rollout.split(perturb(params, v, draws))), one)
@@ -126,13 +126,13 @@ def _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, k
     return met._replace(diverged=met.diverged | bad, nonfinite=met.nonfinite | bad)
 
 
-def _mixed(params, values, draws, rep):
+def _mixed(params, values, draws, rep, c: int):
     """The perturbed plants in tuple form: Python floats where no draw moves a parameter (they
     fold while tracing, as `kernel.Const`), arrays (C * G,) where one does."""
     one = jax.tree.map(lambda x: x[0], values)
     moved = _depends(lambda v: jax.tree.leaves(perturb(params, v, draws)), one)
     pick = lambda v: [x for x, d in zip(jax.tree.leaves(perturb(params, v, draws)), moved) if d]
-    it = iter(jax.vmap(pick)(values))
+    it = iter(jax.vmap(pick, axis_size=c)(values))
     leaves, tree = jax.tree.flatten(params)
     p = rollout.split(jax.tree.unflatten(tree, [rep(next(it)) if d else x for x, d in zip(leaves, moved)]))
     return jax.tree.map(lambda x: float(x) if isinstance(x, (np.ndarray, np.generic)) and np.ndim(x) == 0 else x, p)
