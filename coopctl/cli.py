@@ -832,7 +832,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
         if jax.process_count() > 1:  # every process runs the same blocks: the lead's view of what is saved
             from jax.experimental import multihost_utils
 
-            have = np.asarray(multihost_utils.broadcast_one_to_all(have))
+            have = np.array(multihost_utils.broadcast_one_to_all(have))  # a writable copy
         if lead:
             _note_damaged(run)
         group = jax.device_count()  # one chunk a device per call

@@ -518,8 +518,8 @@ def _perturbed(pb, params, table, n_arms: int, backend: str):
         values[name] = x
     if pb:
         raise pb.error()
-    # in the run's dtype, as a study's sample is (no global precision switch: it would leak into caches)
-    out = montecarlo.perturb(jax.tree.map(jax.numpy.asarray, params), values, tuple(draws))
+    with jax.enable_x64(True):  # applied in float64, like the rest of a scenario's parameters
+        out = montecarlo.perturb(jax.tree.map(jax.numpy.asarray, params), values, tuple(draws))
     return jax.tree.map(lambda x: np.asarray(x, np.float64), out)
 
 

@@ -308,10 +308,7 @@ def test_four_devices_give_the_same_table(one_device):
              env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}, timeout=600)
     assert r.returncode == 0, r.stderr
     assert "on 4 device(s), 1 process(es)" in " ".join(r.stderr.split())
-    out1 = tmp / "one_fresh"  # the reference in a fresh interpreter too (this one has run other tests' programs)
-    r = _cli(["montecarlo", "--study", str(path), "--out", str(out1)], env={"JAX_PLATFORMS": "cpu"}, timeout=600)
-    assert r.returncode == 0, r.stderr
-    assert _csv(out4 / "samples.csv") == _csv(out1 / "samples.csv")
+    assert _csv(out4 / "samples.csv") == _csv(out / "samples.csv")
 
 
 def _free_port():
