@@ -264,7 +264,8 @@ def falsify_figure(searches, limited: bool, outdir) -> list[Path]:
     fig, ax = plt.subplots(figsize=(6.4, 4))
     for s in searches:
         y = np.asarray(s.curve, float)
-        ax.step(s.rollouts, np.where(np.isfinite(y), y, np.nan), where="post", label=s.method)
+        ax.step(s.rollouts, np.where(np.isfinite(y), y, np.nan), where="post", marker="o", ms=3,
+                label=s.method)  # markers: a search of one batch is a single point
         inf = np.isposinf(y)
         if inf.any():
             ax.plot(s.rollouts[np.argmax(inf)], np.nanmax(np.where(np.isfinite(y), y, np.nan), initial=0), "x", ms=9,
@@ -272,6 +273,8 @@ def falsify_figure(searches, limited: bool, outdir) -> list[Path]:
     if limited:
         ax.axhline(0.0, ls="--", c="k", lw=0.8, label="limit")
     ax.set(xscale="log", xlabel="rollouts", ylabel="best log(metric / limit) so far", title="falsification")
+    for f in (ax.xaxis.set_major_formatter, ax.xaxis.set_minor_formatter):  # plain numbers, not 4x10^0
+        f(plt.FuncFormatter(lambda v, _: f"{v:g}"))
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
