@@ -472,7 +472,9 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
               help="Search: gradient steps, CMA-ES, or both [auto: adam on a CPU, cma on a GPU].")
 @click.option("--starts", type=_INT32(0), help="Gradient starts in one batch [0: 64 on a GPU, 1 on a CPU].")
 @click.option("--steps", type=click.IntRange(min=1), help="Iterations (Adam steps or CMA-ES generations) [100].")
-@click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam's first step on log-gains [0.1].")
+@click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam's first step on log-gains [0.2].")
+@click.option("--ftol", type=_Finite(min=0), help="Gradient steps stop once the best training J fell by at most this "
+                                                 "fraction over the last 10 steps (0: run every step) [0.001].")
 @click.option("--clip", type=_Finite(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
 @click.option("--popsize", type=_INT32(2), help="CMA-ES population [48 on a GPU, 12 on a CPU].")
 @click.option("--seconds", type=_Finite(min=0), help="Stop the search after this many seconds (0: no limit) [0].")
@@ -498,7 +500,7 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/tune].")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in --out.")
 @_guard
-def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, seconds, box, margin, seeds, eval_seeds, robustness,
+def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, popsize, seconds, box, margin, seeds, eval_seeds, robustness,
          robust_samples, study_file, objective, duration, grad, window, alpha, w_motion, seed, checkpoint_every, out, resume):
     """Tune M_t, D_t, K_t on the force-tracking objective: multi-start Adam with step control
     (optax), CMA-ES (pycma), or a hybrid, inside a box and a discrete-stability margin."""
@@ -510,7 +512,7 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
     opts = tn.recipe_defaults()
     if recipe:
         opts.update(tn.load_recipe(recipe))
-    given = dict(scenario=scenario, method=method, starts=starts, steps=steps, lr=lr, clip=clip, popsize=popsize,
+    given = dict(scenario=scenario, method=method, starts=starts, steps=steps, lr=lr, ftol=ftol, clip=clip, popsize=popsize,
                  seconds=seconds, box=box,
                  margin=margin, seeds=seeds, eval_seeds=eval_seeds, robustness=robustness, robust_samples=robust_samples,
                  duration=duration, grad=grad, window=window, alpha=alpha, study=study_file, objective=objective,
@@ -556,7 +558,8 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
                   f"{tn.margins(x0, sc.config.dt)}; it starts from its projection[/]")
     n = rollout.n_steps_of(sc, opts["duration"])
     out = Path(out or Path("runs") / sc.name / "tune")
-    free = ("steps", "seconds", "eval_seeds", "checkpoint_every", "robustness", "robust_samples")  # may change on a resume
+    free = ("steps", "seconds", "ftol", "patience", "eval_seeds", "checkpoint_every", "robustness",
+            "robust_samples")  # may change on a resume
     total, k = opts["steps"], opts["starts"]
     per_iter = max(k, opts["popsize"] if opts["method"] != "adam" else 0)
     runs.check_work(_limits(), "tune", sample_steps=(3 * total + 4) * per_iter * opts["seeds"] * n
@@ -612,6 +615,9 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, clip, popsize, 
                     run.save("checkpoint", arrays)
 
             res = tn.run(problem, b, x0, search, saved=saved, callback=report)
+        if res.stopped == "converged":
+            err.print(f"converged: the best training J fell by at most {100 * opts['ftol']:g}% over the last "
+                      f"{opts['patience']} steps (step {len(res.history)} of {total}; --ftol 0 runs every step)")
         i, j_held = (0, None) if len(res.x) == 1 else tn.select(tn.Problem(sc, held, weights, settings, sets.get("held")), res)
         if j_held is not None:
             err.print(f"start {i} of {len(res.x)} chosen on {len(held)} held-out seeds (J {j_held[i]:.4g}; "

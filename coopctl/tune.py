@@ -375,8 +375,8 @@ class Options(NamedTuple):
     method: str = "adam"
     steps: int = 100
     starts: int = 1
-    lr: float = 0.1
-    lr_max: float = 0.2
+    lr: float = 0.2
+    lr_max: float = 0.4
     clip: float = 1.0
     tol: float = 0.02
     spread: float = 3.0
@@ -385,11 +385,14 @@ class Options(NamedTuple):
     seed: int = 0
     seconds: float = 0.0  # stop after the iteration that passes this many seconds (0: no limit)
     cma_steps: int = 50  # hybrid: CMA-ES generations before the gradient steps
+    ftol: float = 1e-3  # gradient steps stop once the best J fell by at most this fraction in `patience` steps (0: never)
+    patience: int = 10
 
 
 class Result(NamedTuple):
     """A finished search: candidates x (K, 18) with training J (K,) (one per start; CMA-ES: its
-    best point), the history, rollouts and seconds spent, steps accepted and rejected."""
+    best point), the history, rollouts and seconds spent, steps accepted and rejected, and what
+    ended it: "steps", "seconds" or "converged" (`Options.ftol`)."""
 
     x: np.ndarray
     j: np.ndarray
@@ -398,6 +401,7 @@ class Result(NamedTuple):
     seconds: float
     accepted: int
     rejected: int
+    stopped: str = "steps"
 
 
 def _top(x, j, k: int):
@@ -463,7 +467,8 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
             keep = {"cma_f": np.stack(fs), "cma_last": raw, "cma_top_x": top_x, "cma_top_j": top_j}
             _record(history, step, top_j[0], top_x[0], math.nan, rollouts, t0, 0, keep, callback, template)
         if opt.method == "cma" or _out_of_time(opt, t0):
-            return Result(top_x[:1], top_j[:1], history, rollouts, time.perf_counter() - t0, 0, 0)
+            return Result(top_x[:1], top_j[:1], history, rollouts, time.perf_counter() - t0, 0, 0,
+                          "seconds" if step < n_cma else "steps")
         x_start = top_x
     else:
         x_start = starts(b, x0, opt.starts, opt.spread, opt.seed)
@@ -476,7 +481,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
     else:
         st = adam_init(problem, b, x_start, opt.lr, opt.clip, vg)
         rollouts += len(st.x) * s
-    while step < opt.steps and not _out_of_time(opt, t0):
+    while step < opt.steps and not _out_of_time(opt, t0) and not _converged(opt, history, step - n_cma):
         before = st.rejected.sum()
         st = adam_step(b, st, vg, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
         rollouts += len(st.x) * s
@@ -488,12 +493,21 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
             f"adam_opt_{k}": np.asarray(v) for k, v in enumerate(jax.tree.leaves(st.opt))}
         _record(history, step, bj, bx, float(np.linalg.norm(st.g[i])), rollouts, t0, int(st.rejected.sum() - before),
                 arrays, callback, template)
+    stopped = "steps" if step >= opt.steps else "converged" if _converged(opt, history, step - n_cma) else "seconds"
     return Result(st.best_x, st.best_j, history, rollouts, time.perf_counter() - t0, int(st.accepted.sum()),
-                  int(st.rejected.sum()))
+                  int(st.rejected.sum()), stopped)
 
 
 def _out_of_time(opt: Options, t0: float) -> bool:
     return bool(opt.seconds) and time.perf_counter() - t0 >= opt.seconds
+
+
+def _converged(opt: Options, history: list, taken: int) -> bool:
+    """After `taken` gradient steps: the best J fell by at most `ftol` of itself over the last `patience`."""
+    if not opt.ftol or taken <= opt.patience:
+        return False
+    old, new = history[-1 - opt.patience].loss, history[-1].loss
+    return bool(np.isfinite(new) and old - new <= opt.ftol * abs(new))
 
 
 def _record(history, step, j, x, gnorm, rollouts, t0, rejected, arrays, callback, template=None):
@@ -535,11 +549,13 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
     sel = scenario.params.plan.selection
     start, tuned = (jax.tree.map(np.asarray, decode(unflat(v), sel, rollout.cast(scenario.gains))) for v in (x0, x))
     alpha = settings["alpha"] or None
-    ev = lambda sc, g, k: float(engine.objective(sc, g, k, duration=settings["duration"], weights=weights, alpha=alpha,
-                                                 impl=settings.get("impl")))
+    ev = lambda sc, g, k: np.asarray(engine.objective(sc, g, k, duration=settings["duration"], weights=weights,
+                                                      alpha=alpha, impl=settings.get("impl")), np.float64).tolist()
+    both = hic.Gains(*(np.stack([a, b]) for a, b in zip(start, tuned)))  # one batch a seed set
     half = _half_dt(scenario)
-    rep = {"train_before": ev(scenario, start, keys), "train_after": ev(scenario, tuned, keys),
-           "fresh_before": ev(scenario, start, fresh), "fresh_after": ev(scenario, tuned, fresh),
+    (train_before, train_after), (fresh_before, fresh_after) = ev(scenario, both, keys), ev(scenario, both, fresh)
+    rep = {"train_before": train_before, "train_after": train_after,
+           "fresh_before": fresh_before, "fresh_after": fresh_after,
            "steps": settings["steps"], "settings": dict(settings),
            "gains_before": {k: np.asarray(v).tolist() for k, v in start._asdict().items()},
            "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
@@ -550,7 +566,8 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
     rep["dt_half"]["flagged"] = not abs(rep["dt_half"]["change"]) <= 0.05
     if res is not None:
         rep["search"] = {"rollouts": res.rollouts, "seconds": res.seconds, "accepted_steps": res.accepted,
-                         "rejected_steps": res.rejected, "candidates": len(res.x)}
+                         "rejected_steps": res.rejected, "candidates": len(res.x),
+                         "stopped": res.stopped}
     return rep, start, tuned
 
 
@@ -628,14 +645,16 @@ RECIPE = {  # field: (default, check)
     "steps": (100, "count"),
     "method": ("auto", ("auto",) + METHODS),  # auto: adam on a CPU, cma on a GPU (benchmarks/compare_tuners.py)
     "starts": (0, "nonneg_int"),  # 0: 64 on a GPU, 1 on a CPU
-    "lr": (0.1, "pos"),
-    "lr_max": (0.2, "pos"),
+    "lr": (0.2, "pos"),
+    "lr_max": (0.4, "pos"),
     "clip": (1.0, "pos"),
     "tol": (0.02, "nonneg"),
     "spread": (3.0, "factor"),
     "popsize": (0, "nonneg_int"),  # 0: 48 on a GPU, 12 on a CPU
     "seconds": (0.0, "nonneg"),
     "cma_steps": (50, "count"),  # hybrid: CMA-ES generations first
+    "ftol": (1e-3, "nonneg"),  # gradient steps stop once the best J fell by at most this fraction in `patience` steps
+    "patience": (10, "count"),
     "sigma": (0.3, "pos"),
     "box": (100.0, "factor"),
     "margin": (1.0, "margin"),

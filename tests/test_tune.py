@@ -116,6 +116,18 @@ def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
         runs.folder_run(tmp_path / "t", "tune", other, inputs, resume=True)
 
 
+def test_gradient_steps_stop_once_converged(scenario):
+    """`ftol`: a run stops after the first step whose best J fell by at most ftol of itself over
+    the last `patience` steps, and says so; ftol 0 runs every step."""
+    pb, b, x0, opt = _search(scenario, method="adam", steps=6, ftol=10.0, patience=2)
+    res = tune.run(pb, b, x0, opt)
+    assert res.stopped == "converged" and len(res.history) == 3
+    assert not tune._converged(opt, res.history[:2], 2) and tune._converged(opt, res.history, 3)
+    full = tune.run(pb, b, x0, opt._replace(ftol=0.0))
+    assert full.stopped == "steps" and len(full.history) == 6
+    assert [r.loss for r in full.history[:3]] == [r.loss for r in res.history]
+
+
 def test_cma_resume_replays_its_generations(scenario):
     """CMA-ES draws from its own generator: a resumed run replays the saved generations without
     rolling them out again and continues exactly as the unbroken run."""
