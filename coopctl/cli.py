@@ -895,7 +895,7 @@ def _shift(sc, st, gains, impl, event, ce_samples, run, bar):
 
     import numpy as np
 
-    from coopctl import montecarlo as mc, study
+    from coopctl import loss, montecarlo as mc, study
 
     z = run.load("shift", ["shift", "log"])
     if z is not None:
@@ -907,19 +907,12 @@ def _shift(sc, st, gains, impl, event, ce_samples, run, bar):
         s = st._replace(seed=(st.seed + 1 + stage) % 2 ** 31, chunk=min(st.chunk, ce_samples))
         v, m = mc.run_chunk(sc, s, gains, np.arange(ce_samples), impl, shift)
         bar.update(task, advance=ce_samples, info=f"stage {stage + 1}")
-        return v["z"], v["log_weight"], _first(m)
+        return v["z"], v["log_weight"], loss.gain_set(m)
 
     shift, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples)
     bar.update(task, completed=10 * ce_samples, info=f"{len(log)} stage(s), |shift| {np.linalg.norm(shift):.3g}")
     run.save("shift", {"shift": shift, "log": np.asarray(json.dumps(log))})
     return shift, log
-
-
-def _first(m):
-    """The first gain set's `loss.Metrics` of Metrics (C, G)."""
-    from coopctl import loss
-
-    return loss.Metrics(*(x[:, 0] for x in m))
 
 
 def _widest(vals, mets, limits, have, event=None) -> dict:
@@ -935,7 +928,7 @@ def _widest(vals, mets, limits, have, event=None) -> dict:
     m = loss.Metrics(*(np.concatenate(x) for x in zip(*[mets[k] for k in ks])))
     out = {}
     for j in range(m.objective.shape[1]):
-        mj = loss.Metrics(*(x[:, j] for x in m))
+        mj = loss.gain_set(m, j)
         if "log_weight" in vals[ks[0]]:
             r = mc.weighted_failures(mj, limits, np.concatenate([vals[k]["log_weight"] for k in ks]))
             r = {event: r[event]}

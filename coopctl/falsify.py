@@ -34,9 +34,7 @@ def violation(met: loss.Metrics, limits: tuple, target: str):
     ("any": the largest over `limits`, ((name, limit), ...)); a metric without a limit scores
     log(metric). A diverged sample scores +inf (divergence is always a failure)."""
     lim = dict(limits)
-    names = list(lim) if target == "any" else [target]
-    s = jnp.max(jnp.stack([jnp.log(jnp.maximum(getattr(met, n), 1e-30) / lim.get(n, 1.0)) for n in names]), 0)
-    return jnp.where(met.diverged | ~jnp.isfinite(s), jnp.inf, s)
+    return loss.excess(met, lim if target == "any" else {target: lim.get(target, 1.0)})
 
 
 class Setup(NamedTuple):
@@ -78,7 +76,7 @@ _STATIC = ("cfg", "draws", "n_steps", "skip", "params", "limits", "target", "imp
 def _score(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, z, seeds, impl="xla"):
     keys = jax.vmap(jax.random.key)(seeds)
     _, m = mc.evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, z, keys, impl)
-    m = loss.Metrics(*(x[:, 0] for x in m))
+    m = loss.gain_set(m)
     return violation(m, limits, target), m
 
 
@@ -88,7 +86,7 @@ def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, ta
         keys = jax.vmap(jax.random.key)(seeds)
         _, m = mc.evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, K_SIGMA * jnp.tanh(y), keys,
                              "xla", checkpoint=True)
-        v = violation(loss.Metrics(*(x[:, 0] for x in m)), limits, target)
+        v = violation(loss.gain_set(m), limits, target)
         return jnp.sum(jnp.where(jnp.isfinite(v), v, 0.0)), v
 
     g, v = jax.grad(total, has_aux=True)(y)

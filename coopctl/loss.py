@@ -65,6 +65,21 @@ def faults(m: Metrics) -> dict:
     return {"diverged": int(div.sum()), "nonfinite": int((div & nonfin).sum()), "out_of_bounds": int((div & ~nonfin).sum())}
 
 
+def excess(m: Metrics, limits: dict, xp=jnp):
+    """How far each sample is past `limits` ({metric: limit}): the largest log(metric / limit)
+    over them, so >= 0 where one is broken; +inf where the sample diverged. `xp`: jnp (traced,
+    differentiable) or np (host side, float64)."""
+    dt = xp.float64 if xp is np else None
+    tiny = 1e-300 if xp is np else 1e-30
+    s = xp.max(xp.stack([xp.log(xp.maximum(xp.asarray(getattr(m, n), dt), tiny) / v) for n, v in limits.items()]), 0)
+    return xp.where(xp.asarray(m.diverged, bool) | ~xp.isfinite(s), xp.inf, s)
+
+
+def gain_set(m: Metrics, i: int = 0) -> Metrics:
+    """The i-th gain set's Metrics (C,) of Metrics (C, G)."""
+    return Metrics(*(x[:, i] for x in m))
+
+
 def zeros(dtype, shape=()) -> Acc:
     z = jnp.zeros(shape, dtype)
     f = jnp.zeros(shape, bool)

@@ -300,9 +300,7 @@ def width(ci) -> float:
 def scores(met: loss.Metrics, limits: dict, event: str = "any") -> np.ndarray:
     """How far each sample is past the limits of `event` ("any": every limit; else one metric):
     the largest log(metric / limit), so >= 0 where it failed; +inf where it diverged."""
-    names = list(limits) if event == "any" else [event]
-    s = np.max(np.stack([np.log(np.maximum(np.asarray(getattr(met, n), np.float64), 1e-300) / limits[n]) for n in names]), 0)
-    return np.where(np.asarray(met.diverged, bool) | ~np.isfinite(s), np.inf, s)
+    return loss.excess(met, limits if event == "any" else {event: limits[event]}, np)
 
 
 def weighted_failures(met: loss.Metrics, limits: dict, log_w) -> dict:
@@ -422,7 +420,7 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_
     table = (np.concatenate([np.concatenate([v[d.name].reshape(len(v[d.name]), -1) for d in st.draws], 1) for v in values])
              if st.draws else np.zeros((n, 0)))
     met = loss.Metrics(*(np.concatenate(x) for x in zip(*metrics)))  # leaves (S, G)
-    by = {l: loss.Metrics(*(x[:, j] for x in met)) for j, l in enumerate(labels)}
+    by = {l: loss.gain_set(met, j) for j, l in enumerate(labels)}
     rates = (lambda m: failures(m, st.limits)) if log_w is None else (lambda m: weighted_failures(m, st.limits, log_w))
     per = {l: {"metrics": metric_stats(m), "failures": rates(m)} for l, m in by.items()}
     base = labels[0]

@@ -104,8 +104,8 @@ class Problem:
 def soft_failure(m: loss.Metrics, limits: tuple, temperature: float):
     """A smooth stand-in (..., S) for "any failure" of each sample: sigmoid(max log(metric /
     limit) / temperature); 1 where the sample diverged."""
-    s = jnp.max(jnp.stack([jnp.log(jnp.maximum(getattr(m, n), 1e-30) / v) for n, v in limits]), 0)
-    ok = ~m.diverged & jnp.isfinite(s)
+    s = loss.excess(m, dict(limits))
+    ok = jnp.isfinite(s)
     return jnp.where(ok, jax.nn.sigmoid(jnp.where(ok, s, 0.0) / temperature), 1.0)
 
 
