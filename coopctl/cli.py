@@ -780,6 +780,11 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                                 "perturb masses, inertias and grasp geometry with --backend analytic")])
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk or _batch(len(gains_files) or 1))
     importance = estimator == "importance"
+    ctx = click.get_current_context()
+    for name in ("event", "ce_samples"):
+        if not importance and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE:
+            opt = "--" + name.replace("_", "-")
+            raise ConfigError([("montecarlo", opt, f"{opt} is an option of --estimator importance; add that or leave {opt} out")])
     if importance:
         _check_importance(st, event, len(gains_files), coordinator)
         if worst:

@@ -135,6 +135,13 @@ def test_importance_cli_runs_cross_entropy_and_reports_weights(tmp_path):
     assert header[-1] == "log_weight"
 
 
+def test_importance_options_without_importance_are_refused(tmp_path):
+    for args in (["--event", "objective"], ["--ce-samples", "100"]):
+        r = CliRunner().invoke(main, ["montecarlo", "--study", str(_study(tmp_path)), *args, "--out", str(tmp_path / "o")])
+        assert r.exit_code == 2 and args[0] in r.output and "--estimator importance" in r.output
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("args, field", [(["--event", "rms_depth"], "--event"),
                                          (["--gains", "G", "--gains", "G"], "--gains")])
 def test_importance_refuses_what_it_cannot_aim_at(tmp_path, args, field):
