@@ -63,7 +63,8 @@ def main():
     rows = []
     for spec in a.runs.split(","):
         method, steps = spec.split(":")
-        opt = tune.Options(method=method, steps=int(steps), starts=a.starts, popsize=a.popsize, lr=a.lr)
+        opt = tune.Options(method=method, steps=int(steps), starts=a.starts, popsize=a.popsize, lr=a.lr,
+                           ftol=0.0)  # every run to the end of its budget
         res = tune.run(train, b, x0, opt)
         h = res.history
         g = np.stack([np.stack(r.gains).reshape(-1) for r in h])

@@ -474,7 +474,8 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 @click.option("--steps", type=click.IntRange(min=1), help="Iterations (Adam steps or CMA-ES generations) [100].")
 @click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam's first step on log-gains [0.2].")
 @click.option("--ftol", type=_Finite(min=0), help="Gradient steps stop once the best training J fell by at most this "
-                                                 "fraction over the last 10 steps (0: run every step) [0.001].")
+                                                 "fraction over the last `patience` steps (recipe field, 10; 0: run every "
+                                                 "step) [0.001].")
 @click.option("--clip", type=_Finite(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
 @click.option("--popsize", type=_INT32(2), help="CMA-ES population [48 on a GPU, 12 on a CPU].")
 @click.option("--seconds", type=_Finite(min=0), help="Stop the search after this many seconds (0: no limit) [0].")
@@ -764,6 +765,11 @@ def _gain_sets(files_):
 def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, worst, until_ci, estimator, event, ce_samples,
                coordinator, num_processes, process_id):
     """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
+    ctx = click.get_current_context()
+    for name in ("event", "ce_samples"):
+        if estimator != "importance" and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE:
+            opt = "--" + name.replace("_", "-")
+            raise ConfigError([("montecarlo", opt, f"{opt} is an option of --estimator importance; add that or leave {opt} out")])
     _distributed(coordinator, num_processes, process_id)
     import jax
     import numpy as np
@@ -780,11 +786,6 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
                                 "perturb masses, inertias and grasp geometry with --backend analytic")])
     st = st._replace(samples=samples or st.samples, chunk=chunk or st.chunk or _batch(len(gains_files) or 1))
     importance = estimator == "importance"
-    ctx = click.get_current_context()
-    for name in ("event", "ce_samples"):
-        if not importance and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE:
-            opt = "--" + name.replace("_", "-")
-            raise ConfigError([("montecarlo", opt, f"{opt} is an option of --estimator importance; add that or leave {opt} out")])
     if importance:
         _check_importance(st, event, len(gains_files), coordinator)
         if worst:

@@ -466,9 +466,9 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
             step += 1
             keep = {"cma_f": np.stack(fs), "cma_last": raw, "cma_top_x": top_x, "cma_top_j": top_j}
             _record(history, step, top_j[0], top_x[0], math.nan, rollouts, t0, 0, keep, callback, template)
-        if opt.method == "cma" or _out_of_time(opt, t0):
+        if opt.method == "cma" or (_out_of_time(opt, t0) and "adam_x" not in saved):
             return Result(top_x[:1], top_j[:1], history, rollouts, time.perf_counter() - t0, 0, 0,
-                          "seconds" if step < n_cma else "steps")
+                          "steps" if step >= opt.steps else "seconds")
         x_start = top_x
     else:
         x_start = starts(b, x0, opt.starts, opt.spread, opt.seed)
@@ -567,7 +567,7 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
     if res is not None:
         rep["search"] = {"rollouts": res.rollouts, "seconds": res.seconds, "accepted_steps": res.accepted,
                          "rejected_steps": res.rejected, "candidates": len(res.x),
-                         "stopped": res.stopped}
+                         "steps_taken": len(res.history), "stopped": res.stopped}
     return rep, start, tuned
 
 

@@ -117,7 +117,7 @@ def test_tune_cli_end_to_end_with_resume(tmp_path):
         assert (out / f).is_file()
     # a changed setting refuses the old checkpoint
     res = CliRunner().invoke(main, common + ["--steps", "3", "--resume", "--lr", "0.3"])
-    assert res.exit_code == 2 and "setting lr (0.1 -> 0.3)" in res.output
+    assert res.exit_code == 2 and "setting lr (0.2 -> 0.3)" in res.output
 
 
 def test_tune_bad_input(tmp_path):

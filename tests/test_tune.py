@@ -126,6 +126,11 @@ def test_gradient_steps_stop_once_converged(scenario):
     full = tune.run(pb, b, x0, opt._replace(ftol=0.0))
     assert full.stopped == "steps" and len(full.history) == 6
     assert [r.loss for r in full.history[:3]] == [r.loss for r in res.history]
+    pb, b, x0, opt = _search(scenario, method="hybrid", steps=4, cma_steps=2, popsize=4)
+    saved = {}
+    tune.run(pb, b, x0, opt._replace(steps=3), callback=lambda r, a: saved.setdefault(r.step, a))
+    out = tune.run(pb, b, x0, opt._replace(seconds=1e-9), saved=saved[1])  # resumed at the end of CMA-ES, out of time
+    assert out.stopped == "seconds" and len(out.history) == 2
 
 
 def test_cma_resume_replays_its_generations(scenario):
