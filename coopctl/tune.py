@@ -637,25 +637,26 @@ def history_table(history) -> tuple[list, np.ndarray, list[int]]:
     return header, body.reshape(len(history), len(header)), [0, 3, 5]
 
 
+_OPT = Options._field_defaults  # the search defaults are written once, in Options
 RECIPE = {  # field: (default, check)
     "scenario": ("peel_off", "str"),
     "duration": (20.0, "pos"),
     "seeds": (16, "count"),
     "eval_seeds": (64, "count"),
-    "steps": (100, "count"),
+    "steps": (_OPT["steps"], "count"),
     "method": ("auto", ("auto",) + METHODS),  # auto: adam on a CPU, cma on a GPU (benchmarks/compare_tuners.py)
     "starts": (0, "nonneg_int"),  # 0: 64 on a GPU, 1 on a CPU
-    "lr": (0.2, "pos"),
-    "lr_max": (0.4, "pos"),
-    "clip": (1.0, "pos"),
-    "tol": (0.02, "nonneg"),
-    "spread": (3.0, "factor"),
+    "lr": (_OPT["lr"], "pos"),
+    "lr_max": (_OPT["lr_max"], "pos"),
+    "clip": (_OPT["clip"], "pos"),
+    "tol": (_OPT["tol"], "nonneg"),
+    "spread": (_OPT["spread"], "factor"),
     "popsize": (0, "nonneg_int"),  # 0: 48 on a GPU, 12 on a CPU
-    "seconds": (0.0, "nonneg"),
-    "cma_steps": (50, "count"),  # hybrid: CMA-ES generations first
-    "ftol": (1e-3, "nonneg"),  # gradient steps stop once the best J fell by at most this fraction in `patience` steps
-    "patience": (10, "count"),
-    "sigma": (0.3, "pos"),
+    "seconds": (_OPT["seconds"], "nonneg"),
+    "cma_steps": (_OPT["cma_steps"], "count"),  # hybrid: CMA-ES generations first
+    "ftol": (_OPT["ftol"], "nonneg"),  # gradient steps stop once the best J fell by at most this fraction in `patience` steps
+    "patience": (_OPT["patience"], "count"),
+    "sigma": (_OPT["sigma"], "pos"),
     "box": (100.0, "factor"),
     "margin": (1.0, "margin"),
     "robustness": ("peel_off_robustness", "str"),  # a study (file or bundled name), or "none"
