@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import itertools
 import math
 import os
 import sys
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import click
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -51,7 +53,7 @@ def _guard(fn):
             if ctx.obj and ctx.obj.get("debug"):
                 raise
             for f, field, msg in e.problems:
-                err.print(f"[bold red]error:[/] {f}: [bold]{field}[/]: {msg}", highlight=False)
+                err.print(f"[bold red]error:[/] {escape(str(f))}: [bold]{escape(str(field))}[/]: {escape(str(msg))}", highlight=False)
             ctx.exit(2)
         except KeyboardInterrupt:
             if ctx.obj and ctx.obj.get("debug"):
@@ -63,7 +65,7 @@ def _guard(fn):
             if ctx.obj and ctx.obj.get("debug"):
                 raise
             where = e.filename or "coopctl"
-            err.print(f"[bold red]error:[/] {where}: [bold]file[/]: {e.strerror or e}", highlight=False)
+            err.print(f"[bold red]error:[/] {escape(str(where))}: [bold]file[/]: {escape(str(e.strerror or e))}", highlight=False)
             ctx.exit(2)
 
     return wrapper
@@ -278,7 +280,7 @@ def simulate(scenario, duration, seed, no_noise, gains_file, log_every, out, plo
                 "trajectory": {"file": str(out.resolve()), "sha256": files.sha256(out)},
                 "gains": {f: np.asarray(v).tolist() for f, v in zip("MDK", g_used)}, "duration": n * dt, "metrics": summ})
             written.append(plots / "summary.json")
-    err.print(f"{n:,} steps in {wall:.1f} s; wrote {out}" + (f" and {len(written) - 1} files in {plots}/" if plots else ""))
+    err.print(f"{n:,} steps in {wall:.1f} s; wrote {escape(str(out))}" + (f" and {len(written) - 1} files in {escape(str(plots))}/" if plots else ""))
     if div["diverged"]:
         why = "non-finite values" if div["nonfinite"] else (f"the object went past {_bounds()}")
         err.print(f"[bold yellow]warning:[/] the run diverged at t = {div['diverged_at']:g} s ({why}); its metrics are "
@@ -337,7 +339,7 @@ def _simulate_resume(run, sc):
 
 def _note_damaged(run):
     for name in run.damaged:
-        err.print(f"[yellow]note[/]: {run.state / name} was damaged or not this run's; recomputed")
+        err.print(f"[yellow]note[/]: {escape(str(run.state / name))} was damaged or not this run's; recomputed")
 
 
 @main.command()
@@ -460,7 +462,7 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
                       ("discrete_unstable_gain_sets", f"unstable when stepped at dt = {sc.config.dt:g} s (semi-implicit Euler)")):
         if summary[key]:
             err.print(f"[yellow]{summary[key]} gain set(s) {what}: hurwitz / discrete_stable columns of results.csv[/]")
-    err.print(f"wrote {len(written) + 1} files in {out}/")
+    err.print(f"wrote {len(written) + 1} files in {escape(str(out))}/")
 
 
 @main.command()
@@ -541,9 +543,11 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
     if not opts["robust_samples"]:
         opts["robust_samples"] = 10_000 if kernel.default_batch() > 1024 else 1_000
     if opts["robustness"] != "none":
-        from coopctl import study
+        from coopctl import scenario as scn, study
 
-        opts["robustness"] = str(study.resolve(opts["robustness"]))  # before any work: a bad name fails now
+        opts["robustness"] = str(study.resolve(opts["robustness"]))  # before any work: a bad file fails now
+        rsc = scn.load_scenario(study.scenario_of(opts["robustness"]))
+        study.steps(study.load(opts["robustness"], rsc.n_arms), rsc)
     sc = _load(opts["scenario"])
     if opts["study"] != "none":
         st = _tune_study(sc, opts, set_here)
@@ -635,6 +639,7 @@ def _tune_study(sc, opts, set_here):
     from coopctl import study
 
     st = study.load(opts["study"], sc.n_arms)
+    study.steps(st, sc)
     if not st.draws or all(d.dist == "constant" for d in st.draws):
         raise ConfigError([(st.source, "perturb", "robust tuning needs at least one random perturbation")])
     if opts["objective"] == "failure" and not st.limits:
@@ -685,7 +690,7 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
                   f"{100 * (b - rep['fresh_after']) / rep['fresh_after']:+.1f}% vs dt" if a is None else f"{100 * (b - a) / a:+.1f}%")
     console.print(t)
     if opts["robustness"] != "none":
-        err.print(f"Monte Carlo of both gain sets under {opts['robustness']} ({opts['robust_samples']:,} samples)")
+        err.print(f"Monte Carlo of both gain sets under {escape(str(opts['robustness']))} ({opts['robust_samples']:,} samples)")
         rb = rep["robustness"] = tn.robustness(opts["robustness"], start_g, tuned, opts["robust_samples"])
         t = Table(title=f"failure rates, {rb['samples']:,} samples of {Path(rb['study']).name} (95 % Wilson intervals)")
         for c in ("failure", "start", "tuned", "only start", "only tuned"):
@@ -707,7 +712,7 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
     mg = rep["margins_after"]
     err.print(f"margins: dt D/M {mg['dt_D_over_M']:.3g}, dt^2 K/M {mg['dt2_K_over_M']:.3g} (limit {opts['margin']:g}); "
               f"{res.rejected} step(s) rejected and retried smaller")
-    err.print(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png in {out}/")
+    err.print(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png in {escape(str(out))}/")
 
 
 def _distributed(coordinator, num_processes, process_id):
@@ -778,6 +783,7 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
 
     sc = _load(scenario or study.scenario_of(study_file))
     st = study.load(study_file, sc.n_arms)
+    study.steps(st, sc)
     if sc.config.backend != "analytic":
         fixed = {"mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale"}
         bad = [d.name for d in st.draws if d.name in fixed]
@@ -801,19 +807,22 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
     n, c = st.samples, min(st.chunk, st.samples)
     n_chunks = -(-n // c)
     cols = len(study.columns(st.draws, sc.n_arms))
-    est = runs.check_work(_limits(), "montecarlo", sample_steps=n * len(sets) * steps,
-                          memory=n * (len(sets) * 60 + 8 * cols) + c * len(sets) * 20_000 + 2e8,
-                          disk=n * (len(sets) * 150 + 25 * cols))
+    ce = 10 * ce_samples if importance else 0  # the cross-entropy stages (at most 10)
+    est = runs.check_work(_limits(), "montecarlo", sample_steps=(n + ce) * len(sets) * steps,
+                          memory=(n + min(ce, ce_samples)) * (len(sets) * 60 + 8 * cols) + c * len(sets) * 20_000 + 2e8,
+                          disk=n * (len(sets) * 150 + 25 * cols) + n_chunks * 4096)  # a chunk file takes 4 KiB at least
     inputs = runs.scenario_files(sc) | {"study": study_file} | {f"gains {l}": f for (l, _), f in zip(sets, gains_files)}
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
                           settings={"backend": sc.config.backend, "impl": impl, "samples": n, "chunk": c, "steps": steps}
                           | ({"estimator": estimator, "event": event, "ce_samples": ce_samples} if importance else {}))
-    targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES,  # and the last run's worst samples
-               *(str(p.relative_to(out)) for p in (out / "worst").rglob("*") if p.is_file() and not files.in_mark(p))]
+    targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES, *_worst_targets(out)]  # and the last run's worst samples
     run, refused = None, None
     if lead:
         try:
-            run = runs.folder_run(out, "montecarlo", ident, inputs, resume=resume, targets=targets)
+            run = runs.folder_run(out, "montecarlo", ident, inputs, resume=resume, targets=targets,
+                                  folders=["worst"] if worst or (out / "worst").is_dir() else [])
+            for d in (out / "worst").glob("sample_*") if (out / "worst").is_dir() else ():
+                files.prune(d)  # a figure folder that the last run's files were removed from
         except ConfigError as e:
             refused = e
     if jax.process_count() > 1:  # every process stops when the lead refuses, instead of waiting in a collective
@@ -848,10 +857,18 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
         if lead:
             _note_damaged(run)
         group = jax.device_count()  # one chunk a device per call
-        done, stop = 0, _stopped(vals, mets, st.limits, until_ci, have, event)
-        todo = [(k, np.arange(k * c, min(n, (k + 1) * c))) for k in range(n_chunks) if not have[k]]
-        for start in range(0, len(todo) if stop is None else 0, group):
-            part = todo[start:start + group]
+        # Chunks are taken in order, and the stopping rule is checked where an unbroken run checks
+        # it (after every `group` chunks): a resumed run keeps the same prefix, even past a lost chunk.
+        done, stop, pos = 0, None, 0
+        while True:
+            while pos < n_chunks and have[pos] and stop is None:
+                pos += 1
+                if pos % group == 0 or pos == n_chunks:
+                    stop = _stopped(vals, mets, st.limits, until_ci, np.arange(n_chunks) < pos, event)
+            if stop is not None or pos == n_chunks:
+                break
+            part = list(itertools.islice(((k, np.arange(k * c, min(n, (k + 1) * c))) for k in range(pos, n_chunks) if not have[k]),
+                                         group))
             for (k, idx), (v, m) in zip(part, mc.run_blocks(sc, st._replace(chunk=c), gains, [x for _, x in part], impl, shift)):
                 m = loss.Metrics(*m)
                 if lead:
@@ -863,21 +880,37 @@ def montecarlo(scenario, study_file, samples, gains_files, chunk, out, resume, w
             rate = done * steps * len(sets) / (time.perf_counter() - t0)
             bar.update(task, advance=sum(len(x) for _, x in part),
                        info=f"chunk {part[-1][0] + 1}/{n_chunks}, {rate:.3g} sample-steps/s")
-            if (stop := _stopped(vals, mets, st.limits, until_ci, have, event)) is not None:
-                break
         if lead:
-            kept = [k for k in range(n_chunks) if have[k]]
+            kept = list(range(pos))  # a prefix of the chunks: sample i is row i
             stopping = None if until_ci is None else {
                 "rule": "every failure rate's 95% interval narrower than until_ci", "until_ci": until_ci,
                 "interval": "normal, importance weights" if importance else "Wilson", "budget": n,
                 "samples": int(sum(len(mets[k].objective) for k in kept)),
                 "stopped_by": "width" if stop is not None else "budget",
-                "widest": stop or _widest(vals, mets, st.limits, have, event),
+                "widest": stop or _widest(vals, mets, st.limits, np.arange(n_chunks) < pos, event),
                 "kinds": f"the {event} rate" if importance else "every failure rate of every gain set"}
             imp = None if not importance else {"event": event, "shift": shift.tolist(), "cross_entropy": ce_log,
                                                 "ce_samples": ce_samples}
             _montecarlo_finish(sc, st._replace(samples=stopping["samples"] if stopping else n), study_file, out, sets, gains,
                                [vals[k] for k in kept], [mets[k] for k in kept], worst, run, t0, stopping, imp)
+
+
+def _worst_targets(out: Path) -> list[str]:
+    """What a last montecarlo run wrote under `out/worst` (`sample_I.npz` and the files of the
+    `sample_I/` figure folders), relative to `out`; refuses a `worst` that is a symbolic link."""
+    import re
+
+    from coopctl import files
+
+    w = out / "worst"
+    if w.is_symlink() or (w.exists() and not w.is_dir()):
+        raise ConfigError([(str(out), "--out", f"{w} is not a folder of its own (a link or a file); montecarlo keeps its "
+                                               "worst samples there: move it away or choose another output")])
+    if not w.is_dir():
+        return []
+    mine = [p for p in w.iterdir() if re.fullmatch(r"sample_\d+(\.npz)?", p.name) and not p.is_symlink()]
+    found = [p for p in mine if p.is_file()] + [q for p in mine if p.is_dir() for q in p.iterdir() if q.is_file()]
+    return [str(p.relative_to(out)) for p in found if files.owned(p)]
 
 
 def _check_importance(st, event, n_gains, coordinator):
@@ -982,8 +1015,8 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
     if fl["diverged"]:
         err.print(f"[yellow]{fl['diverged']} sample(s) diverged ({fl['nonfinite']} non-finite or not a valid plant, "
                   f"{fl['out_of_bounds']} out of bounds): counted as failures, left out of the metric statistics[/]")
-    err.print(f"{st.samples:,} samples in {time.perf_counter() - t0:.1f} s; wrote {', '.join(written[:4])}"
-              f"{' ...' if len(written) > 4 else ''} in {out}/")
+    err.print(f"{st.samples:,} samples in {time.perf_counter() - t0:.1f} s; wrote {escape(str(', '.join(written[:4])))}"
+              f"{' ...' if len(written) > 4 else ''} in {escape(str(out))}/")
 
 
 @main.command()
@@ -1012,26 +1045,28 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
     if sc.config.backend != "analytic":
         raise ConfigError([(sc.source, "sim.backend", "falsify differentiates the analytic plant; expected \"analytic\"")])
     st = study.load(study_file, sc.n_arms)
+    study.steps(st, sc)
     gains = gainfile.load_gains(gains_file)
     flags = hic.stable(gains, sc.params.plan.selection, sc.config.dt)
     if not all(flags.values()):
         raise ConfigError([(gains_file, "gains", f"fails the stability flags {flags}: falsifying an unstable gain set "
                                                   "finds nothing a stable one would not")])
-    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    chosen = list(dict.fromkeys(m.strip() for m in methods.split(",") if m.strip()))
     bad = [m for m in chosen if m not in fz.METHODS]
     if bad or not chosen:
         raise ConfigError([("falsify", "--methods", f"expected a comma-separated subset of {list(fz.METHODS)}, got {methods!r}")])
     s = fz.setup(sc, st, gains, target)
     impl = "xla"  # every search on the XLA driver with the unperturbed plant compiled in, as `simulate` re-runs it
     steps = s.n_steps
-    est = runs.check_work(_limits(), "falsify", sample_steps=budget * len(chosen) * steps * 4, memory=2e8 + restarts * steps * 400,
+    held = min(restarts, budget) if "gradient" in chosen else 0  # restarts past the budget are not run
+    est = runs.check_work(_limits(), "falsify", sample_steps=budget * len(chosen) * steps * 4, memory=2e8 + held * steps * 400,
                           disk=1e6)
     out = Path(out or Path("runs") / sc.name / "falsify")
     inputs = runs.scenario_files(sc) | {"study": study_file, "gains": gains_file}
     ident = runs.identity("falsify", inputs=inputs, arrays={"gains": list(gains)},
                           settings={"target": target, "budget": budget, "restarts": restarts, "lr": lr, "methods": chosen,
                                     "seed": seed, "impl": impl})
-    err.print(f"falsify {Path(gains_file).name} on {Path(study_file).name}: {s.dim} perturbation numbers, target {target}, "
+    err.print(f"falsify {escape(str(Path(gains_file).name))} on {escape(str(Path(study_file).name))}: {s.dim} perturbation numbers, target {target}, "
               f"{budget:,} rollouts a method of {steps:,} steps: {est}")
     with runs.folder_run(out, "falsify", ident, inputs, resume=False, targets=["worst.toml", "summary.json", "falsify.png"]) as run, \
             _progress() as bar:
@@ -1080,7 +1115,7 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
     for r in found:
         t.add_row(r.method, f"{r.best:.4g}", "-" if r.first is None else f"{r.first:,}", f"{r.spent:,}", f"{r.seconds:.1f}")
     console.print(t)
-    err.print(f"worst case ({worst.method}) in {out}/worst.toml; re-run it with: {cmd}")
+    err.print(f"worst case ({worst.method}) in {escape(str(out))}/worst.toml; re-run it with: {escape(str(cmd))}")
 
 
 @main.command()
@@ -1102,7 +1137,7 @@ def reproduce(result, index, rtol, atol):
         jax.config.update("jax_enable_x64", True)
     res = rp.reproduce(result, index, rtol=rtol, atol=atol, limits=_limits())
     for note in res.notes:
-        err.print(f"[yellow]note[/]: {note}")
+        err.print(f"[yellow]note[/]: {escape(str(note))}")
     t = Table(title=f"reproduce: {res.what}")
     for col in ("quantity", "recorded", "re-run", "difference"):
         t.add_column(col, justify="right")
@@ -1170,7 +1205,7 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
     sc = scn.load_scenario(scenario)
     scene = str(Path(scene).resolve()) if scene else sc.scene
     if with_arms and Path(scene) != Path(sc.scene).resolve():
-        err.print(f"[yellow]note[/]: {scene} is not the run's scene; the arms are not drawn")
+        err.print(f"[yellow]note[/]: {escape(str(scene))} is not the run's scene; the arms are not drawn")
         with_arms = False
     if with_arms and sc.config.backend != "arms":
         sc = scn.with_backend(sc, "arms")
@@ -1194,7 +1229,7 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
                        "surface_quat": np.asarray(sc.params.surface_quat).tolist(),
                        "arm_qadr": [list(r) for r in sc.plant.rig.qadr] if with_arms else None})
     tried = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else list(rd.PLATFORMS)
-    err.print(f"rendering {len(rd.frame_rows(rows, every))} frames of {run_path} ({sc.name})")
+    err.print(f"rendering {len(rd.frame_rows(rows, every))} frames of {escape(str(run_path))} ({sc.name})")
     notes = []
     for gl in tried:
         p = subprocess.run([sys.executable, "-m", "coopctl.render", spec], env=dict(os.environ, MUJOCO_GL=gl),
@@ -1224,9 +1259,9 @@ def render(run_file, scenario, scene, out, every, fps, width, height):
             with files.atomic(dst) as f, open(src, "rb") as g:
                 shutil.copyfileobj(g, f)
         shutil.rmtree(frames)  # the temporary folder made above
-        err.print(f"wrote {out} and {Path(out).with_suffix('.png')} (with {gl})")
+        err.print(f"wrote {escape(str(out))} and {escape(str(Path(out).with_suffix('.png')))} (with {gl})")
     else:
-        err.print(f"wrote {len(written) - 1} frames and final.png in {frames}/ (with {gl})")
+        err.print(f"wrote {len(written) - 1} frames and final.png in {escape(str(frames))}/ (with {gl})")
 
 
 class _Quiet(_Lines):

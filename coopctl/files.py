@@ -165,6 +165,24 @@ def remove(path) -> bool:
     return True
 
 
+def prune(folder) -> bool:
+    """Delete `folder` if all it holds is coopctl's bookkeeping of no file (every result in it removed)."""
+    folder = Path(folder)
+    mark = folder / MARK
+    try:
+        if folder.is_symlink() or {p.name for p in folder.iterdir()} != {MARK} or _manifest(folder):
+            return False
+        if not {p.name for p in mark.iterdir()} <= {"files.json", "files.lock"}:
+            return False
+        for p in mark.iterdir():
+            p.unlink()
+        mark.rmdir()
+        folder.rmdir()
+    except OSError:
+        return False
+    return True
+
+
 def save_npz(path, arrays: dict) -> None:
     """An npz (what np.savez writes, readable by np.load) at `path`, atomically; the same arrays give
     the same bytes (no time stamps)."""
@@ -184,12 +202,13 @@ def save_json(path, obj) -> None:
 def save_csv(path, header, table, ints=()) -> None:
     """A CSV table to `path` atomically: `header`, then the rows of `table` (2-D numbers; the
     columns in `ints` as whole numbers, the rest with 17 significant digits, so float64 round-trips)."""
+    import csv
     import io
 
     table = np.asarray(table, np.float64).reshape(-1, len(header))
     fmt = ["%d" if i in set(ints) else "%.17g" for i in range(len(header))]
     buf = io.StringIO()
-    buf.write(",".join(header) + "\n")
+    csv.writer(buf, lineterminator="\n").writerow(header)  # quoted where a name holds a comma (a gains file's name)
     np.savetxt(buf, table, fmt=fmt, delimiter=",")
     with atomic(path, "w") as f:
         f.write(buf.getvalue())

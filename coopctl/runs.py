@@ -323,13 +323,16 @@ def _clear(state: Path, keep: int = 0) -> None:
             f.unlink()
 
 
-def folder_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, targets=()) -> Run:
-    """`Run.open` for a command whose output is a folder (sweep, tune, montecarlo): it locks the folder."""
+def folder_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, targets=(), folders=()) -> Run:
+    """`Run.open` for a command whose output is a folder (sweep, tune, montecarlo): it locks the
+    folder and its subfolders `folders` (relative names) that the run writes into."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError([(str(out), "--out", "is a file; expected a folder")])
+    if files.in_mark(out):
+        raise ConfigError([(str(out), "--out", f"lies inside a {files.MARK} folder, coopctl's own bookkeeping")])
     return Run.open(out, command, out / files.MARK / command, ident, inputs, resume=resume,
-                    targets=[out / t for t in targets], folders=[files.mkdir(out)])
+                    targets=[out / t for t in targets], folders=[files.mkdir(out), *(files.mkdir(out / f) for f in folders)])
 
 
 def file_run(out, command: str, ident: dict, inputs: dict, *, resume: bool, targets=(), folders=()) -> Run:

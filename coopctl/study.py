@@ -267,6 +267,21 @@ def parse(doc: dict, n_arms: int, source: str = "study") -> Study:
     return Study(limits=lim, draws=draws, source=source, **vals)
 
 
+def steps(st: Study, scenario) -> tuple[int, int]:
+    """(steps, settling steps) of the study's horizon at the scenario's dt; refuses a duration
+    that is no whole step or a settle that leaves no step to measure."""
+    dt = scenario.config.dt
+    try:
+        n = rollout.n_steps_of(scenario, st.duration)
+    except ConfigError as e:
+        raise ConfigError([(st.source, "study.duration", m) for _, _, m in e.problems]) from None
+    skip = round(st.settle / dt)
+    if skip >= n:
+        raise ConfigError([(st.source, "study.settle", f"{st.settle:g} s rounds to {skip:,} steps of {dt:g} s, and study.duration "
+                                                        f"to {n:,}: expected at least one step after the settle")])
+    return n, skip
+
+
 STUDY_DIRS = (Path(__file__).parent / "tuning", Path(__file__).parent.parent / "tuning")
 
 
@@ -305,6 +320,8 @@ def scenario_of(path) -> str:
         raise ConfigError([(str(path), "--study", "no such file")])
     st = read_toml(path, "study").get("study", {})
     name = st.get("scenario", STUDY_FIELDS["scenario"][0]) if isinstance(st, dict) else "peel_off"
+    if not isinstance(name, str):
+        raise ConfigError([(str(path), "study.scenario", f"expected a scenario name or a scenario TOML path, got {name!r}")])
     if isinstance(name, str) and (name.endswith(".toml") or "/" in name) and not Path(name).is_absolute():
         cand = path.parent / name
         if cand.is_file():

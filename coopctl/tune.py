@@ -580,6 +580,7 @@ def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> 
     study_path = study.resolve(study_path)
     sc = scn.load_scenario(study.scenario_of(study_path))
     st = study.load(study_path, sc.n_arms)._replace(samples=samples, chunk=0)
+    study.steps(st, sc)
     g = hic.Gains(*(np.stack([np.asarray(getattr(x, f), np.float64) for x in (start, tuned)]) for f in hic.Gains._fields))
     _, m = mc.run_chunk(sc, st, g, np.arange(samples))
     a, b = (loss.Metrics(*(np.asarray(x)[:, i] for x in m)) for i in (0, 1))

@@ -168,6 +168,25 @@ def test_until_ci_stops_at_the_first_chunk_narrow_enough(tmp_path):
     assert s["stopping"]["stopped_by"] == "budget" and s["samples"] == 120
 
 
+def test_until_ci_resumed_past_a_lost_chunk_stops_where_an_unbroken_run_does(tmp_path):
+    """A damaged chunk after the stopping point must not shift rows: the resumed run keeps the same
+    prefix of samples, row i is sample i, and --worst re-runs the sample the table names."""
+    p = _study(tmp_path, limit=1e6)
+    a, b = tmp_path / "a", tmp_path / "b"
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--samples", "120", "--chunk", "20", "--out", str(a)])
+    assert r.exit_code == 0, r.output
+    (a / ".coopctl" / "montecarlo" / "chunk_00001.npz").write_bytes(b"garbage")
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--samples", "120", "--chunk", "20", "--until-ci", "0.1",
+                                  "--resume", "--out", str(a)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--samples", "120", "--chunk", "20", "--until-ci", "0.1",
+                                  "--out", str(b)])
+    assert r.exit_code == 0, r.output
+    assert (a / "samples.csv").read_bytes() == (b / "samples.csv").read_bytes()
+    s = json.loads((a / "summary.json").read_text())
+    assert s["stopping"]["samples"] == 40 == json.loads((b / "summary.json").read_text())["stopping"]["samples"]
+
+
 # ------------------------------------------------------------------------------- scenario perturbations
 
 
@@ -252,8 +271,11 @@ def test_falsify_bad_input_exits_2_naming_the_field(tmp_path):
     nolim = tmp_path / "nolim.toml"
     nolim.write_text(TINY.format(scenario="peel_off_short", limit=1.0).replace("objective = 1.0", "nope = 1.0"))
     bad = scn.load_scenario("peel_off_short").gains._replace(D=np.full(6, 3000.0), M=np.full(6, 1.0))
+    wide = tmp_path / "wide.toml"  # exp(4 sigma) overflows: the edge of the search is no plant
+    wide.write_text(TINY.format(scenario="peel_off_short", limit=1.0).replace("sigma = 0.1", "sigma = 1e3"))
     for args, field in (([str(empty), g], "perturb"), ([str(nolim), g], "limits.nope"),
-                        ([str(_study(tmp_path)), str(_gains(tmp_path, bad, "bad.toml"))], "gains")):
+                        ([str(_study(tmp_path)), str(_gains(tmp_path, bad, "bad.toml"))], "gains"),
+                        ([str(wide), g], "perturb.mass_scale")):
         r = CliRunner().invoke(main, ["falsify", "--study", args[0], "--gains", args[1], "--out", str(tmp_path / "o")])
         assert r.exit_code == 2 and field in r.output, r.output
     r = CliRunner().invoke(main, ["falsify", "--study", str(_study(tmp_path)), "--gains", g, "--budget", "0"])

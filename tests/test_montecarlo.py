@@ -213,6 +213,9 @@ def test_failures_count_diverged_samples_and_keep_them_out_of_the_statistics():
     ("[limits]\nrms_force = -1.0", "limits.rms_force"),
     ("[stuff]\na = 1", "stuff"),
     ("[study\nsamples = 3", "study"),
+    ("[study]\nduration = 0.0025\nsettle = 0.0024", "study.settle"),  # both round to 2 steps of 1 ms: none measured
+    ("[study]\nduration = 1e9", "study.duration"),  # past 2^31 steps
+    ("[study]\nscenario = 5", "study.scenario"),
 ])
 def test_bad_study_names_the_field(tmp_path, text, field):
     path = _study(tmp_path, text)
@@ -221,6 +224,14 @@ def test_bad_study_names_the_field(tmp_path, text, field):
     assert r.exit_code == 2, r.output
     assert field in r.output and "Traceback" not in r.output
     assert not out.exists()
+
+
+def test_error_messages_keep_their_bracketed_words(tmp_path):
+    """Rich markup must not eat "[gains]" from a message."""
+    g = tmp_path / "empty.toml"
+    g.write_text("")
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(_study(tmp_path, SHORT)), "--gains", str(g), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "[gains]" in r.output, r.output
 
 
 @pytest.mark.parametrize("opt", ["--samples", "--chunk"])
@@ -287,6 +298,46 @@ def test_worst_sample_is_rerun_with_its_recorded_numbers(one_device):
     rms = float(np.sqrt(np.mean(err.astype(np.float64) ** 2)))
     assert rms == pytest.approx(float(rows[i + 1][rows[0].index("rms_force")]), rel=1e-4)
     assert (out / "worst" / f"sample_{i}" / "overview.png").is_file()
+
+
+def test_a_fresh_run_removes_only_its_own_worst_samples(tmp_path):
+    """The last run's worst samples go; a user's file in worst/, another command's results there and
+    a worst/ that links elsewhere are never touched."""
+    path = _study(tmp_path, SHORT)
+    out = tmp_path / "o"
+    mcarlo = lambda *a: CliRunner().invoke(main, ["montecarlo", "--study", str(path), "--out", str(out), *a])
+    r = mcarlo("--worst", "1")
+    assert r.exit_code == 0, r.output
+    (mine,) = (out / "worst").glob("sample_*.npz")
+    user = out / "worst" / "sample_99.npz"
+    user.write_bytes(b"a user's file")
+    r = mcarlo()
+    assert r.exit_code == 0, r.output
+    assert not mine.exists() and not mine.with_suffix("").exists() and user.read_bytes() == b"a user's file"
+    r = CliRunner().invoke(main, ["simulate", "peel_off_short", "--duration", "0.01", "--no-plots", "--out", str(out / "worst" / "sim.npz")])
+    assert r.exit_code == 0, r.output
+    r = mcarlo("--worst", "1")
+    assert r.exit_code == 2 and "simulate run" in r.output and (out / "worst" / "sim.npz").is_file()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "sample_0.npz").write_bytes(b"x")
+    (out / "worst").rename(tmp_path / "moved")
+    (out / "worst").symlink_to(elsewhere)
+    r = mcarlo()
+    assert r.exit_code == 2 and "worst" in r.output and (elsewhere / "sample_0.npz").read_bytes() == b"x"
+
+
+def test_a_gains_file_name_with_a_comma_keeps_the_table_whole(tmp_path):
+    from coopctl import gainfile, load_scenario
+
+    g = tmp_path / "a,b.toml"
+    gainfile.save_gains(load_scenario("peel_off").gains, g)
+    out = tmp_path / "o"
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(_study(tmp_path, SHORT)), "--gains", str(g), "--gains", str(g),
+                                  "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = _csv(out / "samples.csv")
+    assert {len(x) for x in rows} == {len(rows[0])} and "objective@a,b" in rows[0]
 
 
 def test_same_gains_twice_pair_to_zero(one_device):
