@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from coopctl import hic, loss, montecarlo as mc, rollout, study
+from coopctl import hic, kernel, loss, montecarlo as mc, rollout, study
 from coopctl.errors import ConfigError
 
 K_SIGMA = 4.0
@@ -88,8 +88,19 @@ def _score(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, tar
     return violation(m, limits, target), m
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC[:-1])
 def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
+    """(scores (R,), d score / dy (R, dim), z (R, dim)) of restarts y, jitted with the XLA options
+    of a gradient through per-sample plants (`kernel.plant_gradient_options`)."""
+    return _ascent_jit(tuple(kernel.plant_gradient_options().items()))(
+        cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds)
+
+
+@functools.cache
+def _ascent_jit(options: tuple):
+    return jax.jit(_ascent_step, static_argnames=_STATIC[:-1], compiler_options=dict(options) or None)
+
+
+def _ascent_step(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
     def total(y):
         keys = jax.vmap(jax.random.key)(seeds)
         _, m = mc.evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, K_SIGMA * jnp.tanh(y), keys,

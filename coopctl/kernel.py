@@ -37,6 +37,13 @@ def choose(impl: str | None = None) -> str:
     return impl
 
 
+def plant_gradient_options() -> dict:
+    """XLA options for a reverse-mode gradient through per-sample plants (falsification, robust
+    tuning): on a CPU the fusion emitters off, which this program compiles about 3x faster
+    without and runs far faster (`python benchmarks/plant_gradient.py`)."""
+    return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
+
+
 def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
     """(driver, why not Pallas): the one place a command's driver is decided. `choose(asked)`,
     except that Pallas runs the analytic plant only and differentiates in reverse mode only
