@@ -63,8 +63,8 @@ def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> S
     if dim == 0:
         raise ConfigError([(st.source, "perturb", "expected at least one random perturbation to search over")])
     dt = rollout.float_dtype()
+    edge = [study.from_normal(st.draws, jnp.full((dim,), k, dt), scenario.n_arms) for k in (-K_SIGMA, K_SIGMA)]
     for d in st.draws:  # from_normal is monotone in each z: the box's corners bound every value searched
-        edge = [study.from_normal(st.draws, jnp.full((dim,), k, dt), scenario.n_arms) for k in (-K_SIGMA, K_SIGMA)]
         if any(bool(study.invalid([d], e)) for e in edge):
             vals = [np.asarray(e[d.name]).ravel().tolist()[:3] for e in edge]
             raise ConfigError([(st.source, f"perturb.{d.name}", f"at -{K_SIGMA:g} and +{K_SIGMA:g} standard deviations (the edges "
