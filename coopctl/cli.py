@@ -1028,7 +1028,7 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
               help="'any' (the worst limit), or a metric (objective, rms_force, rms_depth, internal_max).")
 @click.option("--budget", type=_INT32(1), default=2000, show_default=True, help="Rollouts each method may spend.")
 @click.option("--restarts", type=_INT32(1), default=16, show_default=True, help="Gradient restarts in one batch.")
-@click.option("--lr", type=_Finite(min=0, min_open=True), default=0.1, show_default=True, help="Adam's step on y (z = 4 tanh y).")
+@click.option("--lr", type=_Finite(min=0, min_open=True), default=0.3, show_default=True, help="Adam's step on y (z = 4 tanh y).")
 @click.option("--methods", default="gradient,montecarlo,cma", show_default=True, help="Which searches to run, comma-separated.")
 @click.option("--seed", type=_INT32(0), default=0, show_default=True, help="Seed of the starts, draws and noise seeds.")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/falsify].")

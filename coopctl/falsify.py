@@ -168,7 +168,7 @@ def _limited(s: Setup) -> bool:
     return s.target == "any" or s.target in dict(s.limits)
 
 
-def gradient(s: Setup, budget: int, restarts: int = 16, lr: float = 0.1, seed: int = 0, progress=None) -> Search:
+def gradient(s: Setup, budget: int, restarts: int = 16, lr: float = 0.3, seed: int = 0, progress=None) -> Search:
     """Gradient ascent (Adam on y, z = K_SIGMA tanh y) from `restarts` random starts in one batch,
     each with its own noise seed (seed + r), until `budget` rollouts (one per restart per step)."""
     t0, b = time.perf_counter(), _Best(s.dim)
