@@ -39,8 +39,9 @@ def choose(impl: str | None = None) -> str:
 
 def plant_gradient_options() -> dict:
     """XLA options for a reverse-mode gradient through per-sample plants (falsification, robust
-    tuning): on a CPU the fusion emitters off, which this program compiles about 3x faster
-    without and runs far faster (`python benchmarks/plant_gradient.py`)."""
+    tuning): on a CPU, the fusion emitters off; so this program compiles about 2.5x faster and a
+    call takes 0.8 s, where the default's first call had not ended after 6 minutes
+    (`python benchmarks/plant_gradient.py`)."""
     return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
 
 
