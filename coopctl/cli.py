@@ -181,6 +181,28 @@ class _Lines:
             err.print(f"{t['description']}: {t['completed']}/{t['total']} {info} [{now:.0f} s]", highlight=False)
 
 
+class _Ahead:
+    """fn() on a daemon thread, so that its compiles overlap the caller's work (XLA compiles with the
+    GIL released); `result()` waits for it and gives its value, or None where it failed: the caller
+    then does that work itself, and meets the error there."""
+
+    def __init__(self, fn):
+        import threading
+
+        self._value = None
+
+        def work():
+            with contextlib.suppress(Exception):
+                self._value = fn()
+
+        self._thread = threading.Thread(target=work, name="coopctl-ahead", daemon=True)
+        self._thread.start()
+
+    def result(self):
+        self._thread.join()
+        return self._value
+
+
 def _progress():
     if not err.is_terminal:
         return _Lines()
@@ -609,11 +631,14 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
         every = opts["checkpoint_every"]
         what = {"adam": f"{k} start(s)", "cma": f"population {opts['popsize']}",
                 "hybrid": f"population {opts['popsize']}, then {k} start(s)"}[opts["method"]]
+        ahead = []  # the report's compiles, once the search's own have ended (its first iteration)
         with _progress() as bar:
             task = bar.add_task(f"tune ({opts['method']}, {what})", total=total, completed=saved and int(saved["step"]) or 0,
                                 info="compiling")
 
             def report(rec, arrays):
+                if not ahead:
+                    ahead.append(_Ahead(lambda: _tune_ahead(sc, opts, x0, keys, fresh, weights)))
                 bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  {rec.rollouts:,} rollouts"
                                                               + (f"  {rec.rejected} rejected" if rec.rejected else ""))
                 if (rec.step + 1) % every == 0 or rec.step + 1 == total:
@@ -631,7 +656,16 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
             name: {"start": float(f(tn.unflat(x0))), "tuned": float(f(tn.unflat(res.x[i])))}
             for name, f in ((n, tn.value_function(tn.Problem(sc, k, weights, settings, sets[n]), strict=False))
                             for n, k in (("train", keys), ("fresh", fresh)))}
-        _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust)
+        _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust, ahead[0].result() if ahead else None)
+
+
+def _tune_ahead(sc, opts, x0, keys, fresh, weights):
+    """What the report needs compiled, done while the search runs (same shapes, the start gains in
+    place of the tuned ones): `tune.report`'s programs, and the start's figure rollout (returned)."""
+    from coopctl import rollout, tune as tn
+
+    _, start_g, _ = tn.report(sc, opts, x0, x0, keys, fresh, weights)
+    return rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
 
 
 def _tune_study(sc, opts, set_here):
@@ -654,7 +688,7 @@ def _tune_study(sc, opts, set_here):
     return st
 
 
-def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust=None):
+def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust=None, before=None):
     import numpy as np
 
     from coopctl import files, gainfile, plots as figs, rollout, tune as tn
@@ -676,7 +710,8 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
                                                          "objective_train": rep["train_after"],
                                                          "objective_fresh": rep["fresh_after"]})
     files.save_csv(out / "history.csv", *tn.history_table(res.history))
-    before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
+    if before is None:  # `_tune_ahead` failed
+        before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
     after = rollout.simulate(sc, tuned, fresh[0], duration=opts["duration"])
     figs.tuning_figures(res.history, before, after, out)
     t = Table(title=f"tune {sc.name} ({opts['method']}): {len(res.history)} iterations, {res.rollouts:,} rollouts in "

@@ -141,7 +141,7 @@ def step_function(problem: Problem):
                                                  f"got {st.objective!r}")])
     w = engine.weights_of(problem.scenario, problem.weights)
     f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants)
-    opts = kernel.plant_gradient_options() if problem.plants is not None else {}
+    opts = kernel.gradient_options() if st.grad != "forward" or problem.plants is not None else {}
     return jax.jit(functools.partial(_value_and_grad, st.grad, f), compiler_options=opts or None)
 
 

@@ -206,3 +206,25 @@ def test_recipe_segment_field_is_refused_by_name():
     """The two-level remat is gone: a recipe that still sets `segment` is told so, not silently ignored."""
     with pytest.raises(ConfigError, match="tune.segment.*removed"):
         tune.check_recipe({"segment": 100}, "recipe.toml")
+
+
+def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario):
+    """`coopctl tune` compiles its report on a thread while the search runs (`cli._Ahead`): the
+    search and the start's figure rollout come out the same as run one after the other, and a
+    thread that fails gives None (the caller then does the work itself)."""
+    from coopctl import cli
+
+    assert cli._Ahead(lambda: 3).result() == 3 and cli._Ahead(lambda: 1 / 0).result() is None
+    pb, b, x0, opt = _search(scenario, method="adam", steps=3)
+    fresh = jax.random.split(jax.random.key(2), 3)
+    opts = tune.recipe_defaults() | {"duration": 0.3, "impl": None}
+    ahead = cli._Ahead(lambda: cli._tune_ahead(scenario, opts, x0, pb.keys, fresh, None))
+    res = tune.run(pb, b, x0, opt)
+    got = ahead.result()
+    assert got is not None
+    start = jax.tree.map(np.asarray, tune.decode(tune.unflat(x0), scenario.params.plan.selection, rollout.cast(scenario.gains)))
+    want = rollout.simulate(scenario, start, fresh[0], duration=0.3)
+    jax.tree.map(np.testing.assert_array_equal, got, want)
+    again = tune.run(pb, b, x0, opt)
+    np.testing.assert_array_equal(again.x, res.x)
+    assert [r.loss for r in again.history] == [r.loss for r in res.history]
