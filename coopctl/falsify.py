@@ -152,7 +152,13 @@ class _Best:
         v = np.asarray(v, np.float64)
         if limited and self.first is None and np.any(v >= 0):
             self.first = self.n + (len(v) if batched else int(np.argmax(v >= 0)) + 1)
-        i = int(np.argmax(np.where(np.isnan(v), -np.inf, v)))
+        w = np.where(np.isnan(v), -np.inf, v)
+        if not batched:  # one rollout at a time: the curve steps at each sample that beats the best so far
+            run = np.maximum.accumulate(np.concatenate([[self.best], w]))
+            up = np.flatnonzero(run[1:] > run[:-1])
+            self.rollouts.extend((self.n + up + 1).tolist())
+            self.curve.extend(run[up + 1].tolist())
+        i = int(np.argmax(w))
         if v[i] > self.best:
             self.best, self.z, self.seed = float(v[i]), np.asarray(z[i], np.float64), int(seeds[i])
         self.n += len(v)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -273,8 +274,9 @@ def falsify_figure(searches, limited: bool, outdir) -> list[Path]:
     if limited:
         ax.axhline(0.0, ls="--", c="k", lw=0.8, label="limit")
     ax.set(xscale="log", xlabel="rollouts", ylabel="best log(metric / limit) so far", title="falsification")
-    for f in (ax.xaxis.set_major_formatter, ax.xaxis.set_minor_formatter):  # plain numbers, not 4x10^0
-        f(plt.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v:g}"))  # plain numbers, not 10^2
+    ax.xaxis.set_minor_formatter(plt.FuncFormatter(  # and 2, 3, 5 of each decade only, so they never overlap
+        lambda v, _: f"{v:g}" if v > 0 and round(v / 10 ** math.floor(math.log10(v))) in (2, 3, 5) else ""))
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -320,3 +320,16 @@ def test_robust_tuning_bad_input(tmp_path):
     assert r.exit_code == 2 and "perturb" in r.output
     r = CliRunner().invoke(main, ["tune", "peel_off_short", "--objective", "failure", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "--objective" in r.output
+
+
+def test_best_so_far_curve_steps_at_each_improving_sample():
+    """Plain sampling's curve steps at every sample that beats the best so far (so the figure
+    shows where it rose, not one point a batch); a batch that ran together is one point."""
+    b = fz._Best(2)
+    z = np.arange(8.0).reshape(4, 2)
+    b.add([1.0, 0.0, 3.0, 2.0], z, [10, 11, 12, 13], True)
+    b.add([np.nan, 5.0], z[:2], [14, 15], True)
+    assert b.rollouts == [1, 3, 4, 6, 6] and b.curve == [1.0, 3.0, 3.0, 5.0, 5.0]
+    assert b.first == 1 and b.best == 5.0 and b.seed == 15
+    b.add([7.0, 6.0], z[:2], [16, 17], True, batched=True)
+    assert b.rollouts[-1] == 8 and b.curve[-1] == 7.0 and len(b.curve) == 6
