@@ -1037,7 +1037,7 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
     files.save_json(out / "summary.json", summary)
     files.save_csv(out / "samples.csv", *mc.samples_table(res))
     written = ["samples.csv", "summary.json"]
-    written += [p.name for p in figs.montecarlo_figures(res.by, st.limits, summary["sensitivity"], out)]
+    written += [p.name for p in figs.montecarlo_figures(res.by, st.limits, summary["sensitivity"], out, log_w)]
     _print_study(res.per, list(res.by), summary.get("paired", {}), st.limits, imp is not None)
     for i in mc.worst(res, worst):
         params, key, _ = mc.sample_params(sc, st, i)
@@ -1325,7 +1325,8 @@ def _print_study(per, labels, paired, limits, weighted=False):
             t.add_column(col, justify="right")
         for kind, d in per[l]["failures"].items():
             t.add_row(kind, f"{limits[kind]:g}" if kind in limits else "-", f"{d['count']}/{d['n']}", f"{d['p']:.4g}",
-                      f"[{d['ci95'][0]:.4g}, {d['ci95'][1]:.4g}]", *((f"{d['ess']:.4g}",) if weighted else ()))
+                      "none seen: no interval" if weighted and not d["count"] else f"[{d['ci95'][0]:.4g}, {d['ci95'][1]:.4g}]",
+                      *((f"{d['ess']:.4g}",) if weighted else ()))
         console.print(t)
     for name, d in paired.items():
         t = Table(title=f"paired differences {name} (same samples)")

@@ -212,11 +212,13 @@ MC_UNITS = {"objective": ("J", 1.0), "rms_force": ("RMS force error (N)", 1.0),
             "rms_depth": ("RMS depth error (mm)", 1e3), "internal_max": ("max internal force (N)", 1.0)}
 
 
-def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir) -> list[Path]:
+def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir, log_w=None) -> list[Path]:
     """Histogram and empirical CDF of each metric (one line per gain set, limits dashed), and a
     heat map of Spearman correlations (drawn parameter against metric, first gain set).
 
-    metrics: {label: `loss.Metrics` of (S,)}; sens: {metric: {column: rho}}.
+    metrics: {label: `loss.Metrics` of (S,)}; sens: {metric: {column: rho}}; log_w (S,):
+    importance-sampling log weights, so that the histograms and CDFs weight each proposal sample
+    by its likelihood ratio to the study (self-normalised) and estimate the study's distribution.
     """
     plt = _plt()
     outdir = Path(outdir)
@@ -225,20 +227,24 @@ def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir) -> list[
     for j, name in enumerate(names):
         label_, scale = MC_UNITS[name]
         for label, m in metrics.items():
-            x = np.asarray(getattr(m, name))[~np.asarray(m.diverged, bool)] * scale
-            x = x[np.isfinite(x)]
-            if not x.size:
+            x = np.asarray(getattr(m, name)) * scale
+            keep = ~np.asarray(m.diverged, bool) & np.isfinite(x)
+            x = x[keep]
+            w = np.ones(x.size) if log_w is None else np.exp(np.asarray(log_w, np.float64)[keep])
+            if not x.size or not w.sum() > 0:
                 continue
-            axs[0, j].hist(x, bins=min(60, max(10, int(np.sqrt(x.size)))), alpha=0.5, label=label)
-            axs[1, j].plot(np.sort(x), np.arange(1, x.size + 1) / x.size, label=label)
+            axs[0, j].hist(x, bins=min(60, max(10, int(np.sqrt(x.size)))), weights=w / w.sum(), alpha=0.5, label=label)
+            o = np.argsort(x)
+            axs[1, j].plot(x[o], np.cumsum(w[o]) / w.sum(), label=label)
         for ax in axs[:, j]:
             if name in limits:
                 ax.axvline(limits[name] * scale, color="r", ls="--", lw=1, label="limit")
             ax.grid(alpha=0.3)
-        axs[0, j].set(xlabel=label_, ylabel="samples")
+        axs[0, j].set(xlabel=label_, ylabel="fraction of samples" if log_w is None else "weighted fraction")
         axs[1, j].set(xlabel=label_, ylabel="fraction <= x", ylim=(0, 1))
     axs[0, 0].legend(fontsize=7)
-    fig.suptitle("Monte Carlo study: distribution of each metric (diverged samples left out)")
+    fig.suptitle("Monte Carlo study: distribution of each metric (diverged samples left out)" + (
+        "" if log_w is None else ", importance samples weighted by their likelihood ratio to the study"))
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     written = []
     _emit(fig, outdir / "metrics.png", written)
@@ -252,7 +258,7 @@ def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir) -> list[
         ax.set_xticks(range(len(names)), names, fontsize=8)
         ax.set_yticks(range(len(cols)), cols, fontsize=7)
         fig.colorbar(im, ax=ax, label="Spearman rank correlation")
-        ax.set_title("sensitivity: drawn parameter against metric")
+        ax.set_title("sensitivity: drawn parameter against metric" + ("" if log_w is None else " (proposal samples)"))
         fig.tight_layout()
         _emit(fig, outdir / "sensitivity.png", written)
     return written
