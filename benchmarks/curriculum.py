@@ -72,8 +72,10 @@ def main():
     for p in a.plans.split(";"):
         args = [sys.executable, __file__, "--scenario", a.scenario, "--seeds", str(a.seeds), "--eval-seeds",
                 str(a.eval_seeds), "--stage-steps", str(a.stage_steps), "--one", p]
-        out = subprocess.run(args, capture_output=True, text=True, check=True).stdout
-        rows.append(json.loads(out.strip().splitlines()[-1]))
+        r = subprocess.run(args, capture_output=True, text=True)
+        if r.returncode:
+            sys.exit(f"plan {p} failed:\n{r.stderr[-3000:]}")
+        rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), flush=True)
     import jax
 

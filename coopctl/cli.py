@@ -183,24 +183,27 @@ class _Lines:
 
 class _Ahead:
     """fn() on a daemon thread, so that its compiles overlap the caller's work (XLA compiles with the
-    GIL released); `result()` waits for it and gives its value, or None where it failed: the caller
-    then does that work itself, and meets the error there."""
+    GIL released), under the caller's x64 setting (a `jax.enable_x64` context is the thread's own);
+    `result()` waits for it and gives its value, or None where it failed or is still running: the
+    caller then does that work itself, and meets any error there."""
 
     def __init__(self, fn):
         import threading
 
-        self._value = None
+        import jax
+
+        self._value, x64 = None, bool(jax.config.jax_enable_x64)
 
         def work():
-            with contextlib.suppress(Exception):
+            with contextlib.suppress(Exception), jax.enable_x64(x64):
                 self._value = fn()
 
         self._thread = threading.Thread(target=work, name="coopctl-ahead", daemon=True)
         self._thread.start()
 
-    def result(self):
-        self._thread.join()
-        return self._value
+    def result(self, timeout=None):
+        self._thread.join(timeout)
+        return None if self._thread.is_alive() else self._value
 
 
 def _progress():
@@ -631,32 +634,36 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
         every = opts["checkpoint_every"]
         what = {"adam": f"{k} start(s)", "cma": f"population {opts['popsize']}",
                 "hybrid": f"population {opts['popsize']}, then {k} start(s)"}[opts["method"]]
-        ahead = []  # the report's compiles, once the search's own have ended (its first iteration)
-        with _progress() as bar:
-            task = bar.add_task(f"tune ({opts['method']}, {what})", total=total, completed=saved and int(saved["step"]) or 0,
-                                info="compiling")
+        ahead = []  # the report's compiles, once the search's own have ended (its first gradient step or generation)
+        try:
+            with _progress() as bar:
+                task = bar.add_task(f"tune ({opts['method']}, {what})", total=total, completed=saved and int(saved["step"]) or 0,
+                                    info="compiling")
 
-            def report(rec, arrays):
-                if not ahead:
-                    ahead.append(_Ahead(lambda: _tune_ahead(sc, opts, x0, keys, fresh, weights)))
-                bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  {rec.rollouts:,} rollouts"
-                                                              + (f"  {rec.rejected} rejected" if rec.rejected else ""))
-                if (rec.step + 1) % every == 0 or rec.step + 1 == total:
-                    run.save("checkpoint", arrays)
+                def report(rec, arrays):
+                    if not ahead and (opts["method"] != "hybrid" or math.isfinite(rec.grad_norm)):
+                        ahead.append(_Ahead(lambda: _tune_ahead(sc, opts, x0, keys, fresh, weights)))
+                    bar.update(task, completed=rec.step + 1, info=f"J = {rec.loss:.4g}  {rec.rollouts:,} rollouts"
+                                                                  + (f"  {rec.rejected} rejected" if rec.rejected else ""))
+                    if (rec.step + 1) % every == 0 or rec.step + 1 == total:
+                        run.save("checkpoint", arrays)
 
-            res = tn.run(problem, b, x0, search, saved=saved, callback=report)
-        if res.stopped == "converged":
-            err.print(f"converged: the best training J fell by at most {100 * opts['ftol']:g}% over the last "
-                      f"{opts['patience']} steps (step {len(res.history)} of {total}; --ftol 0 runs every step)")
-        i, j_held = (0, None) if len(res.x) == 1 else tn.select(tn.Problem(sc, held, weights, settings, sets.get("held")), res)
-        if j_held is not None:
-            err.print(f"start {i} of {len(res.x)} chosen on {len(held)} held-out seeds (J {j_held[i]:.4g}; "
-                      f"median of the starts {np.nanmedian(j_held):.4g})")
-        robust = None if st is None else {
-            name: {"start": float(f(tn.unflat(x0))), "tuned": float(f(tn.unflat(res.x[i])))}
-            for name, f in ((n, tn.value_function(tn.Problem(sc, k, weights, settings, sets[n]), strict=False))
-                            for n, k in (("train", keys), ("fresh", fresh)))}
-        _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust, ahead[0].result() if ahead else None)
+                res = tn.run(problem, b, x0, search, saved=saved, callback=report)
+            if res.stopped == "converged":
+                err.print(f"converged: the best training J fell by at most {100 * opts['ftol']:g}% over the last "
+                          f"{opts['patience']} steps (step {len(res.history)} of {total}; --ftol 0 runs every step)")
+            i, j_held = (0, None) if len(res.x) == 1 else tn.select(tn.Problem(sc, held, weights, settings, sets.get("held")), res)
+            if j_held is not None:
+                err.print(f"start {i} of {len(res.x)} chosen on {len(held)} held-out seeds (J {j_held[i]:.4g}; "
+                          f"median of the starts {np.nanmedian(j_held):.4g})")
+            robust = None if st is None else {
+                name: {"start": float(f(tn.unflat(x0))), "tuned": float(f(tn.unflat(res.x[i])))}
+                for name, f in ((n, tn.value_function(tn.Problem(sc, k, weights, settings, sets[n]), strict=False))
+                                for n, k in (("train", keys), ("fresh", fresh)))}
+            _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, robust, ahead[0].result() if ahead else None)
+        finally:  # never leave the thread inside XLA at exit
+            for t in ahead:
+                t.result(timeout=120)
 
 
 def _tune_ahead(sc, opts, x0, keys, fresh, weights):

@@ -90,8 +90,8 @@ def _score(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, tar
 
 def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
     """(scores (R,), d score / dy (R, dim), z (R, dim)) of restarts y, jitted with the XLA options
-    of a gradient through per-sample plants (`kernel.gradient_options`)."""
-    return _ascent_jit(tuple(kernel.gradient_options().items()))(
+    of a gradient through per-sample plants (`kernel.plant_gradient_options`)."""
+    return _ascent_jit(tuple(kernel.plant_gradient_options().items()))(
         cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds)
 
 
@@ -162,8 +162,9 @@ class _Best:
         if v[i] > self.best:
             self.best, self.z, self.seed = float(v[i]), np.asarray(z[i], np.float64), int(seeds[i])
         self.n += len(v)
-        self.rollouts.append(self.n)
-        self.curve.append(self.best)
+        if not self.rollouts or self.rollouts[-1] != self.n:  # (a batch's last sample may have just set it)
+            self.rollouts.append(self.n)
+            self.curve.append(self.best)
 
     def result(self, method, t0):
         return Search(method, self.best, self.z, self.seed, np.asarray(self.rollouts), np.asarray(self.curve), self.first,

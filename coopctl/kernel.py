@@ -37,12 +37,11 @@ def choose(impl: str | None = None) -> str:
     return impl
 
 
-def gradient_options() -> dict:
-    """XLA options for a reverse-mode gradient of a rollout: on a CPU, the fusion emitters off.
-    Through per-sample plants (falsification, robust tuning) the program then compiles about 2.5x
-    faster and a call takes 0.8 s, where the default's first call had not ended after 6 minutes
-    (`python benchmarks/plant_gradient.py`); `tune`'s gradient (one plant) compiles in 7.9 s
-    instead of 11.5 s at the same seconds a step (`python benchmarks/tune_step.py`)."""
+def plant_gradient_options() -> dict:
+    """XLA options for a reverse-mode gradient through per-sample plants (falsification, robust
+    tuning): on a CPU, the fusion emitters off; so this program compiles about 2.5x faster and a
+    call takes 0.8 s, where the default's first call had not ended after 6 minutes
+    (`python benchmarks/plant_gradient.py`)."""
     return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
 
 

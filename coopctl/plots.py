@@ -212,13 +212,31 @@ MC_UNITS = {"objective": ("J", 1.0), "rms_force": ("RMS force error (N)", 1.0),
             "rms_depth": ("RMS depth error (mm)", 1e3), "internal_max": ("max internal force (N)", 1.0)}
 
 
+def distribution(x, diverged, log_w=None):
+    """(sorted finite values, curve at each, histogram weights) of one metric (S,). Plain: the
+    empirical CDF of the samples that did not diverge. With importance-sampling log weights (S,):
+    the tail P(metric > x) = sum(w [x_i > x]) / S over all samples, diverged ones above every x,
+    so that at a limit it is the weighted rate of `montecarlo.weighted_failures`."""
+    x = np.asarray(x, np.float64)
+    keep = ~np.asarray(diverged, bool) & np.isfinite(x)
+    o = np.argsort(x[keep])
+    if log_w is None:
+        w = np.ones(int(keep.sum()))
+        return x[keep][o], np.arange(1, w.size + 1) / max(w.size, 1), w
+    lw = np.asarray(log_w, np.float64)
+    w = np.exp(lw[keep]) / x.size
+    above = np.exp(lw[np.asarray(diverged, bool)]).sum() / x.size
+    behind = np.cumsum(w[o][::-1])[::-1]  # from the top down: no cancellation in the far tail
+    return x[keep][o], np.append(behind[1:], 0.0) + above, w
+
+
 def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir, log_w=None) -> list[Path]:
     """Histogram and empirical CDF of each metric (one line per gain set, limits dashed), and a
     heat map of Spearman correlations (drawn parameter against metric, first gain set).
 
     metrics: {label: `loss.Metrics` of (S,)}; sens: {metric: {column: rho}}; log_w (S,):
-    importance-sampling log weights, so that the histograms and CDFs weight each proposal sample
-    by its likelihood ratio to the study (self-normalised) and estimate the study's distribution.
+    importance-sampling log weights: the histograms weight each proposal sample by its likelihood
+    ratio to the study, and the CDFs become weighted tails (`distribution`).
     """
     plt = _plt()
     outdir = Path(outdir)
@@ -227,24 +245,22 @@ def montecarlo_figures(metrics: dict, limits: dict, sens: dict, outdir, log_w=No
     for j, name in enumerate(names):
         label_, scale = MC_UNITS[name]
         for label, m in metrics.items():
-            x = np.asarray(getattr(m, name)) * scale
-            keep = ~np.asarray(m.diverged, bool) & np.isfinite(x)
-            x = x[keep]
-            w = np.ones(x.size) if log_w is None else np.exp(np.asarray(log_w, np.float64)[keep])
-            if not x.size or not w.sum() > 0:
+            x, cdf, w = distribution(np.asarray(getattr(m, name)) * scale, np.asarray(m.diverged, bool), log_w)
+            if not x.size:
                 continue
-            axs[0, j].hist(x, bins=min(60, max(10, int(np.sqrt(x.size)))), weights=w / w.sum(), alpha=0.5, label=label)
-            o = np.argsort(x)
-            axs[1, j].plot(x[o], np.cumsum(w[o]) / w.sum(), label=label)
+            axs[0, j].hist(x, bins=min(60, max(10, int(np.sqrt(x.size)))), weights=w, alpha=0.5, label=label)
+            axs[1, j].plot(x, cdf, label=label)
         for ax in axs[:, j]:
             if name in limits:
                 ax.axvline(limits[name] * scale, color="r", ls="--", lw=1, label="limit")
             ax.grid(alpha=0.3)
-        axs[0, j].set(xlabel=label_, ylabel="fraction of samples" if log_w is None else "weighted fraction")
-        axs[1, j].set(xlabel=label_, ylabel="fraction <= x", ylim=(0, 1))
+        axs[0, j].set(xlabel=label_, ylabel="samples" if log_w is None else "weighted fraction of samples")
+        axs[1, j].set(xlabel=label_, **({"ylabel": "fraction <= x", "ylim": (0, 1)} if log_w is None else
+                                        {"ylabel": "P(metric > x), weighted", "yscale": "log"}))
     axs[0, 0].legend(fontsize=7)
-    fig.suptitle("Monte Carlo study: distribution of each metric (diverged samples left out)" + (
-        "" if log_w is None else ", importance samples weighted by their likelihood ratio to the study"))
+    fig.suptitle("Monte Carlo study: distribution of each metric (diverged samples left out)" if log_w is None else
+                 "Monte Carlo study (importance sampling): each sample weighted by its likelihood ratio to the study; "
+                 "the tail counts diverged samples above every x")
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     written = []
     _emit(fig, outdir / "metrics.png", written)

@@ -329,7 +329,27 @@ def test_best_so_far_curve_steps_at_each_improving_sample():
     z = np.arange(8.0).reshape(4, 2)
     b.add([1.0, 0.0, 3.0, 2.0], z, [10, 11, 12, 13], True)
     b.add([np.nan, 5.0], z[:2], [14, 15], True)
-    assert b.rollouts == [1, 3, 4, 6, 6] and b.curve == [1.0, 3.0, 3.0, 5.0, 5.0]
+    assert b.rollouts == [1, 3, 4, 6] and b.curve == [1.0, 3.0, 3.0, 5.0]
     assert b.first == 1 and b.best == 5.0 and b.seed == 15
     b.add([7.0, 6.0], z[:2], [16, 17], True, batched=True)
-    assert b.rollouts[-1] == 8 and b.curve[-1] == 7.0 and len(b.curve) == 6
+    assert b.rollouts[-1] == 8 and b.curve[-1] == 7.0 and len(b.curve) == 5
+
+
+def test_weighted_tail_at_the_limit_is_the_weighted_rate():
+    """metrics.png under importance sampling plots the weighted tail P(metric > x): at a limit it
+    is `weighted_failures`' rate (diverged samples above every x); plain, the usual ECDF."""
+    from coopctl import plots
+
+    rng = np.random.default_rng(0)
+    n = 500
+    obj = rng.lognormal(3.0, 0.5, n)
+    div = rng.random(n) < 0.05
+    lw = rng.normal(-1.0, 1.0, n)  # mean weight about 0.6
+    m = _metrics(objective=obj, diverged=div)
+    p = mc.weighted_failures(m, {"objective": 30.0}, lw)["objective"]["p"]
+    x, tail, w = plots.distribution(obj, div, lw)
+    assert np.all(np.diff(x) >= 0) and x.size == (~div).sum() and np.all(np.diff(tail) <= 0)
+    assert tail[np.searchsorted(x, 30.0, side="right") - 1] == pytest.approx(p, rel=1e-12)
+    assert abs(np.exp(lw).mean() - 1) > 0.1  # so a self-normalised curve would miss it
+    x, cdf, _ = plots.distribution(obj, div)
+    assert cdf[-1] == 1.0 and cdf[np.searchsorted(x, 30.0, side="right") - 1] == pytest.approx(np.mean(obj[~div] <= 30.0))

@@ -208,23 +208,42 @@ def test_recipe_segment_field_is_refused_by_name():
         tune.check_recipe({"segment": 100}, "recipe.toml")
 
 
-def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario):
+def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario, tmp_path, monkeypatch):
     """`coopctl tune` compiles its report on a thread while the search runs (`cli._Ahead`): the
-    search and the start's figure rollout come out the same as run one after the other, and a
-    thread that fails gives None (the caller then does the work itself)."""
+    start's figure rollout it gives is the one the finish would simulate, a search beside it ends
+    where it ends alone, and where the thread fails the command still writes every file."""
+    from click.testing import CliRunner
+
     from coopctl import cli
 
     assert cli._Ahead(lambda: 3).result() == 3 and cli._Ahead(lambda: 1 / 0).result() is None
     pb, b, x0, opt = _search(scenario, method="adam", steps=3)
     fresh = jax.random.split(jax.random.key(2), 3)
     opts = tune.recipe_defaults() | {"duration": 0.3, "impl": None}
+    alone = tune.run(pb, b, x0, opt)
     ahead = cli._Ahead(lambda: cli._tune_ahead(scenario, opts, x0, pb.keys, fresh, None))
-    res = tune.run(pb, b, x0, opt)
+    beside = tune.run(pb, b, x0, opt)
     got = ahead.result()
     assert got is not None
     start = jax.tree.map(np.asarray, tune.decode(tune.unflat(x0), scenario.params.plan.selection, rollout.cast(scenario.gains)))
-    want = rollout.simulate(scenario, start, fresh[0], duration=0.3)
-    jax.tree.map(np.testing.assert_array_equal, got, want)
-    again = tune.run(pb, b, x0, opt)
-    np.testing.assert_array_equal(again.x, res.x)
-    assert [r.loss for r in again.history] == [r.loss for r in res.history]
+    jax.tree.map(np.testing.assert_array_equal, got, rollout.simulate(scenario, start, fresh[0], duration=0.3))
+    np.testing.assert_array_equal(beside.x, alone.x)
+
+    def broken(*a):
+        raise RuntimeError("ahead failed")
+
+    monkeypatch.setattr(cli, "_tune_ahead", broken)
+    out = tmp_path / "t"
+    r = CliRunner().invoke(cli.main, ["tune", "peel_off_short", "--duration", "0.3", "--seeds", "2", "--eval-seeds", "2",
+                                      "--robustness", "none", "--steps", "2", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert all((out / f).is_file() for f in ("gains.toml", "report.json", "force_before_after.png", "loss.png"))
+
+
+def test_report_work_ahead_keeps_the_callers_x64():
+    """A `jax.enable_x64` context belongs to its thread: `cli._Ahead` carries the caller's setting over."""
+    from coopctl import cli
+
+    for on in (True, False):
+        with jax.enable_x64(on):
+            assert cli._Ahead(lambda: jnp.zeros(1).dtype).result() == (jnp.float64 if on else jnp.float32)
