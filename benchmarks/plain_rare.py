@@ -1,0 +1,64 @@
+"""Plain Monte Carlo of a study's objective J against one limit, on many samples, through the
+engine `coopctl montecarlo` runs (`montecarlo.run_blocks`): the check of an importance-sampling
+estimate of a rare event (README, "Beyond plain Monte Carlo").
+
+    python benchmarks/plain_rare.py [--study tuning/peel_off_short_rare.toml] [--samples 4194304]
+        [--limit 296.0] [--skip 100000] [--chunk 262144] [--impl auto] [--out FILE.json]
+
+Samples 0..`--skip` - 1 chose the limit, so the estimate (Wilson 95 %) is over the rest; the
+count among the first `--skip` is printed too. The scenario's gains; a diverged sample fails.
+Writes FILE.json and, beside it, the per-sample J (float32, +inf where diverged) as FILE_j.npz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+
+from coopctl import kernel, montecarlo as mc, scenario as scn, study
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--study", default="tuning/peel_off_short_rare.toml")
+    ap.add_argument("--samples", type=int, default=4_194_304)
+    ap.add_argument("--limit", type=float, default=296.0)
+    ap.add_argument("--skip", type=int, default=100_000)
+    ap.add_argument("--chunk", type=int, default=262_144)
+    ap.add_argument("--impl", default="auto")
+    ap.add_argument("--out", default="plain_rare.json")
+    a = ap.parse_args()
+    t0 = time.time()
+    path = study.resolve(a.study)
+    sc = scn.load_scenario(study.scenario_of(path))
+    n, c = a.samples, min(a.chunk, a.samples)
+    st = study.load(path, sc.n_arms)._replace(samples=n, chunk=c)
+    gains = type(sc.gains)(*(np.asarray(x)[None] for x in sc.gains))
+    impl = kernel.choose(None if a.impl == "auto" else a.impl)
+    idx, js, blocks = np.arange(n), [], []
+    for s in range(0, n, 4 * c):
+        t1 = time.time()
+        for _, m in mc.run_blocks(sc, st, gains, [idx[i:i + c] for i in range(s, min(s + 4 * c, n), c)], impl):
+            js.append(np.where(np.asarray(m.diverged)[:, 0], np.inf, np.asarray(m.objective)[:, 0]))
+        blocks.append([s, round(time.time() - t1, 3)])
+        print(f"samples {s:,}..: {blocks[-1][1]} s", flush=True)
+    j = np.concatenate(js)
+    held = j[a.skip:]
+    k = int((held > a.limit).sum())
+    dev = jax.devices()[0]
+    out = {"device": getattr(dev, "device_kind", dev.platform), "impl": impl, "study": str(path), "limit": a.limit,
+           "samples": n, "skip": a.skip, "count_first": int((j[:a.skip] > a.limit).sum()), "n": int(held.size),
+           "count": k, "p": k / held.size, "ci95": list(mc.wilson(k, int(held.size))), "diverged": int(np.isinf(j).sum()),
+           "blocks_s": blocks, "seconds": round(time.time() - t0, 2)}
+    print(json.dumps(out))
+    with open(a.out, "w") as f:
+        json.dump(out, f, indent=1)
+    np.savez_compressed(a.out.removesuffix(".json") + "_j.npz", j=j.astype(np.float32))
+
+
+if __name__ == "__main__":
+    main()
