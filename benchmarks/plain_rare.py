@@ -7,13 +7,16 @@ estimate of a rare event (README, "Beyond plain Monte Carlo").
 
 Samples 0..`--skip` - 1 chose the limit, so the estimate (Wilson 95 %) is over the rest; the
 count among the first `--skip` is printed too. The scenario's gains; a diverged sample fails.
-Writes FILE.json and, beside it, the per-sample J (float32, +inf where diverged) as FILE_j.npz.
+Writes FILE.json and, beside it, the per-sample J (float32, +inf where diverged) as FILE_j.npz;
+refuses to start if either exists.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 import time
 
 import jax
@@ -32,6 +35,9 @@ def main():
     ap.add_argument("--impl", default="auto")
     ap.add_argument("--out", default="plain_rare.json")
     a = ap.parse_args()
+    npz = a.out.removesuffix(".json") + "_j.npz"
+    if any(os.path.exists(f) for f in (a.out, npz)):
+        sys.exit(f"{a.out} or {npz} exists; choose another --out (this script never overwrites)")
     t0 = time.time()
     path = study.resolve(a.study)
     sc = scn.load_scenario(study.scenario_of(path))
@@ -57,7 +63,7 @@ def main():
     print(json.dumps(out))
     with open(a.out, "w") as f:
         json.dump(out, f, indent=1)
-    np.savez_compressed(a.out.removesuffix(".json") + "_j.npz", j=j.astype(np.float32))
+    np.savez_compressed(npz, j=j.astype(np.float32))
 
 
 if __name__ == "__main__":
