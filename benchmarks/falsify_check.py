@@ -2,15 +2,15 @@
 
     python benchmarks/falsify_check.py [--study tuning/peel_off_robustness.toml] [--scenario peel_off_short]
         [--duration 3] [--settle 1] [--gains FILE] [--plain 100000] [--pick 20000] [--quantile 0.9997]
-        [--budget 320] [--restarts 16] [--cma-budget 4000] [--plain-npz FILE] [--out FILE.json]
+        [--budget 320] [--restarts 8] [--seeds 0,1,2,3,4] [--cma-budget 4000] [--plain-npz FILE] [--out FILE.json]
 
 The study's perturbations run on `--scenario` for `--duration` s (`--settle` s left out of the
 metrics), and its [limits] are replaced by one limit on the objective J: its `--quantile` over
 the first `--pick` plain samples (seed 0). The plain failure rate P(J > limit) and the rollouts to
 plain Monte Carlo's first failure come from the other samples, so they are independent of the
-choice of the limit. Then the whole command `coopctl falsify` runs every method on `--budget`
-rollouts, CMA-ES alone again on `--cma-budget` (to find where it first breaks the limit), and
-`coopctl simulate` re-runs the worst case from `worst.toml`. `--plain-npz` keeps the plain
+choice of the limit. Then, for each of `--seeds`, the whole command `coopctl falsify` runs every
+method on `--budget` rollouts, and CMA-ES alone again on `--cma-budget` (to find where it first
+breaks the limit); `coopctl simulate` re-runs the first seed's worst case from `worst.toml`. `--plain-npz` keeps the plain
 samples' J (and reuses them when the file belongs to the same settings).
 """
 
@@ -61,11 +61,14 @@ def main():
     ap.add_argument("--pick", type=int, default=20000)
     ap.add_argument("--quantile", type=float, default=0.9997)
     ap.add_argument("--budget", type=int, default=320)
-    ap.add_argument("--restarts", type=int, default=16)
+    ap.add_argument("--restarts", type=int, default=8)
+    ap.add_argument("--seeds", default="0,1,2,3,4", help="falsify --seed of each run, comma-separated")
     ap.add_argument("--cma-budget", type=int, default=4000)
     ap.add_argument("--plain-npz")
     ap.add_argument("--out")
     a = ap.parse_args()
+    if a.out and Path(a.out).exists():
+        sys.exit(f"--out {a.out} exists: a benchmark never overwrites; name a new file")
     from coopctl import gainfile, montecarlo as mc, scenario, study
 
     sc = scenario.load_scenario(a.scenario)
@@ -100,16 +103,22 @@ def main():
     gfile = work / "gains.toml"
     gfile.write_text("[gains]\n" + "".join(f"{f} = {np.asarray(g, float).tolist()}\n" for f, g in zip("MDK", gains)))
     runs = {}
-    for name, args in (("all", ["--budget", a.budget, "--restarts", a.restarts]),
-                       ("cma", ["--budget", a.cma_budget, "--methods", "cma"])):
-        wall = coopctl("falsify", "--study", work / "study.toml", "--gains", gfile, *args, "--out", work / name)
-        s = json.loads((work / name / "summary.json").read_text())
-        runs[name] = {"wall_s": wall, "methods": {m: {k2: r[k2] for k2 in ("best", "violated", "rollouts_to_first_violation",
-                                                                           "rollouts", "seconds")}
-                                                  for m, r in s["methods"].items()},
-                      "worst": {k2: s["worst"][k2] for k2 in ("method", "score", "noise_seed", "command")}}
-    seed = runs["all"]["worst"]["noise_seed"]
-    coopctl("simulate", work / "all" / "worst.toml", "--seed", seed, "--out", work / "sim" / "run.npz",
+    for seed in map(int, a.seeds.split(",")):
+        for kind, args in (("all", ["--budget", a.budget, "--restarts", a.restarts]),
+                           ("cma", ["--budget", a.cma_budget, "--methods", "cma"])):
+            name = f"{kind}_seed{seed}"
+            wall = coopctl("falsify", "--study", work / "study.toml", "--gains", gfile, *args, "--seed", seed,
+                           "--out", work / name)
+            s = json.loads((work / name / "summary.json").read_text())
+            runs[name] = {"wall_s": wall, "methods": {m: {k2: r[k2] for k2 in ("best", "violated", "rollouts_to_first_violation",
+                                                                               "rollouts", "stopped", "seconds")}
+                                                      for m, r in s["methods"].items()},
+                          "worst": {k2: s["worst"][k2] for k2 in ("method", "score", "noise_seed", "command")}}
+            print(name, json.dumps({m: r["rollouts_to_first_violation"] for m, r in runs[name]["methods"].items()}),
+                  f"{wall:.1f} s", file=sys.stderr)
+    first = f"all_seed{a.seeds.split(',')[0]}"
+    seed = runs[first]["worst"]["noise_seed"]
+    coopctl("simulate", work / first / "worst.toml", "--seed", seed, "--out", work / "sim" / "run.npz",
             ok=(0, 1))  # 1: the re-run diverged (a failure, as in the search)
     again = json.loads((work / "sim" / "summary.json").read_text())["metrics"]
     sim = {"study_objective": again["study_objective"], "breaks_the_limit": bool(again["study_diverged"] or again["study_objective"] > limit),

@@ -172,8 +172,9 @@ class _Lines:
         self.tasks[0] = dict(description=description, total=total, completed=completed, t0=time.perf_counter(), last=0.0)
         return 0
 
-    def update(self, task, completed=None, advance=None, info=""):
+    def update(self, task, completed=None, advance=None, info="", total=None):
         t = self.tasks[task]
+        t["total"] = t["total"] if total is None else total
         t["completed"] = completed if completed is not None else t["completed"] + (advance or 0)
         now = time.perf_counter() - t["t0"]
         if now - t["last"] >= 5.0 or t["completed"] >= t["total"]:
@@ -1069,7 +1070,7 @@ def _montecarlo_finish(sc, st, study_file, out, sets, gains, vals, mets, worst, 
 @click.option("--target", default="any", show_default=True,
               help="'any' (the worst limit), or a metric (objective, rms_force, rms_depth, internal_max).")
 @click.option("--budget", type=_INT32(1), default=2000, show_default=True, help="Rollouts each method may spend.")
-@click.option("--restarts", type=_INT32(1), default=16, show_default=True, help="Gradient restarts in one batch.")
+@click.option("--restarts", type=_INT32(1), default=8, show_default=True, help="Gradient restarts in one batch.")
 @click.option("--lr", type=_Finite(min=0, min_open=True), default=0.3, show_default=True, help="Adam's step on y (z = 4 tanh y).")
 @click.option("--methods", default="gradient,montecarlo,cma", show_default=True, help="Which searches to run, comma-separated.")
 @click.option("--seed", type=_INT32(0), default=0, show_default=True, help="Seed of the starts, draws and noise seeds.")
@@ -1122,6 +1123,8 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
                 found.append(fz.montecarlo(s, budget, seed, min(budget, _batch(1)), impl, show))
             else:
                 found.append(fz.cma(s, budget, seed, 0, impl, show))
+            if found[-1].stopped == "diverged":
+                bar.update(task, total=found[-1].spent, completed=found[-1].spent, info="stopped: a rollout diverged")
         worst = max(found, key=lambda r: r.best)
         values = fz.values_of(s, worst.z, sc.n_arms)
         cmd = f"coopctl simulate worst.toml --seed {worst.seed}{'' if st.noise else ' --no-noise'}"
@@ -1141,7 +1144,8 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
             "target": target, "limits": st.limits, "k_sigma": fz.K_SIGMA, "dims": s.dim, "budget": budget,
             "restarts": restarts, "seed": seed, "study": study_file, "gains": str(Path(gains_file).resolve()),
             "methods": {r.method: {"best": r.best, "violated": bool(limited and r.best >= 0),
-                                   "rollouts_to_first_violation": r.first, "rollouts": r.spent, "seconds": r.seconds,
+                                   "rollouts_to_first_violation": r.first, "rollouts": r.spent, "stopped": r.stopped,
+                                   "seconds": r.seconds,
                                    "noise_seed": r.seed, "z": r.z.tolist(),
                                    "values": {k: v.tolist() for k, v in fz.values_of(s, r.z, sc.n_arms).items()}}
                         for r in found},
@@ -1152,10 +1156,11 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
         files.save_json(out / "summary.json", summary)
         figs.falsify_figure(found, limited, out)
     t = Table(title=f"falsification: best score log(metric / limit) ({target}); >= 0 breaks a limit")
-    for col in ("method", "best", "first violation at", "rollouts", "seconds"):
+    for col in ("method", "best", "first violation at", "rollouts", "ended by", "seconds"):
         t.add_column(col, justify="right")
     for r in found:
-        t.add_row(r.method, f"{r.best:.4g}", "-" if r.first is None else f"{r.first:,}", f"{r.spent:,}", f"{r.seconds:.1f}")
+        t.add_row(r.method, f"{r.best:.4g}", "-" if r.first is None else f"{r.first:,}", f"{r.spent:,}", r.stopped,
+                  f"{r.seconds:.1f}")
     console.print(t)
     err.print(f"worst case ({worst.method}) in {escape(str(out))}/worst.toml; re-run it with: {escape(str(cmd))}")
 

@@ -126,7 +126,9 @@ def score(s: Setup, z, seeds, impl: str = "xla", size: int = 0) -> tuple[np.ndar
 
 class Search(NamedTuple):
     """One method's search: the best score and its z (dim,) and noise seed, the best-so-far
-    curve against rollouts, the rollouts to the first violation (None: none found), what it spent."""
+    curve against rollouts, the rollouts to the first violation (None: none found), what it spent,
+    and what ended it: "budget", or "diverged" (a rollout diverged: its score is +inf, the most
+    any can score, so the search stops there)."""
 
     method: str
     best: float
@@ -137,6 +139,7 @@ class Search(NamedTuple):
     first: int | None
     spent: int
     seconds: float
+    stopped: str
 
 
 class _Best:
@@ -166,18 +169,24 @@ class _Best:
             self.rollouts.append(self.n)
             self.curve.append(self.best)
 
+    @property
+    def done(self) -> bool:
+        """A rollout scored +inf (it diverged): no later one can score higher."""
+        return self.best == math.inf
+
     def result(self, method, t0):
         return Search(method, self.best, self.z, self.seed, np.asarray(self.rollouts), np.asarray(self.curve), self.first,
-                      self.n, time.perf_counter() - t0)
+                      self.n, time.perf_counter() - t0, "diverged" if self.done else "budget")
 
 
 def _limited(s: Setup) -> bool:
     return s.target == "any" or s.target in dict(s.limits)
 
 
-def gradient(s: Setup, budget: int, restarts: int = 16, lr: float = 0.3, seed: int = 0, progress=None) -> Search:
+def gradient(s: Setup, budget: int, restarts: int = 8, lr: float = 0.3, seed: int = 0, progress=None) -> Search:
     """Gradient ascent (Adam on y, z = K_SIGMA tanh y) from `restarts` random starts in one batch,
-    each with its own noise seed (seed + r), until `budget` rollouts (one per restart per step)."""
+    each with its own noise seed (seed + r), until `budget` rollouts (one per restart per step) or a
+    rollout diverges."""
     t0, b = time.perf_counter(), _Best(s.dim)
     restarts = min(restarts, budget)
     z0 = np.asarray(jax.random.normal(jax.random.key(seed), (restarts, s.dim)), np.float64)
@@ -188,16 +197,18 @@ def gradient(s: Setup, budget: int, restarts: int = 16, lr: float = 0.3, seed: i
     for _ in range(max(1, budget // restarts)):
         v, g, z = _ascent(s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target, y, seeds)
         b.add(v, z, np.asarray(seeds), _limited(s), batched=True)
-        upd, state = opt.update(-g, state)
-        y = optax.apply_updates(y, upd)
         if progress:
             progress(b.n, b.best)
+        if b.done:
+            break
+        upd, state = opt.update(-g, state)
+        y = optax.apply_updates(y, upd)
     return b.result("gradient", t0)
 
 
 def montecarlo(s: Setup, budget: int, seed: int = 0, chunk: int = 1024, impl: str = "xla", progress=None) -> Search:
     """Plain Monte Carlo: `budget` plants drawn from the study (z ~ N(0, I)), noise seeds
-    seed + 1_000_000 + i, in batches of `chunk`."""
+    seed + 1_000_000 + i, in batches of `chunk`, until `budget` or a batch with a divergence."""
     t0, b = time.perf_counter(), _Best(s.dim)
     key = jax.random.fold_in(jax.random.key(seed), 1)
     for start in range(0, budget, chunk):
@@ -208,12 +219,15 @@ def montecarlo(s: Setup, budget: int, seed: int = 0, chunk: int = 1024, impl: st
         b.add(v, z, seeds, _limited(s))
         if progress:
             progress(b.n, b.best)
+        if b.done:
+            break
     return b.result("montecarlo", t0)
 
 
 def cma(s: Setup, budget: int, seed: int = 0, popsize: int = 0, impl: str = "xla", progress=None) -> Search:
     """CMA-ES (pycma) over z in [-K_SIGMA, K_SIGMA]^dim from z = 0, step 1, a generation per batch,
-    each candidate its own noise seed (seed + 2_000_000 + i), until `budget` rollouts."""
+    each candidate its own noise seed (seed + 2_000_000 + i), until `budget` rollouts or a
+    generation with a divergence."""
     import cma as pycma
 
     t0, b = time.perf_counter(), _Best(s.dim)
@@ -223,7 +237,7 @@ def cma(s: Setup, budget: int, seed: int = 0, popsize: int = 0, impl: str = "xla
     if popsize:
         opts["popsize"] = popsize
     es = pycma.CMAEvolutionStrategy(np.zeros(s.dim), 1.0, opts)
-    while b.n < budget:
+    while b.n < budget and not b.done:
         z = np.asarray(es.ask())[:budget - b.n]
         seeds = (seed + 2_000_000 + b.n + np.arange(len(z))) % 2 ** 31
         v, _ = score(s, z, seeds, impl, es.popsize)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import types
 from pathlib import Path
 
 import jax
@@ -235,7 +236,7 @@ def falsified(tmp_path_factory):
 def test_falsify_writes_its_summary_figure_and_worst_case(falsified):
     out, limit, s = falsified
     assert set(s["methods"]) == {"gradient", "montecarlo", "cma"} and (out / "falsify.png").is_file()
-    assert all(m["rollouts"] == 48 for m in s["methods"].values())
+    assert all(m["rollouts"] == 48 and m["stopped"] == "budget" for m in s["methods"].values())  # none diverged here
     best = max(m["best"] for m in s["methods"].values())
     assert s["worst"]["score"] == best
     assert s["methods"][s["worst"]["method"]]["violated"] == (best >= 0)
@@ -353,3 +354,56 @@ def test_weighted_tail_at_the_limit_is_the_weighted_rate():
     assert abs(np.exp(lw).mean() - 1) > 0.1  # so a self-normalised curve would miss it
     x, cdf, _ = plots.distribution(obj, div)
     assert cdf[-1] == 1.0 and cdf[np.searchsorted(x, 30.0, side="right") - 1] == pytest.approx(np.mean(obj[~div] <= 30.0))
+
+
+def test_a_search_stops_at_its_first_diverged_rollout(monkeypatch):
+    """A diverged rollout scores +inf, the most any can: each search stops there, says so, and
+    keeps that plant; with none, it spends its budget."""
+    s = types.SimpleNamespace(cfg=None, plant=None, draws=None, n_steps=1, skip=0, params=None, gains=None,
+                              weights=None, limits=(("objective", 1.0),), target="any", dim=3)
+    calls = []
+
+    def ascent(*args):  # the third gradient step diverges on restart 1
+        y = args[-2]
+        calls.append(1)
+        v = np.full(len(y), -1.0)
+        if len(calls) == 3:
+            v[1] = np.inf
+        return jnp.asarray(v), jnp.ones_like(y), fz.K_SIGMA * jnp.tanh(y)
+
+    monkeypatch.setattr(fz, "_ascent", ascent)
+    r = fz.gradient(s, budget=64, restarts=4)
+    assert (r.stopped, r.spent, r.first, r.best, len(calls)) == ("diverged", 12, 12, math.inf, 3)
+    calls.clear()
+    r = fz.gradient(s, budget=8, restarts=4)  # the budget ends it first
+    assert (r.stopped, r.spent, r.first) == ("budget", 8, None)
+
+    def score(s_, z, seeds, impl="xla", size=0):
+        v = np.where(np.asarray(seeds) % 1_000_000 == 5, np.inf, -1.0)
+        return v, None
+
+    monkeypatch.setattr(fz, "score", score)
+    r = fz.montecarlo(s, budget=100, chunk=4)
+    assert (r.stopped, r.spent, r.first, r.seed % 1_000_000) == ("diverged", 8, 6, 5)
+    r = fz.cma(s, budget=1000, popsize=4)
+    assert (r.stopped, r.spent, r.first) == ("diverged", 8, 8) and r.seed % 1_000_000 == 5
+
+
+def test_falsify_command_reports_a_search_that_a_divergence_ended(tmp_path, monkeypatch):
+    """The CLI end to end with the gradient's second step made to diverge: summary.json and the
+    table say what ended it, and the progress lines close at the rollouts it spent."""
+    def ascent(*args):
+        y = args[-2]
+        v = jnp.where(jnp.asarray(ascent.n) >= 1, jnp.inf, -1.0) * jnp.ones(len(y))
+        ascent.n += 1
+        return v, jnp.zeros_like(y), fz.K_SIGMA * jnp.tanh(y)
+
+    ascent.n = 0
+    monkeypatch.setattr(fz, "_ascent", ascent)
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, ["falsify", "--study", str(_study(tmp_path)), "--gains", str(_gains(tmp_path)),
+                                  "--methods", "gradient", "--budget", "40", "--restarts", "4", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    g = json.loads((out / "summary.json").read_text())["methods"]["gradient"]
+    assert (g["stopped"], g["rollouts"], g["rollouts_to_first_violation"]) == ("diverged", 8, 8)
+    assert "gradient: 8/8 stopped: a rollout diverged" in r.output and "diverged" in r.output.split("ended by")[-1]
