@@ -69,6 +69,10 @@ def main():
     a = ap.parse_args()
     if a.out and Path(a.out).exists():
         sys.exit(f"--out {a.out} exists: a benchmark never overwrites; name a new file")
+    try:
+        seeds = list(dict.fromkeys(int(x) for x in a.seeds.split(",")))
+    except ValueError:
+        sys.exit(f"--seeds: expected comma-separated integers, got {a.seeds!r}")
     from coopctl import gainfile, montecarlo as mc, scenario, study
 
     sc = scenario.load_scenario(a.scenario)
@@ -103,7 +107,7 @@ def main():
     gfile = work / "gains.toml"
     gfile.write_text("[gains]\n" + "".join(f"{f} = {np.asarray(g, float).tolist()}\n" for f, g in zip("MDK", gains)))
     runs = {}
-    for seed in map(int, a.seeds.split(",")):
+    for seed in seeds:
         for kind, args in (("all", ["--budget", a.budget, "--restarts", a.restarts]),
                            ("cma", ["--budget", a.cma_budget, "--methods", "cma"])):
             name = f"{kind}_seed{seed}"
@@ -116,7 +120,7 @@ def main():
                           "worst": {k2: s["worst"][k2] for k2 in ("method", "score", "noise_seed", "command")}}
             print(name, json.dumps({m: r["rollouts_to_first_violation"] for m, r in runs[name]["methods"].items()}),
                   f"{wall:.1f} s", file=sys.stderr)
-    first = f"all_seed{a.seeds.split(',')[0]}"
+    first = f"all_seed{seeds[0]}"
     seed = runs[first]["worst"]["noise_seed"]
     coopctl("simulate", work / first / "worst.toml", "--seed", seed, "--out", work / "sim" / "run.npz",
             ok=(0, 1))  # 1: the re-run diverged (a failure, as in the search)

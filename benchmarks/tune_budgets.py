@@ -5,8 +5,8 @@ on a compilation cache warmed once per configuration (what a user's second run g
     python benchmarks/tune_budgets.py [--budgets 10,30] [--runs default,cma:12,cma:48,cma:96]
         [--scenario peel_off_short] [--duration 5] [--seeds 4] [--cache DIR] [--out FILE]
 
-Every command gets `--eval-seeds 16 --robustness none --steps 100000`, so the budget is what
-stops it. Each row: the budget, the run, the wall time from the shell (Python start, compile,
+Every command gets `--eval-seeds 16 --robustness none --steps 100000` (and `--max-steps 1e15`,
+so that the work guard lets that many steps start), so the budget is what stops it. Each row: the budget, the run, the wall time from the shell (Python start, compile,
 search, report and files), the search's own seconds and rollouts, the method the report names,
 and the tuned gains' J on the 16 fresh seeds. Rows are appended to `--out` (JSON lines) as they
 finish, so a call cut short keeps what it ran; an `--out` that exists is refused.
@@ -27,7 +27,7 @@ from pathlib import Path
 def command(a, run, seconds, steps, out):
     method = [] if run == "default" else ["--method", run.split(":")[0]] + (
         ["--popsize", run.split(":")[1]] if run.startswith("cma:") else [])
-    return [sys.executable, "-m", "coopctl", "tune", a.scenario, "--duration", str(a.duration), "--seeds", str(a.seeds),
+    return [sys.executable, "-m", "coopctl", "--max-steps", "1e15", "tune", a.scenario, "--duration", str(a.duration), "--seeds", str(a.seeds),
             "--eval-seeds", "16", "--robustness", "none", "--steps", str(steps), "--seconds", str(seconds), *method,
             "--out", str(out)]
 

@@ -515,7 +515,10 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
                                    "[peel_off_robustness].")
 @click.option("--robust-samples", type=_INT32(0), help="Its samples [0: 10,000 on a GPU, 1,000 on a CPU].")
 @click.option("--study", "study_file", help="Robust tuning: each training seed runs on a plant drawn from this study's "
-              "[perturb] (a fixed training set); its duration, settle and limits apply [none].")
+              "[perturb] (see --draws); its duration, settle and limits apply [none].")
+@click.option("--draws", type=click.Choice(["auto", "fixed", "fresh"]),
+              help="Robust tuning's plants: one fixed training set, or fresh ones each CMA-ES generation [auto: fresh "
+                   "with CMA-ES, fixed with the gradient methods].")
 @click.option("--objective", type=click.Choice(["auto", "mean", "failure"]),
               help="mean (CVaR with --alpha) of J, or a smooth 'any failure' rate against the study's limits [auto: "
                    "failure with --study].")
@@ -530,7 +533,7 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in --out.")
 @_guard
 def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, popsize, seconds, box, margin, seeds, eval_seeds, robustness,
-         robust_samples, study_file, objective, duration, grad, window, alpha, w_motion, seed, checkpoint_every, out, resume):
+         robust_samples, study_file, draws, objective, duration, grad, window, alpha, w_motion, seed, checkpoint_every, out, resume):
     """Tune M_t, D_t, K_t on the force-tracking objective: multi-start Adam with step control
     (optax), CMA-ES (pycma), or a hybrid, inside a box and a discrete-stability margin."""
     import jax
@@ -544,7 +547,7 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
     given = dict(scenario=scenario, method=method, starts=starts, steps=steps, lr=lr, ftol=ftol, clip=clip, popsize=popsize,
                  seconds=seconds, box=box,
                  margin=margin, seeds=seeds, eval_seeds=eval_seeds, robustness=robustness, robust_samples=robust_samples,
-                 duration=duration, grad=grad, window=window, alpha=alpha, study=study_file, objective=objective,
+                 duration=duration, grad=grad, window=window, alpha=alpha, study=study_file, draws=draws, objective=objective,
                  w_motion=w_motion, seed=seed, checkpoint_every=checkpoint_every)
     set_here = {k for k, v in given.items() if v is not None} | set(tn.load_recipe(recipe) if recipe else {})
     opts.update(tn.check_recipe({k: v for k, v in given.items() if v is not None}, "tune"))
@@ -566,6 +569,12 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
         opts["popsize"] = 48 if gpu else 12
     if opts["method"] == "cma":
         opts["starts"] = 1
+    if opts["draws"] == "auto":
+        opts["draws"] = "fresh" if opts["study"] != "none" and opts["method"] == "cma" else "fixed"
+    if opts["draws"] == "fresh" and (opts["study"] == "none" or opts["method"] != "cma"):
+        raise ConfigError([("tune", "--draws", "fresh draws are built for robust CMA-ES: expected --study and "
+                                               f"--method cma (or auto), got --method {opts['method']}"
+                                               + ("" if opts["study"] != "none" else " and no --study"))])
     if not opts["robust_samples"]:
         opts["robust_samples"] = 10_000 if kernel.default_batch() > 1024 else 1_000
     if opts["robustness"] != "none":
@@ -607,12 +616,15 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
                            limits=tuple(sorted(st.limits.items())) if st else (),
                            skip=round(st.settle / sc.config.dt) if st else 0)
     opts["impl"] = settings.driver(st is not None)
-    sets = {}  # robust tuning: the plants of the training, held-out and fresh seeds (three streams of the study)
-    if st is not None:
+    sets, draw = {}, None  # robust tuning: the plants of the training, held-out and fresh seeds (three streams
+    if st is not None:     # of the study), and with --draws fresh, generation g's of stream base + 1,000,000 + g
         base = (st.seed + 7_000_003 + 3 * opts["seed"]) % 2 ** 31
-        sets = {name: tn.plants(sc, st, (base + i) % 2 ** 31, len(k)) for i, (name, k) in
+        drawers = {n: tn.plant_drawer(sc, st, n) for n in {len(keys), len(held)}}  # one program a set size
+        sets = {name: drawers[len(k)]((base + i) % 2 ** 31) for i, (name, k) in
                 enumerate((("train", keys), ("held", held), ("fresh", fresh)))}
-    problem = tn.Problem(sc, keys, weights, settings, sets.get("train"))
+        if opts["draws"] == "fresh":
+            draw = lambda g: drawers[len(keys)]((base + 1_000_000 + g) % 2 ** 31, tries=4)
+    problem = tn.Problem(sc, keys, weights, settings, sets.get("train"), draw)
     search = tn.Options(**{f: opts[f] for f in tn.Options._fields if f in opts})
     inputs = runs.scenario_files(sc) | {"init": init_file, "recipe": recipe} | (
         {"study": opts["study"]} if st is not None else {})
@@ -721,7 +733,7 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
     if before is None:  # `_tune_ahead` failed
         before = rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
     after = rollout.simulate(sc, tuned, fresh[0], duration=opts["duration"])
-    figs.tuning_figures(res.history, before, after, out)
+    figs.tuning_figures(res.history, before, after, out, float(res.j[i]) if opts["draws"] == "fresh" else None)
     t = Table(title=f"tune {sc.name} ({opts['method']}): {len(res.history)} iterations, {res.rollouts:,} rollouts in "
                     f"{res.seconds:.1f} s, {opts['seeds']} training seeds, {opts['duration']:g} s")
     for c in ("objective J", "start", "tuned", "change"):
@@ -1123,8 +1135,8 @@ def falsify(scenario, study_file, gains_file, target, budget, restarts, lr, meth
                 found.append(fz.montecarlo(s, budget, seed, min(budget, _batch(1)), impl, show))
             else:
                 found.append(fz.cma(s, budget, seed, 0, impl, show))
-            if found[-1].stopped == "diverged":
-                bar.update(task, total=found[-1].spent, completed=found[-1].spent, info="stopped: a rollout diverged")
+            bar.update(task, total=found[-1].spent, completed=found[-1].spent,
+                       info="stopped: a rollout diverged" if found[-1].stopped == "diverged" else "budget spent")
         worst = max(found, key=lambda r: r.best)
         values = fz.values_of(s, worst.z, sc.n_arms)
         cmd = f"coopctl simulate worst.toml --seed {worst.seed}{'' if st.noise else ' --no-noise'}"

@@ -172,21 +172,28 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
     return written
 
 
-def tuning_figures(history, before, after, outdir) -> list[Path]:
-    """Loss curve, and force tracking in x and z before and after tuning (one fresh seed)."""
+def tuning_figures(history, before, after, outdir, chosen: float | None = None) -> list[Path]:
+    """Loss curve, and force tracking in x and z before and after tuning (one fresh seed).
+    `chosen` (robust CMA-ES with fresh draws): the history is each generation's best on its own
+    plants, and `chosen` the returned point's J on the training plants, drawn as a line."""
     plt = _plt()
     outdir = Path(outdir)
     fig, axs = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
     j = np.asarray([r.loss for r in history], float)
+    what_j = "best training J" if chosen is None else "each generation's best J (its own plants)"
     for ax, what, label in ((axs[0], "rollouts", "rollouts"), (axs[1], "seconds", "seconds (search only)")):
-        ax.plot([getattr(r, what) for r in history], j, marker=".", ms=3)
-        ax.set(xlabel=label, title=f"best training J against {what}")
+        ax.plot([getattr(r, what) for r in history], j, marker=".", ms=3, label=what_j)
+        ax.set(xlabel=label, title=f"{'best training J' if chosen is None else 'J'} against {what}")
         ax.grid(alpha=0.3, which="both")
+        if chosen is not None:
+            ax.axhline(chosen, color="k", ls="--", lw=1, label="chosen: the best mean, training plants")
+    if chosen is not None:
+        axs[0].legend(fontsize=8)
     if np.isfinite(j).any() and np.nanmin(j) > 0:
         axs[0].set_yscale("log")
         for f in (axs[0].yaxis.set_major_formatter, axs[0].yaxis.set_minor_formatter):  # plain numbers, not 1.3x10^1
             f(plt.FuncFormatter(lambda v, _: f"{v:g}"))
-    axs[0].set_ylabel("objective J (training seeds)")
+    axs[0].set_ylabel("objective J (training seeds)" if chosen is None else "objective J")
     fig.tight_layout()
     written = []
     _emit(fig, outdir / "loss.png", written)

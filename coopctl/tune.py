@@ -92,13 +92,16 @@ OBJECTIVES = ("mean", "failure")
 @dataclasses.dataclass(frozen=True)
 class Problem:
     """What is tuned: a scenario, training seeds `keys` (S,), motion weights, `Settings`, and
-    optionally one perturbed plant per seed (`plants`: `rollout.Params` with leaves (S, ...))."""
+    optionally one perturbed plant per seed (`plants`: `rollout.Params` with leaves (S, ...)).
+    `draw` (robust CMA-ES with fresh draws): generation g -> its own S plants, common to the
+    generation's candidates; `plants` then score the final point."""
 
     scenario: object
     keys: jax.Array
     weights: object = None
     settings: Settings = Settings()
     plants: object = None
+    draw: object = None
 
 
 def soft_failure(m: loss.Metrics, limits: tuple, temperature: float):
@@ -160,16 +163,17 @@ def _value_and_grad(grad: str, f, theta: Theta):
     return val, g, m
 
 
-def value_function(problem: Problem, strict: bool = True):
+def value_function(problem: Problem, strict: bool = True, plants_arg: bool = False):
     """`theta -> J` (no gradient; leaves (K, 6) give J (K,)), jitted once for the problem;
-    `strict`: NaN where any seed diverged (what the tuners see), else the mean over the rest."""
+    `strict`: NaN where any seed diverged (what the tuners see), else the mean over the rest.
+    `plants_arg`: `(theta, plants) -> J`, the plants an argument (one program for every draw)."""
     w = engine.weights_of(problem.scenario, problem.weights)  # (remat marks do nothing without a gradient)
 
-    def f(th):
-        j, m = objective_at(problem.settings, problem.scenario, problem.keys, w, th, problem.plants)
+    def f(th, plants):
+        j, m = objective_at(problem.settings, problem.scenario, problem.keys, w, th, plants)
         return _strict(problem.settings, j, m.diverged) if strict else j
 
-    return jax.jit(f)
+    return jax.jit(f) if plants_arg else jax.jit(functools.partial(f, plants=problem.plants))
 
 
 # -- the search space: log-gains as vectors x (..., 18) = (log M, log D, log K) -------------------
@@ -367,6 +371,13 @@ class CMA:
     def tell(self, raw, f):
         self.es.tell(list(raw), list(np.asarray(f, np.float64)))
 
+    def mean(self):
+        """The distribution's mean as a feasible point x (18,): in the box as pycma maps its
+        samples there (`result.xfavorite`), then projected like them."""
+        x = self.x0.copy()
+        x[self.b.active] = self.es.result.xfavorite
+        return project(self.b, x)
+
 
 METHODS = ("adam", "cma", "hybrid")
 
@@ -440,13 +451,16 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
     if opt.method == "hybrid" and not 1 <= opt.cma_steps < opt.steps:
         raise ConfigError([("tune", "cma_steps", f"expected 1 <= cma_steps < steps ({opt.steps}) for the hybrid, "
                                                  f"got {opt.cma_steps}")])
+    if problem.draw is not None and (opt.method != "cma" or problem.plants is None):
+        raise ConfigError([("tune", "draws", f"fresh draws are built for robust CMA-ES (--method cma --study); "
+                                             f"got --method {opt.method}")])
     vg = _vg(problem)
-    vf = value_function(problem) if n_cma else None
+    vf = (value_function(problem, plants_arg=True) if problem.draw is not None else value_function(problem)) if n_cma else None
     saved = dict(saved or {})
     history = _history_of(saved)
     step, rollouts, spent = int(saved.get("step", 0)), int(saved.get("rollouts", 0)), float(saved.get("seconds", 0.0))
     t0 = time.perf_counter() - spent
-    keep = {k: saved[k] for k in ("cma_f", "cma_last", "cma_top_x", "cma_top_j") if k in saved}  # CMA-ES's state
+    keep = {k: saved[k] for k in ("cma_f", "cma_last", "cma_top_x", "cma_top_j", "cma_means") if k in saved}  # CMA-ES's
     if n_cma:
         es = CMA(b, x0, opt.sigma, opt.popsize, opt.seed)
         fs = list(keep.get("cma_f", ()))
@@ -459,15 +473,28 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
         top_x, top_j = keep.get("cma_top_x", x0[None]), keep.get("cma_top_j", np.asarray([np.inf]))
         while step < n_cma and not _out_of_time(opt, t0):
             raw, x = es.ask()
-            j = np.asarray(vf(unflat(x)), np.float64)
+            if problem.draw is None:
+                j = np.asarray(vf(unflat(x)), np.float64)
+            else:  # this generation's own plants: its J values compare only with each other
+                j = np.asarray(vf(unflat(x), problem.draw(step)), np.float64)
             f = es.fitness(raw, x, j)
             es.tell(raw, f)
             fs.append(f)
-            top_x, top_j = _top(np.concatenate([top_x, x]), np.concatenate([top_j, j]), max(opt.starts, 1))
+            if problem.draw is None:
+                top_x, top_j = _top(np.concatenate([top_x, x]), np.concatenate([top_j, j]), max(opt.starts, 1))
+                keep = {"cma_top_x": top_x, "cma_top_j": top_j}
+                shown = top_j[0], top_x[0]
+            else:  # keep the distribution's means (the start first); the history shows the generation's best on its plants
+                keep = {"cma_means": np.concatenate([keep.get("cma_means", x0[None]), es.mean()[None]])}  # x0: the first mean
+                i = int(np.argmin(np.where(np.isfinite(j), j, np.inf)))
+                shown = j[i], x[i]
             rollouts += len(x) * s
             step += 1
-            keep = {"cma_f": np.stack(fs), "cma_last": raw, "cma_top_x": top_x, "cma_top_j": top_j}
-            _record(history, step, top_j[0], top_x[0], math.nan, rollouts, t0, 0, keep, callback, template)
+            keep |= {"cma_f": np.stack(fs), "cma_last": raw}
+            _record(history, step, *shown, math.nan, rollouts, t0, 0, keep, callback, template)
+        if problem.draw is not None and "cma_means" in keep:  # the best mean on the fixed training plants
+            top_x, top_j = _score_means(vf, problem.plants, keep["cma_means"], opt.popsize)
+            rollouts += len(keep["cma_means"]) * s
         if opt.method == "cma" or (_out_of_time(opt, t0) and "adam_x" not in saved):
             return Result(top_x[:1], top_j[:1], history, rollouts, time.perf_counter() - t0, 0, 0,
                           "steps" if step >= opt.steps else "seconds")
@@ -498,6 +525,15 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
     stopped = "steps" if step >= opt.steps else "converged" if _converged(opt, history, step - n_cma) else "seconds"
     return Result(st.best_x, st.best_j, history, rollouts, time.perf_counter() - t0, int(st.accepted.sum()),
                   int(st.rejected.sum()), stopped)
+
+
+def _score_means(vf, plants, means, size: int):
+    """The best (x (1, 18), J (1,)) of CMA-ES's means (G, 18) on `plants`, scored in batches of
+    `size` (padded: the generations' own program)."""
+    pad = -len(means) % size
+    xs = np.concatenate([means, np.repeat(means[-1:], pad, 0)])
+    j = np.concatenate([np.asarray(vf(unflat(c), plants), np.float64) for c in np.split(xs, len(xs) // size)])
+    return _top(means, j[:len(means)], 1)
 
 
 def _out_of_time(opt: Options, t0: float) -> bool:
@@ -611,14 +647,27 @@ def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> 
 def plants(scenario, st, seed: int, n: int):
     """n perturbed plants of study `st` (`rollout.Params` with leaves (n, ...)), sample i of a
     study seeded `seed` (`montecarlo.draw_sample`); refuses a draw that is not a valid plant."""
+    return plant_drawer(scenario, st, n)(seed)
+
+
+def plant_drawer(scenario, st, n: int):
+    """`seed -> plants(scenario, st, seed, n)`, compiled once for every seed."""
     from coopctl import montecarlo as mc
 
     params = rollout.cast(scenario.params)
-    _, p, _, bad = jax.jit(jax.vmap(lambda i: mc.draw_sample(st.draws, params, np.int32(seed), i)))(jnp.arange(n))
-    if bool(np.any(bad)):
+    f = jax.jit(lambda seed: jax.vmap(lambda i: mc.draw_sample(st.draws, params, seed, i))(jnp.arange(n)))
+
+    def draw(seed: int, tries: int = 1):
+        """Plants of `seed`; with `tries` > 1, a set with an invalid plant is replaced by that of
+        seed + 2^30 k (k = 1, 2, ...), so a stream never ends a run midway."""
+        for k in range(tries):
+            _, p, _, bad = f(np.int32((seed + k * 2 ** 30) % 2 ** 31))
+            if not bool(np.any(bad)):
+                return p
         raise ConfigError([(st.source, "perturb", f"a drawn plant of seed {seed} leaves its support in "
                                                   f"{np.dtype(rollout.float_dtype()).name}; use a different tune seed")])
-    return p
+
+    return draw
 
 
 def _half_dt(scenario):
@@ -665,6 +714,8 @@ RECIPE = {  # field: (default, check)
     "robustness": ("peel_off_robustness", "str"),  # a study (file or bundled name), or "none"
     "robust_samples": (0, "nonneg_int"),  # 0: 10,000 on a GPU, 1,000 on a CPU
     "study": ("none", "str"),  # robust tuning: a study whose [perturb] plants train beside the seeds, or "none"
+    "draws": ("auto", ("auto", "fixed", "fresh")),  # robust tuning's plants: one training set, or fresh ones each CMA-ES
+    # generation; auto: fresh for CMA-ES (benchmarks/robust_tuning.py), fixed for the gradient methods
     "objective": ("auto", ("auto",) + OBJECTIVES),  # auto: failure with a study (its [limits]), else mean
     "grad": ("reverse", loss.GRAD_MODES),
     "window": (1000, "count"),

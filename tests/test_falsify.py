@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 from scipy import stats
 
-from coopctl import falsify as fz, loss, montecarlo as mc, scenario as scn, study
+from coopctl import falsify as fz, loss, montecarlo as mc, rollout, scenario as scn, study
 from coopctl.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -312,6 +312,70 @@ def test_robust_tuning_trains_on_the_studys_plants(tmp_path):
     assert ro["objective"] == "failure" and 0 <= ro["train"]["tuned"] <= ro["train"]["start"] <= 1
     assert rep["robustness"]["study"] == str(p.resolve()) and rep["robustness"]["samples"] == 20
     assert rep["settings"]["method"] == "cma" and rep["settings"]["duration"] == 0.3
+    assert rep["settings"]["draws"] == "fresh"  # auto: fresh draws with CMA-ES
+
+
+def test_robust_tuning_with_fresh_draws_scores_its_result_on_the_training_plants(tmp_path, monkeypatch):
+    """--draws fresh: each CMA-ES generation runs on its own plants (a new stream each), and the
+    point it returns (the best of the distribution's means) is scored on the fixed training set."""
+    from coopctl import tune as tn
+
+    seen = []
+    drawer = tn.plant_drawer
+
+    def spy(*args):
+        d = drawer(*args)
+        return lambda seed, **kw: seen.append(seed) or d(seed, **kw)
+
+    monkeypatch.setattr(tn, "plant_drawer", spy)
+    p = _study(tmp_path, limit=120.0)
+    out = tmp_path / "t"
+    r = CliRunner().invoke(main, ["tune", "--study", str(p), "--draws", "fresh", "--seeds", "3", "--eval-seeds", "3",
+                                  "--steps", "3", "--popsize", "4", "--robustness", "none", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["settings"]["draws"] == "fresh" and rep["search"]["rollouts"] == 3 * (4 + 1) * 3 + 3  # and the start
+    gen = seen[3:]  # after the training, held-out and fresh sets: one stream a generation
+    assert len(gen) == 3 and len(set(gen)) == 3 and not set(gen) & set(seen[:3])
+    assert rep["search"]["train_j"][0] == pytest.approx(rep["robust_objective"]["train"]["tuned"], rel=1e-6)
+    sc = scn.load_scenario("peel_off_short")
+    st = study.load(p, sc.n_arms)
+    params = rollout.cast(sc.params)  # the drawer (seed an argument) gives the plants of the seed compiled in
+    _, old, _, _ = jax.jit(jax.vmap(lambda i: mc.draw_sample(st.draws, params, np.int32(gen[0]), i)))(jnp.arange(3))
+    new = tn.plants(sc, st, gen[0], 3)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new)))
+
+
+def test_fresh_draws_score_each_generation_on_its_own_plants_and_resume_exactly(tmp_path):
+    from coopctl import tune as tn
+
+    sc = scn.load_scenario("peel_off_short")
+    st = study.load(_study(tmp_path, limit=120.0), sc.n_arms)
+    keys = jax.random.split(jax.random.key(0), 2)
+    settings = tn.Settings(duration=0.2, objective="failure", limits=tuple(sorted(st.limits.items())), skip=50)
+    drawer = tn.plant_drawer(sc, st, 2)
+    draw = lambda g: drawer(100 + g)
+    problem = tn.Problem(sc, keys, None, settings, drawer(7), draw)
+    sel = sc.params.plan.selection
+    x0 = tn.flat(tn.encode(sc.gains, sel))
+    b = tn.bounds(x0, sel, sc.config.dt)
+    opt = tn.Options(method="cma", steps=3, popsize=4)
+    saved = []
+    res = tn.run(problem, b, x0, opt, callback=lambda rec, arrays: saved.append(dict(arrays)))
+    vf = tn.value_function(problem, plants_arg=True)
+    es = tn.CMA(b, x0, opt.sigma, opt.popsize, opt.seed)
+    for g, arrays in enumerate(saved):  # generation g was ranked by J on draw(g), not on the training plants
+        raw, x = es.ask()
+        f = es.fitness(raw, x, np.asarray(vf(tn.unflat(x), draw(g)), np.float64))
+        np.testing.assert_allclose(arrays["cma_f"][g], f, rtol=1e-6)
+        es.tell(raw, f)
+    means = saved[-1]["cma_means"]
+    j = np.asarray(vf(tn.unflat(means), problem.plants), np.float64)
+    assert len(means) == 4 and np.array_equal(means[0], x0)  # the start, then each generation's mean
+    assert res.j[0] == pytest.approx(np.min(j), rel=1e-6) and res.rollouts == 3 * 4 * 2 + 4 * 2
+    again = tn.run(problem, b, x0, opt, saved=saved[1])  # resumed after generation 2
+    np.testing.assert_array_equal(again.x, res.x)
+    assert again.rollouts == res.rollouts and np.array_equal(again.j, res.j)
 
 
 def test_robust_tuning_bad_input(tmp_path):
@@ -321,6 +385,11 @@ def test_robust_tuning_bad_input(tmp_path):
     assert r.exit_code == 2 and "perturb" in r.output
     r = CliRunner().invoke(main, ["tune", "peel_off_short", "--objective", "failure", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "--objective" in r.output
+    r = CliRunner().invoke(main, ["tune", "peel_off_short", "--draws", "fresh", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "--draws" in r.output and "no --study" in r.output
+    r = CliRunner().invoke(main, ["tune", "--study", str(_study(tmp_path)), "--draws", "fresh", "--method", "adam",
+                                  "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "--draws" in r.output and "--method adam" in r.output
 
 
 def test_best_so_far_curve_steps_at_each_improving_sample():
