@@ -47,7 +47,7 @@ def test_sweep_killed_then_resumed_equals_uninterrupted(tmp_path):
 
 
 def test_simulate_killed_then_resumed_equals_uninterrupted(tmp_path):
-    common = ["simulate", "peel_off", "--duration", "3", "--chunk-steps", "500", "--no-plots", "--log-every", "10"]
+    common = ["simulate", "peel_off", "--duration", "5", "--chunk-steps", "100", "--no-plots", "--log-every", "10"]
     whole, cut = tmp_path / "whole.npz", tmp_path / "cut.npz"
     r = CliRunner().invoke(main, common + ["--out", str(whole)])
     assert r.exit_code == 0, r.output
@@ -55,7 +55,7 @@ def test_simulate_killed_then_resumed_equals_uninterrupted(tmp_path):
     finished, rc, stderr = _kill_when(common + ["--out", str(cut)], lambda: (chunks / "chunk_00001.npz").exists(),
                                       sig=signal.SIGINT)  # Ctrl-C: a clean stop that says how to resume
     assert not finished and rc == 130 and "--resume" in stderr and "Traceback" not in stderr
-    assert not cut.exists() and 2 <= len(list(chunks.glob("chunk_*.npz"))) < 6
+    assert not cut.exists() and 2 <= len(list(chunks.glob("chunk_*.npz"))) < 50  # of 50 chunks: room for a slow poll
     r = CliRunner().invoke(main, common[:-2] + ["--log-every", "5", "--out", str(cut), "--resume"])
     assert r.exit_code == 2 and "setting log_every (10 -> 5)" in r.output  # a different run is refused
     r = CliRunner().invoke(main, common + ["--out", str(cut), "--resume"])
@@ -65,7 +65,7 @@ def test_simulate_killed_then_resumed_equals_uninterrupted(tmp_path):
 
 
 def test_simulate_sigkilled_then_resumed_is_byte_identical(tmp_path):
-    common = ["simulate", "peel_off", "--duration", "3", "--chunk-steps", "500", "--no-plots", "--log-every", "10"]
+    common = ["simulate", "peel_off", "--duration", "5", "--chunk-steps", "100", "--no-plots", "--log-every", "10"]
     whole, cut = tmp_path / "whole.npz", tmp_path / "cut.npz"
     assert CliRunner().invoke(main, common + ["--out", str(whole)]).exit_code == 0
     chunks = tmp_path / ".coopctl" / "simulate" / "cut.npz"
