@@ -13,11 +13,16 @@ from click.testing import CliRunner
 from coopctl.cli import main
 
 
+# `python -m coopctl ARGS` with Python's Ctrl-C handler installed: a child inherits an ignored
+# SIGINT (tests run as a background job of a shell), and Python then installs none of its own
+_CHILD = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+          "sys.argv[0] = 'coopctl'; runpy.run_module('coopctl', run_name='__main__', alter_sys=True)")
+
+
 def _kill_when(args, ready, timeout=300, sig=signal.SIGKILL):
     """Start `coopctl ARGS` in a fresh interpreter and send it `sig` as soon as `ready()` holds:
     whether it had finished first (and, for SIGINT, its exit status and stderr)."""
-    p = subprocess.Popen([sys.executable, "-m", "coopctl", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         text=True)
+    p = subprocess.Popen([sys.executable, "-c", _CHILD, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while not ready() and p.poll() is None and time.time() - t0 < timeout:
         time.sleep(0.02)
