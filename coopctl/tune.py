@@ -144,8 +144,9 @@ def step_function(problem: Problem):
                                                  f"got {st.objective!r}")])
     w = engine.weights_of(problem.scenario, problem.weights)
     f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants)
-    opts = kernel.plant_gradient_options() if problem.plants is not None else {}  # one plant: XLA's defaults
-    # step faster (benchmarks/tune_step.py --compare 4: 0.25 s against 0.28 s a step, compiles 2.7 s slower)
+    # one plant: XLA's defaults, whose steps are faster (benchmarks/tune_step.py --compare 4: 0.25 s
+    # against 0.28 s a step; they compile 2.7 s slower)
+    opts = kernel.plant_gradient_options() if problem.plants is not None else {}
     return jax.jit(functools.partial(_value_and_grad, st.grad, f), compiler_options=opts or None)
 
 
