@@ -2,13 +2,14 @@
 side on one machine (issue 20's CPU target): wall time from the shell (Python start, compile,
 search, report and files all count), rollouts, and the tuned gains' J on the report's fresh seeds.
 
-    python benchmarks/tune_vs_cma.py [--scenario peel_off_short] [--duration 5] [--seeds 4]
+    python benchmarks/tune_vs_cma.py [--scenario peel_off_short] [--duration 5] [--seeds 4] [--seed 0]
         [--repeats 3] [--tag cpu] [--out-dir benchmarks/results]
 
 Both commands get `--eval-seeds 16 --robustness none`; pycma is `--method cma --steps 100`
 (population 12 on a CPU: 100 x 12 x 4 seeds = 4,800 rollouts). "cold" runs each once with an
 empty compilation cache; "warm" then alternates the two `--repeats` times on the filled cache
-(what a user's second run gets). Writes `tune_vs_cma_{tag}.json`.
+(what a user's second run gets; `--repeats 0`: cold only). `--seed` picks the training seeds
+(and CMA-ES's samples) of both. Writes `tune_vs_cma_{tag}.json`.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 
 def command(a, extra):
     return [sys.executable, "-m", "coopctl", "tune", a.scenario, "--duration", str(a.duration), "--seeds", str(a.seeds),
-            "--eval-seeds", "16", "--robustness", "none", *extra]
+            "--seed", str(a.seed), "--eval-seeds", "16", "--robustness", "none", *extra]
 
 
 def once(a, name, extra, cache, work):
@@ -46,6 +47,7 @@ def main():
     ap.add_argument("--scenario", default="peel_off_short")
     ap.add_argument("--duration", type=float, default=5.0)
     ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--tag", default="cpu")
     ap.add_argument("--out-dir", default="benchmarks/results")
@@ -60,14 +62,15 @@ def main():
                     r = {"phase": phase, "run": name, **once(a, name, extra, cache, work)}
                     rows.append(r)
                     print(json.dumps(r), flush=True)
-            if phase == "cold":  # fill the warm cache with both commands first
+            if phase == "cold" and a.repeats:  # fill the warm cache with both commands first
                 for name, extra in runs.items():
                     once(a, name, extra, str(Path(work) / "warm"), work)
     summary = {}
     for phase in ("cold", "warm"):
         for name in runs:
             w = sorted(r["wall_s"] for r in rows if r["phase"] == phase and r["run"] == name)
-            summary[f"{phase}_{name}_median_wall_s"] = w[len(w) // 2]
+            if w:
+                summary[f"{phase}_{name}_median_wall_s"] = w[len(w) // 2]
     print(json.dumps(summary))
     Path(a.out_dir).mkdir(parents=True, exist_ok=True)
     path = Path(a.out_dir) / f"tune_vs_cma_{a.tag}.json"

@@ -182,6 +182,30 @@ def test_projection_lands_in_the_box_and_the_margin():
     assert tune.margins(p0, 1e-3)["dt_D_over_M"] <= 1e-3 * (1 + 1e-9)
 
 
+def test_projected_gradient_slides_along_the_faces_it_presses():
+    """At points on margin and box faces, a small step against `tangent` stays feasible without
+    projecting (the faces are linear in log-gains), where one against the gradient does not; it
+    still descends (g . t >= 0), no other feasible direction is nearer -g, and inside the set
+    it is g itself."""
+    sel = np.array([0, 1, 0, 1, 1, 1], float)
+    x0 = np.log(np.array([20, 20, 20, 5, 5, 5, 100, 126, 100, 30, 30, 30, 1, 200, 1, 45, 45, 45], float))
+    g = np.random.default_rng(1).normal(size=(200, 18))
+    inner = tune.bounds(x0, sel, 1e-3, box=1e4, margin=1.0)
+    np.testing.assert_array_equal(tune.tangent(inner, np.repeat(x0[None], 200, 0), g * inner.active), g * inner.active)
+    b = tune.bounds(x0, sel, 1e-3, box=3.0, margin=2e-3)
+    x = tune.project(b, x0 + np.random.default_rng(2).normal(scale=3.0, size=(200, 18)))  # on many faces
+    assert np.mean(x[:, 6:12] - x[:, :6] >= b.log_d - 1e-9) > 0.2 and np.mean(np.isclose(x, b.hi) | np.isclose(x, b.lo)) > 0.2
+    t = tune.tangent(b, x, g * b.active)
+    assert np.all(np.sum(t * g * b.active, -1) >= -1e-12)
+    step = x - 1e-6 * t
+    assert np.max(np.abs(tune.project(b, step) - step)) < 1e-12
+    plain = x - 1e-6 * g * b.active  # the gradient itself presses against the faces: projecting moves it
+    assert np.max(np.abs(tune.project(b, plain) - plain)) > 1e-7
+    for seed in range(4):  # -t is the feasible direction nearest -g: other feasible directions are no nearer
+        other = tune.tangent(b, x, (g + 0.3 * np.random.default_rng(10 + seed).normal(size=g.shape)) * b.active)
+        assert np.all(np.sum((t - g * b.active) ** 2, -1) <= np.sum((other - g * b.active) ** 2, -1) + 1e-12)
+
+
 def test_divergence_cause_is_recorded(scenario):
     """A state that turns NaN is flagged non-finite; one thrown far away is out of bounds only."""
     p = rollout.split(rollout.cast(scenario.params))
