@@ -3,8 +3,8 @@ checkpoints, resume, and lock their output.
 
 - A run's identity is a flat dict of everything that determines its bits: the SHA-256 of every
   input file (the scenario and what it extends, the MJCF and the files it names, the study, the
-  gains, the recipe), every setting, the dtype, the JAX platform and the coopctl, JAX and MuJoCo
-  versions. Its fingerprint is the SHA-256 of that dict.
+  gains, the recipe), every setting, the dtype, the JAX platform, the coopctl, JAX and MuJoCo
+  versions and the SHA-256 of coopctl's own source. Its fingerprint is the SHA-256 of that dict.
 - The run's state lives in `.coopctl/<command>[/<file>]/` inside its output folder: `run.json`
   (the identity and the resolved input paths), `lock` (held while the run lives, so a second run
   on the same output is refused) and the chunks, each an npz carrying the fingerprint and a
@@ -68,8 +68,17 @@ def check_work(limits: Limits, what: str, *, sample_steps: float, memory: float 
     return est
 
 
+def source() -> str:
+    """SHA-256 of coopctl's own modules (their names and bytes): the version number alone does
+    not change when the code does, and a resumed run must go on with the code that began it."""
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def versions() -> dict:
-    """What the bits depend on beyond the inputs: versions, dtype and JAX platform."""
+    """What the bits depend on beyond the inputs: versions (and the source), dtype and JAX platform."""
     import jax
     import jaxlib
     import mujoco
@@ -77,7 +86,7 @@ def versions() -> dict:
     import coopctl
     from coopctl import rollout
 
-    return {"coopctl": coopctl.__version__, "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+    return {"coopctl": coopctl.__version__, "source": source(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
             "mujoco": mujoco.__version__, "dtype": str(np.dtype(rollout.float_dtype())), "platform": jax.default_backend(),
             "device_kind": jax.devices()[0].device_kind,
             "threefry_partitionable": bool(jax.config.jax_threefry_partitionable),

@@ -60,6 +60,16 @@ def test_resume_refuses_changed_settings_and_names_them(tmp_path):
     assert (out / "results.csv").read_bytes() == before  # nothing mixed in
 
 
+def test_resume_refuses_a_run_begun_by_other_code(tmp_path, monkeypatch):
+    """The same inputs and settings under edited coopctl modules (the version number unchanged):
+    refused, naming the source; the source digest is one of the run's versions."""
+    out = tmp_path / "sw"
+    assert _run(SWEEP + ["--out", out]).exit_code == 0
+    assert len(runs.versions()["source"]) == 64
+    monkeypatch.setattr(runs, "source", lambda: "0" * 64)
+    _refused(SWEEP + ["--out", out, "--resume"], "--resume", 'source ("')
+
+
 def test_resume_refuses_changed_scenario_mjcf_gains_and_dtype(tmp_path):
     xml = (ROOT / "scenes" / "peel_off.xml").read_text()
     path = scenario_file(tmp_path, mjcf=xml)
