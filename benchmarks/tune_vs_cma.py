@@ -39,7 +39,7 @@ def once(a, name, extra, cache, work):
         sys.exit(f"{name} failed:\n{p.stderr[-3000:]}")
     rep = json.loads((out / "report.json").read_text())
     return {"wall_s": round(wall, 2), "search_s": round(rep["search"]["seconds"], 2), "rollouts": rep["search"]["rollouts"],
-            "fresh_j": rep["fresh_after"], "stopped": rep["search"].get("stopped")}
+            "fresh_j": rep["fresh_after"], "stopped": rep["search"].get("stopped"), "margins": rep.get("margins_after")}
 
 
 def main():

@@ -242,13 +242,16 @@ def project(b: Bounds, x) -> np.ndarray:
 
 
 def tangent(b: Bounds, x, g, eps: float = 1e-9) -> np.ndarray:
-    """The projected gradient t (..., 18) of g at a feasible x: -t is the feasible direction
-    nearest -g (Moreau: t = g + A^T lam, lam >= 0 the NNLS multipliers of the faces A active
-    at x, box faces and margins; linear in log-gains). A step against t slides along the faces
-    that descent presses on instead of stalling there; g . t >= 0, and t = g inside the set."""
+    """The projected gradient t (..., 18) of a finite g at a feasible x (the same shape): -t is
+    the feasible direction nearest -g (Moreau: t = g + A^T lam, lam >= 0 the NNLS multipliers of
+    the faces A active at x, box faces and margins, linear in log-gains), so a small step against
+    t stays in the set; g . t >= 0, and t = g inside it. `adam_step` feeds t to Adam, whose
+    moments then never build up the part of the gradient that presses into an active face."""
     from scipy.optimize import nnls
 
     x, g = np.asarray(x, np.float64), np.asarray(g, np.float64)
+    if x.shape != g.shape or not np.all(np.isfinite(g)):
+        raise ValueError(f"tangent: x and g must have one shape and g be finite; got {x.shape} and {g.shape}")
     eye = np.eye(18)
     rows = np.concatenate([-eye, eye, eye[6:12] - eye[:6], (eye[12:] - eye[:6])[b.motion]])  # A d <= 0 keeps each face
     gaps = lambda y: np.concatenate([b.lo - y, y - b.hi, y[6:12] - y[:6] - b.log_d, (y[12:] - y[:6] - b.log_k)[b.motion]])
@@ -341,11 +344,12 @@ def adam_init(problem: Problem, b: Bounds, x0, lr: float, clip: float = 1.0, vg=
 
 def adam_step(b: Bounds, s: Adam, vg, *, clip: float = 1.0, lr_max: float = 0.1, grow: float = 1.2,
               shrink: float = 0.5, tol: float = 0.02) -> Adam:
-    """One step of every start: x' = project(x - lr * Adam direction of the projected gradient
-    (`tangent`)). A start whose J at x' is not finite (or a seed diverged), or above (1 + tol) J,
-    keeps x and its Adam state and halves its lr (`shrink`); one that improves takes x' and grows its lr by `grow`, up to lr_max.
-    Each start's best point so far is kept beside it. Costs one batched value and gradient. A
-    rejected start's J never enters: the run cannot end in NaN."""
+    """One step of every start: x' = project(x - lr * Adam direction), Adam fed the projected
+    gradient (`tangent`). A start whose J at x' is not finite (or a seed diverged), or above
+    (1 + tol) J, keeps x and its Adam state and halves its lr (`shrink`); one that improves takes
+    x' and grows its lr by `grow`, up to lr_max. Each start's best point so far is kept beside it.
+    Costs one batched value and gradient. A rejected start's J never enters: the run cannot end
+    in NaN."""
     g = tangent(b, s.x, np.where(np.isfinite(s.g), s.g, 0.0) * b.active)
     upd, opt = jax.vmap(adam_transform(clip).update)(jnp.asarray(g), s.opt)
     prop = project(b, s.x - s.lr[:, None] * np.asarray(upd, np.float64))
