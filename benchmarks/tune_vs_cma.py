@@ -9,7 +9,7 @@ Both commands get `--eval-seeds 16 --robustness none`; pycma is `--method cma --
 (population 12 on a CPU: 100 x 12 x 4 seeds = 4,800 rollouts). "cold" runs each once with an
 empty compilation cache; "warm" then alternates the two `--repeats` times on the filled cache
 (what a user's second run gets; `--repeats 0`: cold only). `--seed` picks the training seeds
-(and CMA-ES's samples) of both. Writes `tune_vs_cma_{tag}.json`.
+(and CMA-ES's samples) of both. Writes `tune_vs_cma_{tag}.json`, refusing one that exists.
 """
 
 from __future__ import annotations
@@ -52,6 +52,9 @@ def main():
     ap.add_argument("--tag", default="cpu")
     ap.add_argument("--out-dir", default="benchmarks/results")
     a = ap.parse_args()
+    path = Path(a.out_dir) / f"tune_vs_cma_{a.tag}.json"
+    if path.exists():
+        sys.exit(f"{path} exists: a benchmark never overwrites; name a new --tag or --out-dir")
     runs = {"default": [], "pycma_4800": ["--method", "cma", "--steps", "100"]}
     rows = []
     with tempfile.TemporaryDirectory() as work:
@@ -73,7 +76,6 @@ def main():
                 summary[f"{phase}_{name}_median_wall_s"] = w[len(w) // 2]
     print(json.dumps(summary))
     Path(a.out_dir).mkdir(parents=True, exist_ok=True)
-    path = Path(a.out_dir) / f"tune_vs_cma_{a.tag}.json"
     path.write_text(json.dumps({"command": " ".join(command(a, [])[1:]), "rows": rows, "summary": summary}, indent=1) + "\n")
     print(f"wrote {path}")
 

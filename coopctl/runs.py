@@ -71,10 +71,8 @@ def check_work(limits: Limits, what: str, *, sample_steps: float, memory: float 
 def source() -> str:
     """SHA-256 of coopctl's own modules (their names and bytes): the version number alone does
     not change when the code does, and a resumed run must go on with the code that began it."""
-    h = hashlib.sha256()
-    for f in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()
+    digests = {f.name: files.sha256(f) for f in Path(__file__).parent.glob("*.py")}
+    return hashlib.sha256(json.dumps(digests, sort_keys=True).encode()).hexdigest()
 
 
 def versions() -> dict:

@@ -253,14 +253,14 @@ def tangent(b: Bounds, x, g, eps: float = 1e-9) -> np.ndarray:
     if x.shape != g.shape or not np.all(np.isfinite(g)):
         raise ValueError(f"tangent: x and g must have one shape and g be finite; got {x.shape} and {g.shape}")
     eye = np.eye(18)
-    rows = np.concatenate([-eye, eye, eye[6:12] - eye[:6], (eye[12:] - eye[:6])[b.motion]])  # A d <= 0 keeps each face
-    gaps = lambda y: np.concatenate([b.lo - y, y - b.hi, y[6:12] - y[:6] - b.log_d, (y[12:] - y[:6] - b.log_k)[b.motion]])
+    rows = np.concatenate([-eye, eye, eye[6:12] - eye[:6], (eye[12:] - eye[:6])[b.motion]])  # the set: rows @ x <= c
+    c = np.concatenate([-b.lo, b.hi, np.full(6, b.log_d), np.full(int(b.motion.sum()), b.log_k)])
     flat_x, flat_g = x.reshape(-1, 18), g.reshape(-1, 18)
+    active = flat_x @ rows.T - c >= -eps
     out = flat_g.copy()
-    for i, (y, gy) in enumerate(zip(flat_x, flat_g)):
-        a = rows[gaps(y) >= -eps]
-        if len(a):
-            out[i] = gy + a.T @ nnls(a.T, -gy)[0]
+    for i in np.flatnonzero(active.any(-1)):
+        a = rows[active[i]]
+        out[i] = flat_g[i] + a.T @ nnls(a.T, -flat_g[i])[0]
     return out.reshape(g.shape)
 
 
