@@ -724,8 +724,11 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
     if not all(rep["stability_after"].values()):
         err.print(f"[yellow]the tuned gains are outside the stable region: {rep['stability_after']}[/]")
     if rep["dt_half"]["flagged"]:
-        err.print(f"[yellow]at dt/2 the tuned gains' fresh-seed J changes by {100 * rep['dt_half']['change']:+.1f}% "
-                  "(> 5%): they lean on the integrator[/]")
+        h = rep["dt_half"]
+        why = ("they lean on the integrator's error" if h["change"] > 0 else
+               "they do better at the finer step, so the step's discretisation error holds them back; it does not help them")
+        err.print(f"[yellow]at dt/2 the tuned gains' fresh-seed J changes by {100 * h['change']:+.1f}% (> 5%; the start's "
+                  f"by {100 * h['change_before']:+.1f}%): {why}[/]")
     gainfile.save_gains(tuned, out / "gains.toml", meta={"source": "coopctl tune", "scenario": sc.name,
                                                          "objective_train": rep["train_after"],
                                                          "objective_fresh": rep["fresh_after"]})
@@ -740,9 +743,10 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
         t.add_column(c, justify="right")
     for name, a, b in (("training seeds", rep["train_before"], rep["train_after"]),
                        (f"{opts['eval_seeds']} fresh seeds", rep["fresh_before"], rep["fresh_after"]),
-                       ("fresh seeds at dt/2", None, rep["dt_half"]["fresh_after"])):
-        t.add_row(name, "" if a is None else f"{a:.4g}", f"{b:.4g}",
-                  f"{100 * (b - rep['fresh_after']) / rep['fresh_after']:+.1f}% vs dt" if a is None else f"{100 * (b - a) / a:+.1f}%")
+                       ("fresh seeds at dt/2", rep["dt_half"]["fresh_before"], rep["dt_half"]["fresh_after"])):
+        t.add_row(name, f"{a:.4g}", f"{b:.4g}", f"{100 * (b - a) / a:+.1f}%")
+    h = rep["dt_half"]
+    t.add_row("dt/2 against dt", f"{100 * h['change_before']:+.1f}%", f"{100 * h['change']:+.1f}%", "")
     console.print(t)
     if opts["robustness"] != "none":
         err.print(f"Monte Carlo of both gain sets under {escape(str(opts['robustness']))} ({opts['robust_samples']:,} samples)")

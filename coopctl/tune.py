@@ -606,8 +606,8 @@ def select(problem: Problem, res: Result) -> tuple[int, np.ndarray]:
 
 def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | None = None) -> tuple[dict, hic.Gains, hic.Gains]:
     """The tuning report: the objective of the start and tuned gains (log-gains x0, x (18,)) on
-    the training `keys` and on `fresh` seeds, and at dt/2 on the fresh seeds (`dt_half`, flagged
-    past 5 %), both gain sets, their stability margins, and what the search spent; and (start,
+    the training `keys` and on `fresh` seeds, and at dt/2 on the fresh seeds (`dt_half`: both J
+    and their relative changes; flagged where the tuned gains' moves past 5 %), both gain sets, their stability margins, and what the search spent; and (start,
     tuned) `Gains`."""
     sel = scenario.params.plan.selection
     start, tuned = (jax.tree.map(np.asarray, decode(unflat(v), sel, rollout.cast(scenario.gains))) for v in (x0, x))
@@ -624,8 +624,9 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
            "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
            "stability_after": hic.stable(tuned, sel, scenario.config.dt),
            "margins_before": margins(x0, scenario.config.dt), "margins_after": margins(x, scenario.config.dt)}
-    rep["dt_half"] = {"dt": half.config.dt, "fresh_after": ev(half, tuned, fresh)}
-    rep["dt_half"]["change"] = rep["dt_half"]["fresh_after"] / rep["fresh_after"] - 1
+    half_before, half_after = ev(half, both, fresh)
+    rep["dt_half"] = {"dt": half.config.dt, "fresh_before": half_before, "fresh_after": half_after,
+                      "change_before": half_before / fresh_before - 1, "change": half_after / rep["fresh_after"] - 1}
     rep["dt_half"]["flagged"] = not abs(rep["dt_half"]["change"]) <= 0.05
     if res is not None:
         rep["search"] = {"rollouts": res.rollouts, "seconds": res.seconds, "accepted_steps": res.accepted,
