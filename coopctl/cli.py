@@ -764,8 +764,17 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
     if torques is None:
         err.print("no articulated arms in this scene: joint torques not checked")
     else:
-        err.print(f"articulated arms: peak joint torque / limit {torques['start']['peak_over_limit']:.2f} (start), "
-                  f"{torques['tuned']['peak_over_limit']:.2f} (tuned)")
+        def told(r, name):
+            if r["peak_at"] is None:
+                return f"{name} diverged at {r['diverged_at']:g} s"
+            return (f"{r['peak_over_limit']:.3g} at t = {r['peak_at']:g} s, past the limit on {100 * r['clipped_fraction']:.2g}% of "
+                    f"the steps ({name}" + (f", diverged at {r['diverged_at']:g} s; the steps before" if r["diverged"] else "") + ")")
+
+        err.print(f"articulated arms, peak joint torque / limit: {told(torques['start'], 'start')}; {told(torques['tuned'], 'tuned')}")
+        tq = torques["tuned"]
+        if tq["diverged"] or not tq["peak_over_limit"] <= 1:
+            err.print("[yellow]on the articulated arms the tuned gains " + ("diverge" if tq["diverged"] else
+                      "ask for more joint torque than the motors give (clipped)") + "[/]")
     files.save_json(out / "report.json", rep | {"provenance": files.provenance(sc),
                                                 "run": {"identity": run.identity, "inputs": run.inputs}})
     mg = rep["margins_after"]

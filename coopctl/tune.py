@@ -654,19 +654,33 @@ def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> 
 
 
 def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> dict | None:
-    """Peak joint torque of each arm on the articulated-arms backend (one rollout each of the
-    start and tuned gains), against the actuators' limits; None where the scene has no arms."""
+    """Peak joint torque (N m) of each joint, arms x joints flattened, on the articulated-arms
+    backend (one rollout each of the start and tuned gains) against the actuators' limits, over
+    the steps before the run diverged (`metrics.divergence`, also recorded), with the time of the
+    largest peak / limit and the fraction of those steps where a joint asks past its limit (the
+    motors clip it); None where the scene has no arms."""
+    from coopctl import metrics
     from coopctl import scenario as scn
 
     try:
         sa = scn.with_backend(scenario, "arms")
     except ConfigError:
         return None
-    lim = np.abs(np.asarray(sa.plant.rig.model.actuator_ctrlrange)[np.asarray(sa.plant.rig.act)]).max(-1)
-    out = {"limit": lim.reshape(-1).tolist()}
+    lim = np.abs(np.asarray(sa.plant.rig.model.actuator_ctrlrange)[np.asarray(sa.plant.rig.act)]).max(-1).reshape(-1)
+    out = {"limit": lim.tolist()}
     for name, g in (("start", start), ("tuned", tuned)):
-        tau = np.abs(np.asarray(rollout.simulate(sa, g, key, duration=duration).joint_torque)).max(0)
-        out[name] = {"peak": tau.reshape(-1).tolist(), "peak_over_limit": float(np.max(tau.reshape(-1) / lim.reshape(-1)))}
+        traj = rollout.simulate(sa, g, key, duration=duration)
+        div = metrics.divergence(traj, sa.params.init.pos)
+        t = np.asarray(traj.t, np.float64)
+        r = np.abs(np.asarray(traj.joint_torque, np.float64).reshape(len(t), -1)) / lim
+        if div["diverged"]:
+            r = r[:int(np.argmax(t >= div["diverged_at"]))]
+        worst = r.max(1, initial=0.0)
+        out[name] = {"peak": (r.max(0) * lim if len(r) else np.full(lim.shape, np.nan)).tolist(),
+                     "peak_over_limit": float(worst.max()) if len(r) else float("nan"),
+                     "peak_at": float(t[np.argmax(worst)]) if len(r) else None,
+                     "clipped_fraction": float(np.mean(worst > 1)) if len(r) else None,
+                     "diverged": div["diverged"], "diverged_at": div["diverged_at"]}
     return out
 
 

@@ -103,3 +103,21 @@ def test_a_weld_on_a_missing_site_names_it(tmp_path):
     r = CliRunner().invoke(main, ["simulate", str(tmp_path / "a.toml"), "--duration", "0.01", "--no-plots",
                                   "--out", str(tmp_path / "r.npz")])
     assert r.exit_code == 2 and "grasp9" in r.output and "Traceback" not in r.output
+
+
+def test_tune_checks_gains_on_the_arms(arms_sc):
+    """`tune.arm_torques`: each gain set's peak joint torque against the motors' limits on the arms,
+    and a set that diverges there flagged, its peak taken over the steps before."""
+    from coopctl import rollout, tune
+
+    g = jax.tree.map(np.asarray, rollout.cast(arms_sc.gains))
+    wild = g._replace(D=g.D * 3000, K=g.K * 3000 ** 2)
+    r = tune.arm_torques(arms_sc, g, wild, jax.random.key(0), 0.1)
+    s, w = r["start"], r["tuned"]
+    assert len(r["limit"]) == len(s["peak"]) == 18 and min(r["limit"]) > 0
+    assert not s["diverged"] and s["diverged_at"] is None and 0.1 < s["peak_over_limit"] < 1
+    assert s["peak_over_limit"] == pytest.approx(max(p / lim for p, lim in zip(s["peak"], r["limit"])))
+    assert s["clipped_fraction"] == 0 and 0 < s["peak_at"] <= 0.1
+    assert 0 < w["clipped_fraction"] <= 1 and w["peak_at"] < w["diverged_at"]
+    assert w["diverged"] and 0 < w["diverged_at"] < 0.1
+    assert np.isfinite(w["peak_over_limit"]) and w["peak_over_limit"] > 1
