@@ -48,9 +48,7 @@ def main():
 
     sc = coopctl.load_scenario(a.scenario)
     sel = sc.params.plan.selection
-    key = jax.random.key(0)
-    keys = jax.random.split(key, a.seeds)
-    fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), a.eval_seeds)
+    keys, fresh, _ = tune.seed_keys(0, a.seeds, a.eval_seeds)  # as `coopctl tune --seed 0`
     x0 = tune.flat(tune.encode(sc.gains, sel))
     b = tune.bounds(x0, sel, sc.config.dt)
     st = tune.Settings(duration=a.duration, impl=a.impl)

@@ -536,7 +536,6 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
          robust_samples, study_file, draws, objective, duration, grad, window, alpha, w_motion, seed, checkpoint_every, out, resume):
     """Tune M_t, D_t, K_t on the force-tracking objective: multi-start Adam with step control
     (optax), CMA-ES (pycma), or a hybrid, inside a box and a discrete-stability margin."""
-    import jax
     import numpy as np
 
     from coopctl import gainfile, kernel, plots as figs, rollout, runs, tune as tn
@@ -606,10 +605,7 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
                     + (k + 8) * opts["eval_seeds"] * n,
                     memory=per_iter * opts["seeds"] * n * 400 + (k * opts["seeds"] + opts["eval_seeds"]) * 20_000 + 2e8,
                     disk=1e6)
-    key = jax.random.key(opts["seed"])
-    keys = jax.random.split(key, opts["seeds"])
-    fresh = jax.random.split(jax.random.fold_in(key, 1_000_003), opts["eval_seeds"])
-    held = jax.random.split(jax.random.fold_in(key, 2_000_003), opts["eval_seeds"])  # for choosing among starts
+    keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
     weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
     settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
                            window=opts["window"], impl=_impl(sc, grad=opts["grad"]), objective=opts["objective"],

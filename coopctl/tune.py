@@ -104,6 +104,14 @@ class Problem:
     draw: object = None
 
 
+def seed_keys(seed: int, seeds: int, eval_seeds: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`coopctl tune --seed`'s noise seeds: (training (seeds,), fresh (eval_seeds,) for the
+    report, held-out (eval_seeds,) for choosing among starts), PRNG keys, disjoint streams."""
+    key = jax.random.key(seed)
+    return (jax.random.split(key, seeds), jax.random.split(jax.random.fold_in(key, 1_000_003), eval_seeds),
+            jax.random.split(jax.random.fold_in(key, 2_000_003), eval_seeds))
+
+
 def soft_failure(m: loss.Metrics, limits: tuple, temperature: float):
     """A smooth stand-in (..., S) for "any failure" of each sample: sigmoid(max log(metric /
     limit) / temperature); 1 where the sample diverged."""
