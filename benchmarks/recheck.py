@@ -17,7 +17,6 @@ The arms scene must share the run's dynamics (peel_off_short and peel_off_arms d
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import coopctl
-from coopctl import engine, hic, loss, tune
+from coopctl import engine, hic, loss, runs, tune
 from coopctl import scenario as scn
 
 
@@ -36,13 +35,19 @@ def recheck(run: Path, arms_scene: str, arm_seeds: int) -> dict:
     if sc.config.backend != "analytic":
         sys.exit(f"{run}: backend {sc.config.backend!r}; the step check re-runs analytic scenes only")
     _, fresh, _ = tune.seed_keys(st["seed"], st["seeds"], st["eval_seeds"])
+    if arm_seeds > len(fresh):
+        sys.exit(f"--arm-seeds {arm_seeds}: the run has only {len(fresh)} fresh seeds")
+    ev = dict(duration=st["duration"], weights=np.broadcast_to(np.asarray(st["w_motion"], float), (6,)))
+    alpha = st["alpha"] or None
     gains = [hic.Gains(*(np.asarray(rep[f"gains_{w}"][k], np.float32) for k in hic.Gains._fields)) for w in ("before", "after")]
     both = hic.Gains(*(np.stack(v) for v in zip(*gains)))
-    row = {"run": str(run), "scenario": sc.name, "duration": st["duration"], "margins_after": rep["margins_after"],
+    ident = rep["run"]["identity"]  # the run's build and device, and this script's build
+    row = {"run": str(run), "source": ident.get("source"), "device": ident.get("device_kind"), "recheck_source": runs.source(),
+           "scenario": sc.name, "duration": st["duration"], "margins_after": rep["margins_after"],
            "report": {"fresh_after": rep["fresh_after"], "dt_half": rep["dt_half"]["fresh_after"]}}
     for n in (1, 2, 4):
-        s = dataclasses.replace(sc, config=dataclasses.replace(sc.config, dt=sc.config.dt / n))
-        j = np.asarray(engine.objective(s, both, fresh, duration=st["duration"], alpha=st["alpha"] or None), np.float64)
+        s = tune.finer(sc, n)
+        j = np.asarray(engine.objective(s, both, fresh, alpha=alpha, **ev), np.float64)
         row[f"dt/{n}"] = {"dt": s.config.dt, "start": float(j[0]), "tuned": float(j[1])}
     if arms_scene == "none":
         return row
@@ -50,8 +55,8 @@ def recheck(run: Path, arms_scene: str, arm_seeds: int) -> dict:
     if sa.config.backend != "arms":
         sys.exit(f"--arms-scene {arms_scene}: backend {sa.config.backend!r}, expected 'arms'")
     for name, s in (("analytic", scn.with_backend(sa, "analytic")), ("arms", sa)):
-        m = engine.metrics(s, both, fresh[:arm_seeds], duration=st["duration"])
-        j, div = np.asarray(loss.reduce(m), np.float64), np.asarray(m.diverged).sum(-1)
+        m = engine.metrics(s, both, fresh[:arm_seeds], **ev)
+        j, div = np.asarray(loss.reduce(m, alpha), np.float64), np.asarray(m.diverged).sum(-1)
         row[name] = {k: {"J": float(j[i]), "diverged": int(div[i])} for i, k in enumerate(("start", "tuned"))}
     tq = tune.arm_torques(sa, *gains, fresh[0], st["duration"])
     row["torque"] = {k: {f: v[f] for f in ("peak_over_limit", "peak_at", "clipped_fraction", "diverged", "diverged_at")}
@@ -69,11 +74,11 @@ def main():
     if a.out and Path(a.out).exists():
         sys.exit(f"--out {a.out} exists: a benchmark never overwrites; name a new file")
     rows = []
-    for run in a.runs:
+    for run in a.runs:  # each row written as it ends, so a later run's failure keeps it
         rows.append(recheck(run, a.arms_scene, a.arm_seeds))
         print(json.dumps(rows[-1]), flush=True)
-    if a.out:
-        Path(a.out).write_text(json.dumps(rows, indent=1))
+        if a.out:
+            Path(a.out).write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

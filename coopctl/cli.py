@@ -602,7 +602,7 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
     total, k = opts["steps"], opts["starts"]
     per_iter = max(k, opts["popsize"] if opts["method"] != "adam" else 0)
     runs.check_work(_limits(), "tune", sample_steps=(3 * total + 4) * per_iter * opts["seeds"] * n
-                    + (k + 8) * opts["eval_seeds"] * n,
+                    + (k + 12) * opts["eval_seeds"] * n,  # the report's, twice (ahead): train, fresh, and 2 x 2 at dt/2
                     memory=per_iter * opts["seeds"] * n * 400 + (k * opts["seeds"] + opts["eval_seeds"]) * 20_000 + 2e8,
                     disk=1e6)
     keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
@@ -719,12 +719,17 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
                       "held_out_j": None if j_held is None else np.asarray(j_held).tolist()}
     if not all(rep["stability_after"].values()):
         err.print(f"[yellow]the tuned gains are outside the stable region: {rep['stability_after']}[/]")
-    if rep["dt_half"]["flagged"]:
-        h = rep["dt_half"]
-        why = ("they lean on the integrator's error" if h["change"] > 0 else
-               "they do better at the finer step, so the step's discretisation error holds them back; it does not help them")
-        err.print(f"[yellow]at dt/2 the tuned gains' fresh-seed J changes by {100 * h['change']:+.1f}% (> 5%; the start's "
-                  f"by {100 * h['change_before']:+.1f}%): {why}[/]")
+    h = rep["dt_half"]
+    if h["flagged"]:
+        n = opts["eval_seeds"]
+        if h["diverged_after"] or not np.isfinite(h["change"]):
+            err.print(f"[yellow]at dt/2 the tuned gains diverge on {h['diverged_after']} of {n} fresh seeds (the start on "
+                      f"{h['diverged_before']}); their J there, {h['fresh_after']:.4g}, leaves those out[/]")
+        else:
+            why = ("they lean on the step's error" if h["change"] > 0 else
+                   "they do better at the finer step, so the step holds them back; they do not lean on its error")
+            err.print(f"[yellow]at dt/2 (plant and controller both) the tuned gains' fresh-seed J changes by "
+                      f"{100 * h['change']:+.1f}% (> 5%; the start's by {100 * h['change_before']:+.1f}%): {why}[/]")
     gainfile.save_gains(tuned, out / "gains.toml", meta={"source": "coopctl tune", "scenario": sc.name,
                                                          "objective_train": rep["train_after"],
                                                          "objective_fresh": rep["fresh_after"]})
@@ -741,7 +746,6 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
                        (f"{opts['eval_seeds']} fresh seeds", rep["fresh_before"], rep["fresh_after"]),
                        ("fresh seeds at dt/2", rep["dt_half"]["fresh_before"], rep["dt_half"]["fresh_after"])):
         t.add_row(name, f"{a:.4g}", f"{b:.4g}", f"{100 * (b - a) / a:+.1f}%")
-    h = rep["dt_half"]
     t.add_row("dt/2 against dt", f"{100 * h['change_before']:+.1f}%", f"{100 * h['change']:+.1f}%", "")
     console.print(t)
     if opts["robustness"] != "none":
@@ -763,7 +767,7 @@ def _tune_finish(sc, out, opts, res, i, j_held, x0, keys, fresh, weights, run, r
         def told(r, name):
             if r["peak_at"] is None:
                 return f"{name} diverged at {r['diverged_at']:g} s"
-            return (f"{r['peak_over_limit']:.3g} at t = {r['peak_at']:g} s, past the limit on {100 * r['clipped_fraction']:.2g}% of "
+            return (f"{r['peak_over_limit']:.3g} at t = {r['peak_at']:g} s, past the limit on {100 * r['clipped_fraction']:.3g}% of "
                     f"the steps ({name}" + (f", diverged at {r['diverged_at']:g} s; the steps before" if r["diverged"] else "") + ")")
 
         err.print(f"articulated arms, peak joint torque / limit: {told(torques['start'], 'start')}; {told(torques['tuned'], 'tuned')}")

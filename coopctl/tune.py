@@ -614,16 +614,17 @@ def select(problem: Problem, res: Result) -> tuple[int, np.ndarray]:
 
 def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | None = None) -> tuple[dict, hic.Gains, hic.Gains]:
     """The tuning report: the objective of the start and tuned gains (log-gains x0, x (18,)) on
-    the training `keys` and on `fresh` seeds, and at dt/2 on the fresh seeds (`dt_half`: both J
-    and their relative changes; flagged where the tuned gains' moves past 5 %), both gain sets, their stability margins, and what the search spent; and (start,
-    tuned) `Gains`."""
+    the training `keys` and on `fresh` seeds, and at dt/2 on the fresh seeds (`dt_half`: both J,
+    their relative changes and diverged seeds; flagged where the tuned gains' J changes past 5 %
+    or is not finite, or a seed diverges), both gain sets, their stability margins, and what the
+    search spent; and (start, tuned) `Gains`."""
     sel = scenario.params.plan.selection
     start, tuned = (jax.tree.map(np.asarray, decode(unflat(v), sel, rollout.cast(scenario.gains))) for v in (x0, x))
     alpha = settings["alpha"] or None
     ev = lambda sc, g, k: np.asarray(engine.objective(sc, g, k, duration=settings["duration"], weights=weights,
                                                       alpha=alpha, impl=settings.get("impl")), np.float64).tolist()
     both = hic.Gains(*(np.stack([a, b]) for a, b in zip(start, tuned)))  # one batch a seed set
-    half = _half_dt(scenario)
+    half = finer(scenario)
     (train_before, train_after), (fresh_before, fresh_after) = ev(scenario, both, keys), ev(scenario, both, fresh)
     rep = {"train_before": train_before, "train_after": train_after,
            "fresh_before": fresh_before, "fresh_after": fresh_after,
@@ -632,10 +633,12 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
            "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
            "stability_after": hic.stable(tuned, sel, scenario.config.dt),
            "margins_before": margins(x0, scenario.config.dt), "margins_after": margins(x, scenario.config.dt)}
-    half_before, half_after = ev(half, both, fresh)
-    rep["dt_half"] = {"dt": half.config.dt, "fresh_before": half_before, "fresh_after": half_after,
-                      "change_before": half_before / fresh_before - 1, "change": half_after / rep["fresh_after"] - 1}
-    rep["dt_half"]["flagged"] = not abs(rep["dt_half"]["change"]) <= 0.05
+    m = engine.metrics(half, both, fresh, duration=settings["duration"], weights=weights, impl=settings.get("impl"))
+    (half_before, half_after), div = np.asarray(loss.reduce(m, alpha), np.float64).tolist(), np.asarray(m.diverged).sum(-1)
+    h = rep["dt_half"] = {"dt": half.config.dt, "fresh_before": half_before, "fresh_after": half_after,
+                          "change_before": half_before / fresh_before - 1, "change": half_after / fresh_after - 1,
+                          "diverged_before": int(div[0]), "diverged_after": int(div[1])}
+    h["flagged"] = not abs(h["change"]) <= 0.05 or h["diverged_after"] > 0
     if res is not None:
         rep["search"] = {"rollouts": res.rollouts, "seconds": res.seconds, "accepted_steps": res.accepted,
                          "rejected_steps": res.rejected, "candidates": len(res.x),
@@ -684,8 +687,8 @@ def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> 
         if div["diverged"]:
             r = r[:int(np.argmax(t >= div["diverged_at"]))]
         worst = r.max(1, initial=0.0)
-        out[name] = {"peak": (r.max(0) * lim if len(r) else np.full(lim.shape, np.nan)).tolist(),
-                     "peak_over_limit": float(worst.max()) if len(r) else float("nan"),
+        out[name] = {"peak": (r.max(0) * lim).tolist() if len(r) else None,
+                     "peak_over_limit": float(worst.max()) if len(r) else None,
                      "peak_at": float(t[np.argmax(worst)]) if len(r) else None,
                      "clipped_fraction": float(np.mean(worst > 1)) if len(r) else None,
                      "diverged": div["diverged"], "diverged_at": div["diverged_at"]}
@@ -718,12 +721,12 @@ def plant_drawer(scenario, st, n: int):
     return draw
 
 
-def _half_dt(scenario):
-    """The scenario stepped at dt/2 (the noise held for the same time; a MuJoCo plant rebuilt
-    with the smaller timestep)."""
+def finer(scenario, n: int = 2):
+    """The scenario stepped at dt/n, plant and controller alike (the noise held for the same time;
+    a MuJoCo plant rebuilt with the smaller timestep)."""
     from coopctl import scenario as scn
 
-    half = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / 2))
+    half = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / n))
     return half if scenario.config.backend == "analytic" else scn.with_backend(half, scenario.config.backend)
 
 

@@ -118,6 +118,23 @@ def test_tune_checks_gains_on_the_arms(arms_sc):
     assert not s["diverged"] and s["diverged_at"] is None and 0.1 < s["peak_over_limit"] < 1
     assert s["peak_over_limit"] == pytest.approx(max(p / lim for p, lim in zip(s["peak"], r["limit"])))
     assert s["clipped_fraction"] == 0 and 0 < s["peak_at"] <= 0.1
-    assert 0 < w["clipped_fraction"] <= 1 and w["peak_at"] < w["diverged_at"]
+    assert 0 < w["clipped_fraction"] <= 1
+    assert w["peak_at"] == pytest.approx(w["diverged_at"] - arms_sc.config.dt, abs=1e-6)  # growing: the last step before
     assert w["diverged"] and 0 < w["diverged_at"] < 0.1
     assert np.isfinite(w["peak_over_limit"]) and w["peak_over_limit"] > 1
+
+
+def test_tune_on_a_scene_with_arms_reports_them(tmp_path):
+    """`coopctl tune` on the arms scene tunes on the analytic plant and reports both gain sets on the arms."""
+    import json
+
+    out = tmp_path / "t"
+    res = CliRunner().invoke(main, ["tune", "peel_off_arms", "--backend", "analytic", "--duration", "0.1", "--seeds", "1",
+                                    "--eval-seeds", "1", "--starts", "1", "--steps", "1", "--robustness", "none",
+                                    "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "articulated arms, peak joint torque / limit:" in res.output and "(start)" in res.output
+    tq = json.loads((out / "report.json").read_text())["arm_torques"]
+    assert len(tq["limit"]) == 18
+    for r in (tq["start"], tq["tuned"]):
+        assert not r["diverged"] and 0 < r["peak_over_limit"] < 100 and 0 <= r["peak_at"] < 0.1

@@ -108,9 +108,12 @@ def test_tune_cli_end_to_end_with_resume(tmp_path):
     assert rep["search"]["rollouts"] == 2 * 2 * 4 and rep["search"]["seconds"] > 0  # 2 starts x 2 seeds x (1 + 3 steps)
     assert len(rep["search"]["held_out_j"]) == 2 and rep["margins_after"]["dt_D_over_M"] <= 1
     assert abs(rep["dt_half"]["change"]) < 0.05 and rep["dt_half"]["dt"] == 5e-4
-    h = rep["dt_half"]  # the start re-run at dt/2 too: its own J, near its J at dt
-    assert h["fresh_before"] != h["fresh_after"] and abs(h["fresh_before"] / rep["fresh_before"] - 1) < 0.05
+    h = rep["dt_half"]  # both gain sets re-run at dt/2: each its own J, near (not at) its J at dt
+    assert h["fresh_before"] != h["fresh_after"] and h["diverged_before"] == h["diverged_after"] == 0
+    for w in ("before", "after"):
+        assert h[f"fresh_{w}"] != rep[f"fresh_{w}"] and abs(h[f"fresh_{w}"] / rep[f"fresh_{w}"] - 1) < 0.05
     assert h["change_before"] == pytest.approx(h["fresh_before"] / rep["fresh_before"] - 1)
+    assert "dt/2 against dt" in res.output
     rb = rep["robustness"]
     assert rb["samples"] == 3 and {"start", "tuned", "paired"} <= set(rb) and rb["start"]["any"]["n"] == 3
     assert rep["arm_torques"] is None  # the analytic scene has no arms
