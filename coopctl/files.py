@@ -12,6 +12,7 @@ import contextlib
 import fcntl
 import hashlib
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -193,10 +194,23 @@ def save_npz(path, arrays: dict) -> None:
 
 
 def save_json(path, obj) -> None:
-    """JSON to `path` atomically."""
+    """Strict JSON to `path` atomically: a non-finite float (a diverged sample's metric, the best
+    of no candidates) is written as null, which every JSON reader takes (NaN and Infinity are
+    Python's extension, refused by strict parsers)."""
     with atomic(path, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
+        json.dump(_finite(obj), f, indent=2, sort_keys=True, allow_nan=False)
         f.write("\n")
+
+
+def _finite(obj):
+    """`obj` with non-finite floats in its dicts, lists and tuples replaced by None."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def save_csv(path, header, table, ints=()) -> None:

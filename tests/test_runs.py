@@ -197,6 +197,9 @@ def test_library_writers_refuse_foreign_files(tmp_path):
     files.save_json(q, {"x": 1})
     files.save_json(q, {"x": 2})
     assert json.loads(q.read_text()) == {"x": 2} and files.remove(q) and not q.exists()
+    files.save_json(q, {"a": [1.5, float("nan"), (float("inf"), -float("inf"))], "b": {"c": float("nan")}, "d": "NaN"})
+    strict = json.loads(q.read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not strict JSON"))
+    assert strict == {"a": [1.5, None, [None, None]], "b": {"c": None}, "d": "NaN"}
     assert not files.remove(p) and p.exists()
 
 
