@@ -505,7 +505,7 @@ def _sweep_finish(sc, out, mode, ranges, gain_sets, parts, seeds, seed, n, no_no
                                                  "fraction over the last `patience` steps (recipe field, 10; 0: run every "
                                                  "step) [0.001].")
 @click.option("--clip", type=_Finite(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
-@click.option("--popsize", type=_INT32(2), help="CMA-ES population [48 on a GPU, 12 on a CPU].")
+@click.option("--popsize", type=_INT32(2), help="CMA-ES population [96 on a GPU, 12 on a CPU].")
 @click.option("--seconds", type=_Finite(min=0), help="Stop the search after this many seconds (0: no limit) [0].")
 @click.option("--box", type=_Finite(min=1), help="Each gain stays within this factor of its start [100].")
 @click.option("--margin", type=_Finite(min=0, min_open=True), help="Keep dt D/M and dt^2 K/M at most this [1].")
@@ -565,7 +565,7 @@ def tune(scenario, recipe, init_file, method, starts, steps, lr, ftol, clip, pop
     if not opts["starts"]:
         opts["starts"] = 64 if gpu else 1
     if not opts["popsize"]:
-        opts["popsize"] = 48 if gpu else 12
+        opts["popsize"] = 96 if gpu else 12  # the budget benchmark's best of 12, 48, 96 on an H100 (README)
     if opts["method"] == "cma":
         opts["starts"] = 1
     if opts["draws"] == "auto":
