@@ -24,12 +24,16 @@ from pathlib import Path
 import numpy as np
 
 import coopctl
-from coopctl import engine, hic, loss, runs, tune
+from coopctl import engine, files, hic, loss, runs, tune
+from coopctl.errors import ConfigError
 from coopctl import scenario as scn
 
 
 def recheck(run: Path, arms_scene: str, arm_seeds: int) -> dict:
-    rep = json.loads((run / "report.json").read_text())
+    try:
+        rep = files.read_json(run / "report.json", "report.json")
+    except ConfigError as e:
+        sys.exit(f"{run}: not a coopctl tune run: {e}")
     st = rep["settings"]
     sc = coopctl.load_scenario(st["scenario"])
     if sc.config.backend != "analytic":

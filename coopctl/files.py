@@ -247,8 +247,9 @@ def read_bytes(path, what: str, limit: int = TEXT_LIMIT) -> bytes:
 
 def read_json(path, what: str) -> dict:
     """A JSON object from a file, or a `ConfigError` naming the file."""
+    raw = read_bytes(path, what)  # its own error for a file that cannot be read
     try:
-        doc = json.loads(read_bytes(path, what).decode("utf-8"))
+        doc = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as e:
         raise ConfigError([(str(path), what, f"is not valid JSON: {e}")]) from None
     if not isinstance(doc, dict):

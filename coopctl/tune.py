@@ -621,11 +621,13 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
     sel = scenario.params.plan.selection
     start, tuned = (jax.tree.map(np.asarray, decode(unflat(v), sel, rollout.cast(scenario.gains))) for v in (x0, x))
     alpha = settings["alpha"] or None
-    ev = lambda sc, g, k: np.asarray(engine.objective(sc, g, k, duration=settings["duration"], weights=weights,
-                                                      alpha=alpha, impl=settings.get("impl")), np.float64).tolist()
+    def ev(sc, k):  # (J of start and tuned, their diverged seeds): `engine.objective`, with the counts
+        m = engine.metrics(sc, both, k, duration=settings["duration"], weights=weights, impl=settings.get("impl"))
+        return np.asarray(loss.reduce(m, alpha), np.float64).tolist(), np.asarray(m.diverged).sum(-1).tolist()
+
     both = hic.Gains(*(np.stack([a, b]) for a, b in zip(start, tuned)))  # one batch a seed set
     half = finer(scenario)
-    (train_before, train_after), (fresh_before, fresh_after) = ev(scenario, both, keys), ev(scenario, both, fresh)
+    ((train_before, train_after), _), ((fresh_before, fresh_after), _) = ev(scenario, keys), ev(scenario, fresh)
     rep = {"train_before": train_before, "train_after": train_after,
            "fresh_before": fresh_before, "fresh_after": fresh_after,
            "steps": settings["steps"], "settings": dict(settings),
@@ -633,8 +635,7 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
            "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
            "stability_after": hic.stable(tuned, sel, scenario.config.dt),
            "margins_before": margins(x0, scenario.config.dt), "margins_after": margins(x, scenario.config.dt)}
-    m = engine.metrics(half, both, fresh, duration=settings["duration"], weights=weights, impl=settings.get("impl"))
-    (half_before, half_after), div = np.asarray(loss.reduce(m, alpha), np.float64).tolist(), np.asarray(m.diverged).sum(-1)
+    (half_before, half_after), div = ev(half, fresh)
     h = rep["dt_half"] = {"dt": half.config.dt, "fresh_before": half_before, "fresh_after": half_after,
                           "change_before": half_before / fresh_before - 1, "change": half_after / fresh_after - 1,
                           "diverged_before": int(div[0]), "diverged_after": int(div[1])}
@@ -686,12 +687,12 @@ def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> 
         r = np.abs(np.asarray(traj.joint_torque, np.float64).reshape(len(t), -1)) / lim
         if div["diverged"]:
             r = r[:int(np.argmax(t >= div["diverged_at"]))]
-        worst = r.max(1, initial=0.0)
-        out[name] = {"peak": (r.max(0) * lim).tolist() if len(r) else None,
-                     "peak_over_limit": float(worst.max()) if len(r) else None,
-                     "peak_at": float(t[np.argmax(worst)]) if len(r) else None,
-                     "clipped_fraction": float(np.mean(worst > 1)) if len(r) else None,
-                     "diverged": div["diverged"], "diverged_at": div["diverged_at"]}
+        out[name] = {"peak": None, "peak_over_limit": None, "peak_at": None, "clipped_fraction": None,
+                     "diverged": div["diverged"], "diverged_at": div["diverged_at"]}  # None: diverged at the first step
+        if len(r):
+            worst = r.max(1)
+            out[name] |= {"peak": (r.max(0) * lim).tolist(), "peak_over_limit": float(worst.max()),
+                          "peak_at": float(t[np.argmax(worst)]), "clipped_fraction": float(np.mean(worst > 1))}
     return out
 
 
@@ -726,8 +727,8 @@ def finer(scenario, n: int = 2):
     a MuJoCo plant rebuilt with the smaller timestep)."""
     from coopctl import scenario as scn
 
-    half = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / n))
-    return half if scenario.config.backend == "analytic" else scn.with_backend(half, scenario.config.backend)
+    sc = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / n))
+    return sc if scenario.config.backend == "analytic" else scn.with_backend(sc, scenario.config.backend)
 
 
 def history_table(history) -> tuple[list, np.ndarray, list[int]]:

@@ -200,6 +200,9 @@ def test_library_writers_refuse_foreign_files(tmp_path):
     files.save_json(q, {"a": [1.5, float("nan"), (float("inf"), -float("inf"))], "b": {"c": float("nan")}, "d": "NaN"})
     strict = json.loads(q.read_text(), parse_constant=lambda c: pytest.fail(f"{c} is not strict JSON"))
     assert strict == {"a": [1.5, None, [None, None]], "b": {"c": None}, "d": "NaN"}
+    with pytest.raises(ConfigError, match="cannot be read") as e:  # a missing file is not "invalid JSON"
+        files.read_json(tmp_path / "missing.json", "missing.json")
+    assert "not valid JSON" not in str(e.value)
     assert not files.remove(p) and p.exists()
 
 
