@@ -72,19 +72,20 @@ def stability(gains, selection, dt: float) -> Stability:
     the unit disc iff `0 < a < 2` and `0 < b < 4 - 2a` (force axes: b = 0, the root z = 1 is the
     free drift along the force direction, so only `0 < a < 2` is asked).
     """
-    m, d, k = (jnp.asarray(x) for x in gains)
-    motion = jnp.asarray(selection) > 0.5
-    pos_k = jnp.where(motion, k > 0, True)
-    hurwitz = jnp.all((m > 0) & (d > 0) & pos_k, -1)
+    xp = np if all(isinstance(x, np.ndarray) for x in (*gains, selection)) else jnp  # NumPy stays on the host
+    m, d, k = (xp.asarray(x) for x in gains)
+    motion = xp.asarray(selection) > 0.5
+    pos_k = xp.where(motion, k > 0, True)
+    hurwitz = xp.all((m > 0) & (d > 0) & pos_k, -1)
     a = dt * d / m
-    b = jnp.where(motion, dt * dt * k / m, 0.0)
-    ok = (a > 0) & (a < 2) & jnp.where(motion, (b > 0) & (b < 4 - 2 * a), True)
-    return Stability(hurwitz, jnp.all(ok, -1))
+    b = xp.where(motion, dt * dt * k / m, 0.0)
+    ok = (a > 0) & (a < 2) & xp.where(motion, (b > 0) & (b < 4 - 2 * a), True)
+    return Stability(hurwitz, xp.all(ok, -1))
 
 
 def stable(gains, selection, dt: float) -> dict:
     """`stability` of one gain set (leaves (6,)) as {"hurwitz", "discrete_stable"} Python booleans."""
-    st = stability(Gains(*(np.asarray(x, np.float64) for x in gains)), selection, dt)
+    st = stability(Gains(*(np.asarray(x, np.float64) for x in gains)), np.asarray(selection), dt)
     return {"hurwitz": bool(st.hurwitz), "discrete_stable": bool(st.discrete)}
 
 

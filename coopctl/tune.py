@@ -131,9 +131,10 @@ def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plan
     return loss.reduce(m, settings.alpha), m
 
 
-def _strict(settings: Settings, j, diverged):
-    """J as the tuners see it: NaN where a seed diverged, except for the failure objective (which counts it)."""
-    return j if settings.objective == "failure" else jnp.where(jnp.any(diverged, -1), jnp.nan, j)
+def _strict(settings: Settings, j, diverged, xp=jnp):
+    """J as the tuners see it: NaN where a seed diverged, except for the failure objective (which
+    counts it); `xp` NumPy for values already on the host."""
+    return j if settings.objective == "failure" else xp.where(xp.any(diverged, -1), xp.nan, j)
 
 
 def value_and_grad(problem: Problem, theta: Theta):
@@ -193,9 +194,10 @@ def flat(theta: Theta) -> np.ndarray:
 
 
 def unflat(x) -> Theta:
-    """`Theta` from vectors (..., 18)."""
-    x = jnp.asarray(x, rollout.float_dtype())
-    return Theta(x[..., :6], x[..., 6:12], x[..., 12:])
+    """`Theta` from vectors (..., 18) (NumPy ones are cut in NumPy: no op to compile)."""
+    xp = np if isinstance(x, (np.ndarray, list, tuple)) else jnp
+    x = xp.asarray(x, rollout.float_dtype())
+    return Theta(*(jnp.asarray(x[..., i:i + 6]) for i in (0, 6, 12)))
 
 
 class Bounds(NamedTuple):
@@ -328,6 +330,16 @@ def adam_transform(clip: float = 1.0) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam())
 
 
+@functools.cache
+def _adam_ops(clip: float):
+    """(init, update, keep) of `adam_transform(clip)` over a leading axis of starts, each one
+    program (run eagerly, their few dozen small ops would each compile on the first step)."""
+    tx = adam_transform(clip)
+    keep = lambda ok, new, old: jax.tree.map(
+        lambda a, b: jnp.where(jnp.reshape(ok, (-1,) + (1,) * (jnp.ndim(b) - 1)), a, b), new, old)
+    return jax.jit(jax.vmap(tx.init)), jax.jit(jax.vmap(tx.update)), jax.jit(keep)
+
+
 def _vg(problem: Problem):
     """x (K, 18) -> (J (K,), dJ/dx (K, 18)) as NumPy, on the problem's jitted step; J is NaN
     where any training seed diverged (the mean leaves diverged seeds out, so a search must not
@@ -336,7 +348,7 @@ def _vg(problem: Problem):
 
     def vg(x):
         j, g, m = f(unflat(x))
-        return np.asarray(_strict(problem.settings, j, m.diverged), np.float64), flat(g)
+        return _strict(problem.settings, np.asarray(j, np.float64), np.asarray(m.diverged), np), flat(g)
 
     return vg
 
@@ -345,7 +357,7 @@ def adam_init(problem: Problem, b: Bounds, x0, lr: float, clip: float = 1.0, vg=
     """The search at the starts x0 (K, 18), projected onto `b`: one value and gradient."""
     x = project(b, x0)
     j, g = (vg or _vg(problem))(x)
-    opt = jax.vmap(adam_transform(clip).init)(jnp.asarray(x))
+    opt = _adam_ops(clip)[0](jnp.asarray(x))
     k = len(x)
     return Adam(x, j, g, opt, np.full(k, lr), np.zeros(k, int), np.zeros(k, int), x, np.where(np.isfinite(j), j, np.inf))
 
@@ -359,15 +371,15 @@ def adam_step(b: Bounds, s: Adam, vg, *, clip: float = 1.0, lr_max: float = 0.1,
     Costs one batched value and gradient. A rejected start's J never enters: the run cannot end
     in NaN."""
     g = tangent(b, s.x, np.where(np.isfinite(s.g), s.g, 0.0) * b.active)
-    upd, opt = jax.vmap(adam_transform(clip).update)(jnp.asarray(g), s.opt)
+    _, update, keep = _adam_ops(clip)
+    upd, opt = update(jnp.asarray(g), s.opt)
     prop = project(b, s.x - s.lr[:, None] * np.asarray(upd, np.float64))
     j, g_new = vg(prop)
     ref = np.where(np.isfinite(s.j), s.j, np.inf)  # a start at a non-finite J takes any finite step
     ok = np.isfinite(j) & np.all(np.isfinite(g_new), -1) & (j <= ref + tol * np.abs(np.where(np.isfinite(ref), ref, 0)))
-    keep = lambda new, old: jnp.where(jnp.reshape(ok, (-1,) + (1,) * (jnp.ndim(old) - 1)), new, old)
     better = ok & (j < s.best_j)
     return Adam(np.where(ok[:, None], prop, s.x), np.where(ok, j, s.j), np.where(ok[:, None], g_new, s.g),
-                jax.tree.map(keep, opt, s.opt), np.where(ok, np.minimum(s.lr * grow, lr_max), s.lr * shrink),
+                keep(ok, opt, s.opt), np.where(ok, np.minimum(s.lr * grow, lr_max), s.lr * shrink),
                 s.accepted + ok, s.rejected + ~ok, np.where(better[:, None], prop, s.best_x), np.where(better, j, s.best_j))
 
 
@@ -537,7 +549,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
     if "adam_x" in saved:
         st = Adam(saved["adam_x"], saved["adam_j"], saved["adam_g"], None, saved["adam_lr"],
                   saved["adam_accepted"], saved["adam_rejected"], saved["adam_best_x"], saved["adam_best_j"])
-        like = jax.vmap(adam_transform(opt.clip).init)(jnp.asarray(st.x))
+        like = _adam_ops(opt.clip)[0](jnp.asarray(st.x))
         tree = jax.tree.structure(like)
         st = st._replace(opt=jax.tree.unflatten(tree, [jnp.asarray(saved[f"adam_opt_{i}"]) for i in range(tree.num_leaves)]))
     else:
@@ -621,13 +633,15 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
     sel = scenario.params.plan.selection
     start, tuned = (jax.tree.map(np.asarray, decode(unflat(v), sel, rollout.cast(scenario.gains))) for v in (x0, x))
     alpha = settings["alpha"] or None
-    def ev(sc, k):  # (J of start and tuned, their diverged seeds): `engine.objective`, with the counts
-        m = engine.metrics(sc, both, k, duration=settings["duration"], weights=weights, impl=settings.get("impl"))
-        return np.asarray(loss.reduce(m, alpha), np.float64).tolist(), np.asarray(m.diverged).sum(-1).tolist()
+    def ev(sc, *sets):  # for each seed set: (J of start and tuned, their diverged seeds), every set in one batch
+        m = engine.metrics(sc, both, jnp.concatenate(sets), duration=settings["duration"], weights=weights,
+                           impl=settings.get("impl"))
+        cut = tuple(int(c) for c in np.cumsum([0] + [len(k) for k in sets]))
+        return [(np.asarray(j, np.float64).tolist(), np.asarray(n).tolist()) for j, n in _per_set(m, cut, alpha)]
 
-    both = hic.Gains(*(np.stack([a, b]) for a, b in zip(start, tuned)))  # one batch a seed set
+    both = hic.Gains(*(np.stack([a, b]) for a, b in zip(start, tuned)))
     half = finer(scenario)
-    ((train_before, train_after), _), ((fresh_before, fresh_after), _) = ev(scenario, keys), ev(scenario, fresh)
+    ((train_before, train_after), _), ((fresh_before, fresh_after), _) = ev(scenario, keys, fresh)
     rep = {"train_before": train_before, "train_after": train_after,
            "fresh_before": fresh_before, "fresh_after": fresh_after,
            "steps": settings["steps"], "settings": dict(settings),
@@ -635,7 +649,7 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
            "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
            "stability_after": hic.stable(tuned, sel, scenario.config.dt),
            "margins_before": margins(x0, scenario.config.dt), "margins_after": margins(x, scenario.config.dt)}
-    (half_before, half_after), div = ev(half, fresh)
+    [((half_before, half_after), div)] = ev(half, fresh)
     h = rep["dt_half"] = {"dt": half.config.dt, "fresh_before": half_before, "fresh_after": half_after,
                           "change_before": half_before / fresh_before - 1, "change": half_after / fresh_after - 1,
                           "diverged_before": int(div[0]), "diverged_after": int(div[1])}
@@ -645,6 +659,14 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res: Result | 
                          "rejected_steps": res.rejected, "candidates": len(res.x),
                          "steps_taken": len(res.history), "stopped": res.stopped}
     return rep, start, tuned
+
+
+@functools.partial(jax.jit, static_argnames=("cut", "alpha"))
+def _per_set(m: loss.Metrics, cut: tuple, alpha):
+    """(J (B,), diverged seeds (B,)) of each seed set, columns cut[i]:cut[i + 1] of per-sample
+    metrics (B, S), as `loss.reduce`: one small program (eagerly, each op would compile)."""
+    parts = [loss.Metrics(*(x[:, a:b] for x in m)) for a, b in zip(cut, cut[1:])]
+    return [(loss.reduce(p, alpha), jnp.sum(p.diverged, -1)) for p in parts]
 
 
 def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> dict:

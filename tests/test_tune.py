@@ -271,3 +271,19 @@ def test_report_work_ahead_keeps_the_callers_x64():
     for on in (True, False):
         with jax.enable_x64(on):
             assert cli._Ahead(lambda: jnp.zeros(1).dtype).result() == (jnp.float64 if on else jnp.float32)
+
+
+def test_report_scores_each_seed_set_on_its_own_seeds(scenario):
+    """`tune.report` runs the training and fresh seeds in one batch: each J is still the
+    objective of its own seeds alone (a cut in the wrong place, or the sets swapped, fails)."""
+    keys, fresh = jax.random.split(jax.random.key(3), 2), jax.random.split(jax.random.key(4), 3)
+    sel = scenario.params.plan.selection
+    x0 = tune.flat(tune.encode(rollout.cast(scenario.gains), sel))
+    x = x0 + np.linspace(-0.3, 0.3, 18)  # another gain set, still stable
+    opts = tune.recipe_defaults() | {"duration": DUR, "impl": None}
+    rep, start, tuned = tune.report(scenario, opts, x0, x, keys, fresh, None)
+    for name, k in (("train", keys), ("fresh", fresh)):
+        for when, g in (("before", start), ("after", tuned)):
+            alone = float(engine.objective(scenario, g, k, duration=DUR))
+            assert rep[f"{name}_{when}"] == pytest.approx(alone, rel=1e-6), (name, when)
+    assert rep["train_before"] != rep["fresh_before"] and rep["train_after"] != rep["train_before"]
