@@ -72,7 +72,14 @@ def stability(gains, selection, dt: float) -> Stability:
     the unit disc iff `0 < a < 2` and `0 < b < 4 - 2a` (force axes: b = 0, the root z = 1 is the
     free drift along the force direction, so only `0 < a < 2` is asked).
     """
-    xp = np if all(isinstance(x, np.ndarray) for x in (*gains, selection)) else jnp  # NumPy stays on the host
+    if not all(isinstance(x, np.ndarray) for x in (*gains, selection)):
+        return _stability(jnp, gains, selection, dt)
+    with np.errstate(divide="ignore", invalid="ignore"):  # NumPy stays on the host, in the run's float dtype
+        return _stability(np, [np.asarray(x, jax.dtypes.canonicalize_dtype(np.float64)) for x in gains], selection, dt)
+
+
+def _stability(xp, gains, selection, dt):
+    """`stability` in the array module xp (NumPy or jax.numpy)."""
     m, d, k = (xp.asarray(x) for x in gains)
     motion = xp.asarray(selection) > 0.5
     pos_k = xp.where(motion, k > 0, True)

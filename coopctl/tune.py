@@ -194,8 +194,8 @@ def flat(theta: Theta) -> np.ndarray:
 
 
 def unflat(x) -> Theta:
-    """`Theta` from vectors (..., 18) (NumPy ones are cut in NumPy: no op to compile)."""
-    xp = np if isinstance(x, (np.ndarray, list, tuple)) else jnp
+    """`Theta` from vectors (..., 18) (NumPy arrays are cut in NumPy: no op to compile)."""
+    xp = np if isinstance(x, np.ndarray) else jnp
     x = xp.asarray(x, rollout.float_dtype())
     return Theta(*(jnp.asarray(x[..., i:i + 6]) for i in (0, 6, 12)))
 

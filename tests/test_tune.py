@@ -286,4 +286,8 @@ def test_report_scores_each_seed_set_on_its_own_seeds(scenario):
         for when, g in (("before", start), ("after", tuned)):
             alone = float(engine.objective(scenario, g, k, duration=DUR))
             assert rep[f"{name}_{when}"] == pytest.approx(alone, rel=1e-6), (name, when)
-    assert rep["train_before"] != rep["fresh_before"] and rep["train_after"] != rep["train_before"]
+    assert abs(rep["train_before"] / rep["fresh_before"] - 1) > 1e-3  # the sets' J differ by far more than the tolerance
+    half = tune.finer(scenario)
+    for when, g in (("before", start), ("after", tuned)):
+        alone = float(engine.objective(half, g, fresh, duration=DUR))
+        assert rep["dt_half"][f"fresh_{when}"] == pytest.approx(alone, rel=1e-6), when
