@@ -1,12 +1,12 @@
 """One tuning step of `coopctl tune` (value and gradient of the objective over the training
 seeds, on the driver `tune` picks), timed after its compile, and the trace and compile
-themselves. With `--compare N`: N alternating pairs of the tuner's program (XLA's default
-options for one plant) and the same with the CPU's fusion emitters off (what a gradient through
-per-sample plants uses, `kernel.plant_gradient_options`), each in a fresh interpreter (nothing
-traced or compiled is shared; this CPU is shared, so one pair says little).
+themselves, with the process's CPU time. With `--compare N`: N alternating rounds of the tuner's
+program ("tune": `kernel.gradient_options`) and each variant of `--against` (XLA's "defaults",
+"fusion emitters off", "llvm opt 1", ...), each in a fresh interpreter (nothing traced or
+compiled is shared; this CPU is shared, so one round says little).
 
     python benchmarks/tune_step.py [--scenario peel_off] [--duration 20] [--seeds 16] [--grad reverse]
-        [--impl auto] [--compare N]
+        [--impl auto] [--compare N] [--against defaults,...]
 """
 
 from __future__ import annotations
@@ -18,11 +18,19 @@ import sys
 import time
 
 
+OPTIONS = {  # the variants `--compare` runs against the tuner's program ("tune")
+    "defaults": lambda: {},  # XLA's default options
+    "fusion emitters off": lambda: {"xla_cpu_use_fusion_emitters": False},
+    "llvm opt 1": lambda: {"xla_backend_optimization_level": 1},
+    "llvm opt 0": lambda: {"xla_backend_optimization_level": 0},
+}
+
+
 def one(a):
     import jax
 
     import coopctl
-    from coopctl import kernel, rollout, tune
+    from coopctl import rollout, tune
 
     sc = coopctl.load_scenario(a.scenario)
     keys = jax.random.split(jax.random.key(0), a.seeds)
@@ -30,13 +38,13 @@ def one(a):
     problem = tune.Problem(sc, keys, settings=st)
     theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
     fn = tune.step_function(problem)
-    if a.options == "fusion emitters off":
-        fn = jax.jit(fn.__wrapped__, compiler_options=kernel.plant_gradient_options() or None)
-    t0 = time.perf_counter()
+    if a.options != "tune":
+        fn = jax.jit(fn.__wrapped__, compiler_options=OPTIONS[a.options]() or None)
+    c0, t0 = time.process_time(), time.perf_counter()
     lowered = fn.lower(theta)
-    t1 = time.perf_counter()
+    c1, t1 = time.process_time(), time.perf_counter()
     f = lowered.compile()
-    t2 = time.perf_counter()
+    c2, t2 = time.process_time(), time.perf_counter()
     times = []
     for _ in range(a.repeats):
         t3 = time.perf_counter()
@@ -44,8 +52,8 @@ def one(a):
         times.append(time.perf_counter() - t3)
     dev = jax.devices()[0]
     return {"device": getattr(dev, "device_kind", dev.platform), "options": a.options, "driver": st.driver(),
-            "grad": a.grad, "duration_s": a.duration, "seeds": a.seeds, "trace_s": round(t1 - t0, 2),
-            "compile_s": round(t2 - t1, 2), "step_s": [round(t, 3) for t in times]}
+            "grad": a.grad, "duration_s": a.duration, "seeds": a.seeds, "trace_s": round(t1 - t0, 2), "trace_cpu_s": round(c1 - c0, 2),
+            "compile_s": round(t2 - t1, 2), "compile_cpu_s": round(c2 - c1, 2), "step_s": [round(t, 3) for t in times]}
 
 
 def main():
@@ -57,13 +65,14 @@ def main():
     ap.add_argument("--impl", default="auto")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compare", type=int, default=0, metavar="N",
-                    help="N alternating pairs: the tuner's program, then with the fusion emitters off, each in its own interpreter")
+                    help="N alternating rounds: the tuner's program, then each --against variant, each in its own interpreter")
+    ap.add_argument("--against", default="defaults", help=f"comma-separated variants for --compare: {', '.join(OPTIONS)}")
     ap.add_argument("--options", default="tune", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if not a.compare:
         print(json.dumps(one(a)))
         return
-    for name in ("tune", "fusion emitters off") * a.compare:
+    for name in ("tune", *a.against.split(",")) * a.compare:
         args = [sys.executable, __file__, "--scenario", a.scenario, "--duration", str(a.duration), "--seeds", str(a.seeds),
                 "--grad", a.grad, "--impl", a.impl, "--repeats", str(a.repeats), "--options", name]
         p = subprocess.run(args, capture_output=True, text=True)
