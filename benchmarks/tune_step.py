@@ -1,12 +1,13 @@
 """One tuning step of `coopctl tune` (value and gradient of the objective over the training
 seeds, on the driver `tune` picks), timed after its compile, and the trace and compile
 themselves, with the process's CPU time. With `--compare N`: N alternating rounds of the tuner's
-program ("tune": `kernel.gradient_options`) and each variant of `--against` (XLA's "defaults",
-"fusion emitters off", "llvm opt 1", ...), each in a fresh interpreter (nothing traced or
-compiled is shared; this CPU is shared, so one round says little).
+program ("tune": XLA's default options for one plant) and each variant of `--against` ("fusion
+emitters off", "llvm opt 1", "small batch": both), each in a fresh interpreter (nothing traced or
+compiled is shared; this CPU is shared, so one round says little). With `--same-process N`: the
+same variants compiled in one interpreter, then N calls of each, alternating.
 
     python benchmarks/tune_step.py [--scenario peel_off] [--duration 20] [--seeds 16] [--grad reverse]
-        [--impl auto] [--compare N] [--against defaults,...]
+        [--impl auto] [--compare N | --same-process N] [--against "fusion emitters off",...]
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ import time
 
 
 OPTIONS = {  # the variants `--compare` runs against the tuner's program ("tune")
-    "defaults": lambda: {},  # XLA's default options
     "fusion emitters off": lambda: {"xla_cpu_use_fusion_emitters": False},
+    "small batch": lambda: {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1},
     "llvm opt 1": lambda: {"xla_backend_optimization_level": 1},
     "llvm opt 0": lambda: {"xla_backend_optimization_level": 0},
 }
@@ -56,6 +57,40 @@ def one(a):
             "compile_s": round(t2 - t1, 2), "compile_cpu_s": round(c2 - c1, 2), "step_s": [round(t, 3) for t in times]}
 
 
+def same_process(a, names):
+    """Step seconds of the variants in one interpreter, their calls alternating (less noise than
+    runs in separate interpreters on a shared CPU; compile CPU seconds include the trace)."""
+    import statistics
+
+    import jax
+
+    import coopctl
+    from coopctl import rollout, tune
+
+    sc = coopctl.load_scenario(a.scenario)
+    st = tune.Settings(duration=a.duration, grad=a.grad, impl=a.impl)
+    problem = tune.Problem(sc, jax.random.split(jax.random.key(0), a.seeds), settings=st)
+    theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
+    base = tune.step_function(problem)
+    fns = {"tune": base} | {n: jax.jit(base.__wrapped__, compiler_options=OPTIONS[n]() or None) for n in names}
+    compiled, cpu = {}, {}
+    for n, fn in fns.items():
+        c0 = time.process_time()
+        compiled[n] = fn.lower(theta).compile()
+        cpu[n] = round(time.process_time() - c0, 2)
+        jax.block_until_ready(compiled[n](theta))
+    times = {n: [] for n in fns}
+    for _ in range(a.same_process):
+        for n, f in compiled.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(theta))
+            times[n].append(time.perf_counter() - t0)
+    for n in fns:
+        print(json.dumps({"options": n, "seeds": a.seeds, "duration_s": a.duration, "lower_and_compile_cpu_s": cpu[n],
+                          "step_median_s": round(statistics.median(times[n]), 4), "step_min_s": round(min(times[n]), 4),
+                          "calls": a.same_process}), flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenario", default="peel_off")
@@ -66,13 +101,20 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compare", type=int, default=0, metavar="N",
                     help="N alternating rounds: the tuner's program, then each --against variant, each in its own interpreter")
-    ap.add_argument("--against", default="defaults", help=f"comma-separated variants for --compare: {', '.join(OPTIONS)}")
+    ap.add_argument("--against", default="fusion emitters off", help=f"comma-separated variants for --compare: {', '.join(OPTIONS)}")
     ap.add_argument("--options", default="tune", help=argparse.SUPPRESS)
+    ap.add_argument("--same-process", type=int, default=0, metavar="N",
+                    help="compile the tuner's program and each --against variant in this interpreter, then alternate N calls of each")
     a = ap.parse_args()
-    if not a.compare:
+    if not a.compare and not a.same_process:
         print(json.dumps(one(a)))
         return
-    for name in ("tune", *a.against.split(",")) * a.compare:
+    names = a.against.split(",")
+    if unknown := [n for n in names if n not in OPTIONS]:
+        sys.exit(f"--against: unknown {unknown}; expected names from {list(OPTIONS)}")
+    if a.same_process:
+        return same_process(a, names)
+    for name in ("tune", *names) * a.compare:
         args = [sys.executable, __file__, "--scenario", a.scenario, "--duration", str(a.duration), "--seeds", str(a.seeds),
                 "--grad", a.grad, "--impl", a.impl, "--repeats", str(a.repeats), "--options", name]
         p = subprocess.run(args, capture_output=True, text=True)

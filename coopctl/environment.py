@@ -49,6 +49,6 @@ def wrench(model: str, mat: Material, pos_c, vel_c):
         ad = la.mul(mat.A_f, depth)
         return ((la.mul(ad, vx), la.mul(la.mul(mat.A_n, depth), speed), la.mul(ad, vz))
                 + (0.0, la.mul(la.mul(mat.A_tau, depth), speed), 0.0))
-    fn = la.where(depth > 0, jnp.maximum(la.add(la.mul(mat.k_w, depth), la.mul(mat.c_w, vel_c[1])), 0.0), 0.0)
+    fn = jnp.where(depth > 0, jnp.maximum(la.add(la.mul(mat.k_w, depth), la.mul(mat.c_w, vel_c[1])), 0.0), 0.0)
     fr = la.mul(mat.mu, fn) / speed
     return (la.mul(fr, vx), fn, la.mul(fr, vz), 0.0, 0.0, 0.0)

@@ -90,8 +90,8 @@ def _score(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, tar
 
 def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
     """(scores (R,), d score / dy (R, dim), z (R, dim)) of restarts y, jitted with the XLA options
-    of a gradient through per-sample plants (`kernel.gradient_options`)."""
-    return _ascent_jit(tuple(kernel.gradient_options(len(y) * len(seeds), plants=True).items()))(
+    of a gradient through per-sample plants (`kernel.plant_gradient_options`)."""
+    return _ascent_jit(tuple(kernel.plant_gradient_options().items()))(
         cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds)
 
 

@@ -44,7 +44,7 @@ def accel(gains, selection, pos, q, twist, plan_pos, plan_quat, h_des, h_meas):
     e = la.vsub(pos, plan_pos) + quat.error(q, plan_quat)
     motion = lambda j: -(la.add(la.add(la.mul(gd[j], twist[j]), la.mul(gk[j], e[j])), h_meas[j])) / gm[j]
     force = lambda j: la.sub(la.sub(h_des[j], h_meas[j]), la.mul(gd[j], twist[j])) / gm[j]
-    return tuple(la.where(selection[j] > 0.5, motion(j), force(j)) for j in range(6))
+    return tuple(jnp.where(selection[j] > 0.5, motion(j), force(j)) for j in range(6))
 
 
 @la.lift("vvv->v")

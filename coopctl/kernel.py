@@ -37,21 +37,12 @@ def choose(impl: str | None = None) -> str:
     return impl
 
 
-def gradient_options(samples: int, plants: bool = False) -> dict:
-    """XLA options for a reverse-mode gradient over `samples` rollouts on a CPU (none elsewhere).
-
-    Through per-sample plants (falsification, robust tuning): the fusion emitters off; that
-    program then compiles about 2.5x faster, where the default's first call had not ended after
-    6 minutes (`python benchmarks/plant_gradient.py`). One plant and at most 4 samples (a step
-    bound by latency, not arithmetic; the default tune): also LLVM's optimisation level 1, so
-    that it compiles with about 40 % less CPU time for about 7 % slower steps; at 16 samples the
-    emitters off make a step 1.6x slower, so larger batches keep XLA's defaults
-    (`python benchmarks/tune_step.py --compare 2 --against defaults`)."""
-    if jax.default_backend() != "cpu":
-        return {}
-    if plants:
-        return {"xla_cpu_use_fusion_emitters": False}
-    return {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1} if samples <= 4 else {}
+def plant_gradient_options() -> dict:
+    """XLA options for a reverse-mode gradient through per-sample plants (falsification, robust
+    tuning): on a CPU, the fusion emitters off; so this program compiles about 2.5x faster and a
+    call takes 0.8 s, where the default's first call had not ended after 6 minutes
+    (`python benchmarks/plant_gradient.py`)."""
+    return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
 
 
 def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
@@ -92,7 +83,7 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
         held = rollout.hold_noise(cfg, p, key, idx, dtype)
         if window:
             cut = (idx * hold) % window < hold
-            c = (jax.tree.map(lambda x: la.where(cut, jax.lax.stop_gradient(x), x), c[0]), c[1])
+            c = (jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c[0]), c[1])
         body = lambda c: loss.guarded_step(cfg, plant, p, gains, weights, held, c, skip)
         if checkpoint:
             body = jax.checkpoint(body, prevent_cse=False)

@@ -17,24 +17,11 @@ import functools
 
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 
 def known(x) -> bool:
     """Whether `x` is a number known while tracing (a Python int or float)."""
     return isinstance(x, (int, float))
-
-
-def where(c, x, y):
-    """`jnp.where(c, x, y)` as one inline `lax.select` (jnp's is a nested jit, which costs the
-    step's gradient about 1 s to trace and 2 s to compile on a CPU); at least one of x, y an array."""
-    x, y = jnp.asarray(x), jnp.asarray(y)
-    if x.weak_type and y.weak_type:
-        return jnp.where(c, x, y)
-    dt = jnp.result_type(x, y)
-    shape = jnp.broadcast_shapes(jnp.shape(c), x.shape, y.shape)
-    fit = lambda a: jnp.broadcast_to(a if a.dtype == dt else lax.convert_element_type(a, dt), shape)
-    return lax.select(jnp.broadcast_to(c, shape), fit(x), fit(y))
 
 
 def mul(a, b):

@@ -106,14 +106,14 @@ def add(acc: Acc, plan, weights, row, on=True) -> Acc:
     fsq = msq = 0.0
     for j in range(6):
         sel = plan.selection[j] > 0.5
-        ferr = la.where(sel, 0.0, la.sub(row.wrench_des_c[j], row.wrench_env_c[j]))
-        merr = la.where(sel, la.mul(weights[j], e[j]), 0.0)
+        ferr = jnp.where(sel, 0.0, la.sub(row.wrench_des_c[j], row.wrench_env_c[j]))
+        merr = jnp.where(sel, la.mul(weights[j], e[j]), 0.0)
         fsq, msq = fsq + ferr * ferr, msq + merr * merr
     won = 1.0 if on is True else jnp.where(on, 1.0, 0.0)
     internal = jnp.maximum(acc.internal_max, row.internal_force)
     return Acc(
         acc.force_sq + la.mul(won, fsq), acc.motion_sq + la.mul(won, msq), acc.depth_sq + la.mul(won, e[1] * e[1]),
-        internal if on is True else la.where(on, internal, acc.internal_max),
+        internal if on is True else jnp.where(on, internal, acc.internal_max),
         acc.steps + (1 if on is True else jnp.where(on, 1, 0)), acc.diverged, acc.nonfinite)
 
 
@@ -152,7 +152,7 @@ def guarded_step(cfg, plant, p, gains, weights, held, carry, skip: int = 0):
     nonfinite, out = bad(s2, p.init.pos)
     dead = acc.diverged | nonfinite | out
     acc2 = add(acc, p.plan, weights, row, True if not skip else s.step >= skip)
-    keep = lambda new, old: jax.tree.map(lambda a, b: la.where(dead, b, a).astype(jnp.result_type(b)), new, old)
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(dead, b, a).astype(jnp.result_type(b)), new, old)
     # The step count advances regardless, so that it stays one number for the whole batch.
     return keep(s2, s)._replace(step=s.step + 1), keep(acc2, acc)._replace(
         diverged=dead, nonfinite=acc.nonfinite | (~acc.diverged & nonfinite))

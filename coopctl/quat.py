@@ -24,7 +24,7 @@ def safe_norm(v):
     """Euclidean norm that is 0 with a zero gradient at v = 0."""
     s = la.dot(v, v)
     pos = s > 0
-    return la.where(pos, jnp.sqrt(la.where(pos, s, 1.0)), 0.0)
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
 @la.lift("v->s")
@@ -83,9 +83,9 @@ def exp(phi):
     """exp(phi / 2) = (cos |phi|/2, sin(|phi|/2) phi/|phi|): the rotation by vector phi."""
     th2 = la.dot(phi, phi)
     small = th2 < 1e-8
-    th = jnp.sqrt(la.where(small, 1.0, th2))
-    c = la.where(small, 1.0 - th2 / 8.0, jnp.cos(th / 2))
-    s = la.where(small, 0.5 - th2 / 48.0, jnp.sin(th / 2) / th)
+    th = jnp.sqrt(jnp.where(small, 1.0, th2))
+    c = jnp.where(small, 1.0 - th2 / 8.0, jnp.cos(th / 2))
+    s = jnp.where(small, 0.5 - th2 / 48.0, jnp.sin(th / 2) / th)
     return (c,) + la.scale(s, phi)
 
 

@@ -60,8 +60,8 @@ def target(kind: str, plan, phase):
     if kind == "constant":
         return tuple(plan.wrench)
     f = plan.force
-    fx = la.where(phase == 0, -f, la.where(phase == 2, f, 0.0))
-    fz = la.where((phase == 1) | (phase == 3), -f, 0.0)
+    fx = jnp.where(phase == 0, -f, jnp.where(phase == 2, f, 0.0))
+    fz = jnp.where((phase == 1) | (phase == 3), -f, 0.0)
     return (fx, 0.0, fz, 0.0, 0.0, 0.0)
 
 
@@ -82,8 +82,8 @@ def advance(kind: str, plan, ph: Phase, pos_c, dt: float) -> Phase:
         return Phase(ph.phase, ph.z_mark, hd)
     x, z = pos_c[0], pos_c[2]
     p = ph.phase
-    done = la.where(p == 0, x <= plan.x_start - plan.pass_length,
-                     la.where(p == 2, x >= plan.x_start, z <= ph.z_mark - plan.step))
-    new = la.where(done, (p + 1) % 4, p)
-    z_mark = la.where(done & ((p == 0) | (p == 2)), z, ph.z_mark)
+    done = jnp.where(p == 0, x <= plan.x_start - plan.pass_length,
+                     jnp.where(p == 2, x >= plan.x_start, z <= ph.z_mark - plan.step))
+    new = jnp.where(done, (p + 1) % 4, p)
+    z_mark = jnp.where(done & ((p == 0) | (p == 2)), z, ph.z_mark)
     return Phase(new.astype(p.dtype), z_mark, hd)

@@ -139,12 +139,12 @@ def _strict(settings: Settings, j, diverged, xp=jnp):
 
 def value_and_grad(problem: Problem, theta: Theta):
     """(J, dJ/dtheta as a Theta, per-seed Metrics) with the problem's gradient mode."""
-    return step_function(problem, int(np.prod(jnp.shape(theta.log_M)[:-1], dtype=int)))(theta)
+    return step_function(problem)(theta)
 
 
-def step_function(problem: Problem, starts: int = 1):
-    """`theta -> (J, dJ/dtheta, per-seed Metrics)`, jitted once for the problem and `starts`
-    (theta's leading axis, or 1): the scenario is compiled in as constants (`kernel.Const`)."""
+def step_function(problem: Problem):
+    """`theta -> (J, dJ/dtheta, per-seed Metrics)`, jitted once for the problem: the scenario is
+    compiled in as constants (`kernel.Const`)."""
     st = problem.settings
     if st.grad not in loss.GRAD_MODES:
         raise ConfigError([("tune", "grad", f"expected one of {list(loss.GRAD_MODES)}, got {st.grad!r}")])
@@ -153,7 +153,9 @@ def step_function(problem: Problem, starts: int = 1):
                                                  f"got {st.objective!r}")])
     w = engine.weights_of(problem.scenario, problem.weights)
     f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants)
-    opts = kernel.gradient_options(starts * len(problem.keys), plants=problem.plants is not None)
+    # one plant: XLA's defaults, whose steps are faster (benchmarks/tune_step.py --compare 4: 0.25 s
+    # against 0.28 s a step; they compile 2.7 s slower)
+    opts = kernel.plant_gradient_options() if problem.plants is not None else {}
     return jax.jit(functools.partial(_value_and_grad, st.grad, f), compiler_options=opts or None)
 
 
@@ -342,10 +344,9 @@ def _vg(problem: Problem):
     """x (K, 18) -> (J (K,), dJ/dx (K, 18)) as NumPy, on the problem's jitted step; J is NaN
     where any training seed diverged (the mean leaves diverged seeds out, so a search must not
     be rewarded for making seeds diverge)."""
-    fs = {}  # one program per number of starts
+    f = step_function(problem)
 
     def vg(x):
-        f = fs.get(len(x)) or fs.setdefault(len(x), step_function(problem, len(x)))
         j, g, m = f(unflat(x))
         return _strict(problem.settings, np.asarray(j, np.float64), np.asarray(m.diverged), np), flat(g)
 

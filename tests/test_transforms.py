@@ -71,22 +71,3 @@ def test_simulate_validates_its_arguments(scenario):
     a = coopctl.simulate(scenario, key=7, duration=0.01)
     b = coopctl.simulate(scenario, key=jax.random.key(7), duration=0.01)
     np.testing.assert_array_equal(a.wrench_env_meas_c, b.wrench_env_meas_c)
-
-
-@pytest.mark.parametrize("x64", [False, True])
-def test_inline_where_matches_jnp_where(x64):
-    """`la.where` (one inline select) gives jnp.where's values, dtype and weak type, and has no
-    nested jit in its trace; under grad it routes the cotangent like jnp.where."""
-    with jax.enable_x64(x64):
-        c = jnp.array([True, False, True])
-        f32, f64 = jnp.array([1.0, 2.0, 3.0], jnp.float32), jnp.array([4.0, 5.0, 6.0], jnp.float64 if x64 else jnp.float32)
-        cases = [(c, f32, 0.0), (c, 0.0, f32), (c, f32, f64), (True, f32, 0.5), (c[0], f32, f32[::-1]), (c, 1.0, 0.0),
-                 (c, jnp.array([1, 2, 3]), 0), (c, f32[:1], f32)]
-        for cond, x, y in cases:
-            want, got = jnp.where(cond, x, y), la.where(cond, x, y)
-            assert got.dtype == want.dtype and got.weak_type == want.weak_type and got.shape == want.shape
-            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-        eqns = jax.make_jaxpr(lambda a, b: la.where(a > 1.5, a, b))(f32, f32).eqns
-        assert [e.primitive.name for e in eqns] == ["gt", "select_n"]
-        g = jax.grad(lambda a: jnp.sum(la.where(c, a * a, 0.0)))(f32)
-        np.testing.assert_array_equal(np.asarray(g), [2.0, 0.0, 6.0])
