@@ -13,32 +13,38 @@ same variants compiled in one interpreter, then N calls of each, alternating.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import subprocess
 import sys
 import time
 
 
-OPTIONS = {  # the variants `--compare` runs against the tuner's program ("tune")
-    "fusion emitters off": lambda: {"xla_cpu_use_fusion_emitters": False},
+OPTIONS = {  # the variants `--compare` and `--same-process` run against the tuner's program ("tune")
+    "fusion emitters off": lambda: importlib.import_module("coopctl.kernel").plant_gradient_options(),
     "small batch": lambda: {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1},
     "llvm opt 1": lambda: {"xla_backend_optimization_level": 1},
     "llvm opt 0": lambda: {"xla_backend_optimization_level": 0},
 }
 
 
-def one(a):
+def _setup(a):
+    """(settings, the scenario's start gains as a Theta, the tuner's jitted step)."""
     import jax
 
     import coopctl
     from coopctl import rollout, tune
 
     sc = coopctl.load_scenario(a.scenario)
-    keys = jax.random.split(jax.random.key(0), a.seeds)
     st = tune.Settings(duration=a.duration, grad=a.grad, impl=a.impl)
-    problem = tune.Problem(sc, keys, settings=st)
-    theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
-    fn = tune.step_function(problem)
+    problem = tune.Problem(sc, jax.random.split(jax.random.key(0), a.seeds), settings=st)
+    return st, tune.encode(rollout.cast(sc.gains), sc.params.plan.selection), tune.step_function(problem)
+
+
+def one(a):
+    import jax
+
+    st, theta, fn = _setup(a)
     if a.options != "tune":
         fn = jax.jit(fn.__wrapped__, compiler_options=OPTIONS[a.options]() or None)
     c0, t0 = time.process_time(), time.perf_counter()
@@ -59,19 +65,13 @@ def one(a):
 
 def same_process(a, names):
     """Step seconds of the variants in one interpreter, their calls alternating (less noise than
-    runs in separate interpreters on a shared CPU; compile CPU seconds include the trace)."""
+    runs in separate interpreters on a shared CPU). Their CPU seconds are lower and compile: the
+    first variant's include the whole trace, the later ones reuse part of it."""
     import statistics
 
     import jax
 
-    import coopctl
-    from coopctl import rollout, tune
-
-    sc = coopctl.load_scenario(a.scenario)
-    st = tune.Settings(duration=a.duration, grad=a.grad, impl=a.impl)
-    problem = tune.Problem(sc, jax.random.split(jax.random.key(0), a.seeds), settings=st)
-    theta = tune.encode(rollout.cast(sc.gains), sc.params.plan.selection)
-    base = tune.step_function(problem)
+    _, theta, base = _setup(a)
     fns = {"tune": base} | {n: jax.jit(base.__wrapped__, compiler_options=OPTIONS[n]() or None) for n in names}
     compiled, cpu = {}, {}
     for n, fn in fns.items():
@@ -99,13 +99,16 @@ def main():
     ap.add_argument("--grad", default="reverse")
     ap.add_argument("--impl", default="auto")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--compare", type=int, default=0, metavar="N",
+    how = ap.add_mutually_exclusive_group()
+    how.add_argument("--compare", type=int, default=0, metavar="N",
                     help="N alternating rounds: the tuner's program, then each --against variant, each in its own interpreter")
-    ap.add_argument("--against", default="fusion emitters off", help=f"comma-separated variants for --compare: {', '.join(OPTIONS)}")
+    ap.add_argument("--against", default="fusion emitters off", help=f"comma-separated variants for --compare or --same-process: {', '.join(OPTIONS)}")
     ap.add_argument("--options", default="tune", help=argparse.SUPPRESS)
-    ap.add_argument("--same-process", type=int, default=0, metavar="N",
+    how.add_argument("--same-process", type=int, default=0, metavar="N",
                     help="compile the tuner's program and each --against variant in this interpreter, then alternate N calls of each")
     a = ap.parse_args()
+    if a.compare < 0 or a.same_process < 0 or a.repeats < 1:
+        ap.error("--compare and --same-process take N >= 0 (0: off), --repeats N >= 1")
     if not a.compare and not a.same_process:
         print(json.dumps(one(a)))
         return
