@@ -2,7 +2,7 @@
 seeds, on the driver `tune` picks), timed after its compile, and the trace and compile
 themselves, with the process's CPU time. With `--compare N`: N alternating rounds of the tuner's
 program ("tune": XLA's default options for one plant) and each variant of `--against` ("fusion
-emitters off", "llvm opt 1", "small batch": both), each in a fresh interpreter (nothing traced or
+emitters off", "llvm opt 1", "llvm opt 0", "small batch": the emitters off and LLVM opt 1), each in a fresh interpreter (nothing traced or
 compiled is shared; this CPU is shared, so one round says little). With `--same-process N`: the
 same variants compiled in one interpreter, then N calls of each, alternating.
 
@@ -64,9 +64,10 @@ def one(a):
 
 
 def same_process(a, names):
-    """Step seconds of the variants in one interpreter, their calls alternating (less noise than
-    runs in separate interpreters on a shared CPU). Their CPU seconds are lower and compile: the
-    first variant's include the whole trace, the later ones reuse part of it."""
+    """Step seconds of "tune" and the variants in one interpreter, their calls alternating (less
+    noise than runs in separate interpreters on a shared CPU). Each one's CPU seconds are its
+    lower and compile; "tune" goes first, so its seconds include the whole trace, which the later
+    variants partly reuse: compare their steps, not their compiles."""
     import statistics
 
     import jax
@@ -92,29 +93,34 @@ def same_process(a, names):
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="peel_off")
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--seeds", type=int, default=16)
     ap.add_argument("--grad", default="reverse")
     ap.add_argument("--impl", default="auto")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls after the compile (not used by --same-process)")
     how = ap.add_mutually_exclusive_group()
     how.add_argument("--compare", type=int, default=0, metavar="N",
                     help="N alternating rounds: the tuner's program, then each --against variant, each in its own interpreter")
-    ap.add_argument("--against", default="fusion emitters off", help=f"comma-separated variants for --compare or --same-process: {', '.join(OPTIONS)}")
+    ap.add_argument("--against", default=None, help="comma-separated variants for --compare or --same-process (\"tune\", XLA's "
+                    f"defaults as tune compiles, always runs): {', '.join(OPTIONS)}; default: fusion emitters off")
     ap.add_argument("--options", default="tune", help=argparse.SUPPRESS)
     how.add_argument("--same-process", type=int, default=0, metavar="N",
                     help="compile the tuner's program and each --against variant in this interpreter, then alternate N calls of each")
     a = ap.parse_args()
     if a.compare < 0 or a.same_process < 0 or a.repeats < 1:
         ap.error("--compare and --same-process take N >= 0 (0: off), --repeats N >= 1")
+    if a.seeds < 1 or not a.duration > 0:
+        ap.error("--seeds takes N >= 1 and --duration seconds > 0")
+    if a.against is not None and not (a.compare or a.same_process):
+        ap.error("--against needs --compare N or --same-process N")
+    names = list(dict.fromkeys(n.strip() for n in (a.against or "fusion emitters off").split(",") if n.strip()))
+    if not names or (unknown := [n for n in names if n not in OPTIONS]):
+        ap.error(f"--against: unknown {unknown if names else 'empty list'}; expected names from {list(OPTIONS)}")
     if not a.compare and not a.same_process:
         print(json.dumps(one(a)))
         return
-    names = a.against.split(",")
-    if unknown := [n for n in names if n not in OPTIONS]:
-        sys.exit(f"--against: unknown {unknown}; expected names from {list(OPTIONS)}")
     if a.same_process:
         return same_process(a, names)
     for name in ("tune", *names) * a.compare:
@@ -127,4 +133,9 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    from coopctl.errors import ConfigError
+
+    try:
+        main()
+    except ConfigError as e:  # a scenario that does not load: its message, not a traceback
+        sys.exit(str(e))
