@@ -103,8 +103,8 @@ def main():
     how = ap.add_mutually_exclusive_group()
     how.add_argument("--compare", type=int, default=0, metavar="N",
                     help="N alternating rounds: the tuner's program, then each --against variant, each in its own interpreter")
-    ap.add_argument("--against", default=None, help="comma-separated variants for --compare or --same-process (\"tune\", XLA's "
-                    f"defaults as tune compiles, always runs): {', '.join(OPTIONS)}; default: fusion emitters off")
+    ap.add_argument("--against", default=None, help="comma-separated variants for --compare or --same-process, run beside \"tune\" (XLA's "
+                    f"defaults, as tune compiles): {', '.join(OPTIONS)}; default: fusion emitters off")
     ap.add_argument("--options", default="tune", help=argparse.SUPPRESS)
     how.add_argument("--same-process", type=int, default=0, metavar="N",
                     help="compile the tuner's program and each --against variant in this interpreter, then alternate N calls of each")
@@ -116,8 +116,10 @@ def main():
     if a.against is not None and not (a.compare or a.same_process):
         ap.error("--against needs --compare N or --same-process N")
     names = list(dict.fromkeys(n.strip() for n in (a.against or "fusion emitters off").split(",") if n.strip()))
-    if not names or (unknown := [n for n in names if n not in OPTIONS]):
-        ap.error(f"--against: unknown {unknown if names else 'empty list'}; expected names from {list(OPTIONS)}")
+    if not names:
+        ap.error(f"--against: no names given; expected names from {list(OPTIONS)}")
+    if unknown := [n for n in names if n not in OPTIONS]:
+        ap.error(f"--against: unknown {unknown}; expected names from {list(OPTIONS)}")
     if not a.compare and not a.same_process:
         print(json.dumps(one(a)))
         return
@@ -133,9 +135,11 @@ def main():
 
 
 if __name__ == "__main__":
-    from coopctl.errors import ConfigError
-
     try:
         main()
-    except ConfigError as e:  # a scenario that does not load: its message, not a traceback
+    except Exception as e:  # a scenario that does not load: its message, not a traceback
+        from coopctl.errors import ConfigError
+
+        if not isinstance(e, ConfigError):
+            raise
         sys.exit(str(e))
