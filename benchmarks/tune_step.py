@@ -2,8 +2,9 @@
 seeds, on the driver `tune` picks), timed after its compile, and the trace and compile
 themselves, with the process's CPU time. With `--compare N`: N alternating rounds of the tuner's
 program ("tune": XLA's default options for one plant) and each variant of `--against` ("fusion
-emitters off", "llvm opt 1", "llvm opt 0", "small batch": the emitters off and LLVM opt 1), each in a fresh interpreter (nothing traced or
-compiled is shared; this CPU is shared, so one round says little). With `--same-process N`: the
+emitters off", "llvm opt 1", "llvm opt 0", "small batch": the emitters off and LLVM opt 1), each
+in a fresh interpreter (nothing traced or compiled is shared; this CPU is shared, so one round
+says little). With `--same-process N`: the
 same variants compiled in one interpreter, then N calls of each, alternating.
 
     python benchmarks/tune_step.py [--scenario peel_off] [--duration 20] [--seeds 16] [--grad reverse]
@@ -34,11 +35,16 @@ def _setup(a):
 
     import coopctl
     from coopctl import rollout, tune
+    from coopctl.errors import ConfigError
 
-    sc = coopctl.load_scenario(a.scenario)
-    st = tune.Settings(duration=a.duration, grad=a.grad, impl=a.impl)
-    problem = tune.Problem(sc, jax.random.split(jax.random.key(0), a.seeds), settings=st)
-    return st, tune.encode(rollout.cast(sc.gains), sc.params.plan.selection), tune.step_function(problem)
+    try:  # a scenario or setting coopctl refuses: its message, not a traceback
+        sc = coopctl.load_scenario(a.scenario)
+        st = tune.Settings(duration=a.duration, grad=a.grad, impl=a.impl)
+        problem = tune.Problem(sc, jax.random.split(jax.random.key(0), a.seeds), settings=st)
+        step = tune.step_function(problem)
+    except ConfigError as e:
+        sys.exit(str(e))
+    return st, tune.encode(rollout.cast(sc.gains), sc.params.plan.selection), step
 
 
 def one(a):
@@ -111,6 +117,8 @@ def main():
     a = ap.parse_args()
     if a.compare < 0 or a.same_process < 0 or a.repeats < 1:
         ap.error("--compare and --same-process take N >= 0 (0: off), --repeats N >= 1")
+    if a.options not in ("tune", *OPTIONS):
+        ap.error(f"--options: expected tune or one of {list(OPTIONS)}")
     if a.seeds < 1 or not a.duration > 0:
         ap.error("--seeds takes N >= 1 and --duration seconds > 0")
     if a.against is not None and not (a.compare or a.same_process):
@@ -135,11 +143,4 @@ def main():
 
 
 if __name__ == "__main__":
-    try:
-        main()
-    except Exception as e:  # a scenario that does not load: its message, not a traceback
-        from coopctl.errors import ConfigError
-
-        if not isinstance(e, ConfigError):
-            raise
-        sys.exit(str(e))
+    main()
