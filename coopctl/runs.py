@@ -26,52 +26,24 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import files
+from coopctl import files, work
 from coopctl.errors import ConfigError
 
-GIB = 1 << 30
-
-
-class Limits(NamedTuple):
-    """The most work a command may start: sample-steps, resident memory (bytes), disk (bytes)."""
-
-    sample_steps: float = 1e11
-    memory: float = 8 * GIB
-    disk: float = 4 * GIB
-
-
-def default_limits() -> Limits:
-    """`Limits` with the memory limit at half of this machine's memory (at most 64 GiB)."""
-    try:
-        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        ram = 16 * GIB
-    return Limits(memory=min(0.5 * ram, 64 * GIB))
-
-
-def _size(x: float) -> str:
-    return f"{x / GIB:.3g} GiB" if x >= GIB / 10 else f"{x / (1 << 20):.3g} MiB"
+GIB = work.GIB
+Limits = work.Limits
+default_limits = work.default_limits
 
 
 def check_work(limits: Limits, what: str, *, sample_steps: float, memory: float = 0.0, disk: float = 0.0) -> str:
-    """Refuse work past `limits` with its estimate; else the estimate, for the terminal."""
-    est = f"{sample_steps:,.0f} sample-steps, about {_size(memory)} of memory and {_size(disk)} of disk"
-    over = [(n, v, lim, flag) for n, v, lim, flag in (
-        ("sample-steps", sample_steps, limits.sample_steps, "--max-steps"),
-        ("memory", memory, limits.memory, "--max-memory"), ("disk", disk, limits.disk, "--max-disk"))
-        if v > lim]
-    if over:
-        n, v, lim, flag = over[0]
-        shown = (lambda x: f"{x:,.0f}") if n == "sample-steps" else _size
-        raise ConfigError([(what, n, f"this run needs {est}: {n} {shown(v)} is over the limit of {shown(lim)}; "
-                                     f"raise it deliberately with `coopctl {flag} ...` or shorten the run")])
-    return est
+    """Refuse work past `limits` with its estimate (`work.check`); else the estimate, for the terminal."""
+    return work.check(limits, what, work.Estimate(sample_steps, memory, disk))
 
 
 def source() -> str:
     """SHA-256 of coopctl's own modules (their names and bytes): the version number alone does
     not change when the code does, and a resumed run must go on with the code that began it."""
-    digests = {f.name: files.sha256(f) for f in Path(__file__).parent.glob("*.py")}
+    root = Path(__file__).parent
+    digests = {f.relative_to(root).as_posix(): files.sha256(f) for f in root.rglob("*.py")}
     return hashlib.sha256(json.dumps(digests, sort_keys=True).encode()).hexdigest()
 
 
