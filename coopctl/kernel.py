@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from coopctl import dynamics, loss, rollout
-from coopctl import linalg as la
+from coopctl import linalg as la, policy
 from coopctl.errors import ConfigError
 
 IMPLS = ("xla", "pallas")
@@ -31,7 +31,7 @@ IMPLS = ("xla", "pallas")
 def choose(impl: str | None = None) -> str:
     """The driver: `impl` if given ("xla" or "pallas"), else Pallas on a GPU and XLA elsewhere."""
     if impl is None or impl == "auto":
-        return "pallas" if jax.default_backend() == "gpu" else "xla"
+        return policy.driver()
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {IMPLS} or 'auto', got {impl!r}")
     return impl
@@ -42,7 +42,7 @@ def plant_gradient_options() -> dict:
     tuning): on a CPU, the fusion emitters off; so this program compiles about 2.5x faster and a
     call takes 0.8 s, where the default's first call had not ended after 6 minutes
     (`python benchmarks/plant_gradient.py`)."""
-    return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
+    return {"xla_cpu_use_fusion_emitters": False} if policy.cpu() else {}
 
 
 def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
@@ -61,8 +61,8 @@ def driver(asked: str | None = None, backend: str = "analytic", grad: str = "rev
 
 
 def default_batch() -> int:
-    """Samples per launch that keep the device busy: 65,536 on a GPU, 1,024 elsewhere."""
-    return 65536 if jax.default_backend() == "gpu" else 1024
+    """Samples per launch that keep the device busy (`policy.default_batch`)."""
+    return policy.default_batch()
 
 
 # -- XLA ----------------------------------------------------------------------------------------
@@ -336,7 +336,7 @@ def _draw(cfg, p, keys, idx, dtype):
 
 def _pallas_state(cfg, plant, scene, gains, keys, carry, n_steps, *, skip, block):
     """`n_steps` of every sample (B,) through Pallas kernels, one per noise hold."""
-    interpret = jax.default_backend() == "cpu"
+    interpret = policy.cpu()
     if all(la.known(x) for x in jax.tree.leaves(scene)):  # `Const`: differentiable (custom VJP)
         return _pallas_rollout(cfg, plant, scene, n_steps, skip, block, interpret)(_gain_leaves(gains), keys, carry)
     hold = cfg.noise_hold if cfg.noise else n_steps

@@ -22,7 +22,7 @@ PLATFORMS = ("egl", "osmesa")
 
 
 def _rotate(q, v):
-    """R(q) v for a (w, x, y, z) quaternion, NumPy."""
+    """R(q) v for a (w, x, y, z) quaternion and v (3,) or (N, 3), NumPy (the child imports no JAX)."""
     u, w = q[1:], q[0]
     t = 2.0 * np.cross(u, v)
     return v + w * t + np.cross(u, t)
@@ -52,28 +52,29 @@ def draw(scene_file: str, object_name: str, surface_pos, surface_quat, run: dict
         raise SystemExit(f"body {object_name!r} of {scene_file} has no free joint to pose it by")
     adr = m.jnt_qposadr[jnt]
     ipos = m.body_ipos[body]
-    com, quat = np.asarray(run["obj_pos"], float), np.asarray(run["obj_quat"], float)
-    tool_w = np.asarray(surface_pos, float) + np.stack(
-        [_rotate(np.asarray(surface_quat, float), p) for p in np.asarray(run["tool_pos_c"], float)])
+    n = len(run["obj_pos"])
+    rows = frame_rows(n, every)
+    trail = np.linspace(0, n - 1, min(n, 400)).astype(int)  # only the rows drawn are read and converted
+    com, quat = np.asarray(run["obj_pos"][rows], float), np.asarray(run["obj_quat"][rows], float)
+    tool_w = np.asarray(surface_pos, float) + _rotate(np.asarray(surface_quat, float),
+                                                      np.asarray(run["tool_pos_c"][trail], float))
     m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
     m.vis.global_.offheight = max(m.vis.global_.offheight, height)
     renderer = mujoco.Renderer(m, height, width, max_geom=2000)
     cam = mujoco.MjvCamera()
     cam.lookat[:] = 0.5 * (com[0] + np.asarray(surface_pos, float))  # between the object and {C}
     cam.distance, cam.azimuth, cam.elevation = 11.0, 55.0, -20.0
-    rows = frame_rows(len(com), every)
-    trail = np.linspace(0, len(com) - 1, min(len(com), 400)).astype(int)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     for k, i in enumerate(rows):
-        d.qpos[adr:adr + 3] = com[i] - _rotate(quat[i], ipos)
-        d.qpos[adr + 3:adr + 7] = quat[i]
+        d.qpos[adr:adr + 3] = com[k] - _rotate(quat[k], ipos)
+        d.qpos[adr + 3:adr + 7] = quat[k]
         if arm_qadr is not None:
             d.qpos[np.asarray(arm_qadr).ravel()] = np.asarray(run["joint_pos"][i], float).ravel()
         mujoco.mj_forward(m, d)
         renderer.update_scene(d, camera=cam)
         scn = renderer.scene
-        for j in trail[trail <= i]:
+        for j in np.flatnonzero(trail <= i):
             if scn.ngeom >= scn.maxgeom:
                 break
             mujoco.mjv_initGeom(scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([0.05, 0, 0]),

@@ -202,7 +202,7 @@ class Run:
         """Take `state` (a folder under a `.coopctl`) for this run: refuse outputs that would replace an
         input or a file coopctl did not make, refuse output `folders` in use by another run or holding another
         command's results, and (resume) a run of another identity; a fresh run removes the last run's
-        `targets` and chunks."""
+        chunks, and its `targets` once it ends whole (`finish`)."""
         hit = files.is_input(out, inputs.values())
         if hit:
             raise ConfigError([(str(out), field, f"is an input of this run ({hit}); choose another output")])
@@ -230,9 +230,8 @@ class Run:
                 if diff:
                     raise ConfigError([(str(out), "--resume", "the run saved here differs from this one in: " + "; ".join(diff)
                                         + " (run without --resume to start afresh)")])
-            else:
-                for t in targets:  # the last run's results: coopctl's own (checked above), never mixed with this one's
-                    files.remove(t)
+            else:  # the last run's results (coopctl's own, checked above) stay until this run has replaced them
+                stale = {Path(t): _inode(t) for t in targets if files.owned(t)}
                 _clear(state)
                 (state / "checkpoint.npz").unlink(missing_ok=True)
                 files.save_json(run_json, {"identity": ident, "fingerprint": fingerprint(ident), "inputs": inputs_doc})
@@ -242,14 +241,26 @@ class Run:
             for f in locks:
                 f.close()
             raise
-        return cls(state, ident, inputs_doc, locks)
+        run = cls(state, ident, inputs_doc, locks)
+        run._stale = {} if resume else stale
+        return run
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, kind, *exc):
+        if kind is None:
+            self.finish()
         self.close()
         return False
+
+    def finish(self) -> None:
+        """The run ended whole: remove the last run's results that this one did not write anew (a
+        result is never mixed with an older run's, nor lost to an interrupted one)."""
+        for t, ino in getattr(self, "_stale", {}).items():
+            if _inode(t) == ino:
+                files.remove(t)
+        self._stale = {}
 
     def close(self) -> None:
         for f in self._locks:
@@ -293,6 +304,15 @@ class Run:
     def clear(self) -> None:
         """Delete this run's chunks (its result is written)."""
         _clear(self.state)
+
+
+def _inode(path) -> tuple | None:
+    """(device, inode, mtime) of `path`, None where there is none: a file written anew has another."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_mtime_ns
 
 
 def _clear(state: Path, keep: int = 0) -> None:

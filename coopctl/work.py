@@ -47,6 +47,12 @@ def default_limits() -> Limits:
     return Limits(memory=min(0.5 * ram, 64 * GIB))
 
 
+def limits(sample_steps: float | None = None, memory_gib: float | None = None, disk_gib: float | None = None) -> Limits:
+    """`default_limits` with those given replaced (memory and disk in GiB)."""
+    given = (("sample_steps", sample_steps), ("memory", memory_gib and memory_gib * GIB), ("disk", disk_gib and disk_gib * GIB))
+    return default_limits()._replace(**{k: v for k, v in given if v})
+
+
 def size(x: float) -> str:
     """Bytes for a person: MiB below a tenth of a GiB, else GiB."""
     return f"{x / GIB:.3g} GiB" if x >= GIB / 10 else f"{x / (1 << 20):.3g} MiB"

@@ -1,0 +1,280 @@
+"""`coopctl montecarlo` as a library job: a study's perturbed plants in resumable chunks, plain or
+importance sampling, with sequential stopping, over one or several processes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from coopctl import work
+from coopctl.errors import ConfigError
+from coopctl.jobs import common, runner
+from coopctl.jobs._montecarlo_report import MonteCarloResult, finish
+
+BODY_DRAWS = ("mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale")
+# ^ the perturbations a MuJoCo backend cannot take: it builds its bodies from the scene once
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloRequest:
+    """A study (`study_file`) of `scenario` [the study's], for gain sets `gains_files` [the
+    scenario's]; `until_ci`: stop once every failure rate's 95 % interval is narrower."""
+
+    study_file: str
+    scenario: str | None = None
+    samples: int | None = None
+    gains_files: tuple = ()
+    chunk: int | None = None
+    out: str | None = None
+    resume: bool = False
+    worst: int = 0
+    until_ci: float | None = None
+    estimator: str = "plain"
+    event: str = "any"
+    ce_samples: int = 1000
+    coordinator: str | None = None
+    num_processes: int | None = None
+    process_id: int | None = None
+    backend: str | None = None
+    impl: str = "auto"
+
+
+def gain_sets(files_) -> list:
+    """[(label, Gains)] from gains files (labels: file stems, made unique)."""
+    from coopctl import gainfile
+
+    out = []
+    for f in files_:
+        label = Path(f).stem
+        while label in [x for x, _ in out]:
+            label += "'"
+        out.append((label, gainfile.load_gains(f)))
+    return out
+
+
+def _check(req, sc, st) -> None:
+    """Refuse what the backend, the estimator or the process count cannot run."""
+    bad = [d.name for d in st.draws if d.name in BODY_DRAWS] if sc.config.backend != "analytic" else []
+    if bad:
+        raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.config.backend} backend builds its bodies from "
+                            "the scene once; perturb masses, inertias and grasp geometry with --backend analytic")])
+    if req.estimator == "importance":
+        if not st.limits:
+            raise ConfigError([(st.source, "limits", "--estimator importance needs at least one limit to aim at")])
+        if req.event != "any" and req.event not in st.limits:
+            raise ConfigError([("montecarlo", "--event", f"expected 'any' or one of the study's limits "
+                                                         f"{sorted(st.limits)}, got {req.event!r}")])
+        for bad_, field, why in ((len(req.gains_files) > 1, "--gains", "aims its proposal at one gain set; give one"),
+                                 (req.coordinator, "--coordinator", "runs in one process"),
+                                 (req.worst, "--worst", "does not combine with --worst, which re-runs plain samples")):
+            if bad_:
+                raise ConfigError([("montecarlo", field, f"--estimator importance {why}")])
+        if not st.draws or all(d.dist == "constant" for d in st.draws):
+            raise ConfigError([(st.source, "perturb", "--estimator importance needs at least one random perturbation")])
+    if req.until_ci is not None and req.coordinator:
+        raise ConfigError([("montecarlo", "--until-ci", "stops one process's loop; run it without --coordinator")])
+
+
+def worst_targets(out: Path) -> list[str]:
+    """What a last montecarlo run wrote under `out/worst` (`sample_I.npz` and the files of the
+    `sample_I/` figure folders), relative to `out`; refuses a `worst` that is a symbolic link."""
+    import re
+
+    from coopctl import files
+
+    w = out / "worst"
+    if w.is_symlink() or (w.exists() and not w.is_dir()):
+        raise ConfigError([(str(out), "--out", f"{w} is not a folder of its own (a link or a file); montecarlo keeps its "
+                                               "worst samples there: move it away or choose another output")])
+    if not w.is_dir():
+        return []
+    mine = [p for p in w.iterdir() if re.fullmatch(r"sample_\d+(\.npz)?", p.name) and not p.is_symlink()]
+    found = [p for p in mine if p.is_file()] + [q for p in mine if p.is_dir() for q in p.iterdir() if q.is_file()]
+    return [str(p.relative_to(out)) for p in found if files.owned(p)]
+
+
+def _estimate(n, ce, ce_samples, sets, cols, c, steps, n_chunks) -> work.Estimate:
+    """Sample-steps of the samples and the cross-entropy stages; their memory and disk."""
+    return work.Estimate(
+        (n + ce) * sets * steps,
+        (n + min(ce, ce_samples)) * (sets * work.MC_SET_MEMORY + work.MC_COLUMN_MEMORY * cols)
+        + c * sets * work.SAMPLE_MEMORY + work.BASE_MEMORY,
+        n * (sets * work.MC_SET_DISK + work.MC_COLUMN_DISK * cols) + n_chunks * work.CHUNK_FILE)
+
+
+def _open(req, sc, st, out, sets, impl, n, c, steps):
+    """The run (the lead's; None elsewhere), refused on every process where the lead refuses it."""
+    from coopctl import files, plots as figs, runs
+
+    importance = req.estimator == "importance"
+    inputs = runs.scenario_files(sc) | {"study": req.study_file} | {
+        f"gains {l}": f for (l, _), f in zip(sets, req.gains_files)}
+    ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
+                          settings={"backend": sc.config.backend, "impl": impl, "samples": n, "chunk": c, "steps": steps}
+                          | ({"estimator": req.estimator, "event": req.event, "ce_samples": req.ce_samples}
+                             if importance else {}))
+    targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES, *worst_targets(out)]
+    run, refused = None, None
+    if runner.lead():
+        try:
+            run = runs.folder_run(out, "montecarlo", ident, inputs, resume=req.resume, targets=targets,
+                                  folders=["worst"] if req.worst or (out / "worst").is_dir() else [])
+            for d in (out / "worst").glob("sample_*") if (out / "worst").is_dir() else ():
+                files.prune(d)  # a figure folder that the last run's files were removed from
+        except ConfigError as e:
+            refused = e
+    if not runner.agree(refused is None) and not runner.lead():
+        raise ConfigError([(str(out), "--out", "process 0 refused this run (see its message)")])
+    if refused is not None:
+        raise refused
+    return run
+
+
+def shift(sc, st, gains, impl, event, ce_samples, run, progress):
+    """The importance-sampling mean shift (saved in the run, so a resume reuses it) and the
+    cross-entropy log; each stage draws its own stream (`streams.ce_stage`)."""
+    from coopctl import loss, montecarlo as mc, streams, study
+
+    z = run.load("shift", ["shift", "log"])
+    if z is not None:
+        return np.asarray(z["shift"], np.float64), json.loads(str(z["log"]))
+    dim = study.dims(st.draws, sc.n_arms)
+    task = progress.task("cross-entropy", total=work.CE_STAGES * ce_samples, info="compiling")
+
+    def sample(mu, stage):  # none of the stages enter the estimate
+        s = st._replace(seed=streams.ce_stage(st.seed, stage), chunk=min(st.chunk, ce_samples))
+        v, m = mc.run_chunk(sc, s, gains, np.arange(ce_samples), impl, mu)
+        task.update(advance=ce_samples, info=f"stage {stage + 1}")
+        return v["z"], v["log_weight"], loss.gain_set(m)
+
+    mu, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples)
+    task.update(completed=work.CE_STAGES * ce_samples, info=f"{len(log)} stage(s), |shift| {np.linalg.norm(mu):.3g}")
+    run.save("shift", {"shift": mu, "log": np.asarray(json.dumps(log))})
+    return mu, log
+
+
+def _split(part, draws, extra):
+    """A chunk's arrays as (drawn values {name: (C, ...)} with `extra`, `loss.Metrics` (C, G))."""
+    from coopctl import loss
+
+    if part is None:
+        return None, None
+    return ({d.name: part[f"v_{d.name}"] for d in draws} | {x: part[x] for x in extra},
+            loss.Metrics(*(part[f"m_{f}"] for f in loss.Metrics._fields)))
+
+
+class _Setup:
+    """The study, scenario, gain sets and sizes of a request, checked before any work."""
+
+    def __init__(self, req, limits, progress):
+        from coopctl import hic, loss, policy, rollout, study
+
+        sc = common.load(req.scenario or study.scenario_of(req.study_file), req.backend)
+        st = study.load(req.study_file, sc.n_arms)
+        study.steps(st, sc)
+        st = st._replace(samples=req.samples or st.samples,
+                         chunk=req.chunk or st.chunk or policy.batch(len(req.gains_files) or 1))
+        _check(req, sc, st)
+        self.impl = common.driver(sc, req.impl, progress)
+        self.steps = rollout.n_steps_of(sc, st.duration)
+        self.sets = gain_sets(req.gains_files) or [("scenario", sc.gains)]
+        self.gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in self.sets])
+                                 for f in hic.Gains._fields))
+        self.out = common.out_folder(req.out, sc, "montecarlo")
+        self.n, self.c = st.samples, min(st.chunk, st.samples)
+        self.n_chunks = -(-self.n // self.c)
+        ce = work.CE_STAGES * req.ce_samples if req.estimator == "importance" else 0
+        self.estimate = work.check(limits, "montecarlo", _estimate(
+            self.n, ce, req.ce_samples, len(self.sets), len(study.columns(st.draws, sc.n_arms)), self.c, self.steps,
+            self.n_chunks))
+        self.sc, self.st = sc, st
+        self.extra = ["log_weight"] if req.estimator == "importance" else []
+        self.keys = ["index", *(f"v_{d.name}" for d in st.draws), *self.extra,
+                     *(f"m_{f}" for f in loss.Metrics._fields)]
+
+
+def _loop(req, s: _Setup, run, mu, progress):
+    """The samples' chunks through the runner: (chunks, kept prefix, the stop's widths or None)."""
+    import jax
+
+    from coopctl import montecarlo as mc
+
+    n, c, t0 = s.n, s.c, time.perf_counter()
+    index = lambda k: np.arange(k * c, min(n, (k + 1) * c))
+    task = progress.task("montecarlo", total=n, info="compiling")
+    def compute(ks):
+        out = []
+        for k, (v, m) in zip(ks, mc.run_blocks(s.sc, s.st._replace(chunk=c), s.gains, [index(k) for k in ks],
+                                               s.impl, mu)):
+            out.append({"index": index(k), **{f"v_{a}": b for a, b in v.items() if a not in ("log_weight", "z")},
+                        **{x: v[x] for x in s.extra}, **{f"m_{a}": b for a, b in m._asdict().items()}})
+        return out
+
+    def info(ks, old):
+        done = sum(len(index(k)) for k in ks)
+        return "resumed" if old else (f"chunk {ks[-1] + 1}/{s.n_chunks}, "
+                                      f"{done * s.steps * len(s.sets) / (time.perf_counter() - t0):.3g} sample-steps/s")
+
+    def stop(parts, mask):
+        if req.until_ci is None:
+            return None
+        vals, mets = zip(*(_split(p, s.st.draws, s.extra) for p in parts))
+        return mc.stopped(list(vals), list(mets), s.st.limits, req.until_ci, mask, req.event)
+
+    done = runner.chunks(run, s.n_chunks, compute, keys=s.keys, resume=req.resume and run is not None,
+                         valid=lambda k, z: np.array_equal(z["index"], index(k)), group=jax.device_count(),
+                         stop=stop, share=runner.share, task=task, info=info, size=lambda k: len(index(k)))
+    runner.note_damaged(run, progress)
+    return done
+
+
+def _stopping(req, s, vals, mets, kept, halt) -> dict | None:
+    """The sequential stopping record of summary.json (None without --until-ci)."""
+    from coopctl import montecarlo as mc
+
+    if req.until_ci is None:
+        return None
+    importance = req.estimator == "importance"
+    mask = np.arange(len(vals)) < kept
+    return {"rule": "every failure rate's 95% interval narrower than until_ci", "until_ci": req.until_ci,
+            "interval": "normal, importance weights" if importance else "Wilson", "budget": s.n,
+            "samples": int(sum(len(mets[k].objective) for k in range(kept))),
+            "stopped_by": "width" if halt is not None else "budget",
+            "widest": halt or mc.widest(vals, mets, s.st.limits, mask, req.event),
+            "kinds": f"the {req.event} rate" if importance else "every failure rate of every gain set"}
+
+
+def montecarlo(req: MonteCarloRequest, *, limits: work.Limits | None = None,
+               progress: runner.Progress = runner.SILENT) -> MonteCarloResult | None:
+    """Run the study of `req`; the lead process writes samples.csv, summary.json and figures and
+    returns the result (the other processes of a distributed run return None)."""
+    import contextlib
+
+    import jax
+
+    runner.distributed(req.coordinator, req.num_processes, req.process_id)
+    s = _Setup(req, limits or work.default_limits(), progress)
+    lead = runner.lead()
+    progress = progress if lead else runner.SILENT
+    run = _open(req, s.sc, s.st, s.out, s.sets, s.impl, s.n, s.c, s.steps)
+    progress.note(f"{s.n:,} samples x {len(s.sets)} gain set(s) x {s.steps:,} steps in {s.n_chunks} chunk(s) of {s.c}, "
+                  f"on {jax.device_count()} device(s), {jax.process_count()} process(es): {s.estimate}")
+    t0 = time.perf_counter()
+    with run or contextlib.nullcontext():
+        importance = req.estimator == "importance"
+        mu, ce_log = (shift(s.sc, s.st, s.gains, s.impl, req.event, req.ce_samples, run, progress)
+                      if importance else (None, None))
+        done = _loop(req, s, run, mu, progress)
+        if not lead:
+            return None
+        vals, mets = map(list, zip(*(_split(p, s.st.draws, s.extra) for p in done.parts)))
+        stopping = _stopping(req, s, vals, mets, done.kept, done.stop)
+        imp = None if not importance else {"event": req.event, "shift": mu.tolist(), "cross_entropy": ce_log,
+                                           "ce_samples": req.ce_samples}
+        st = s.st._replace(samples=stopping["samples"] if stopping else s.n)
+        return finish(req, s, st, vals[:done.kept], mets[:done.kept], run, t0, stopping, imp,
+                                       progress)
