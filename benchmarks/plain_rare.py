@@ -1,6 +1,6 @@
 """Plain Monte Carlo of a study's objective J against one limit, on many samples, through the
 engine `coopctl montecarlo` runs (`montecarlo.run_blocks`): the check of an importance-sampling
-estimate of a rare event (README, "Beyond plain Monte Carlo").
+estimate of a rare event (benchmarks/README.md, "Robust tuning, falsification, rare failures").
 
     python benchmarks/plain_rare.py [--study tuning/peel_off_short_rare.toml] [--samples 4194304]
         [--limit 296.0] [--skip 100000] [--chunk 262144] [--impl auto] [--out FILE.json]

@@ -19,7 +19,7 @@ from coopctl.tune import Theta
 
 from coopctl import engine, falsify, kernel, loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
 
-__version__ = "0.1.0"
+from coopctl.version import __version__  # noqa: E402
 
 __all__ = [
     "Arms", "ArmTargets", "Body", "Config", "ConfigError", "Gains", "Log", "Material", "Metrics",

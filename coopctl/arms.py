@@ -14,7 +14,7 @@ eq. 7 at the end-effector, with the arm's own joint-space inertia `A(q)`, Jacobi
     With an instantaneous sensor it is eq. 7 exactly; the one-step lag leaves
     `h̃ ≈ (I − M Λ⁻¹) ḣ dt`, and with a wrist far lighter than M_i (Λ down to 0.006 kg m² against
     J_i = 1.3 here) that force-rate term destabilises the closed loop of the paper's scenario
-    within half a second (README, "Articulated arms").
+    within half a second (docs/model.md, "Articulated arms").
 
 What the end-effector does is logged as `arm_error` (`h̃_i` of eq. 7, world frame, about the grasp):
 `h_i − h^d + M (a_i − a^d) + D (ν_i − ν^d) + K e_i`, with `h_i` the weld's wrench on the

@@ -9,11 +9,13 @@ npz's array headers without its data.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
 import math
 import os
+import stat
 import tempfile
 import zipfile
 from pathlib import Path
@@ -228,16 +230,53 @@ def save_csv(path, header, table, ints=()) -> None:
         f.write(buf.getvalue())
 
 
-def read_bytes(path, what: str, limit: int = TEXT_LIMIT) -> bytes:
-    """A file's bytes, refusing one that cannot be read or holds more than `limit` bytes."""
-    path = Path(path)
+_KINDS = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISSOCK, "a socket"))
+
+
+def unreadable(path) -> str | None:
+    """Why `path` cannot be read as a file ("no such file", "is a folder", "is not a regular file
+    (a FIFO)", "is a symbolic link loop", ...), or None for a regular file (through its links)."""
     try:
-        if path.exists() and not path.is_file():  # a FIFO or device would block or never end
-            raise ConfigError([(str(path), what, "is not a regular file")])
+        mode = os.stat(path).st_mode
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            return "is a symbolic link loop"
+        if e.errno == errno.ENOENT and os.path.islink(path):
+            return "is a symbolic link to a missing file"
+        if e.errno in (errno.ENOENT, errno.ENOTDIR):
+            return "no such file"
+        return f"cannot be read: {e.strerror or e}"
+    except ValueError as e:  # a NUL byte in the name
+        return f"is not a usable path: {e}"
+    if stat.S_ISDIR(mode):
+        return "is a folder; expected a file"
+    if not stat.S_ISREG(mode):
+        kind = next((name for test, name in _KINDS if test(mode)), "a special file")
+        return f"is not a regular file ({kind})"
+    return None
+
+
+def check_readable(path, what: str) -> Path:
+    """`path` as a Path if it is a regular file (through its links), else a `ConfigError` naming
+    `what` and saying what it is instead (`unreadable`). Nothing is opened: a FIFO never blocks."""
+    reason = unreadable(path)
+    if reason is not None:
+        raise ConfigError([(str(path), what, reason)])
+    return Path(path)
+
+
+def read_bytes(path, what: str, limit: int = TEXT_LIMIT) -> bytes:
+    """A file's bytes, refusing one that cannot be read (saying what it is: `unreadable`) or holds
+    more than `limit` bytes."""
+    path = Path(path)
+    if os.path.lexists(path):  # a FIFO or device would block or never end (a missing file: open's words)
+        check_readable(path, what)
+    try:
         with open(path, "rb") as f:
             raw = f.read(limit + 1)
     except RuntimeError:  # a symbolic-link loop, on some Pythons
-        raise ConfigError([(str(path), what, "cannot be read: symbolic link loop")]) from None
+        raise ConfigError([(str(path), what, "is a symbolic link loop")]) from None
     except OSError as e:
         raise ConfigError([(str(path), what, f"cannot be read: {e.strerror or e}")]) from None
     if len(raw) > limit:
@@ -259,7 +298,7 @@ def read_json(path, what: str) -> dict:
 
 def npz_shapes(path, what: str) -> dict:
     """{name: (shape, dtype)} of an npz's arrays, from their headers alone (no data is read)."""
-    path = Path(path)
+    path = check_readable(path, what)  # a FIFO would block
     out = {}
     try:
         with zipfile.ZipFile(path) as z:
@@ -303,10 +342,10 @@ def provenance(scenario=None) -> dict:
     import jax
     import mujoco
 
-    import coopctl
+    from coopctl.version import __version__
 
     dev = jax.devices()[0]
-    out = {"coopctl": coopctl.__version__, "jax": jax.__version__, "mujoco": mujoco.__version__,
+    out = {"coopctl": __version__, "jax": jax.__version__, "mujoco": mujoco.__version__,
            "python": platform.python_version(), "device": f"{dev.platform}: {getattr(dev, 'device_kind', '')}",
            "devices": jax.device_count(), "processes": jax.process_count(), "command": sys.argv, "cwd": os.getcwd(),
            "x64": bool(jax.config.jax_enable_x64), "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
@@ -322,5 +361,5 @@ def provenance(scenario=None) -> dict:
     return out
 
 
-__all__ = ["MARK", "atomic", "check_target", "in_mark", "is_input", "mkdir", "npz_shapes", "owned", "provenance",
-           "read_bytes", "read_json", "remove", "save_csv", "save_json", "save_npz", "sha256"]
+__all__ = ["MARK", "atomic", "check_readable", "check_target", "in_mark", "is_input", "mkdir", "npz_shapes", "owned",
+           "provenance", "read_bytes", "read_json", "remove", "save_csv", "save_json", "save_npz", "sha256", "unreadable"]

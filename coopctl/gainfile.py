@@ -9,12 +9,11 @@ import numpy as np
 from coopctl import hic
 from coopctl.errors import Problems
 from coopctl.files import atomic
+from coopctl.tomlfile import read_toml, vector
 
 
 def load_gains(path) -> hic.Gains:
     """Read and validate a gains TOML file (the `[gains]` table of a scenario has the same form)."""
-    from coopctl.scenario import _vector, read_toml
-
     path = Path(path)
     doc = read_toml(path, "gains")
     pb = Problems(str(path))
@@ -34,7 +33,7 @@ def load_gains(path) -> hic.Gains:
             pb.add(f"gains.{key}", "missing field")
             vals.append(None)
         else:
-            vals.append(_vector(pb, f"gains.{key}", table[key], 6))
+            vals.append(vector(pb, f"gains.{key}", table[key], 6))
     if pb:
         raise pb.error()
     gains = hic.Gains(*vals)
@@ -61,6 +60,7 @@ def save_gains(gains: hic.Gains, path, meta: dict | None = None) -> None:
 
 
 def _toml_value(v):
+    """A TOML literal of a bool, a number or a string."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):

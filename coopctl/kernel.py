@@ -23,46 +23,10 @@ import numpy as np
 
 from coopctl import dynamics, loss, rollout
 from coopctl import linalg as la, policy
+from coopctl.policy import IMPLS, choose, driver, plant_gradient_options  # noqa: F401 (kernel's names)
 from coopctl.errors import ConfigError
 
-IMPLS = ("xla", "pallas")
-
-
-def choose(impl: str | None = None) -> str:
-    """The driver: `impl` if given ("xla" or "pallas"), else Pallas on a GPU and XLA elsewhere."""
-    if impl is None or impl == "auto":
-        return policy.driver()
-    if impl not in IMPLS:
-        raise ValueError(f"impl must be one of {IMPLS} or 'auto', got {impl!r}")
-    return impl
-
-
-def plant_gradient_options() -> dict:
-    """XLA options for a reverse-mode gradient through per-sample plants (falsification, robust
-    tuning): on a CPU, the fusion emitters off; so this program compiles about 2.5x faster and a
-    call takes 0.8 s, where the default's first call had not ended after 6 minutes
-    (`python benchmarks/plant_gradient.py`)."""
-    return {"xla_cpu_use_fusion_emitters": False} if policy.cpu() else {}
-
-
-def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
-    """(driver, why not Pallas): the one place a command's driver is decided. `choose(asked)`,
-    except that Pallas runs the analytic plant only and differentiates in reverse mode only
-    (`needs`: another thing it cannot run). Where Pallas cannot, "auto" takes XLA and says why;
-    an explicit "pallas" is refused."""
-    impl = choose(asked)
-    why = (f"the {backend} backend" if backend != "analytic" else needs
-           or (f"{grad}-mode gradients (the Pallas VJP is reverse mode)" if grad != "reverse" else ""))
-    if impl == "pallas" and why:
-        if asked == "pallas":
-            raise ConfigError([("--impl", "--impl", f"the Pallas driver cannot run {why}; use --impl xla or auto")])
-        return "xla", why
-    return impl, ""
-
-
-def default_batch() -> int:
-    """Samples per launch that keep the device busy (`policy.default_batch`)."""
-    return policy.default_batch()
+# the driver policy (`choose`, `driver`) lives in `policy`, named here for the callers of old
 
 
 # -- XLA ----------------------------------------------------------------------------------------
@@ -111,11 +75,8 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     """`body(count, p_values, values) -> values` over blocks of `block` samples, one program each.
 
     ins: arrays (B,), packed as the rows of one (R, B) array (integers as floats: counts and
-    flags stay far below 2^24); the outputs come back the same way. Triton's coalescing pass
-    costs (memory operations) x (ops connected to them)^2 to compile, so the kernel has three:
-    rows are read and written in a loop over the row index, each row one value (block,) picked
-    out by selects (about R^2 selects a launch, against thousands of operations a step). Every
-    value is 1D over the samples: 2D tiles in a kernel this size make ptxas spill.
+    flags stay far below 2^24); the outputs come back the same way, each row one value (block,)
+    (why this layout: benchmarks/README.md, "The Pallas kernel's layout").
     p_vec: traced scalars (P,) the body reads as `p_values` (a scenario not compiled in).
     """
     from jax.experimental import pallas as pl
@@ -219,10 +180,7 @@ def _gains_of(g):
 # state at the start of each hold, and for each hold, last first, one kernel walks the hold's
 # steps backwards, recomputing the state before each step from the hold's start (k steps for
 # the k-th) and applying `jax.vjp` of that step, the cotangents of the state and gains in
-# registers. Nothing per step touches memory. Left out after measuring them on an H100: a trace
-# of each hold written by one kernel and read back by the adjoint, with inputs and outputs as 2D
-# tiles (20x slower: ptxas fell back to 32 registers and spilled), and units of 5 steps with rows
-# moved 4 at a time (less recomputation, yet 7 % slower and 3x the compile).
+# registers. Nothing per step touches memory (what was measured and left out: benchmarks/README.md).
 
 def _float_mask(dtypes):
     return [jnp.issubdtype(d, jnp.floating) for d in dtypes]

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import jax
 
+from coopctl.errors import ConfigError
+
 
 def gpu() -> bool:
     """Whether JAX's default backend is a GPU."""
@@ -36,7 +38,7 @@ def batch(per: int) -> int:
     return max(1, default_batch() // max(1, per))
 
 
-def driver() -> str:
+def default_driver() -> str:
     """The closed loop's driver where none is asked for: Pallas on a GPU, XLA elsewhere."""
     return "pallas" if gpu() else "xla"
 
@@ -71,3 +73,38 @@ def compile_cache() -> None:
         return  # no cache folder: compile every time
     jax.config.update("jax_compilation_cache_dir", str(base))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+IMPLS = ("xla", "pallas")
+
+
+def choose(impl: str | None = None) -> str:
+    """The driver: `impl` if given ("xla" or "pallas"), else Pallas on a GPU and XLA elsewhere."""
+    if impl is None or impl == "auto":
+        return default_driver()
+    if impl not in IMPLS:
+        raise ValueError(f"impl must be one of {IMPLS} or 'auto', got {impl!r}")
+    return impl
+
+
+def plant_gradient_options() -> dict:
+    """XLA options for a reverse-mode gradient through per-sample plants (falsification, robust
+    tuning): on a CPU, the fusion emitters off; so this program compiles about 2.5x faster and a
+    call takes 0.8 s, where the default's first call had not ended after 6 minutes
+    (`python benchmarks/plant_gradient.py`)."""
+    return {"xla_cpu_use_fusion_emitters": False} if cpu() else {}
+
+
+def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
+    """(driver, why not Pallas): the one place a command's driver is decided. `choose(asked)`,
+    except that Pallas runs the analytic plant only and differentiates in reverse mode only
+    (`needs`: another thing it cannot run). Where Pallas cannot, "auto" takes XLA and says why;
+    an explicit "pallas" is refused."""
+    impl = choose(asked)
+    why = (f"the {backend} backend" if backend != "analytic" else needs
+           or (f"{grad}-mode gradients (the Pallas VJP is reverse mode)" if grad != "reverse" else ""))
+    if impl == "pallas" and why:
+        if asked == "pallas":
+            raise ConfigError([("--impl", "--impl", f"the Pallas driver cannot run {why}; use --impl xla or auto")])
+        return "xla", why
+    return impl, ""

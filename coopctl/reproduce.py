@@ -2,9 +2,10 @@
 
 Everything is read from the folder's `summary.json` and checked before use: the input files by
 the SHA-256 the run recorded (their paths are stored resolved, so it works from any directory),
-the gain sets by their digest, every count against bounds. The sample's whole chunk re-runs
-through the same function the command ran (`montecarlo.run_blocks`, `sweep.evaluate`), in the
-recorded dtype, so an untouched result reproduces bit for bit.
+the gain sets by their digest, every count against bounds, the work against the limits. The
+sample's whole chunk re-runs through the same function the command ran (`montecarlo.run_blocks`,
+with the run's importance-sampling proposal if it had one; `sweep.evaluate`), in the recorded
+dtype, so an untouched result reproduces bit for bit.
 """
 
 from __future__ import annotations
@@ -12,15 +13,17 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
+import jax
 import numpy as np
 
-from coopctl import files, kernel, runs
+from coopctl import files, hic, kernel, loss, montecarlo as mc, rollout, runs, scenario as scn, study, sweep as sw, work
 from coopctl.errors import ConfigError
 
 MAX_SEEDS = 1_000_000
 MAX_ROWS = 50_000_000
+COMMANDS = ("montecarlo", "sweep")  # the commands whose folders `reproduce` re-runs
 
 
 class Outcome(NamedTuple):
@@ -32,6 +35,32 @@ class Outcome(NamedTuple):
     worst: float  # largest |a - b| - atol, relative to |a| (0 when within atol)
     ok: bool
     notes: tuple = ()  # versions or platform that differ from the run's
+    estimate: str = ""  # the re-run's work (`work.Estimate`), checked against the limits before it started
+
+
+class Plan(NamedTuple):
+    """A checked re-run, not yet started: what it re-runs, its work estimate (text, within the
+    limits), `rerun()` -> [(quantity, recorded, re-run)], and notes on versions that differ."""
+
+    what: str
+    estimate: str
+    rerun: Callable[[], list]
+    notes: tuple = ()
+
+
+class _Run(NamedTuple):
+    """What every re-run reads from a folder: its summary, identity, checked inputs, the scenario as
+    the run had it (backend included), the step count, the limits and the version notes."""
+
+    folder: Path
+    where: str
+    doc: dict
+    ident: dict
+    paths: dict
+    sc: object
+    steps: int
+    limits: work.Limits
+    notes: tuple
 
 
 def folder_of(result) -> Path:
@@ -40,13 +69,38 @@ def folder_of(result) -> Path:
     return p.parent if p.is_file() else p
 
 
+def _made_by(folder: Path) -> list[str]:
+    """The coopctl commands whose runs wrote into `folder` (their `.coopctl/<command>/.../run.json`)."""
+    mark = folder / files.MARK
+    try:
+        return sorted({p.relative_to(mark).parts[0] for p in mark.rglob("run.json")}) if mark.is_dir() else []
+    except OSError:
+        return []
+
+
+def _not_ours(command: str) -> str:
+    """What to say of a folder that another command made."""
+    return (f"holds the results of a coopctl {command} run; reproduce re-runs one sample of a "
+            f"{' or '.join(COMMANDS)} folder (the folder of its summary.json)")
+
+
 def _summary(folder: Path) -> tuple[dict, dict, dict]:
+    """A montecarlo or sweep folder's summary, identity and inputs; another command's folder named as such."""
     where = str(folder / "summary.json")
+    other = [c for c in _made_by(folder) if c not in COMMANDS]
+    if other and files.unreadable(folder / "summary.json"):  # a tune folder: report.json, no summary.json
+        raise ConfigError([(str(folder), "reproduce", _not_ours(other[0]))])
     doc = files.read_json(folder / "summary.json", "summary.json")
-    run = doc.get("run")
-    if not (isinstance(run, dict) and isinstance(run.get("identity"), dict) and isinstance(run.get("inputs"), dict)):
+    rec = doc.get("run")
+    if not (isinstance(rec, dict) and isinstance(rec.get("identity"), dict) and isinstance(rec.get("inputs"), dict)):
+        if other:
+            raise ConfigError([(str(folder), "reproduce", _not_ours(other[0]))])
         raise ConfigError([(where, "run", "expected the record of a montecarlo or sweep run of this coopctl version")])
-    return doc, run["identity"], run["inputs"]
+    command = rec["identity"].get("command")
+    if command not in COMMANDS:
+        raise ConfigError([(where, "run.identity.command", _not_ours(command) if isinstance(command, str) and command
+                            else f"expected a montecarlo or sweep run, got {command!r}")])
+    return doc, rec["identity"], rec["inputs"]
 
 
 def recorded_dtype(folder) -> str:
@@ -66,8 +120,10 @@ def _inputs(where: str, ident: dict, inputs: dict) -> dict:
         want = ident.get(f"file {role}")
         if not isinstance(path, str) or not isinstance(want, str):
             raise ConfigError([(where, f"run.inputs.{role}", "expected a path with its recorded SHA-256")])
-        if not Path(path).is_file():
-            raise ConfigError([(path, role, "the run's input is missing or not a regular file")])
+        reason = files.unreadable(path)
+        if reason is not None:
+            said = "is missing" if reason == "no such file" else reason
+            raise ConfigError([(path, role, f"the run's input {said}")])
         try:
             got = files.sha256(path)
         except OSError as e:
@@ -143,14 +199,8 @@ def _compare(what, pairs, rtol, atol, notes=()) -> Outcome:
     return Outcome(what, pairs, same, worst, same or worst <= rtol, tuple(notes))
 
 
-def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits: runs.Limits | None = None) -> Outcome:
-    """Re-run sample (Monte Carlo) or gain set (sweep) `index` of a recorded folder and compare it,
-    quantity by quantity, within `atol + rtol |recorded|`. Call in the recorded dtype (`recorded_dtype`)."""
-    import jax
-
-    from coopctl import hic, loss, montecarlo as mc, rollout, scenario as scn, study, sweep as sw
-
-    folder = folder_of(folder)
+def _setup(folder: Path, limits: work.Limits | None) -> _Run:
+    """The folder's record, checked: the dtype, the inputs by SHA-256, the scenario and what it loads."""
     where = str(folder / "summary.json")
     doc, ident, inputs = _summary(folder)
     dtype = recorded_dtype(folder)
@@ -170,34 +220,71 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
     if backend != sc.config.backend:
         sc = scn.with_backend(sc, backend)
     steps = _setting(where, ident, "steps", "count", rollout.INT32_MAX)
-    limits = limits or runs.default_limits()
-    notes = [f"{k}: the run had {ident.get(k)}, this is {v}" for k, v in runs.versions().items() if ident.get(k) != v]
-    if command == "montecarlo":
-        if "study" not in paths:
-            raise ConfigError([(where, "run.inputs.study", "missing")])
-        n = _setting(where, ident, "samples", "count", rollout.INT32_MAX)
-        chunk = _setting(where, ident, "chunk", "count", n)
-        labels = doc.get("gains")
-        if not (isinstance(labels, list) and labels and all(isinstance(l, str) for l in labels)):
-            raise ConfigError([(where, "gains", f"expected the list of gain-set labels, got {labels!r}")])
-        if index >= n:
-            raise ConfigError([(str(folder / "samples.csv"), "--sample", f"expected an index below {n}, got {index}")])
-        values = doc.get("gain_values")
-        try:
-            sets = [np.asarray(values[l], np.float64) for l in labels]
-            ok = all(g.shape == (3, 6) for g in sets) and runs.array_digest(*sets) == ident.get("array gains")
-        except (TypeError, KeyError, ValueError):
-            ok = False
-        if not ok:
-            raise ConfigError([(where, "gain_values", "do not match the gain sets the run recorded")])
-        st = study.load(paths["study"], sc.n_arms)._replace(samples=n, chunk=chunk)
-        if rollout.n_steps_of(sc, st.duration) != steps:
-            raise ConfigError([(where, "steps", "the study's duration gives another step count than the run's")])
-        start = index // chunk * chunk
-        runs.check_work(limits, "reproduce", sample_steps=chunk * len(sets) * steps, memory=chunk * len(sets) * 20_000)
-        gains = hic.Gains(*(np.stack([g[j] for g in sets]) for j in range(3)))
-        (_, m), = mc.run_blocks(sc, st, gains, [np.arange(start, min(n, start + chunk))], _impl(where, ident))
-        path = folder / "samples.csv"
+    notes = tuple(f"{k}: the run had {ident.get(k)}, this is {v}" for k, v in runs.versions().items() if ident.get(k) != v)
+    return _Run(folder, where, doc, ident, paths, sc, steps, limits or work.default_limits(), notes)
+
+
+def _check(r: _Run, runs_: int, steps: int, rows: int = 0) -> str:
+    """The work of re-running `runs_` sample runs of `steps` steps (and re-reading `rows` sweep rows),
+    refused past the limits before anything starts; else the estimate, as text."""
+    est = work.Estimate(runs_ * steps, work.BASE_MEMORY + runs_ * work.SAMPLE_MEMORY + rows * work.SWEEP_ROW_REPRODUCE)
+    return work.check(r.limits, "reproduce", est)
+
+
+def _gain_values(r: _Run) -> tuple[list, list]:
+    """The Monte Carlo run's gain-set labels and (3, 6) gain sets, checked against their digest."""
+    labels = r.doc.get("gains")
+    if not (isinstance(labels, list) and labels and all(isinstance(l, str) for l in labels)):
+        raise ConfigError([(r.where, "gains", f"expected the list of gain-set labels, got {labels!r}")])
+    values = r.doc.get("gain_values")
+    try:
+        sets = [np.asarray(values[l], np.float64) for l in labels]
+        ok = all(g.shape == (3, 6) for g in sets) and runs.array_digest(*sets) == r.ident.get("array gains")
+    except (TypeError, KeyError, ValueError):
+        ok = False
+    if not ok:
+        raise ConfigError([(r.where, "gain_values", "do not match the gain sets the run recorded")])
+    return labels, sets
+
+
+def _proposal(r: _Run, st: study.Study) -> np.ndarray | None:
+    """The importance-sampling mean shift (`study.dims`,) the run drew its samples from, or None
+    for a plain run."""
+    estimator = r.ident.get("setting estimator", "plain")
+    if estimator == "plain":
+        return None
+    if estimator != "importance":
+        raise ConfigError([(r.where, "run.identity.setting estimator", f"expected plain or importance, got {estimator!r}")])
+    dim = study.dims(st.draws, r.sc.n_arms)
+    imp = r.doc.get("importance")
+    shift = imp.get("shift") if isinstance(imp, dict) else None
+    if not (isinstance(shift, list) and len(shift) == dim and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in shift)):
+        raise ConfigError([(r.where, "importance.shift", f"expected the proposal's mean shift: {dim} finite numbers")])
+    return np.asarray(shift, np.float64)
+
+
+def _montecarlo(r: _Run, index: int) -> Plan:
+    """Sample `index` of a Monte Carlo folder: its chunk re-run as the study ran it."""
+    where, ident = r.where, r.ident
+    if "study" not in r.paths:
+        raise ConfigError([(where, "run.inputs.study", "missing")])
+    n = _setting(where, ident, "samples", "count", rollout.INT32_MAX)
+    chunk = _setting(where, ident, "chunk", "count", n)
+    labels, sets = _gain_values(r)
+    if index >= n:
+        raise ConfigError([(str(r.folder / "samples.csv"), "--sample", f"expected an index below {n}, got {index}")])
+    est = _check(r, chunk * len(sets), r.steps)
+    st = study.load(r.paths["study"], r.sc.n_arms)._replace(samples=n, chunk=chunk)
+    if rollout.n_steps_of(r.sc, st.duration) != r.steps:
+        raise ConfigError([(where, "steps", "the study's duration gives another step count than the run's")])
+    shift = _proposal(r, st)
+    start = index // chunk * chunk
+    gains = hic.Gains(*(np.stack([g[j] for g in sets]) for j in range(3)))
+    path = r.folder / "samples.csv"
+
+    def rerun():
+        (v, m), = mc.run_blocks(r.sc, st, gains, [np.arange(start, min(n, start + chunk))], _impl(where, ident), shift)
         header, row = _csv_rows(path, index, index + 1, n)
         suffix = "" if len(labels) == 1 else f"@{labels[0]}"
         got = dict(zip(header, row[0])) if row else {}
@@ -206,35 +293,67 @@ def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits
             if f + suffix not in got:
                 raise ConfigError([(str(path), f + suffix, "missing column")])
             pairs.append((f, _number(path, f + suffix, got[f + suffix]), float(np.asarray(getattr(m, f))[index - start, 0])))
-        return _compare(f"sample {index} of the study {paths['study']}", pairs, rtol, atol, notes)
-    if command == "sweep":
-        b = _count(doc.get("gain_sets"), "gain_sets", where, MAX_ROWS)
-        chunk = _setting(where, ident, "chunk", "count", max(b, 1))
-        seeds = _setting(where, ident, "seeds", "count", MAX_SEEDS)
-        seed = _count(ident.get("setting seed"), "run.identity.setting seed", where, rollout.INT32_MAX, lo=0)
-        noise = _setting(where, ident, "noise", "bool")
-        w_motion = _setting(where, ident, "w_motion", "real")
-        alpha = doc.get("alpha")  # the tables' CVaR level: not part of the chunks, so not of the identity
-        if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha <= 1:
-            raise ConfigError([(where, "alpha", f"expected a CVaR level in (0, 1], got {alpha!r}")])
-        if not 1 <= seeds or index >= b:
-            raise ConfigError([(str(folder / "results.csv"), "--sample", f"expected an index below {b}, got {index}")])
-        path = folder / "results.csv"
-        header, body = _csv_rows(path, 0, b, b)
-        cols = [n.replace(".", "_") for n in sw.NAMES]
-        if len(body) != b or any(c not in header for c in cols):
-            raise ConfigError([(str(path), "rows", f"expected {b} gain sets with the columns {cols}")])
-        at = [header.index(c) for c in cols]
-        gain_sets = np.array([[_number(path, header[j], r[j]) for j in at] for r in body]).reshape(b, 3, 6)
-        if runs.array_digest(gain_sets) != ident.get("array gain_sets"):
-            raise ConfigError([(str(path), "gains", "the gain sets differ from the ones the run recorded")])
-        start = index // chunk * chunk
-        runs.check_work(limits, "reproduce", sample_steps=chunk * seeds * steps, memory=chunk * seeds * 20_000 + b * 200)
+        if shift is not None:
+            if "log_weight" not in got:
+                raise ConfigError([(str(path), "log_weight", "missing column")])
+            pairs.append(("log_weight", _number(path, "log_weight", got["log_weight"]),
+                          float(np.asarray(v["log_weight"])[index - start])))
+        return pairs
+
+    return Plan(f"sample {index} of the study {r.paths['study']}", est, rerun, r.notes)
+
+
+def _sweep(r: _Run, index: int) -> Plan:
+    """Gain set `index` of a sweep folder: its chunk re-run as the sweep ran it."""
+    where, ident, doc = r.where, r.ident, r.doc
+    b = _count(doc.get("gain_sets"), "gain_sets", where, MAX_ROWS)
+    chunk = _setting(where, ident, "chunk", "count", max(b, 1))
+    seeds = _setting(where, ident, "seeds", "count", MAX_SEEDS)
+    seed = _count(ident.get("setting seed"), "run.identity.setting seed", where, rollout.INT32_MAX, lo=0)
+    noise = _setting(where, ident, "noise", "bool")
+    w_motion = _setting(where, ident, "w_motion", "real")
+    alpha = doc.get("alpha")  # the tables' CVaR level: not part of the chunks, so not of the identity
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not 0 < alpha <= 1:
+        raise ConfigError([(where, "alpha", f"expected a CVaR level in (0, 1], got {alpha!r}")])
+    if not 1 <= seeds or index >= b:
+        raise ConfigError([(str(r.folder / "results.csv"), "--sample", f"expected an index below {b}, got {index}")])
+    est = _check(r, chunk * seeds, r.steps, rows=b)  # before results.csv's rows are read
+    path = r.folder / "results.csv"
+    header, body = _csv_rows(path, 0, b, b)
+    cols = [n.replace(".", "_") for n in sw.NAMES]
+    if len(body) != b or any(c not in header for c in cols):
+        raise ConfigError([(str(path), "rows", f"expected {b} gain sets with the columns {cols}")])
+    at = [header.index(c) for c in cols]
+    gain_sets = np.array([[_number(path, header[j], row[j]) for j in at] for row in body]).reshape(b, 3, 6)
+    if runs.array_digest(gain_sets) != ident.get("array gain_sets"):
+        raise ConfigError([(str(path), "gains", "the gain sets differ from the ones the run recorded")])
+    start = index // chunk * chunk
+
+    def rerun():
         keys = jax.random.split(jax.random.key(seed), seeds)
-        m = sw.evaluate(sc, gain_sets[start:start + chunk], keys, chunk, duration=steps * sc.config.dt,
+        m = sw.evaluate(r.sc, gain_sets[start:start + chunk], keys, chunk, duration=r.steps * r.sc.config.dt,
                         weights=w_motion, noise=noise, impl=_impl(where, ident))
-        r = sw.rows(m, alpha)[index - start]
+        row = sw.rows(m, alpha)[index - start]
         rec = dict(zip(header, body[index]))
-        pairs = [(f, _number(path, f, rec.get(f)), float(getattr(r, f))) for f in sw.Row._fields]
-        return _compare(f"gain set {index} of the sweep in {folder}", pairs, rtol, atol, notes)
-    raise ConfigError([(where, "run.identity.command", f"expected a montecarlo or sweep run, got {command!r}")])
+        return [(f, _number(path, f, rec.get(f)), float(getattr(row, f))) for f in sw.Row._fields]
+
+    return Plan(f"gain set {index} of the sweep in {r.folder}", est, rerun, r.notes)
+
+
+def prepare(folder, index: int, limits: work.Limits | None = None) -> Plan:
+    """Check the re-run of sample (Monte Carlo) or gain set (sweep) `index` of a recorded folder,
+    its work against `limits` included, without starting it. Call in the recorded dtype (`recorded_dtype`)."""
+    r = _setup(folder_of(folder), limits)
+    return (_montecarlo if r.ident.get("command") == "montecarlo" else _sweep)(r, index)
+
+
+def run(plan: Plan, rtol: float = 1e-5, atol: float = 1e-9) -> Outcome:
+    """Start a `prepare`d re-run and compare it, quantity by quantity, within `atol + rtol |recorded|`."""
+    return _compare(plan.what, plan.rerun(), rtol, atol, plan.notes)._replace(estimate=plan.estimate)
+
+
+def reproduce(folder, index: int, rtol: float = 1e-5, atol: float = 1e-9, limits: work.Limits | None = None) -> Outcome:
+    """Re-run sample (Monte Carlo) or gain set (sweep) `index` of a recorded folder and compare it,
+    quantity by quantity, within `atol + rtol |recorded|` (`prepare`, then `run`). Call in the
+    recorded dtype (`recorded_dtype`)."""
+    return run(prepare(folder, index, limits), rtol, atol)

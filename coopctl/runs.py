@@ -53,10 +53,10 @@ def versions() -> dict:
     import jaxlib
     import mujoco
 
-    import coopctl
+    from coopctl.version import __version__
     from coopctl import rollout
 
-    return {"coopctl": coopctl.__version__, "source": source(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
+    return {"coopctl": __version__, "source": source(), "jax": jax.__version__, "jaxlib": jaxlib.__version__,
             "mujoco": mujoco.__version__, "dtype": str(np.dtype(rollout.float_dtype())), "platform": jax.default_backend(),
             "device_kind": jax.devices()[0].device_kind,
             "threefry_partitionable": bool(jax.config.jax_threefry_partitionable),
@@ -115,8 +115,7 @@ def identity(command: str, *, inputs: dict, settings: dict, arrays: dict | None 
     out = {"command": command} | versions()
     for role, path in inputs.items():
         if path is not None:
-            if not Path(path).is_file():
-                raise ConfigError([(str(path), role, "is not a regular file")])
+            files.check_readable(path, role)
             try:
                 out[f"file {role}"] = files.sha256(path)
             except OSError as e:

@@ -1,29 +1,33 @@
 """Scenarios: an MJCF scene (geometry, masses, inertias, read with `mujoco`) plus a TOML file
 (arms, environment, schedule, noise, gains, time step). Validated here, at the boundary.
+
+Every mass (the object's in the MJCF, `[model] mass`, `[arms] m`, and after a `[perturb]` table)
+lies in (0, `mjcf.MAX_MASS`] kg and every principal moment of inertia in (0, `mjcf.MAX_INERTIA`]
+kg m^2, each also inside the range of the dtype the run computes in (`mjcf.physical`); other
+values are refused by name.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-import tomllib
+import types
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
-from coopctl import dynamics, environment, hic, noise, rollout, schedule
+from coopctl import dynamics, environment, grasp, hic, mjcf, noise, quat, rollout, schedule, uncertainty
 from coopctl.errors import ConfigError, Problems
+from coopctl.tomlfile import REQUIRED, check_fields, number, read_toml, vector  # noqa: F401  (read_toml: callers)
 
 HERE = Path(__file__).resolve().parent
 SCENE_DIRS = (HERE / "scenes", HERE.parent / "scenes")
 
-_REQ = object()  # marks a required field
-# section -> field -> (default, kind). kinds: str, pos (> 0), nonneg, real, vec3, vec6, sel, names, arm, choice tuple
+# section -> field -> (default, kind); the kinds are `tomlfile`'s (str, pos, nonneg, real, vec3, vec6, sel, names, arm, a tuple)
 SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
     "scene": {
-        "mjcf": (_REQ, "str"),
+        "mjcf": (REQUIRED, "str"),
         "object": ("object", "str"),
         "grasps": (None, "names"),
         "tool": ("tool", "str"),
@@ -36,7 +40,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "backend": ("analytic", rollout.BACKENDS),
         "arm_law": ("natural", rollout.ARM_LAWS),
     },
-    "arms": {name: (_REQ, "arm") for name in ("m", "J", "d", "delta", "k", "kappa")},
+    "arms": {name: (REQUIRED, "arm") for name in ("m", "J", "d", "delta", "k", "kappa")},
     "environment": {
         "model": ("cutting", environment.MODELS),
         "A_f": (1e5, "nonneg"),
@@ -62,7 +66,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "model": (1.0, "nonneg"),
         "arm": (0.0, "nonneg"),
     },
-    "gains": {"M": (_REQ, "vec6"), "D": (_REQ, "vec6"), "K": (_REQ, "vec6")},
+    "gains": {"M": (REQUIRED, "vec6"), "D": (REQUIRED, "vec6"), "K": (REQUIRED, "vec6")},
     "metrics": {  # present: `simulate` also reports the study metrics (`loss.Metrics`) of its run
         "settle": (0.0, "nonneg"),  # s left out of the metrics
         "w_motion": (1e3, "nonneg"),  # N/m, the objective's motion weight
@@ -97,6 +101,7 @@ class Scenario:
 
     @property
     def n_arms(self) -> int:
+        """The number of arms (grasp sites)."""
         return int(self.params.plant.grasp_pos.shape[0])
 
 
@@ -113,128 +118,13 @@ def resolve(name_or_path) -> Path:
     raise ConfigError([(str(name_or_path), "scenario", f"no such file or bundled scenario; bundled: {known}")])
 
 
-def read_toml(path: Path, what: str = "file") -> dict:
-    """Parse a TOML file, turning every failure into a `ConfigError` that names the file."""
-    from coopctl.files import read_bytes
-
-    raw = read_bytes(path, what)
-    try:
-        return tomllib.loads(raw.decode("utf-8"))
-    except UnicodeDecodeError as e:
-        raise ConfigError([(str(path), what, f"is not UTF-8 text (byte {e.start})")]) from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError([(str(path), what, f"is not valid TOML: {e}")]) from None
-
-
-def _number(pb, field, v, kind):
-    """A float from a TOML value, checked against kind (pos, nonneg, real); None if bad."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        pb.add(field, f"expected a number, got {v!r}")
-        return None
-    v = float(v)
-    if not math.isfinite(v):
-        pb.add(field, f"expected a finite number, got {v}")
-    elif rollout.out_of_range(v):
-        pb.add(field, rollout.out_of_range(v))
-    elif kind == "pos" and v <= 0:
-        pb.add(field, f"expected a positive number, got {v}")
-    elif kind == "nonneg" and v < 0:
-        pb.add(field, f"expected a number >= 0, got {v}")
-    else:
-        return v
-    return None
-
-
-def _vector(pb, field, v, n, kind="real"):
-    """A length-n float vector from a TOML list; None if bad."""
-    if not isinstance(v, list) or len(v) != n:
-        pb.add(field, f"expected a list of {n} numbers, got {v!r}")
-        return None
-    out = [_number(pb, f"{field}[{i}]", x, kind) for i, x in enumerate(v)]
-    return None if any(x is None for x in out) else np.array(out)
-
-
-def _check_fields(pb, doc):
-    """Unknown and missing sections and fields, and value types; returns section -> field -> value."""
-    out = {}
-    if not isinstance(doc, dict):
-        pb.add("(top)", "expected TOML tables")
-        return out
-    for sec in doc:
-        if sec not in SCHEMA:
-            pb.add(sec, f"unknown section; expected one of {sorted(SCHEMA)}")
-    for sec, fields in SCHEMA.items():
-        table = doc.get(sec)
-        if table is None:
-            if sec in REQUIRED_SECTIONS:
-                pb.add(sec, "missing section")
-            table = {}
-        if not isinstance(table, dict):
-            pb.add(sec, f"expected a table, got {table!r}")
-            table = {}
-        for key in table:
-            if key not in fields:
-                pb.add(f"{sec}.{key}", f"unknown field; expected one of {sorted(fields)}")
-        vals = out.setdefault(sec, {})
-        for key, (default, kind) in fields.items():
-            field = f"{sec}.{key}"
-            if key not in table:
-                if default is _REQ:
-                    pb.add(field, "missing field")
-                if default is _REQ:
-                    default = None
-                elif isinstance(default, list):
-                    default = np.array(default, float)
-                vals[key] = default
-                continue
-            v = table[key]
-            if isinstance(kind, tuple):
-                if v not in kind:
-                    pb.add(field, f"expected one of {list(kind)}, got {v!r}")
-                    v = None
-            elif kind == "str":
-                if not isinstance(v, str) or not v:
-                    pb.add(field, f"expected a non-empty string, got {v!r}")
-                    v = None
-            elif kind == "names":
-                if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-                    pb.add(field, f"expected a list of site names, got {v!r}")
-                    v = None
-                elif len(set(v)) != len(v):
-                    pb.add(field, f"expected distinct site names, got {v!r}")
-                    v = None
-            elif kind in ("pos", "nonneg", "real"):
-                v = _number(pb, field, v, kind)
-            elif kind == "vec3":
-                v = _vector(pb, field, v, 3)
-            elif kind == "vec6":
-                v = _vector(pb, field, v, 6)
-            elif kind == "sel":
-                if not isinstance(v, list) or len(v) != 6 or any(
-                    isinstance(x, bool) or x not in (0, 1) for x in v
-                ):
-                    pb.add(field, f"expected a list of six 0/1 values (1 motion, 0 force axis), got {v!r}")
-                    v = None
-                else:
-                    v = np.array(v, float)
-            elif kind == "rows3":
-                if not isinstance(v, list) or not v:
-                    pb.add(field, f"expected a list of [x, y, z] rows, got {v!r}")
-                    v = None
-                else:
-                    rows = [_vector(pb, f"{field}[{i}]", r, 3) for i, r in enumerate(v)]
-                    v = None if any(r is None for r in rows) else np.stack(rows)
-            vals[key] = v
-    return out
-
-
 def _arm_values(pb, field, v, n, positive):
     """(N, 3) diagonals from a scalar, a 3-vector, or a list of N of those."""
     kind = "pos" if positive else "nonneg"
     if v is None:
         return None
     if isinstance(v, (int, float)) and not isinstance(v, bool):
-        x = _number(pb, field, v, kind)
+        x = number(pb, field, v, kind)
         return None if x is None else np.full((n, 3), x)
     if isinstance(v, list) and v and all(isinstance(x, list) for x in v):
         if len(v) != n:
@@ -243,110 +133,41 @@ def _arm_values(pb, field, v, n, positive):
         rows = [_arm_values(pb, f"{field}[{i}]", x, 1, positive) for i, x in enumerate(v)]
         return None if any(r is None for r in rows) else np.concatenate(rows)
     if isinstance(v, list) and len(v) == 3:
-        x = _vector(pb, field, v, 3, kind)
+        x = vector(pb, field, v, 3, kind)
         return None if x is None else np.tile(x, (n, 1))
     pb.add(field, f"expected a number, a list of 3 numbers, or {n} such lists, got {v!r}")
     return None
 
 
-def _scene(pb, mjcf: Path, names):
-    """Read the object body, its sites and the surface site from the MJCF with mujoco."""
-    import mujoco
-
-    try:
-        m = mujoco.MjModel.from_xml_path(str(mjcf))
-    except Exception as e:  # mujoco raises ValueError with the compiler's message
-        pb.add("scene.mjcf", f"MuJoCo cannot load {mjcf}: {str(e).strip()}")
-        return None
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, names["object"])
-    if obj < 0:
-        pb.add("scene.object", f"no body named {names['object']!r} in {mjcf.name}")
-        return None
-    sites = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, i): i for i in range(m.nsite)}
-    grasp_names = names["grasps"]
-    if grasp_names is None:
-        grasp_names = sorted(
-            s for s, i in sites.items() if s and s.startswith("grasp") and m.site_bodyid[i] == obj
-        )
-    out = {"grasps": tuple(grasp_names)}
-    for key, want_body in (("tool", obj), ("surface", 0)):
-        s = names[key]
-        if s not in sites:
-            pb.add(f"scene.{key}", f"no site named {s!r} in {mjcf.name}")
-        elif m.site_bodyid[sites[s]] != want_body:
-            where = "the world body" if want_body == 0 else f"body {names['object']!r}"
-            pb.add(f"scene.{key}", f"site {s!r} must be on {where}")
-    for s in grasp_names:
-        if s not in sites:
-            pb.add("scene.grasps", f"no site named {s!r} in {mjcf.name}")
-        elif m.site_bodyid[sites[s]] != obj:
-            pb.add("scene.grasps", f"site {s!r} is not on body {names['object']!r}")
-    if len(grasp_names) < 2:
-        pb.add("scene.grasps", f"expected at least 2 grasp sites, got {len(grasp_names)}")
-    if pb:
-        return None
-    mass = float(m.body_mass[obj])
-    if not mass > 0:
-        pb.add("scene.object", f"body {names['object']!r} must have a positive mass, got {mass}")
-    # {O}: the body frame moved to the COM. Inertia about the COM in {O}.
-    iquat = m.body_iquat[obj]
-    ri = np.zeros(9)
-    mujoco.mju_quat2Mat(ri, iquat)
-    ri = ri.reshape(3, 3)
-    inertia = ri @ np.diag(m.body_inertia[obj]) @ ri.T
-    if not np.all(np.linalg.eigvalsh(inertia) > 0):
-        pb.add("scene.object", f"body {names['object']!r} must have a positive definite inertia, got {m.body_inertia[obj]}")
-    ipos = m.body_ipos[obj]
-    site_pose = lambda s: (m.site_pos[sites[s]] - ipos, m.site_quat[sites[s]])
-    gp, gq = zip(*(site_pose(s) for s in grasp_names))
-    tp, tq = site_pose(names["tool"])
-    # Initial object pose at the COM, world frame, from the compiled model.
-    com0 = d.xipos[obj].copy()
-    quat0 = d.xquat[obj].copy()
-    surf = sites[names["surface"]]
-    sq = np.zeros(4)
-    mujoco.mju_mat2Quat(sq, d.site_xmat[surf])
-    out.update(
-        mass=mass, inertia=inertia, grasp_pos=np.stack(gp), grasp_quat=np.stack(gq),
-        tool_pos=np.array(tp), tool_quat=np.array(tq), pos0=com0, quat0=quat0,
-        surface_pos=d.site_xpos[surf].copy(), surface_quat=sq, gravity=m.opt.gravity.copy(),
-    )
-    return out
+def _f64(x, k: int = 1) -> tuple:
+    """`x` (k,) or (N, k) in the model's tuple form of float64 arrays ((1,) or (N,)): NumPy, no folding."""
+    x = np.asarray(x, np.float64)
+    return tuple(x.reshape(-1, 1)) if x.ndim == 1 else tuple(x.T)
 
 
-def _quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])
+def _grasps(pb, geo, n: int) -> None:
+    """Refuse coincident grasp sites and a numerically singular G G^T (`grasp.gram`)."""
+    r0 = np.stack(quat.rotate(_f64(geo["quat0"]), _f64(geo["grasp_pos"])))  # (3, N), world
+    if n >= 2:
+        gaps = [np.linalg.norm(r0[:, i] - r0[:, j]) for i in range(n) for j in range(i)]
+        gram = grasp.gram([tuple(r) for r in r0.T])
+        if min(gaps) < 1e-6:
+            pb.add("scene.grasps", "two grasp sites coincide: no two arms can hold the same point")
+        elif np.linalg.cond(np.array([[np.asarray(x, np.float64) for x in row] for row in gram])) > 1e10:
+            pb.add("scene.grasps", "the grasp matrix G G^T is numerically singular (condition > 1e10)")
 
 
-def _rot(q):
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def _grasp_condition(r):
-    """Condition number of G G^T for offsets r (N, 3)."""
-    n = len(r)
-    sk = [np.array([[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]]) for x in r]
-    s = sum(sk)
-    gg = np.block([[n * np.eye(3), -s], [s, n * np.eye(3) - sum(k @ k for k in sk)]])
-    return np.linalg.cond(gg)
+def _tool_pose(geo, model: dynamics.Body):
+    """The initial tool pose in {C} of body `model`, (pos (3,), quat (4,)): `rollout.tool_in_surface` in float64 NumPy."""
+    surface = types.SimpleNamespace(surface_pos=_f64(geo["surface_pos"]), surface_quat=_f64(geo["surface_quat"]))
+    body = model._replace(tool_pos=_f64(model.tool_pos), tool_quat=_f64(model.tool_quat))
+    init = dynamics.ObjectState(_f64(geo["pos0"]), _f64(geo["quat0"]), _f64(np.zeros(6)))
+    pos_c, quat_c, _, _ = rollout.tool_in_surface(surface, body, init)
+    return np.concatenate(pos_c), np.concatenate(quat_c)
 
 
 def _merged(path: Path, seen=()) -> tuple[dict, tuple]:
-    """The TOML document, with `extends = "base.toml"` (a path beside it or a bundled name) merged
-    under it table by table (the base's relative `scene.mjcf` stays relative to the base), and
-    the files read, resolved."""
+    """(The TOML document with its `extends` bases merged under it table by table, the files read)."""
     doc = read_toml(path, "scenario")
     base_name = doc.pop("extends", None)
     if base_name is None:
@@ -368,64 +189,63 @@ def _merged(path: Path, seen=()) -> tuple[dict, tuple]:
     return base, (str(path.resolve()), *read)
 
 
-def load_scenario(name_or_path) -> Scenario:
-    """Load and validate a scenario TOML (a path, or a bundled name such as `peel_off`).
-
-    A scenario may start with `extends = "peel_off"` and give only the fields it changes.
-    Raises `ConfigError` listing every problem, each naming the file and the field.
-    """
-    path = resolve(name_or_path)
+def _xml(pb, path: Path, name: str) -> Path:
+    """The scene's MJCF file, resolved beside the scenario; raises if there is none."""
     try:
-        doc, read = _merged(path)
-    except (RuntimeError, OSError) as e:  # a symbolic-link loop
-        raise ConfigError([(str(name_or_path), "scenario", f"cannot be read: {e}")]) from None
-    pb = Problems(str(path))
-    perturb = doc.pop("perturb", None) if isinstance(doc, dict) else None
-    v = _check_fields(pb, doc)
-    if pb:
-        raise pb.error()
-    sc, sim = v["scene"], v["sim"]
-    try:
-        mjcf = (path.parent / sc["mjcf"]).resolve()
+        xml = (path.parent / name).resolve()
     except (RuntimeError, OSError) as e:
         pb.add("scene.mjcf", f"cannot be resolved: {e}")
         raise pb.error() from None
-    if not mjcf.is_file():
-        pb.add("scene.mjcf", f"no such file: {mjcf}")
+    if not xml.is_file():
+        pb.add("scene.mjcf", f"no such file: {xml}")
         raise pb.error()
-    geo = _scene(pb, mjcf, sc)
-    if pb:
-        raise pb.error()
+    return xml
+
+
+def _timing(pb, sim, nz, settle) -> None:
+    """The noise sample time, the duration and the metrics' settle against sim.dt."""
+    dt = sim["dt"]
+    hold = nz["sample_time"] / dt
+    if abs(hold - round(hold)) > 1e-6 * max(1.0, hold) or round(hold) < 1:
+        pb.add("noise.sample_time", f"expected a whole multiple of sim.dt ({dt}), got {nz['sample_time']}")
+    n = round(sim["duration"] / dt)
+    if n < 1:
+        pb.add("sim.duration", f"expected at least one step of sim.dt ({dt}), got {sim['duration']}")
+    elif n > rollout.INT32_MAX:
+        pb.add("sim.duration", f"{sim['duration']:g} s is {n:,} steps of sim.dt ({dt}); "
+                               f"expected at most {rollout.INT32_MAX:,}")
+    elif settle is not None and round(settle / dt) >= n:
+        pb.add("metrics.settle", f"{settle:g} s rounds to {round(settle / dt):,} steps of sim.dt ({dt:g} s), and "
+                                 f"sim.duration to {n:,}: expected a settle in [0, {sim['duration']:g}) s that leaves "
+                                 "at least one step")
+
+
+def _values(pb, doc, v, geo) -> dict:
+    """The arms' (N, 3) diagonals {m, J, d, delta, k, kappa}, with every cross-field check."""
     n = len(geo["grasps"])
     arm = {}
     for key in SCHEMA["arms"]:
         arm[key] = _arm_values(pb, f"arms.{key}", doc["arms"][key], n, positive=key in ("m", "J"))
-    dt, nz, sch = sim["dt"], v["noise"], v["schedule"]
-    hold = nz["sample_time"] / dt
-    if abs(hold - round(hold)) > 1e-6 * max(1.0, hold) or round(hold) < 1:
-        pb.add("noise.sample_time", f"expected a whole multiple of sim.dt ({dt}), got {nz['sample_time']}")
-    if round(sim["duration"] / dt) < 1:
-        pb.add("sim.duration", f"expected at least one step of sim.dt ({dt}), got {sim['duration']}")
-    elif round(sim["duration"] / dt) > rollout.INT32_MAX:
-        pb.add("sim.duration", f"{sim['duration']:g} s is {round(sim['duration'] / dt):,} steps of sim.dt ({dt}); "
-                               f"expected at most {rollout.INT32_MAX:,}")
-    gains = hic.Gains(*(v["gains"][k] for k in ("M", "D", "K")))
-    hic.check_gains(pb, gains)
+        if key in ("m", "J") and arm[key] is not None and mjcf.physical(arm[key], key == "J"):
+            pb.add(f"arms.{key}", mjcf.physical(arm[key], key == "J"))
+    _timing(pb, v["sim"], v["noise"], v["metrics"]["settle"] if "metrics" in doc else None)
+    hic.check_gains(pb, hic.Gains(*(v["gains"][k] for k in ("M", "D", "K"))))
     mdl = v["model"]
     if mdl["grasp_pos"] is not None and mdl["grasp_pos"].shape != (n, 3):
         pb.add("model.grasp_pos", f"expected {n} rows of [x, y, z], got {mdl['grasp_pos'].shape[0]}")
     if mdl["inertia"] is not None and not np.all(mdl["inertia"] > 0):
         pb.add("model.inertia", f"expected 3 positive principal moments, got {mdl['inertia'].tolist()}")
-    r0 = _rot(geo["quat0"]) @ geo["grasp_pos"].T
-    if n >= 2:
-        gaps = [np.linalg.norm(r0[:, i] - r0[:, j]) for i in range(n) for j in range(i)]
-        if min(gaps) < 1e-6:
-            pb.add("scene.grasps", "two grasp sites coincide: no two arms can hold the same point")
-        elif _grasp_condition(r0.T) > 1e10:
-            pb.add("scene.grasps", "the grasp matrix G G^T is numerically singular (condition > 1e10)")
-    if pb:
-        raise pb.error()
+    elif mdl["inertia"] is not None and mjcf.physical(mdl["inertia"], inertia=True):
+        pb.add("model.inertia", mjcf.physical(mdl["inertia"], inertia=True))
+    if mdl["mass"] is not None and mjcf.physical(mdl["mass"]):
+        pb.add("model.mass", mjcf.physical(mdl["mass"]))
+    _grasps(pb, geo, n)
+    return arm
 
+
+def _params(v, geo, arm) -> rollout.Params:
+    """The scenario's `rollout.Params` (float64 NumPy) from checked values."""
+    mdl, nz, sch = v["model"], v["noise"], v["schedule"]
     plant = dynamics.Body(
         np.float64(geo["mass"]), geo["inertia"], geo["grasp_pos"], geo["grasp_quat"],
         geo["tool_pos"], geo["tool_quat"],
@@ -443,83 +263,139 @@ def load_scenario(name_or_path) -> Scenario:
     power = noise.Power(np.float64(nz["sensor"]), np.float64(nz["model"]), np.float64(nz["arm"]))
     # Desired tool pose in {C}: the initial one, at the desired depth.
     init = dynamics.ObjectState(geo["pos0"], geo["quat0"], np.zeros(6))
-    rc = _rot(geo["surface_quat"])
-    tool0 = geo["pos0"] + _rot(geo["quat0"]) @ model.tool_pos
-    pos_c = rc.T @ (tool0 - geo["surface_pos"])
-    conj_c = geo["surface_quat"] * np.array([1, -1, -1, -1])
-    quat_c = _quat_mul(conj_c, _quat_mul(geo["quat0"], model.tool_quat))
+    pos_c, quat_c = _tool_pose(geo, model)
     plan = schedule.Plan(
         pos=np.array([pos_c[0], sch["depth"], pos_c[2]]), quat=quat_c, selection=sch["selection"],
         force=np.float64(sch["force"]), pass_length=np.float64(sch["pass_length"]),
         step=np.float64(sch["step"]), x_start=np.float64(pos_c[0]), wrench=sch["wrench"],
         tau_h=np.float64(sch["tau_h"]),
     )
-    params = rollout.Params(
+    return rollout.Params(
         plant, model, arms, geo["gravity"], geo["surface_pos"], geo["surface_quat"],
         material, power, plan, init, np.zeros(6), np.zeros(3),
     )
+
+
+def load_scenario(name_or_path) -> Scenario:
+    """Load and validate a scenario TOML (a path, or a bundled name such as `peel_off`).
+
+    A scenario may start with `extends = "peel_off"` and give only the fields it changes.
+    Raises `ConfigError` listing every problem, each naming the file and the field.
+    """
+    path = resolve(name_or_path)
+    try:
+        doc, read = _merged(path)
+    except (RuntimeError, OSError) as e:  # a symbolic-link loop
+        raise ConfigError([(str(name_or_path), "scenario", f"cannot be read: {e}")]) from None
+    pb = Problems(str(path))
+    perturb = doc.pop("perturb", None) if isinstance(doc, dict) else None
+    v = check_fields(pb, doc, SCHEMA, REQUIRED_SECTIONS)
+    if pb:
+        raise pb.error()
+    sc, sim = v["scene"], v["sim"]
+    xml = _xml(pb, path, sc["mjcf"])
+    geo = mjcf.read(pb, xml, sc)
+    if pb:
+        raise pb.error()
+    arm = _values(pb, doc, v, geo)
+    if pb:
+        raise pb.error()
+    params = _params(v, geo, arm)
     if perturb is not None:
-        params = _perturbed(pb, params, perturb, n, sim["backend"])
+        params = _perturbed(pb, params, perturb, len(geo["grasps"]), sim["backend"])
+    nz, env, sch = v["noise"], v["environment"], v["schedule"]
     cfg = rollout.Config(
-        dt=dt, noise_sample_time=nz["sample_time"], environment=env["model"],
+        dt=sim["dt"], noise_sample_time=nz["sample_time"], environment=env["model"],
         schedule=sch["kind"], feedback=sim["feedback"], arm_law=sim["arm_law"],
     )
     to_np = lambda x: np.asarray(x, np.float64)
+    gains = hic.Gains(*(v["gains"][k] for k in ("M", "D", "K")))
     sc = Scenario(
         jax.tree.map(to_np, params), hic.Gains(*map(to_np, gains)), cfg, float(sim["duration"]),
-        name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(mjcf), body=sc["object"], files=read,
+        name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(xml), body=sc["object"], files=read,
         metrics=(float(v["metrics"]["settle"]), float(v["metrics"]["w_motion"])) if "metrics" in doc else (),
     )
     return with_backend(sc, sim["backend"]) if sim["backend"] != "analytic" else sc
 
 
-BODY_DRAWS = ("mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale")
+def _perturb_value(pb, name, v, n_arms: int, backend: str):
+    """One `[perturb]` entry: (`uncertainty.Draw` of a constant, value of its shape), or None."""
+    field = f"perturb.{name}"
+    spec = v if isinstance(v, dict) else {"value": v}
+    if name not in uncertainty.PARAMS:
+        pb.add(field, f"unknown parameter; expected one of {sorted(uncertainty.PARAMS)}")
+        return None
+    if set(spec) - {"value", "apply"} or "value" not in spec:
+        pb.add(field, "expected a value or {value = ..., apply = ...} (a scenario's perturbation is one sample)")
+        return None
+    p, shape, apply = uncertainty.PARAMS[name], uncertainty.shape_of(name, n_arms), spec.get("apply", "plant")
+    if apply not in uncertainty.APPLY or (apply != "plant" and not p.model_too):
+        pb.add(f"{field}.apply", f"expected {list(uncertainty.APPLY) if p.model_too else ['plant']}, got {apply!r}")
+        return None
+    try:
+        x = np.asarray(spec["value"], np.float64)
+        x = np.broadcast_to(x, shape) if x.shape in ((), shape[-1:], shape) else None
+    except (ValueError, TypeError):
+        x = None
+    if x is None or not np.all(np.isfinite(x)):
+        pb.add(f"{field}", f"expected finite numbers of shape {shape} (or one number, or a list along the last axis), "
+                           f"got {spec['value']!r}")
+        return None
+    if (p.support == "pos" and not np.all(x > 0)) or (p.support == "nonneg" and not np.all(x >= 0)):
+        pb.add(field, f"expected values {'> 0' if p.support == 'pos' else '>= 0'}, got {x.tolist()}")
+        return None
+    why = next((w for w in map(rollout.out_of_range, x.ravel().tolist()) if w), None)
+    if why:
+        pb.add(field, why)
+        return None
+    if backend != "analytic" and name in uncertainty.BODY_DRAWS:
+        pb.add(field, f"the {backend} backend builds its bodies from the scene; use sim.backend = \"analytic\"")
+        return None
+    return uncertainty.Draw(name, "constant", ((0.0,),), apply), x
+
+
+def _unphysical(params: rollout.Params) -> str | None:
+    """Why perturbed params are no plant (a value beyond the dtype, a mass or inertia not `mjcf.physical`), or None."""
+    big = float(np.finfo(rollout.float_dtype()).max)
+    for where, x in jax.tree_util.tree_leaves_with_path(params):
+        if not np.all(np.isfinite(x) & (np.abs(x) <= big)):
+            return f"makes {jax.tree_util.keystr(where)} not finite in {np.dtype(rollout.float_dtype())}"
+    for side in ("plant", "model"):
+        b = getattr(params, side)
+        why = mjcf.physical(b.mass) or mjcf.physical(np.linalg.eigvalsh(b.inertia), inertia=True)
+        if why:
+            return f"gives the {side}'s object {why}"
+    m = np.diagonal(params.arms.M, axis1=-2, axis2=-1)
+    why = mjcf.physical(m[:, :3]) or mjcf.physical(m[:, 3:], inertia=True)
+    return f"gives an arm's M_i {why}" if why else None
 
 
 def _perturbed(pb, params, table, n_arms: int, backend: str):
-    """Params with a `[perturb]` table applied: `name = value` (a number, a list along the last
-    axis, or the whole array of `study.PARAMS`' shape) or `name = {value = ..., apply = "plant" |
-    "model" | "both"}`, as one study sample (`montecarlo.perturb`); what `coopctl falsify` writes."""
-    from coopctl import montecarlo, study
-
+    """Params with a `[perturb]` table (one study sample, what `coopctl falsify` writes) applied."""
     if not isinstance(table, dict):
         pb.add("perturb", "expected a table of name = value")
         raise pb.error()
-    draws, values = [], {}
-    for name, v in table.items():
-        field = f"perturb.{name}"
-        spec = v if isinstance(v, dict) else {"value": v}
-        if name not in study.PARAMS:
-            pb.add(field, f"unknown parameter; expected one of {sorted(study.PARAMS)}")
-            continue
-        if set(spec) - {"value", "apply"} or "value" not in spec:
-            pb.add(field, "expected a value or {value = ..., apply = ...} (a scenario's perturbation is one sample)")
-            continue
-        p, shape, apply = study.PARAMS[name], study.shape_of(name, n_arms), spec.get("apply", "plant")
-        if apply not in study.APPLY or (apply != "plant" and not p.model_too):
-            pb.add(f"{field}.apply", f"expected {list(study.APPLY) if p.model_too else ['plant']}, got {apply!r}")
-            continue
-        try:
-            x = np.asarray(spec["value"], np.float64)
-            x = np.broadcast_to(x, shape) if x.shape in ((), shape[-1:], shape) else None
-        except (ValueError, TypeError):
-            x = None
-        if x is None or not np.all(np.isfinite(x)):
-            pb.add(f"{field}", f"expected finite numbers of shape {shape} (or one number, or a list along the last axis), "
-                               f"got {spec['value']!r}")
-            continue
-        if (p.support == "pos" and not np.all(x > 0)) or (p.support == "nonneg" and not np.all(x >= 0)):
-            pb.add(field, f"expected values {'> 0' if p.support == 'pos' else '>= 0'}, got {x.tolist()}")
-            continue
-        if backend != "analytic" and name in BODY_DRAWS:
-            pb.add(field, f"the {backend} backend builds its bodies from the scene; use sim.backend = \"analytic\"")
-            continue
-        draws.append(study.Draw(name, "constant", ((0.0,),), apply))
-        values[name] = x
+    entries = {name: _perturb_value(pb, name, v, n_arms, backend) for name, v in table.items()}
     if pb:
         raise pb.error()
-    with jax.enable_x64(True):  # applied in float64, like the rest of a scenario's parameters
-        out = montecarlo.perturb(jax.tree.map(jax.numpy.asarray, params), values, tuple(draws))
+    draws, values = tuple(d for d, _ in entries.values()), {name: x for name, (_, x) in entries.items()}
+    out = _apply(params, values, draws)
+    why = _unphysical(out)  # in the run's dtype
+    if why:  # name the values that do it alone, else all of them
+        for name, (d, x) in entries.items():
+            alone = _unphysical(_apply(params, {name: x}, (d,)))
+            if alone:
+                pb.add(f"perturb.{name}", alone)
+        if not pb:
+            pb.add("perturb", f"these values together {why}")
+        raise pb.error()
+    return out
+
+
+def _apply(params, values: dict, draws: tuple):
+    """`uncertainty.perturb` in float64, like the rest of a scenario's parameters."""
+    with jax.enable_x64(True):
+        out = uncertainty.perturb(jax.tree.map(jax.numpy.asarray, params), values, draws)
     return jax.tree.map(lambda x: np.asarray(x, np.float64), out)
 
 

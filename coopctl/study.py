@@ -2,12 +2,11 @@
 
 A study TOML has a `[study]` table (samples, seed, duration, chunk, noise, settle, w_motion,
 scenario), a `[limits]` table (a failure is a metric above its limit) and a `[perturb]` table
-of `name = {dist = ..., ...}`. Every name, its unit and its shape are in `PARAMS`; every
-distribution and its fields in `DISTS`. Draws are element-wise i.i.d.; a distribution field may
-be a number or a list as long as the parameter's last axis (per axis or per arm values).
-
-Sample i's draws come from `fold_in(key(seed), i)`, so they do not depend on the chunk size,
-the device count or the other perturbations (each name has its own fixed stream).
+of `name = {dist = ..., ...}`. Every name, its unit and its shape are in `uncertainty.PARAMS`;
+every distribution and its fields in `uncertainty.DISTS`; a distribution field may be a number
+or a list as long as the parameter's last axis (per axis or per arm values). This module only
+parses; the sampling model (`draw`, `from_normal`, `invalid`, `dims`) is `coopctl.uncertainty`'s,
+named here too for the callers that still import it from here.
 """
 
 from __future__ import annotations
@@ -16,53 +15,15 @@ import math
 from pathlib import Path
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from coopctl import rollout
 from coopctl.errors import ConfigError, Problems
+from coopctl.tomlfile import read_toml
+from coopctl.uncertainty import (APPLY, DISTS, PARAMS, Draw, dims, draw, from_normal, invalid,  # noqa: F401  (callers)
+                                 shape_of)
 
 
-class Param(NamedTuple):
-    """An uncertain quantity: unit, shape (`N` = number of arms), support, meaning."""
-
-    unit: str
-    shape: tuple
-    support: str  # "pos" (> 0), "nonneg" (>= 0) or "real"
-    doc: str
-    model_too: bool = False  # may also (or only) change the controller's model
-
-
-# The order fixes each name's random stream: append, never reorder.
-PARAMS: dict[str, Param] = {
-    "mass_scale": Param("1", (), "pos", "object mass, as a factor on the scene's", True),
-    "inertia_scale": Param("1", (), "pos", "object inertia about the COM, as a factor", True),
-    "com_offset": Param("m", (3,), "real", "centre of mass moved by this vector in {O}; grasp and tool points stay", True),
-    "grasp_pos_error": Param("m", ("N", 3), "real", "each grasp point moved by this vector in {O}", True),
-    "grasp_rot_error": Param("rad", ("N", 3), "real", "each grasp frame turned by this rotation vector (grasp frame)", True),
-    "arm_M_scale": Param("1", ("N",), "pos", "each arm's M_i (linear and angular), as a factor"),
-    "arm_D_scale": Param("1", ("N",), "nonneg", "each arm's D_i, as a factor"),
-    "arm_K_scale": Param("1", ("N",), "nonneg", "each arm's K_i, as a factor"),
-    "A_f_scale": Param("1", (), "nonneg", "cutting force coefficient A_f, as a factor"),
-    "A_tau_scale": Param("1", (), "nonneg", "cutting torque coefficient A_tau, as a factor"),
-    "sensor_bias": Param("N, N m", (6,), "real", "constant bias added to the wrench sensor's reading, {C}"),
-    "sensor_noise_power": Param("N^2 s", (), "nonneg", "wrench sensor noise power P (replaces the scenario's)"),
-    "model_noise_power": Param("N^2 s", (), "nonneg", "object model noise power P of h~_o (replaces the scenario's)"),
-    "arm_noise_power": Param("N^2 s", (), "nonneg", "arm linearisation noise power P of h~_i (replaces the scenario's)"),
-    "init_pos_error": Param("m", (3,), "real", "initial object position error, world"),
-    "init_rot_error": Param("rad", (3,), "real", "initial object orientation error, rotation vector, world"),
-}
-
-# name -> fields (in draw order); every field is required.
-DISTS: dict[str, tuple[str, ...]] = {
-    "uniform": ("low", "high"),
-    "normal": ("mean", "std"),
-    "lognormal": ("median", "sigma"),  # x = median * exp(sigma z)
-    "truncnormal": ("mean", "std", "low", "high"),  # normal(mean, std) restricted to [low, high]
-    "constant": ("value",),
-}
-APPLY = ("plant", "model", "both")
 METRICS = ("objective", "rms_force", "rms_depth", "internal_max")
 LIMIT_UNITS = {"objective": "1", "rms_force": "N", "rms_depth": "m", "internal_max": "N"}
 STUDY_FIELDS = {  # field -> (default, kind)
@@ -70,20 +31,11 @@ STUDY_FIELDS = {  # field -> (default, kind)
     "samples": (1000, "count"),
     "seed": (0, "seed"),
     "duration": (10.0, "pos"),
-    "chunk": (0, "seed"),  # samples per batch; 0: `kernel.default_batch` for the device
+    "chunk": (0, "seed"),  # samples per batch; 0: `policy.batch` for the device
     "noise": (True, "bool"),
     "settle": (0.0, "nonneg"),
     "w_motion": (1e3, "nonneg"),
 }
-
-
-class Draw(NamedTuple):
-    """One perturbation, hashable (static under jit): name, distribution, its fields, target."""
-
-    name: str
-    dist: str
-    args: tuple  # one tuple of floats per field, each of length 1 or the last axis
-    apply: str
 
 
 class Study(NamedTuple):
@@ -100,11 +52,6 @@ class Study(NamedTuple):
     limits: dict
     draws: tuple
     source: str = ""
-
-
-def shape_of(name: str, n_arms: int) -> tuple:
-    """The concrete shape of a parameter for `n_arms` arms."""
-    return tuple(n_arms if d == "N" else d for d in PARAMS[name].shape)
 
 
 def columns(draws, n_arms: int) -> list[str]:
@@ -126,6 +73,7 @@ def columns(draws, n_arms: int) -> list[str]:
 
 
 def _num(pb, field, v):
+    """A finite float in the run's dtype, or None."""
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
         pb.add(field, f"expected a finite number, got {v!r}")
         return None
@@ -157,6 +105,7 @@ def _lowest(dist, a) -> float:
 
 
 def _draw_spec(pb, name, spec, n_arms):
+    """One `[perturb]` entry as a `Draw`, or None."""
     field = f"perturb.{name}"
     if name not in PARAMS:
         pb.add(field, f"unknown parameter; expected one of {sorted(PARAMS)}")
@@ -209,6 +158,7 @@ def _draw_spec(pb, name, spec, n_arms):
 
 
 def _setting(pb, field, v, kind):
+    """One `[study]` field checked against its kind."""
     if kind == "str":
         if not isinstance(v, str) or not v:
             pb.add(field, f"expected a scenario name or path, got {v!r}")
@@ -300,8 +250,6 @@ def resolve(name_or_path) -> Path:
 
 def load(path, n_arms: int) -> Study:
     """Read and validate a study TOML file."""
-    from coopctl.scenario import read_toml
-
     path = Path(path)
     if not path.is_file():
         raise ConfigError([(str(path), "--study", "no such file")])
@@ -313,8 +261,6 @@ def load(path, n_arms: int) -> Study:
 
 def scenario_of(path) -> str:
     """The `study.scenario` of a study file, resolved next to it when it is a relative path."""
-    from coopctl.scenario import read_toml
-
     path = Path(path)
     if not path.is_file():
         raise ConfigError([(str(path), "--study", "no such file")])
@@ -327,71 +273,3 @@ def scenario_of(path) -> str:
         if cand.is_file():
             return str(cand)
     return name
-
-
-def _one(key, d: Draw, shape, dtype):
-    """Values of one perturbation for one sample."""
-    a = [jnp.asarray(x if len(x) > 1 else x[0], dtype) for x in d.args]  # a scalar or the last axis
-    if d.dist == "uniform":
-        return a[0] + (a[1] - a[0]) * jax.random.uniform(key, shape, dtype)
-    if d.dist == "normal":
-        return a[0] + a[1] * jax.random.normal(key, shape, dtype)
-    if d.dist == "lognormal":
-        return a[0] * jnp.exp(a[1] * jax.random.normal(key, shape, dtype))
-    if d.dist == "truncnormal":
-        lo, hi = (a[2] - a[0]) / a[1], (a[3] - a[0]) / a[1]
-        z = jax.random.truncated_normal(key, lo, hi, shape, dtype)
-        return jnp.clip(a[0] + a[1] * z, a[2], a[3])
-    return jnp.broadcast_to(a[0], shape)
-
-
-def invalid(draws, values: dict):
-    """Whether a sample's drawn values leave their support in the dtype they ran in (a positive
-    parameter that rounded to 0, a value that overflowed): such a sample is not a valid plant."""
-    bad = jnp.zeros((), bool)
-    for d in draws:
-        v, support = values[d.name], PARAMS[d.name].support
-        ok = jnp.isfinite(v) & (v > 0 if support == "pos" else v >= 0 if support == "nonneg" else True)
-        bad = bad | ~jnp.all(ok)
-    return bad
-
-
-def draw(draws, key, n_arms: int, dtype) -> dict:
-    """Every perturbation of one sample from its key: {name: array of `shape_of(name)`}."""
-    order = list(PARAMS)
-    return {d.name: _one(jax.random.fold_in(key, order.index(d.name)), d, shape_of(d.name, n_arms), dtype) for d in draws}
-
-
-def dims(draws, n_arms: int) -> int:
-    """Length of the standard-normal vector z that `from_normal` maps onto the draws (a
-    constant takes none)."""
-    return sum(int(np.prod(shape_of(d.name, n_arms), dtype=int)) for d in draws if d.dist != "constant")
-
-
-def from_normal(draws, z, n_arms: int) -> dict:
-    """Every perturbation from a standard-normal vector z (`dims`,): {name: array}, each with its
-    study distribution when z ~ N(0, I) (uniform and truncnormal through the normal CDF). Smooth
-    in z, so falsification and importance sampling work in z (`montecarlo.evaluate_z`)."""
-    from jax.scipy.special import ndtr, ndtri
-
-    out, at = {}, 0
-    for d in draws:
-        shape = shape_of(d.name, n_arms)
-        a = [jnp.asarray(x if len(x) > 1 else x[0], z.dtype) for x in d.args]
-        if d.dist == "constant":
-            out[d.name] = jnp.broadcast_to(a[0], shape)
-            continue
-        size = int(np.prod(shape, dtype=int))
-        e = jnp.reshape(z[at:at + size], shape)
-        at += size
-        if d.dist == "normal":
-            v = a[0] + a[1] * e
-        elif d.dist == "lognormal":
-            v = a[0] * jnp.exp(a[1] * e)
-        elif d.dist == "uniform":
-            v = a[0] + (a[1] - a[0]) * ndtr(e)
-        else:  # truncnormal: the normal's quantile of u, u uniform between the CDF at the bounds
-            lo, hi = ndtr((a[2] - a[0]) / a[1]), ndtr((a[3] - a[0]) / a[1])
-            v = jnp.clip(a[0] + a[1] * ndtri(lo + (hi - lo) * ndtr(e)), a[2], a[3])
-        out[d.name] = v
-    return out

@@ -1,10 +1,13 @@
 """`coopctl reproduce`: a recorded sample re-run from its files matches; a tampered one does not."""
 
 import csv
+import json
 
+import pytest
 from click.testing import CliRunner
 
 from coopctl.cli import main
+from coopctl.errors import ConfigError
 from test_montecarlo import SHORT
 
 STUDY = SHORT.replace("samples = 6", "samples = 4").replace("duration = 0.2", "duration = 0.1").replace("chunk = 3", "chunk = 2")
@@ -45,3 +48,54 @@ def test_montecarlo_and_sweep_samples_reproduce(tmp_path):
     assert r.exit_code == 0 and "reproduced" in r.output, r.output
     r = run(main, ["reproduce", str(tmp_path)])
     assert r.exit_code == 2 and "summary.json" in r.output
+
+
+def test_importance_sample_reproduces_with_its_proposal(tmp_path):
+    from coopctl import reproduce
+
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY)
+    mc = tmp_path / "imp"
+    r = CliRunner().invoke(main, ["montecarlo", "peel_off", "--study", str(study), "--estimator", "importance",
+                                  "--ce-samples", "10", "--out", str(mc)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((mc / "summary.json").read_text())
+    assert doc["estimator"] == "importance" and any(doc["importance"]["shift"]), "the test needs a moved proposal"
+    res = reproduce.reproduce(mc, 3)
+    assert res.ok and res.same, res.rows  # drawn from the saved proposal, as the run drew it
+    assert [q for q, _, _ in res.rows][-1] == "log_weight" and "sample-steps" in res.estimate
+    doc["importance"]["shift"] = doc["importance"]["shift"][:-1]
+    (mc / "summary.json").write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match="importance.shift"):
+        reproduce.prepare(mc, 3)
+
+
+def test_sweep_work_is_estimated_and_checked_before_it_starts(tmp_path):
+    from coopctl import reproduce, work
+
+    sw = tmp_path / "sw"
+    r = CliRunner().invoke(main, ["sweep", "peel_off", "--random", "3", "--seeds", "2", "--duration", "0.05",
+                                  "--out", str(sw)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((sw / "summary.json").read_text())
+    ident = doc["run"]["identity"]
+    runs_ = ident["setting chunk"] * ident["setting seeds"]
+    assert f"{runs_ * ident['setting steps']:,} sample-steps" in reproduce.prepare(sw, 2).estimate
+    ident["setting steps"] = 10 ** 9
+    (sw / "summary.json").write_text(json.dumps(doc))
+    (sw / "results.csv").unlink()  # nothing is read or run before the work is checked
+    with pytest.raises(ConfigError, match=f"{runs_ * 10 ** 9:,} sample-steps.*over the limit.*--max-steps"):
+        reproduce.prepare(sw, 2, limits=work.Limits(sample_steps=1e8))
+
+
+@pytest.mark.parametrize("command", ["falsify", "simulate", "tune"])
+def test_another_commands_folder_is_named(tmp_path, command):
+    folder = tmp_path / command
+    state = folder / ".coopctl" / command / ("r.npz" if command == "simulate" else "")
+    state.mkdir(parents=True)
+    (state / "run.json").write_text(json.dumps({"identity": {"command": command}}))
+    if command != "tune":  # tune writes report.json, the others a summary.json with their run's identity
+        (folder / "summary.json").write_text(json.dumps({"run": {"identity": {"command": command, "dtype": "float32"},
+                                                                 "inputs": {}}}))
+    r = CliRunner().invoke(main, ["reproduce", str(folder)])
+    assert r.exit_code == 2 and f"coopctl {command} run" in r.output and "montecarlo or sweep" in r.output, r.output

@@ -127,3 +127,55 @@ def test_extends_merges_tables_and_keeps_the_base_scene(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('extends = "peel_off"\n[schedule]\nforce = -1.0\n')
     assert any(k == "schedule.force" for _, k, _ in problems(bad))
+
+
+# ------------------------------------------------------------- values checked as a study's are (issue 36, defect 3)
+
+
+@pytest.mark.parametrize("settle", [200.0, 250.0, 199.9999])
+def test_metrics_settle_must_leave_a_step_to_measure(tmp_path, settle):
+    """A settle that rounds to the whole duration left study metrics of exactly 0; now refused."""
+    got = problems(scenario_file(tmp_path, {"metrics": {"settle": settle}}))
+    assert any(k == "metrics.settle" and "[0, 200) s" in m for _, k, m in got), got
+
+
+def test_metrics_settle_below_the_duration_loads(tmp_path):
+    sc = coopctl.load_scenario(scenario_file(tmp_path, {"metrics": {"settle": 199.0}}))
+    assert sc.metrics == (199.0, 1e3)
+
+
+@pytest.mark.parametrize(
+    "inertial, words",
+    [
+        ('<inertial pos="0 0 0" mass="1e308" diaginertia="8 8 8"/>', "mass"),
+        ('<inertial pos="0 0 0" mass="2e6" diaginertia="8 8 8"/>', "mass"),
+        ('<inertial pos="0 0 0" mass="10" diaginertia="1e308 1e308 1e308"/>', "inertia"),
+    ],
+)
+def test_huge_mass_or_inertia_in_the_mjcf_is_refused(tmp_path, inertial, words):
+    got = problems(scenario_file(tmp_path, mjcf=xml(inertial)))
+    assert any(k == "scene.object" and words in m and "1e+06" in m for _, k, m in got), got
+
+
+def test_huge_arm_or_model_mass_is_refused(tmp_path):
+    got = problems(scenario_file(tmp_path, {"arms": {"m": 1e7}, "model": {"mass": 1e7, "inertia": [1e7, 1, 1]}}))
+    assert {"arms.m", "model.mass", "model.inertia"} <= {k for _, k, _ in got}, got
+
+
+@pytest.mark.parametrize("x64", [False, True])
+@pytest.mark.parametrize("name, value", [("mass_scale", 1e308), ("inertia_scale", 1e308), ("arm_M_scale", 1e300),
+                                         ("arm_D_scale", 1e308), ("A_f_scale", 1e308)])
+def test_huge_perturb_scale_is_refused(tmp_path, x64, name, value):
+    """What falsify's worst.toml carries: 1e308 loaded and diverged at t = 0; now refused by name,
+    in float32 (outside its range) and float64 (an overflow or a body beyond the bounds)."""
+    import jax
+
+    path = scenario_file(tmp_path, {"perturb": {name: value}})
+    with jax.enable_x64(x64):
+        got = problems(path)
+    assert any(k == f"perturb.{name}" for _, k, _ in got), got
+
+
+def test_a_moderate_perturbation_still_loads(tmp_path):
+    sc = coopctl.load_scenario(scenario_file(tmp_path, {"perturb": {"mass_scale": 1.5, "arm_M_scale": 2.0}}))
+    assert float(sc.params.plant.mass) == 15.0 and float(sc.params.model.mass) == 10.0

@@ -272,10 +272,10 @@ def reproduce(result, index, rtol, atol):
 
     from coopctl import reproduce as rp
 
-    if rp.recorded_dtype(result) == "float64":
-        jax.config.update("jax_enable_x64", True)
-    res = rp.reproduce(result, index, rtol=rtol, atol=atol, limits=click.get_current_context().find_root().obj["limits"])
-    if not present.reproduce(res, rtol, atol):
+    jax.config.update("jax_enable_x64", rp.recorded_dtype(result) == "float64" or jax.config.jax_enable_x64)
+    plan = rp.prepare(result, index, limits=click.get_current_context().find_root().obj["limits"])
+    present.say(f"re-running {plan.what}: {plan.estimate}")
+    if not present.reproduce(rp.run(plan, rtol, atol), rtol, atol):
         raise SystemExit(1)
 
 

@@ -108,7 +108,7 @@ def _estimate(n, ce, ce_samples, sets, cols, c, steps, n_chunks) -> work.Estimat
 
 def _open(req, sc, st, out, sets, impl, n, c, steps):
     """The run (the lead's; None elsewhere), refused on every process where the lead refuses it."""
-    from coopctl import files, plots as figs, runs
+    from coopctl import plots as figs, runs
 
     importance = req.estimator == "importance"
     inputs = runs.scenario_files(sc) | {"study": req.study_file} | {
@@ -123,8 +123,6 @@ def _open(req, sc, st, out, sets, impl, n, c, steps):
         try:
             run = runs.folder_run(out, "montecarlo", ident, inputs, resume=req.resume, targets=targets,
                                   folders=["worst"] if req.worst or (out / "worst").is_dir() else [])
-            for d in (out / "worst").glob("sample_*") if (out / "worst").is_dir() else ():
-                files.prune(d)  # a figure folder that the last run's files were removed from
         except ConfigError as e:
             refused = e
     if not runner.agree(refused is None) and not runner.lead():
@@ -256,6 +254,8 @@ def montecarlo(req: MonteCarloRequest, *, limits: work.Limits | None = None,
 
     import jax
 
+    from coopctl import files
+
     runner.distributed(req.coordinator, req.num_processes, req.process_id)
     s = _Setup(req, limits or work.default_limits(), progress)
     lead = runner.lead()
@@ -276,5 +276,8 @@ def montecarlo(req: MonteCarloRequest, *, limits: work.Limits | None = None,
         imp = None if not importance else {"event": req.event, "shift": mu.tolist(), "cross_entropy": ce_log,
                                            "ce_samples": req.ce_samples}
         st = s.st._replace(samples=stopping["samples"] if stopping else s.n)
-        return finish(req, s, st, vals[:done.kept], mets[:done.kept], run, t0, stopping, imp,
-                                       progress)
+        res = finish(req, s, st, vals[:done.kept], mets[:done.kept], run, t0, stopping, imp, progress)
+        run.finish()  # the last run's results that this one did not write anew go, then their emptied folders
+        for d in (s.out / "worst").glob("sample_*") if (s.out / "worst").is_dir() else ():
+            files.prune(d)
+    return res
