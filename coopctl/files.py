@@ -257,6 +257,23 @@ def unreadable(path) -> str | None:
     return None
 
 
+def find(name_or_path, dirs, what: str, field: str) -> Path:
+    """An existing file, or the name of a bundled `what` (NAME.toml or NAME in one of `dirs`);
+    else a `ConfigError` naming `field` that says why not and lists the bundled ones."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    for d in dirs:
+        for cand in (d / f"{name_or_path}.toml", d / str(name_or_path)):
+            if cand.is_file():
+                return cand
+    reason = unreadable(p)
+    if reason not in (None, "no such file"):
+        raise ConfigError([(str(p), field, reason)])
+    known = sorted({f.stem for d in dirs if d.is_dir() for f in d.glob("*.toml")})
+    raise ConfigError([(str(name_or_path), field, f"no such file or bundled {what}; bundled: {known}")])
+
+
 def check_readable(path, what: str) -> Path:
     """`path` as a Path if it is a regular file (through its links), else a `ConfigError` naming
     `what` and saying what it is instead (`unreadable`). Nothing is opened: a FIFO never blocks."""

@@ -17,7 +17,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from coopctl import dynamics, environment, grasp, hic, mjcf, noise, quat, rollout, schedule, uncertainty
+from coopctl import dynamics, environment, files, grasp, hic, mjcf, noise, quat, rollout, schedule, uncertainty
 from coopctl.errors import ConfigError, Problems
 from coopctl.tomlfile import REQUIRED, check_fields, number, read_toml, vector  # noqa: F401  (read_toml: callers)
 
@@ -107,15 +107,7 @@ class Scenario:
 
 def resolve(name_or_path) -> Path:
     """A scenario file: an existing path, or the name of a bundled scene (`peel_off`)."""
-    p = Path(name_or_path)
-    if p.is_file():
-        return p
-    for d in SCENE_DIRS:
-        for cand in (d / f"{name_or_path}.toml", d / str(name_or_path)):
-            if cand.is_file():
-                return cand
-    known = sorted({f.stem for d in SCENE_DIRS if d.is_dir() for f in d.glob("*.toml")})
-    raise ConfigError([(str(name_or_path), "scenario", f"no such file or bundled scenario; bundled: {known}")])
+    return files.find(name_or_path, SCENE_DIRS, "scenario", "scenario")
 
 
 def _arm_values(pb, field, v, n, positive):
@@ -196,8 +188,9 @@ def _xml(pb, path: Path, name: str) -> Path:
     except (RuntimeError, OSError) as e:
         pb.add("scene.mjcf", f"cannot be resolved: {e}")
         raise pb.error() from None
-    if not xml.is_file():
-        pb.add("scene.mjcf", f"no such file: {xml}")
+    reason = files.unreadable(xml)
+    if reason is not None:
+        pb.add("scene.mjcf", f"{reason}: {xml}")
         raise pb.error()
     return xml
 

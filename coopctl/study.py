@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import rollout
+from coopctl import files, rollout
 from coopctl.errors import ConfigError, Problems
 from coopctl.tomlfile import read_toml
 from coopctl.uncertainty import (APPLY, DISTS, PARAMS, Draw, dims, draw, from_normal, invalid,  # noqa: F401  (callers)
@@ -237,22 +237,12 @@ STUDY_DIRS = (Path(__file__).parent / "tuning", Path(__file__).parent.parent / "
 
 def resolve(name_or_path) -> Path:
     """A study file: an existing path, or the name of a bundled one (`peel_off_robustness`)."""
-    p = Path(name_or_path)
-    if p.is_file():
-        return p
-    for d in STUDY_DIRS:
-        cand = d / f"{name_or_path}.toml"
-        if cand.is_file():
-            return cand
-    known = sorted({f.stem for d in STUDY_DIRS if d.is_dir() for f in d.glob("*.toml")})
-    raise ConfigError([(str(name_or_path), "--study", f"no such file or bundled study; bundled: {known}")])
+    return files.find(name_or_path, STUDY_DIRS, "study", "--study")
 
 
 def load(path, n_arms: int) -> Study:
     """Read and validate a study TOML file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError([(str(path), "--study", "no such file")])
+    path = files.check_readable(path, "--study")
     doc = read_toml(path, "study")
     if not doc:
         raise ConfigError([(str(path), "study", "the file is empty; expected [study], [limits] and [perturb] tables")])
@@ -261,9 +251,7 @@ def load(path, n_arms: int) -> Study:
 
 def scenario_of(path) -> str:
     """The `study.scenario` of a study file, resolved next to it when it is a relative path."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError([(str(path), "--study", "no such file")])
+    path = files.check_readable(path, "--study")
     st = read_toml(path, "study").get("study", {})
     name = st.get("scenario", STUDY_FIELDS["scenario"][0]) if isinstance(st, dict) else "peel_off"
     if not isinstance(name, str):

@@ -50,3 +50,27 @@ def test_loaders_say_what_the_path_is(kinds, tmp_path):
             with pytest.raises(ConfigError) as e:
                 load(path)
             assert wording.lower() in str(e.value).lower(), (load, path, str(e.value))
+
+
+def test_a_scenario_or_study_that_is_not_a_file_says_what_it_is(tmp_path):
+    """Defect 7 of issue 36: a folder, a FIFO or a link loop given as a scenario or a study was
+    reported as 'no such file'."""
+    import os
+
+    import pytest
+
+    from coopctl import load_scenario, study
+    from coopctl.errors import ConfigError
+
+    folder = tmp_path / "dir.toml"
+    folder.mkdir()
+    fifo = tmp_path / "pipe.toml"
+    os.mkfifo(fifo)
+    loop = tmp_path / "loop.toml"
+    loop.symlink_to(loop)
+    for path, said in ((folder, "is a folder"), (fifo, "FIFO"), (loop, "link loop")):
+        for load in (load_scenario, study.resolve):
+            with pytest.raises(ConfigError, match=said):
+                load(str(path))
+    with pytest.raises(ConfigError, match="no such file or bundled scenario"):
+        load_scenario(str(tmp_path / "missing"))
