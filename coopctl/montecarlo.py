@@ -4,85 +4,27 @@
 draw says `apply = "model"` or `"both"`). `run_chunk` evaluates samples `idx` for every gain
 set (the same draws and noise for each: common random numbers), with the batch sharded over
 all devices of every process (`jax.sharding`); each sample depends only on the study seed and
-its index, so the numbers do not depend on the device count or the chunk size. The rest turns
-per-sample metrics into statistics: moments and quantiles, Wilson intervals for failure rates,
-Spearman rank correlations, paired differences.
+its index, so the numbers do not depend on the device count or the chunk size. The estimators
+follow: plain (`summarize`), importance sampling (`shifted_sample`, `cross_entropy`) and the
+sequential stopping rule (`widest`, `stopped`); the statistics themselves are `coopctl.stats`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, kernel, loss, quat, rollout, study
+from coopctl import hic, kernel, loss, rollout, stats, study
 from coopctl import linalg as la
-from coopctl.study import Draw
-
-Z95 = 1.959963984540054  # two-sided 95 % normal quantile
-
-
-def perturb(params: rollout.Params, values: dict, draws: tuple[Draw, ...]) -> rollout.Params:
-    """Params with one sample's drawn `values` ({name: array}, see `study.PARAMS`) applied."""
-    where = {d.name: d.apply for d in draws}
-    bodies = {"plant": params.plant, "model": params.model}
-
-    def body(name, fn):
-        if name in values:
-            for side in ("plant", "model"):
-                if where[name] in (side, "both"):
-                    bodies[side] = fn(bodies[side], values[name])
-
-    body("mass_scale", lambda b, s: b._replace(mass=b.mass * s))
-    body("inertia_scale", lambda b, s: b._replace(inertia=b.inertia * s))
-    body("grasp_pos_error", lambda b, d: b._replace(grasp_pos=b.grasp_pos + d))
-    body("grasp_rot_error", lambda b, d: b._replace(grasp_quat=quat.mul(b.grasp_quat, quat.exp(d))))
-    init, offset = params.init, params.meas_offset
-    if "com_offset" in values:  # the COM moves on the body; grasp and tool points stay
-        d = values["com_offset"]
-        body("com_offset", lambda b, d: b._replace(grasp_pos=b.grasp_pos - d, tool_pos=b.tool_pos - d))
-        on_plant, on_model = where["com_offset"] in ("plant", "both"), where["com_offset"] in ("model", "both")
-        if on_plant:
-            init = init._replace(pos=init.pos + quat.rotate(init.quat, d))
-        offset = offset + (d if on_model else 0.0) - (d if on_plant else 0.0)
-    if "init_pos_error" in values:
-        init = init._replace(pos=init.pos + values["init_pos_error"])
-    if "init_rot_error" in values:
-        init = init._replace(quat=quat.mul(quat.exp(values["init_rot_error"]), init.quat))
-    arms = params.arms
-    for name, field in (("arm_M_scale", "M"), ("arm_D_scale", "D"), ("arm_K_scale", "K")):
-        if name in values:
-            arms = arms._replace(**{field: getattr(arms, field) * values[name][:, None, None]})
-    mat = params.material
-    if "A_f_scale" in values:
-        mat = mat._replace(A_f=mat.A_f * values["A_f_scale"])
-    if "A_tau_scale" in values:
-        mat = mat._replace(A_tau=mat.A_tau * values["A_tau_scale"])
-    power = params.noise
-    for name, field in (("sensor_noise_power", "sensor"), ("model_noise_power", "model"), ("arm_noise_power", "arm")):
-        if name in values:
-            power = power._replace(**{field: values[name]})
-    bias = params.sensor_bias + values["sensor_bias"] if "sensor_bias" in values else params.sensor_bias
-    return params._replace(plant=bodies["plant"], model=bodies["model"], arms=arms, material=mat, noise=power,
-                           init=init, sensor_bias=bias, meas_offset=offset)
-
-
-def sample_keys(seed, i):
-    """(draw key, noise key) of sample `i` of a study with `seed`."""
-    k = jax.random.fold_in(jax.random.key(seed), i)
-    return jax.random.fold_in(k, 0), jax.random.fold_in(k, 1)
-
-
-def draw_sample(draws, params, seed, i):
-    """One sample's (drawn values {name: array}, perturbed `Params`, noise key, invalid flag)."""
-    kd, kn = sample_keys(seed, i)
-    values = study.draw(draws, kd, params.plant.grasp_pos.shape[0], params.gravity.dtype)
-    return values, perturb(params, values, draws), kn, study.invalid(draws, values)
+from coopctl.stats import (Z95, describe, failure_flags, failures, metric_stats, paired,  # noqa: F401  (callers not yet
+                           sensitivity, spearman, t975, weighted_failures, width, wilson)  # moved to coopctl.stats)
+from coopctl.study import Draw  # noqa: F401
+from coopctl.uncertainty import draw_sample, perturb, sample_keys, sample_params  # noqa: F401  (callers)
 
 
 def evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl="xla"):
@@ -151,6 +93,7 @@ def _depends(f, x) -> list[bool]:
 
 
 DEFENSIVE = 0.1  # the share of importance samples drawn from the study itself (bounds every weight by 10)
+MIN_ELITE = 10  # the fewest samples a cross-entropy stage's elite takes
 
 
 def shifted_sample(draws, params, seed, i, shift):
@@ -229,72 +172,7 @@ def run_chunk(scenario, st: study.Study, gains: hic.Gains, idx, impl: str = "xla
     return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
 
-# ----------------------------------------------------------------------------- statistics
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion k / n (NaNs for n = 0)."""
-    if n == 0:
-        return (math.nan, math.nan)
-    p = k / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z / den * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (0.0 if k == 0 else max(0.0, centre - half), 1.0 if k == n else min(1.0, centre + half))
-
-
-def t975(df: int) -> float:
-    """The 0.975 quantile of Student's t with `df` degrees of freedom: the Cornish-Fisher series
-    in 1/df from 40 on (error below 1e-8 there), SciPy below (importing it takes seconds)."""
-    if df < 40:
-        from scipy import stats
-
-        return float(stats.t.ppf(0.975, df))
-    z, v = Z95, float(df)
-    return (z + (z ** 3 + z) / (4 * v) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * v ** 2)
-            + (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / (384 * v ** 3)
-            + (79 * z ** 9 + 776 * z ** 7 + 1482 * z ** 5 - 1920 * z ** 3 - 945 * z) / (92160 * v ** 4))
-
-
-def describe(x) -> dict:
-    """mean, std, q05, q50, q95 and a 95 % interval of the mean (Student t) of finite values."""
-    x = np.asarray(x, np.float64)
-    x = x[np.isfinite(x)]
-    n = len(x)
-    if n == 0:
-        nan = math.nan
-        return dict(n=0, mean=nan, std=nan, q05=nan, q50=nan, q95=nan, mean_ci95=[nan, nan])
-    mean = float(np.mean(x))
-    std = float(np.std(x, ddof=1)) if n > 1 else 0.0
-    half = t975(n - 1) * std / math.sqrt(n) if n > 1 else math.nan
-    q05, q50, q95 = (float(v) for v in np.quantile(x, [0.05, 0.5, 0.95]))
-    return dict(n=n, mean=mean, std=std, q05=q05, q50=q50, q95=q95, mean_ci95=[mean - half, mean + half])
-
-
-def failure_flags(met: loss.Metrics, limits: dict) -> dict:
-    """{kind: bool array}: `diverged`, one per limited metric (a diverged sample fails it too),
-    and `any`."""
-    div = np.asarray(met.diverged, bool)
-    flags = {"diverged": div}
-    for name, lim in limits.items():
-        flags[name] = div | (np.asarray(getattr(met, name)) > lim)
-    flags["any"] = np.logical_or.reduce(list(flags.values()))
-    return flags
-
-
-def failures(met: loss.Metrics, limits: dict) -> dict:
-    """{kind: {count, n, p, ci95}} with Wilson intervals, over every sample."""
-    out = {}
-    for kind, f in failure_flags(met, limits).items():
-        k, n = int(np.sum(f)), int(f.size)
-        out[kind] = dict(count=k, n=n, p=k / n if n else math.nan, ci95=list(wilson(k, n)))
-    return out
-
-
-def width(ci) -> float:
-    """Width of an interval [lo, hi] (inf where it is not known)."""
-    lo, hi = ci
-    return float(hi - lo) if math.isfinite(lo) and math.isfinite(hi) else math.inf
+# ----------------------------------------------------------------------------- estimators
 
 
 def scores(met: loss.Metrics, limits: dict, event: str = "any") -> np.ndarray:
@@ -303,30 +181,14 @@ def scores(met: loss.Metrics, limits: dict, event: str = "any") -> np.ndarray:
     return loss.excess(met, limits if event == "any" else {event: limits[event]}, np)
 
 
-def weighted_failures(met: loss.Metrics, limits: dict, log_w) -> dict:
-    """Importance-sampling estimates {kind: {count, n, p, se, ci95, ess}} of every failure rate
-    from samples of a proposal with log-likelihood ratios `log_w` (C,) to the study: p = mean(w f),
-    a normal 95 % interval from the sample variance of w f, and the effective sample size of the
-    failures (sum w f)^2 / sum (w f)^2."""
-    w = np.exp(np.asarray(log_w, np.float64))
-    out = {}
-    for kind, f in failure_flags(met, limits).items():
-        n, wf = int(f.size), w * f
-        p = float(np.mean(wf)) if n else math.nan
-        se = float(np.std(wf, ddof=1) / math.sqrt(n)) if n > 1 else math.nan
-        k = int(np.sum(f))
-        ci = [max(0.0, p - Z95 * se), p + Z95 * se] if k else [0.0, math.nan]  # no failure seen: no interval
-        ess = float(np.sum(wf) ** 2 / np.sum(wf * wf)) if k else 0.0
-        out[kind] = dict(count=k, n=n, p=p, se=se, ci95=ci, ess=ess)
-    return out
-
-
 def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1000, rho: float = 0.1,
                   stages: int = 10) -> tuple[np.ndarray, list]:
     """A mean shift (dim,) for importance sampling towards the failures of `event`, by the
     multilevel cross-entropy method: from shift 0, each stage draws `n` samples of N(shift, I)
     (`sample(shift, stage)` -> (z (n, dim), log w (n,), Metrics (n,))), takes as elite the samples
-    whose score (`scores`) is at least min(0, its 1 - rho quantile), and moves the shift to their
+    whose score (`scores`) is at least min(0, its 1 - rho quantile) (at least `MIN_ELITE` samples:
+    the 3-standard-error rule below needs the elite's spread, and an elite of 1 or 2 at n = 10
+    moved the shift by a whole draw, |z| = 4.4 on a 17 % event), and moves the shift to their
     likelihood-weighted mean z, keeping only the entries more than 3 standard errors from 0 (the
     rest are noise of a finite elite, which would only spread the weights); it stops at the stage
     whose level reaches 0 (then the elite are the failures). Returns (shift, [{stage, level, failures, shift_norm}])."""
@@ -334,7 +196,7 @@ def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1
     for stage in range(stages):
         z, lw, met = sample(shift, stage)
         s = scores(met, limits, event)
-        level = min(0.0, float(np.quantile(s, 1 - rho)))
+        level = min(0.0, float(np.quantile(s, 1 - max(rho, min(1.0, MIN_ELITE / len(s))))))
         elite = s >= level
         w = np.exp(np.asarray(lw, np.float64) - np.max(np.asarray(lw, np.float64)[elite]))[elite]
         w = w / np.sum(w)
@@ -348,53 +210,56 @@ def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1
     return shift, log
 
 
-def metric_stats(met: loss.Metrics) -> dict:
-    """{metric: describe(...)} over the samples that did not diverge."""
-    ok = ~np.asarray(met.diverged, bool)
-    return {name: describe(np.asarray(getattr(met, name))[ok]) for name in study.METRICS}
+# ----------------------------------------------------------------------------- sequential stopping
 
 
-def spearman(x, y) -> np.ndarray:
-    """Spearman rank correlations (cx, cy) of each column of x (n, cx) with each of y (n, cy):
-    Pearson correlation of average ranks (NaN where a column is constant or n < 3)."""
-    from scipy import stats
-
-    x, y = (a if a.ndim == 2 else a.reshape(len(a), -1) for a in (np.asarray(x, np.float64), np.asarray(y, np.float64)))
-    if len(x) < 3:
-        return np.full((x.shape[1], y.shape[1]), np.nan)
-    rx, ry = (stats.rankdata(a, axis=0) for a in (x, y))
-    rx, ry = rx - rx.mean(0), ry - ry.mean(0)
-    den = np.sqrt(np.outer((rx * rx).sum(0), (ry * ry).sum(0)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(den > 0, rx.T @ ry / np.where(den > 0, den, 1.0), np.nan)
-
-
-def sensitivity(table: np.ndarray, names: list[str], met: loss.Metrics) -> dict:
-    """{metric: {column: Spearman rho}} of each drawn column against each metric (samples that did not diverge)."""
-    ok = ~np.asarray(met.diverged, bool)
-    rho = spearman(table[ok], np.stack([np.asarray(getattr(met, m))[ok] for m in study.METRICS], 1))
-    return {m: {c: float(rho[j, i]) for j, c in enumerate(names)} for i, m in enumerate(study.METRICS)}
-
-
-def paired(a: loss.Metrics, b: loss.Metrics, limits: dict) -> dict:
-    """b - a per metric on the samples where neither diverged, and the change in failure counts."""
-    ok = ~(np.asarray(a.diverged, bool) | np.asarray(b.diverged, bool))
-    out = {}
-    for name in study.METRICS:
-        d = np.asarray(getattr(b, name))[ok] - np.asarray(getattr(a, name))[ok]
-        out[name] = describe(d) | {"p_better": float(np.mean(d < 0)) if d.size else math.nan}
-    fa, fb = failure_flags(a, limits), failure_flags(b, limits)
-    out["failures"] = {k: dict(a=int(fa[k].sum()), b=int(fb[k].sum()), only_a=int((fa[k] & ~fb[k]).sum()),
-                               only_b=int((fb[k] & ~fa[k]).sum())) for k in fa}
+def _intervals(vals, mets, limits, have, event) -> list[tuple[str, dict]]:
+    """[(kind, rate)] of every gain set's failure rates over the finished chunks (importance: `event` only)."""
+    ks = [k for k in range(len(have)) if have[k]]
+    if not ks:
+        return []
+    m = loss.Metrics(*(np.concatenate(x) for x in zip(*[mets[k] for k in ks])))
+    out = []
+    for j in range(m.objective.shape[1]):
+        mj = loss.gain_set(m, j)
+        if "log_weight" in vals[ks[0]]:
+            r = stats.weighted_failures(mj, limits, np.concatenate([vals[k]["log_weight"] for k in ks]))
+            r = {event: r[event]}
+        else:
+            r = stats.failures(mj, limits)
+        out += list(r.items())
     return out
 
 
-def sample_params(scenario, st: study.Study, i: int):
-    """(perturbed `Params`, noise key, drawn values) of sample `i`, exactly as the study ran it."""
-    params = rollout.cast(scenario.params)
-    kd, kn = sample_keys(np.int32(st.seed), np.int32(i))
-    values = study.draw(st.draws, kd, params.plant.grasp_pos.shape[0], params.gravity.dtype)
-    return perturb(params, values, st.draws), kn, values
+def _widths(rates) -> dict:
+    """{kind: the widest interval} of [(kind, rate)]."""
+    out = {}
+    for kind, d in rates:
+        out[kind] = max(out.get(kind, 0.0), stats.width(d["ci95"]))
+    return out
+
+
+def widest(vals, mets, limits, have, event=None) -> dict:
+    """{kind: the widest 95 % interval over the gain sets} of the finished chunks' failure rates.
+
+    `vals`: per chunk the drawn values {name: (C_k, ...)} (with `log_weight` (C_k,) where the
+    chunks are importance samples); `mets`: per chunk `loss.Metrics` of (C_k, G); `have` (K,)
+    bool: which chunks are finished; `event`: the kind importance samples aim at (only that one
+    is counted for them). An unreliable weighted rate (`stats.weighted_failures`) counts width 1."""
+    return _widths(_intervals(vals, mets, limits, have, event))
+
+
+def stopped(vals, mets, limits, until_ci, have, event=None) -> dict | None:
+    """The interval widths (`widest`) where every one is below `until_ci` (the run stops), else
+    None: also where `until_ci` is None, no chunk is finished, or an importance-weighted rate is
+    not yet reliable (fewer than `stats.MIN_SAMPLES` samples or `stats.MIN_ESS`)."""
+    if until_ci is None:
+        return None
+    rates = _intervals(vals, mets, limits, have, event)
+    if not all(d.get("reliable", True) for _, d in rates):
+        return None
+    w = _widths(rates)
+    return w if w and max(w.values()) < until_ci else None
 
 
 class Study(NamedTuple):
@@ -413,7 +278,7 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_
     """Statistics of a study from its chunks: `sets` [(label, Gains)], per chunk drawn `values`
     ({name: (C, ...)}) and `metrics` (Metrics of (C, G)); the first gain set is the base of paired
     differences. `log_w` (S,): importance-sampling log weights; the failure rates are then
-    weighted estimates (`weighted_failures`), the metric statistics those of the proposal."""
+    weighted estimates (`stats.weighted_failures`), the metric statistics those of the proposal."""
     labels = [x for x, _ in sets]
     n = st.samples
     names = study.columns(st.draws, scenario.n_arms)
@@ -421,18 +286,19 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_
              if st.draws else np.zeros((n, 0)))
     met = loss.Metrics(*(np.concatenate(x) for x in zip(*metrics)))  # leaves (S, G)
     by = {l: loss.gain_set(met, j) for j, l in enumerate(labels)}
-    rates = (lambda m: failures(m, st.limits)) if log_w is None else (lambda m: weighted_failures(m, st.limits, log_w))
-    per = {l: {"metrics": metric_stats(m), "failures": rates(m)} for l, m in by.items()}
+    rates = ((lambda m: stats.failures(m, st.limits)) if log_w is None
+             else (lambda m: stats.weighted_failures(m, st.limits, log_w)))
+    per = {l: {"metrics": stats.metric_stats(m), "failures": rates(m)} for l, m in by.items()}
     base = labels[0]
     stab = lambda g: hic.stable(g, scenario.params.plan.selection, scenario.config.dt)
     summary = {"samples": n, "gains": labels, "limits": st.limits, "seed": st.seed,
                "gain_values": {l: np.stack(g).tolist() for l, g in sets},
                "metrics": per[base]["metrics"], "failures": per[base]["failures"],
                "gain_stability": {l: stab(g) for l, g in sets}, "faults": loss.faults(by[base]),
-               "sensitivity": sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}
+               "sensitivity": stats.sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}
     if len(labels) > 1:
         summary["by_gains"] = per
-        summary["paired"] = {f"{l} - {base}": paired(by[base], by[l], st.limits) for l in labels[1:]}
+        summary["paired"] = {f"{l} - {base}": stats.paired(by[base], by[l], st.limits) for l in labels[1:]}
     return Study(by, per, table, names, summary, None if log_w is None else np.asarray(log_w, np.float64))
 
 

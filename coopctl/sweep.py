@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import engine, hic, loss, rollout
+from coopctl import engine, hic, loss, rollout, stats
 from coopctl.errors import ConfigError
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -165,23 +165,15 @@ class Row(NamedTuple):
 
 
 def rows(m: loss.Metrics, alpha: float = 0.1) -> list[Row]:
-    """Per gain set statistics from Metrics of shape (B, S) (diverged seeds left out; NaN where all did)."""
+    """Per gain set statistics from Metrics of shape (B, S) (diverged seeds left out; NaN where all
+    did): the objective's mean, population std (`stats.std_ok`) and CVaR_alpha (`stats.cvar`)."""
     m = loss.Metrics(*(np.asarray(x) for x in m))
     ok = ~m.diverged
-    cnt = ok.sum(1)
-    some = cnt > 0
-    n = np.maximum(cnt, 1)
-    mean = lambda x: np.where(ok, x, 0.0).sum(1) / n
+    some = ok.sum(1) > 0
     j = m.objective.astype(np.float64)
-    mu = mean(j)
-    sd = np.sqrt(np.maximum(mean((j - mu[:, None]) ** 2), 0.0))
-    k = np.maximum(1, np.ceil(alpha * cnt)).astype(int)
-    worst = -np.sort(-np.where(ok, j, -np.inf), axis=1)  # descending, diverged seeds last
-    top = np.arange(j.shape[1])[None] < k[:, None]
-    cvar = np.where(top & np.isfinite(worst), worst, 0.0).sum(1) / k
-    imax = np.where(ok, m.internal_max, -np.inf).max(1)
     nan = lambda x: np.where(some, x, np.nan).tolist()
-    cols = [nan(mu), nan(sd), nan(cvar), nan(mean(m.rms_force)), nan(mean(m.rms_depth)), nan(imax),
+    cols = [nan(stats.mean_ok(j, ok)), nan(stats.std_ok(j, ok)), nan(stats.cvar(j, alpha, ok)),
+            nan(stats.mean_ok(m.rms_force, ok)), nan(stats.mean_ok(m.rms_depth, ok)), nan(stats.max_ok(m.internal_max, ok)),
             (~ok).sum(1).tolist(), (~ok & m.nonfinite).sum(1).tolist(), [ok.shape[1]] * ok.shape[0]]
     return [Row(*r) for r in zip(*cols)]
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from coopctl import montecarlo as mc, quat, rollout, study
+from coopctl import montecarlo as mc, quat, rollout, stats, study
 from coopctl.cli import main
 from coopctl.errors import ConfigError
 
@@ -111,10 +111,10 @@ def test_distributions_have_their_moments():
     a, b, c, d = (np.asarray(v[names[k]]).ravel() for k in "abcd")
     assert abs(a.mean() - 2.0) < 0.01 and abs(a.std() - 0.5) < 0.01
     assert abs(np.median(b) - 3.0) < 0.02 and abs(np.log(b).std() - 0.2) < 0.005
-    from scipy import stats
+    from scipy import stats as sp
 
     assert c.min() >= -1.0 and c.max() <= 2.0
-    assert abs(c.mean() - stats.truncnorm(-1.0, 2.0).mean()) < 0.01
+    assert abs(c.mean() - sp.truncnorm(-1.0, 2.0).mean()) < 0.01
     assert d.min() >= -1.0 and d.max() <= 3.0 and abs(d.mean() - 1.0) < 0.03
 
 
@@ -132,7 +132,7 @@ def test_cutting_coefficient_changes_the_steady_force_error_as_the_formula_says(
     np.testing.assert_allclose(m.rms_force[:, 0], expect, rtol=3e-3)
     assert np.ptp(expect) > 1.0  # the draws really spread the error
     one = jax.tree.map(lambda x: x[:, 0], m)
-    d = mc.metric_stats(one)["rms_force"]
+    d = stats.metric_stats(one)["rms_force"]
     assert d["mean"] == pytest.approx(float(np.mean(expect)), rel=3e-3)
     assert d["q50"] == pytest.approx(float(np.median(m.rms_force[:, 0].astype(np.float64))), rel=1e-12)
 
@@ -162,24 +162,24 @@ def coopctl_metrics(scenario, keys):
 
 
 def test_wilson_interval_solves_the_score_equation_and_covers():
-    z = mc.Z95
+    z = stats.Z95
     for k, n in ((3, 10), (0, 25), (25, 25), (417, 1000)):
-        lo, hi = mc.wilson(k, n)
+        lo, hi = stats.wilson(k, n)
         p = k / n
         for b in (lo, hi):
             if 0 < b < 1:
                 assert (p - b) ** 2 == pytest.approx(z * z * b * (1 - b) / n, rel=1e-9)
         assert lo <= p <= hi
-    assert mc.wilson(0, 25)[0] == 0.0 and mc.wilson(25, 25)[1] == 1.0
-    from scipy import stats
+    assert stats.wilson(0, 25)[0] == 0.0 and stats.wilson(25, 25)[1] == 1.0
+    from scipy import stats as sp
 
     for k, n in ((3, 10), (0, 25), (417, 1000), (9999, 10000)):  # scipy's own Wilson interval
-        ci = stats.binomtest(k, n).proportion_ci(0.95, method="wilson")
-        assert mc.wilson(k, n) == pytest.approx((ci.low, ci.high), abs=1e-12)
+        ci = sp.binomtest(k, n).proportion_ci(0.95, method="wilson")
+        assert stats.wilson(k, n) == pytest.approx((ci.low, ci.high), abs=1e-12)
     rng = np.random.default_rng(0)
     n, p = 200, 0.07
     ks = rng.binomial(n, p, size=4000)
-    cover = np.mean([lo <= p <= hi for lo, hi in (mc.wilson(int(k), n) for k in ks)])
+    cover = np.mean([lo <= p <= hi for lo, hi in (stats.wilson(int(k), n) for k in ks)])
     assert 0.93 < cover < 0.97
 
 
@@ -188,9 +188,9 @@ def test_failures_count_diverged_samples_and_keep_them_out_of_the_statistics():
 
     m = loss.Metrics(np.array([1.0, 2.0, np.nan, 4.0]), np.array([10.0, 30.0, np.nan, 50.0]),
                      np.zeros(4), np.zeros(4), np.array([False, False, True, False]), np.array([False, False, True, False]))
-    f = mc.failures(m, {"rms_force": 40.0})
+    f = stats.failures(m, {"rms_force": 40.0})
     assert f["diverged"]["count"] == 1 and f["rms_force"]["count"] == 2 and f["any"]["count"] == 2
-    s = mc.metric_stats(m)["rms_force"]
+    s = stats.metric_stats(m)["rms_force"]
     assert s["n"] == 3 and s["mean"] == pytest.approx(30.0) and s["std"] == pytest.approx(20.0)
 
 
@@ -278,7 +278,7 @@ def test_cli_writes_the_table_summary_and_figures(one_device):
     assert s["metrics"]["objective"]["mean"] == pytest.approx(j.mean(), rel=1e-12)
     f = s["failures"]["rms_force"]
     k = sum(float(r[rows[0].index("rms_force")]) > 20.0 for r in rows[1:])
-    assert f["count"] == k and f["n"] == 6 and f["ci95"] == pytest.approx(list(mc.wilson(k, 6)))
+    assert f["count"] == k and f["n"] == 6 and f["ci95"] == pytest.approx(list(stats.wilson(k, 6)))
     assert set(s["sensitivity"]["rms_force"]) >= {"mass_scale", "com_offset.z", "sensor_bias.tz"}
     for fig in ("metrics.png", "sensitivity.png"):
         assert (out / fig).stat().st_size > 10_000
@@ -413,26 +413,26 @@ def test_resume_after_kill_matches(tmp_path):
 
 
 def test_student_t_quantile_series_matches_scipy():
-    from scipy import stats
+    from scipy import stats as sp
 
     for df in (1, 5, 29, 30, 45, 200, 9999):
-        assert abs(mc.t975(df) - stats.t.ppf(0.975, df)) < 1e-8
+        assert abs(stats.t975(df) - sp.t.ppf(0.975, df)) < 1e-8
 
 
 def test_spearman_matrix_matches_scipy_pairwise():
     """One rank pass for every (column, metric) pair gives scipy's pairwise rho, ties and constant columns included."""
-    from scipy import stats
+    from scipy import stats as sp
 
     r = np.random.default_rng(0)
     x = r.normal(size=(300, 4))
     x[:, 2], x[:, 3] = 1.0, np.round(x[:, 3])
     y = np.stack([x[:, 0] + r.normal(size=300), r.integers(0, 3, 300)], 1)
-    got = mc.spearman(x, y)
+    got = stats.spearman(x, y)
     assert np.isnan(got[2]).all()
-    assert mc.spearman(np.zeros((0, 4)), np.zeros((0, 2))).shape == (4, 2)  # every sample diverged: NaN, no crash
+    assert stats.spearman(np.zeros((0, 4)), np.zeros((0, 2))).shape == (4, 2)  # every sample diverged: NaN, no crash
     for i in (0, 1, 3):
         for j in range(2):
-            assert abs(got[i, j] - stats.spearmanr(x[:, i], y[:, j]).statistic) < 1e-12
+            assert abs(got[i, j] - sp.spearmanr(x[:, i], y[:, j]).statistic) < 1e-12
 
 
 def test_pallas_driver_runs_per_sample_plants(scenario):

@@ -239,7 +239,9 @@ def _stopping(req, s, vals, mets, kept, halt) -> dict | None:
     importance = req.estimator == "importance"
     mask = np.arange(len(vals)) < kept
     return {"rule": "every failure rate's 95% interval narrower than until_ci", "until_ci": req.until_ci,
-            "interval": "normal, importance weights" if importance else "Wilson", "budget": s.n,
+            "interval": ("importance weights: the hull of the normal interval and Wilson's at the variance-equivalent "
+                         "n; none (ci95 [0, 1], reliable false) below stats.MIN_SAMPLES samples or stats.MIN_ESS")
+            if importance else "Wilson", "budget": s.n,
             "samples": int(sum(len(mets[k].objective) for k in range(kept))),
             "stopped_by": "width" if halt is not None else "budget",
             "widest": halt or mc.widest(vals, mets, s.st.limits, mask, req.event),

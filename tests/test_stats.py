@@ -1,0 +1,161 @@
+"""coopctl.stats: the reductions over ok samples, failure-rate intervals, and the importance-sampling
+interval's guard (issue 36, defect 1), with the sequential stopping rule of `montecarlo`."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats as ss
+
+from coopctl import loss, montecarlo as mc, stats
+
+DIM = 11  # the size of z of a small study
+P_TRUE = 0.168  # the rate of the issue's event
+LEVEL = float(ss.norm.isf(P_TRUE))
+A = np.eye(DIM)[0]  # the event: z . A > LEVEL, of probability P_TRUE under the study N(0, I)
+LIMITS = {"objective": LEVEL}
+
+
+def _metrics(j, diverged=None):
+    d = np.zeros(j.shape, bool) if diverged is None else diverged
+    return loss.Metrics(j, j, j, j, d, d)
+
+
+_draw = jax.jit(jax.vmap(lambda i, s, mu: mc.shifted_sample((), None, s, i, mu)[::2], in_axes=(0, None, None)))
+
+
+def _importance(shift, n, seed, start=0):
+    """n importance samples of the linear event from the proposal at `shift`: (z, log w, Metrics (n,))."""
+    z, lw = _draw(jnp.arange(start, start + n), seed, jnp.asarray(shift, jnp.float32))
+    z, lw = np.asarray(z, np.float64), np.asarray(lw, np.float64)
+    return z, lw, _metrics(z @ A)
+
+
+def _chunks(parts):
+    """`montecarlo.widest`/`stopped` inputs of [(log w, Metrics (C,))] chunks: values and Metrics (C, 1)."""
+    vals = [{"log_weight": lw} for lw, _ in parts]
+    mets = [loss.Metrics(*(np.asarray(x)[:, None] for x in m)) for _, m in parts]
+    return vals, mets
+
+
+# ----------------------------------------------------------------------------- reductions
+
+
+def test_reductions_keep_the_bits_of_the_sweep_s_former_numpy():
+    """sweep.rows called its own NumPy mean, population std and CVaR; stats' give the same bits."""
+    rng = np.random.default_rng(1)
+    j = rng.lognormal(1, 1, (6, 9))
+    r32 = rng.lognormal(0, 1, (6, 9)).astype(np.float32)
+    ok = rng.random((6, 9)) > 0.3
+    ok[0], ok[1] = False, True
+    cnt = ok.sum(1)
+    n = np.maximum(cnt, 1)
+    mean = lambda x: np.where(ok, x, 0.0).sum(1) / n
+    mu = mean(j)
+    for alpha in (0.1, 0.3, 1.0):
+        k = np.maximum(1, np.ceil(alpha * cnt)).astype(int)
+        worst = -np.sort(-np.where(ok, j, -np.inf), axis=1)
+        top = np.arange(j.shape[1])[None] < k[:, None]
+        assert np.array_equal(stats.cvar(j, alpha, ok), np.where(top & np.isfinite(worst), worst, 0.0).sum(1) / k)
+    assert np.array_equal(stats.mean_ok(j, ok), mu) and np.array_equal(stats.mean_ok(r32, ok), mean(r32))
+    assert np.array_equal(stats.std_ok(j, ok), np.sqrt(np.maximum(mean((j - mu[:, None]) ** 2), 0.0)))
+    assert np.array_equal(stats.max_ok(r32, ok), np.where(ok, r32, -np.inf).max(1))
+
+
+def test_reductions_leave_out_what_is_not_ok_and_agree_with_the_tuning_objective():
+    x = np.array([[1.0, 2.0, 3.0, 4.0, 100.0]])
+    ok = np.array([[True, True, True, True, False]])
+    assert stats.mean_ok(x, ok)[0] == 2.5 and stats.std_ok(x, ok)[0] == pytest.approx(np.sqrt(1.25))
+    assert stats.cvar(x, 0.5, ok)[0] == 3.5 and stats.cvar(x, 0.01, ok)[0] == 4.0 and stats.cvar(x, 0.4)[0] == 52.0
+    assert stats.max_ok(x, ok)[0] == 4.0 and stats.mean_ok(x, ~ok)[0] == 100.0 and stats.mean_ok(x, ok & False)[0] == 0.0
+    m = _metrics(jnp.asarray(x, jnp.float32), jnp.asarray(~ok))
+    for alpha in (None, 0.5):
+        want = loss.reduce(m, alpha)
+        got = (stats.mean_ok if alpha is None else lambda v, o, xp: stats.cvar(v, alpha, o, xp))(m.objective, ~m.diverged, jnp)
+        assert np.asarray(got) == pytest.approx(np.asarray(want), rel=1e-6)
+
+
+# ----------------------------------------------------------------------------- importance sampling's interval
+
+
+def test_importance_interval_at_ess_1_is_not_reported_and_does_not_stop():
+    """Issue 36, defect 1: a far proposal (|shift| = 4.4 past a 17 % event) and 2 samples gave a
+    normal interval of a few 1e-6 around a rate of 2.7e-6 at ESS 1, and --until-ci stopped on it."""
+    _, lw, m = _importance(4.4 * A, 2, seed=3)
+    r = mc.weighted_failures(m, LIMITS, lw)["objective"]
+    assert r["p"] < 1e-4 and r["ess"] < 2  # the estimate itself is as bad as the issue's
+    assert r["ci95"][0] <= P_TRUE <= r["ci95"][1]
+    assert r["reliable"] is False and r["ci95"] == [0.0, 1.0]
+    vals, mets = _chunks([(lw, m)])
+    have = np.array([True])
+    for until in (0.5, 2.0):  # not even a width limit above 1 stops on it
+        assert mc.stopped(vals, mets, LIMITS, until, have, "objective") is None
+    assert mc.widest(vals, mets, LIMITS, have, "objective") == {"objective": 1.0}
+
+
+def test_importance_interval_needs_both_samples_and_effective_failures():
+    _, lw, m = _importance(4.4 * A, 200, seed=5)  # 200 samples, but a handful of effective failures
+    r = stats.weighted_failures(m, LIMITS, lw)["objective"]
+    assert r["n"] >= stats.MIN_SAMPLES and r["ess"] < stats.MIN_ESS and not r["reliable"]
+    _, lw, m = _importance(np.zeros(DIM), stats.MIN_SAMPLES - 1, seed=5)  # plain draws, too few of them
+    r = stats.weighted_failures(m, LIMITS, lw)["objective"]
+    assert r["ess"] >= stats.MIN_ESS and not r["reliable"] and r["ci95"] == [0.0, 1.0]
+
+
+def test_well_sampled_importance_interval_covers_and_stops():
+    parts = [_importance(1.0 * A, 2000, seed=7, start=s)[1:] for s in (0, 2000)]
+    vals, mets = _chunks(parts)
+    lw = np.concatenate([p[0] for p in parts])
+    m = loss.Metrics(*(np.concatenate(x) for x in zip(*[p[1] for p in parts])))
+    r = stats.weighted_failures(m, LIMITS, lw)["objective"]
+    assert r["reliable"] and r["ess"] > 100 and r["ci95"][0] <= P_TRUE <= r["ci95"][1]
+    assert stats.width(r["ci95"]) < 0.03
+    got = mc.stopped(vals, mets, LIMITS, 0.05, np.array([True, True]), "objective")
+    assert got == {"objective": stats.width(r["ci95"])}
+    assert mc.stopped(vals, mets, LIMITS, 0.001, np.array([True, True]), "objective") is None
+
+
+def test_weighted_interval_is_never_narrower_than_the_normal_one():
+    rng = np.random.default_rng(0)
+    for p, se in zip(rng.random(200) ** 3, rng.random(200) ** 2 * 0.1):
+        lo, hi = stats.weighted_interval(float(p), float(se), 500)
+        assert 0.0 <= lo <= max(0.0, p - stats.Z95 * se) and min(1.0, p + stats.Z95 * se) <= hi <= 1.0
+    lo, hi = stats.weighted_interval(0.02, 0.002, 1000)  # few effective failures: wider above than below
+    assert hi - 0.02 > 0.02 - lo
+
+
+def test_zero_log_weights_give_about_plain_wilson():
+    j = np.random.default_rng(2).normal(size=400)
+    r = stats.weighted_failures(_metrics(j), LIMITS, np.zeros(400))["objective"]
+    k = int(np.sum(j > LEVEL))
+    assert r["reliable"] and r["p"] == k / 400
+    lo, hi = stats.wilson(k, 400)  # the hull holds plain sampling's interval, and not much more
+    assert r["ci95"][0] <= lo and hi <= r["ci95"][1] and stats.width(r["ci95"]) < 1.1 * (hi - lo)
+
+
+def test_cross_entropy_at_ten_samples_does_not_jump_to_a_single_draw():
+    """Issue 36: --ce-samples 10 moved the shift to |z| = 4.4 on a 17 % event (an elite of one
+    sample is its own mean, with no spread to test it by); the elite now takes `MIN_ELITE`."""
+    for s0 in range(5):
+        sample = lambda shift, stage: _importance(shift, 10, seed=100 * s0 + stage)
+        shift, log = mc.cross_entropy(sample, DIM, LIMITS, n=10)
+        assert np.linalg.norm(shift) < 1.5, (s0, log)
+
+
+# ----------------------------------------------------------------------------- plain rates and stopping
+
+
+def test_plain_stopping_takes_the_widest_wilson_interval_of_every_gain_set():
+    rng = np.random.default_rng(3)
+    j = rng.normal(size=(3, 40, 2))  # 3 chunks of 40 samples, 2 gain sets
+    mets = [loss.Metrics(x, x, x, x, np.zeros(x.shape, bool), np.zeros(x.shape, bool)) for x in j]
+    vals = [{} for _ in mets]
+    have = np.array([True, True, False])
+    k = (j[:2] > LEVEL).reshape(80, 2).sum(0)
+    want = max(stats.width(stats.wilson(int(x), 80)) for x in k)
+    assert mc.widest(vals, mets, LIMITS, have)["objective"] == want
+    assert mc.stopped(vals, mets, LIMITS, want + 1e-9, have) == mc.widest(vals, mets, LIMITS, have)
+    assert mc.stopped(vals, mets, LIMITS, want, have) is None and mc.stopped(vals, mets, LIMITS, None, have) is None
+    assert mc.widest(vals, mets, LIMITS, np.zeros(3, bool)) == {} and mc.stopped(vals, mets, LIMITS, 1.0, np.zeros(3, bool)) is None
