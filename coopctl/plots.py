@@ -116,7 +116,7 @@ SCATTER_MAX = 4000  # points a scatter panel draws
 def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path]:
     """Objective against each swept gain, and a heat map for a 2-D grid."""
     plt = _plt()
-    from coopctl.sweep import _index
+    from coopctl.sweep import index
 
     outdir = Path(outdir)
     obj = np.asarray(objective)
@@ -131,7 +131,7 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
     rows = (n + cols - 1) // cols
     fig, axs = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
     for ax, r in zip(axs.flat, ranges):
-        gi, ai = _index(r.name)
+        gi, ai = index(r.name)
         x, y, good = gain_sets[shown, gi, ai], obj[shown], ok[shown]
         ax.scatter(x[good], y[good], s=6, alpha=0.5, rasterized=True)
         if (~good).any():
@@ -155,8 +155,8 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
     if grid and n == 2:
         (r0, r1) = ranges
         z = obj.reshape(r0.n, r1.n)
-        g0, a0 = _index(r0.name)
-        g1, a1 = _index(r1.name)
+        g0, a0 = index(r0.name)
+        g1, a1 = index(r1.name)
         x0 = gain_sets[:, g0, a0].reshape(r0.n, r1.n)[:, 0]
         x1 = gain_sets[:, g1, a1].reshape(r0.n, r1.n)[0, :]
         fig, ax = plt.subplots(figsize=(6, 4.8))

@@ -95,7 +95,8 @@ def default_ranges(gains: hic.Gains, selection, factor: float = 3.0) -> list[Ran
     return out
 
 
-def _index(name: str) -> tuple[int, int]:
+def index(name: str) -> tuple[int, int]:
+    """(gain row, axis) of a gain name such as "D.y" (`NAMES`)."""
     g, a = name.split(".")
     return hic.Gains._fields.index(g), AXES.index(a)
 
@@ -126,7 +127,7 @@ def design(base: hic.Gains, ranges: list[Range], mode: str, n: int = 0, seed: in
         raise ValueError(mode)
     out = np.broadcast_to(np.stack([np.asarray(g, np.float64) for g in base]), (len(pts), 3, 6)).copy()
     for j, r in enumerate(ranges):
-        gi, ai = _index(r.name)
+        gi, ai = index(r.name)
         out[:, gi, ai] = pts[:, j]
     return out
 
