@@ -20,9 +20,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
-from coopctl import hic, kernel, loss, montecarlo as mc, rollout, study
+from coopctl import hic, kernel, loss, montecarlo as mc, rollout, search, streams, study
 from coopctl.errors import ConfigError
 
 K_SIGMA = 4.0
@@ -184,25 +183,28 @@ def _limited(s: Setup) -> bool:
 
 
 def gradient(s: Setup, budget: int, restarts: int = 8, lr: float = 0.3, seed: int = 0, progress=None) -> Search:
-    """Gradient ascent (Adam on y, z = K_SIGMA tanh y) from `restarts` random starts in one batch,
-    each with its own noise seed (seed + r), until `budget` rollouts (one per restart per step) or a
-    rollout diverges."""
+    """Gradient ascent (Adam on y, z = K_SIGMA tanh y: `search.adam` without a set or step control,
+    on minus the score) from `restarts` random starts in one batch, each with its own noise seed
+    (seed + r), until `budget` rollouts (one per restart per step) or a rollout diverges."""
     t0, b = time.perf_counter(), _Best(s.dim)
     restarts = min(restarts, budget)
     z0 = np.asarray(jax.random.normal(jax.random.key(seed), (restarts, s.dim)), np.float64)
     y = jnp.asarray(np.arctanh(np.clip(z0 / K_SIGMA, -0.95, 0.95)), rollout.float_dtype())
-    seeds = jnp.asarray((seed + np.arange(restarts)) % 2 ** 31, jnp.int32)
-    opt = optax.adam(lr)
-    state = opt.init(y)
-    for _ in range(max(1, budget // restarts)):
+    seeds = jnp.asarray((seed + np.arange(restarts)) % streams.SEED_MOD, jnp.int32)
+    adam = search.adam(None, lr, clip=None, control=False, compiled=False)  # op by op: optax.adam's own bits
+    evaluations = max(1, budget // restarts)
+
+    def objective(y, grad):
         v, g, z = _ascent(s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target, y, seeds)
-        b.add(v, z, np.asarray(seeds), _limited(s), batched=True)
+        return -np.asarray(v), -np.asarray(g), (v, z)
+
+    def on_tell(before, after, y, j, aux):
+        b.add(aux[0], aux[1], np.asarray(seeds), _limited(s), batched=True)
         if progress:
             progress(b.n, b.best)
-        if b.done:
-            break
-        upd, state = opt.update(-g, state)
-        y = optax.apply_updates(y, upd)
+
+    stop = lambda st: "diverged" if b.done else "budget" if b.n >= evaluations * restarts else None
+    search.drive(adam, objective, adam.init(y), stop, on_tell)
     return b.result("gradient", t0)
 
 
@@ -210,11 +212,11 @@ def montecarlo(s: Setup, budget: int, seed: int = 0, chunk: int = 1024, impl: st
     """Plain Monte Carlo: `budget` plants drawn from the study (z ~ N(0, I)), noise seeds
     seed + 1_000_000 + i, in batches of `chunk`, until `budget` or a batch with a divergence."""
     t0, b = time.perf_counter(), _Best(s.dim)
-    key = jax.random.fold_in(jax.random.key(seed), 1)
+    key = jax.random.fold_in(jax.random.key(seed), streams.FALSIFY_MC_Z)
     for start in range(0, budget, chunk):
         c = min(chunk, budget - start)
         z = np.asarray(jax.random.normal(jax.random.fold_in(key, start // chunk), (c, s.dim)), np.float64)
-        seeds = (seed + 1_000_000 + start + np.arange(c)) % 2 ** 31
+        seeds = (seed + streams.FALSIFY_MC + start + np.arange(c)) % streams.SEED_MOD
         v, _ = score(s, z, seeds, impl, chunk)
         b.add(v, z, seeds, _limited(s))
         if progress:
@@ -225,29 +227,26 @@ def montecarlo(s: Setup, budget: int, seed: int = 0, chunk: int = 1024, impl: st
 
 
 def cma(s: Setup, budget: int, seed: int = 0, popsize: int = 0, impl: str = "xla", progress=None) -> Search:
-    """CMA-ES (pycma) over z in [-K_SIGMA, K_SIGMA]^dim from z = 0, step 1, a generation per batch,
-    each candidate its own noise seed (seed + 2_000_000 + i), until `budget` rollouts or a
-    generation with a divergence."""
-    import cma as pycma
-
+    """CMA-ES (`search.cma`) over z in [-K_SIGMA, K_SIGMA]^dim from z = 0, step 1, on minus the
+    score (a divergence ranks best), a generation per batch, each candidate its own noise seed
+    (seed + 2_000_000 + i), until `budget` rollouts or a generation with a divergence."""
     t0, b = time.perf_counter(), _Best(s.dim)
-    rng = np.random.default_rng(seed)
-    opts = {"bounds": [-K_SIGMA, K_SIGMA], "verbose": -9, "randn": lambda *shape: rng.standard_normal(shape),
-            "tolfun": 0, "tolx": 0, "tolfunhist": 0, "tolflatfitness": 10 ** 9, "tolstagnation": 10 ** 9}
-    if popsize:
-        opts["popsize"] = popsize
-    es = pycma.CMAEvolutionStrategy(np.zeros(s.dim), 1.0, opts)
-    while b.n < budget and not b.done:
-        z = np.asarray(es.ask())[:budget - b.n]
-        seeds = (seed + 2_000_000 + b.n + np.arange(len(z))) % 2 ** 31
-        v, _ = score(s, z, seeds, impl, es.popsize)
-        b.add(v, z, seeds, _limited(s), batched=True)
-        if len(z) < es.popsize:
-            break
-        big = 10 * np.nanmax(np.abs(np.where(np.isfinite(v), v, np.nan))) if np.isfinite(v).any() else 1e30
-        es.tell(list(z), list(-np.where(np.isfinite(v), v, big)))  # pycma minimises; a divergence ranks best
-        if progress:
+    es = search.cma(1.0, popsize, seed, box=(-K_SIGMA, K_SIGMA), nonfinite="first")
+    state = es.init(np.zeros(s.dim))
+    size = state.es.popsize
+
+    def objective(z, grad):
+        z = z[:budget - b.n]  # the last generation cut to the budget (not told)
+        seeds = (seed + streams.FALSIFY_CMA + b.n + np.arange(len(z))) % streams.SEED_MOD
+        v, _ = score(s, z, seeds, impl, size)
+        return -v, None, (v, z, seeds)
+
+    def on_tell(before, after, x, j, aux):
+        b.add(*aux, _limited(s), batched=True)
+        if progress and len(aux[1]) == size:
             progress(b.n, b.best)
+
+    search.drive(es, objective, state, lambda st: None if b.n < budget and not b.done else "done", on_tell)
     return b.result("cma", t0)
 
 

@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 from scipy import stats
 
-from coopctl import falsify as fz, loss, montecarlo as mc, rollout, scenario as scn, study
+from coopctl import falsify as fz, loss, montecarlo as mc, rollout, scenario as scn, search, study
 from coopctl.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -363,12 +363,12 @@ def test_fresh_draws_score_each_generation_on_its_own_plants_and_resume_exactly(
     saved = []
     res = tn.run(problem, b, x0, opt, callback=lambda rec, arrays: saved.append(dict(arrays)))
     vf = tn.value_function(problem, plants_arg=True)
-    es = tn.CMA(b, x0, opt.sigma, opt.popsize, opt.seed)
+    es = search.cma(opt.sigma, opt.popsize, opt.seed, b=b, means=True)
+    state = es.init(x0)
     for g, arrays in enumerate(saved):  # generation g was ranked by J on draw(g), not on the training plants
-        raw, x = es.ask()
-        f = es.fitness(raw, x, np.asarray(vf(tn.unflat(x), draw(g)), np.float64))
-        np.testing.assert_allclose(arrays["cma_f"][g], f, rtol=1e-6)
-        es.tell(raw, f)
+        x, state = es.ask(state)
+        state = es.tell(state, x, np.asarray(vf(tn.unflat(x), draw(g)), np.float64))
+        np.testing.assert_allclose(arrays["cma_f"][g], state.f[g], rtol=1e-6)
     means = saved[-1]["cma_means"]
     j = np.asarray(vf(tn.unflat(means), problem.plants), np.float64)
     assert len(means) == 4 and np.array_equal(means[0], x0)  # the start, then each generation's mean

@@ -233,19 +233,20 @@ def test_recipe_segment_field_is_refused_by_name():
 
 
 def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario, tmp_path, monkeypatch):
-    """`coopctl tune` compiles its report on a thread while the search runs (`cli._Ahead`): the
+    """`coopctl tune` compiles its report on a thread while the search runs (`jobs._tune.Ahead`): the
     start's figure rollout it gives is the one the finish would simulate, a search beside it ends
     where it ends alone, and where the thread fails the command still writes every file."""
     from click.testing import CliRunner
 
     from coopctl import cli
+    from coopctl.jobs import _tune as tj
 
-    assert cli._Ahead(lambda: 3).result() == 3 and cli._Ahead(lambda: 1 / 0).result() is None
+    assert tj.Ahead(lambda: 3).result() == 3 and tj.Ahead(lambda: 1 / 0).result() is None
     pb, b, x0, opt = _search(scenario, method="adam", steps=3)
     fresh = jax.random.split(jax.random.key(2), 3)
     opts = tune.recipe_defaults() | {"duration": 0.3, "impl": None}
     alone = tune.run(pb, b, x0, opt)
-    ahead = cli._Ahead(lambda: cli._tune_ahead(scenario, opts, x0, pb.keys, fresh, None))
+    ahead = tj.Ahead(lambda: tj.report_ahead(scenario, opts, x0, pb.keys, fresh, None))
     beside = tune.run(pb, b, x0, opt)
     got = ahead.result()
     assert got is not None
@@ -256,7 +257,7 @@ def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario, 
     def broken(*a):
         raise RuntimeError("ahead failed")
 
-    monkeypatch.setattr(cli, "_tune_ahead", broken)
+    monkeypatch.setattr(tj, "report_ahead", broken)
     out = tmp_path / "t"
     r = CliRunner().invoke(cli.main, ["tune", "peel_off_short", "--duration", "0.3", "--seeds", "2", "--eval-seeds", "2",
                                       "--robustness", "none", "--steps", "2", "--out", str(out)])
@@ -265,12 +266,12 @@ def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario, 
 
 
 def test_report_work_ahead_keeps_the_callers_x64():
-    """A `jax.enable_x64` context belongs to its thread: `cli._Ahead` carries the caller's setting over."""
-    from coopctl import cli
+    """A `jax.enable_x64` context belongs to its thread: `jobs._tune.Ahead` carries the caller's setting over."""
+    from coopctl.jobs import _tune as tj
 
     for on in (True, False):
         with jax.enable_x64(on):
-            assert cli._Ahead(lambda: jnp.zeros(1).dtype).result() == (jnp.float64 if on else jnp.float32)
+            assert tj.Ahead(lambda: jnp.zeros(1).dtype).result() == (jnp.float64 if on else jnp.float32)
 
 
 def test_report_scores_each_seed_set_on_its_own_seeds(scenario):
@@ -291,3 +292,41 @@ def test_report_scores_each_seed_set_on_its_own_seeds(scenario):
     for when, g in (("before", start), ("after", tuned)):
         alone = float(engine.objective(half, g, fresh, duration=DUR))
         assert rep["dt_half"][f"fresh_{when}"] == pytest.approx(alone, rel=1e-6), when
+
+
+def _fake_objective(monkeypatch):
+    """tune.run on a quadratic in place of the rollouts (no compile): J = |x - x*|^2."""
+    def vg(problem):
+        aim = np.zeros(18)
+        return lambda x: (np.sum((x - aim) ** 2, -1), 2 * (x - aim))
+
+    monkeypatch.setattr(tune, "_vg", vg)
+    monkeypatch.setattr(tune, "value_function", lambda problem, **kw: lambda th: np.sum(tune.flat(th) ** 2, -1))
+
+
+@pytest.mark.parametrize("method", ["adam", "cma", "hybrid"])
+def test_a_checkpoint_that_does_not_fit_the_run_is_refused_by_field(scenario, monkeypatch, method):
+    """Defect 6: a checkpoint is checked field by field against the state this run would build:
+    a wrong-shaped array, a negative step, a step its state has not taken, a field no run saves
+    are each one ConfigError naming the field, from `check_checkpoint` and from `run` alike."""
+    _fake_objective(monkeypatch)
+    pb, b, x0, opt = _search(scenario, method=method, steps=4, starts=2, popsize=4, cma_steps=2)
+    saved = []
+    tune.run(pb, b, x0, opt, callback=lambda r, a: saved.append(dict(a)))
+    good = saved[-1]
+    tune.check_checkpoint(good, pb, b, x0, opt)
+    assert tune.run(pb, b, x0, opt, saved=saved[1]).history[-1].step == 3
+    name = "adam_x" if method != "cma" else "cma_top_x"
+    bad = {"shape": (dict(good, **{name: good[name][:, :5]}), name),
+           "negative step": (dict(good, step=np.asarray(-5)), "step"),
+           "step not taken": (dict(good, step=np.asarray(2)), "step"),
+           "extra field": (dict(good, other=np.zeros(3)), "other"),
+           "history": (dict(good, hist_loss=good["hist_loss"][:2]), "hist_loss")}
+    for what, (arrays, field) in bad.items():
+        with pytest.raises(ConfigError, match=field) as e:
+            tune.check_checkpoint(arrays, pb, b, x0, opt, where="out")
+        assert len(e.value.problems) == 1 and e.value.problems[0][:2] == ("out", "--resume"), what
+        with pytest.raises(ConfigError, match=field):
+            tune.run(pb, b, x0, opt, saved=arrays)
+    with pytest.raises(ConfigError, match="--steps >= 4"):
+        tune.check_checkpoint(good, pb, b, x0, opt._replace(steps=3, cma_steps=1))

@@ -233,13 +233,13 @@ class Ahead:
         return None if self._thread.is_alive() else self._value
 
 
-def _ahead(s: Setup):
+def report_ahead(sc, opts, x0, keys, fresh, weights):
     """What the report needs compiled, done while the search runs (same shapes, the start gains in
     place of the tuned ones): `tune.report`'s programs, and the start's figure rollout (returned)."""
     from coopctl import rollout, tune as tn
 
-    _, start_g, _ = tn.report(s.sc, s.opts, s.x0, s.x0, s.keys, s.fresh, s.weights)
-    return rollout.simulate(s.sc, start_g, s.fresh[0], duration=s.opts["duration"])
+    _, start_g, _ = tn.report(sc, opts, x0, x0, keys, fresh, weights)
+    return rollout.simulate(sc, start_g, fresh[0], duration=opts["duration"])
 
 
 def _saved(run, s: Setup, out, progress):
@@ -251,17 +251,8 @@ def _saved(run, s: Setup, out, progress):
         what = f"{run.state / 'checkpoint.npz'} is damaged" if run.damaged else "no checkpoint was saved"
         raise ConfigError([(str(out), "--resume", f"{what}; run without --resume to start afresh")])
     saved = dict(saved)
-    check = getattr(tn, "check_checkpoint", None)
-    if check is not None:
-        check(saved, s.problem, s.bounds, s.x0, s.search)
-    step, total = saved.get("step"), s.opts["steps"]
-    if step is None or np.shape(step) != () or not 0 <= int(step) <= np.iinfo(np.int32).max:
-        raise ConfigError([(str(out), "--resume", f"the checkpoint's step is {step!r}; expected a whole number >= 0 "
-                                                  "(run without --resume to start afresh)")])
-    if int(step) > total:
-        raise ConfigError([(str(out), "--steps", f"the saved run is at step {int(step)}; expected "
-                                                 f"--steps >= {int(step)} to resume it (or run without --resume)")])
-    progress.note(f"resuming at step {int(step)} of {total}")
+    tn.check_checkpoint(saved, s.problem, s.bounds, s.x0, s.search, where=str(out))
+    progress.note(f"resuming at step {int(saved['step'])} of {s.opts['steps']}")
     return saved
 
 
@@ -277,7 +268,7 @@ def _search(s: Setup, run, saved, progress, ahead):
 
     def report(rec, arrays):
         if not ahead and (opts["method"] != "hybrid" or math.isfinite(rec.grad_norm)):
-            ahead.append(Ahead(lambda: _ahead(s)))
+            ahead.append(Ahead(lambda: report_ahead(s.sc, s.opts, s.x0, s.keys, s.fresh, s.weights)))
         task.update(completed=rec.step + 1, info=f"J = {rec.loss:.4g}  {rec.rollouts:,} rollouts"
                                                  + (f"  {rec.rejected} rejected" if rec.rejected else ""))
         if (rec.step + 1) % every == 0 or rec.step + 1 == total:

@@ -1,0 +1,223 @@
+"""The tuning problem: the target impedance (M_t, D_t, K_t) as log-gains `Theta`, a scenario's
+training seeds and settings (`Problem`), and its objective J with its gradient.
+
+Parameterisation: `theta = (log M_t, log D_t, log K_t)`, so every gain stays positive. K_t
+only acts on motion axes; on force axes it is held at the starting value (its gradient is
+zero), and on motion axes it must start positive.
+
+Gradient modes (`grad`):
+- `reverse`: reverse mode; the XLA driver keeps each step's carry and recomputes the step
+  (memory ~ T carries of a few dozen scalars), the Pallas driver runs its custom VJP;
+- `forward`: forward-mode sensitivities, one `jvp` per parameter (memory flat in T);
+- `truncated`: reverse mode with the gradient stopped every `window` steps (biased; it keeps
+  long horizons from exploding the gradient).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from coopctl import engine, hic, kernel, loss, rollout, streams
+from coopctl.errors import ConfigError
+
+
+class Theta(NamedTuple):
+    """Log-gains (6,) each."""
+
+    log_M: jax.Array
+    log_D: jax.Array
+    log_K: jax.Array
+
+
+def encode(gains: hic.Gains, selection) -> Theta:
+    """Log-gains; K_t on force axes (unused by the HIC) is encoded as 0."""
+    sel = jnp.asarray(selection) > 0.5
+    gains = hic.Gains(*(jnp.asarray(g) for g in gains))
+    return Theta(jnp.log(gains.M), jnp.log(gains.D), jnp.log(jnp.where(sel, gains.K, 1.0)))
+
+
+def decode(theta: Theta, selection, template: hic.Gains) -> hic.Gains:
+    """Gains from log-gains; K_t on force axes taken from `template`."""
+    sel = jnp.asarray(selection) > 0.5
+    return hic.Gains(jnp.exp(theta.log_M), jnp.exp(theta.log_D), jnp.where(sel, jnp.exp(theta.log_K), template.K))
+
+
+def check_start(gains: hic.Gains, selection, where="--init") -> None:
+    """Tuning needs M_t, D_t > 0 everywhere and K_t > 0 on motion axes."""
+    g = [np.asarray(x, float) for x in gains]
+    sel = np.asarray(selection) > 0.5
+    bad = []
+    if not (np.all(g[0] > 0) and np.all(g[1] > 0)):
+        bad.append((where, "gains.M/D", "expected every axis > 0 to take logarithms"))
+    if not np.all(g[2][sel] > 0):
+        bad.append((where, "gains.K", "expected K_t > 0 on every motion axis (log parameterisation)"))
+    if bad:
+        raise ConfigError(bad)
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """The static part of a tuning problem."""
+
+    duration: float | None = None
+    alpha: float | None = None
+    grad: str = "reverse"
+    window: int = 1000  # truncated mode: gradient stopped every `window` steps
+    impl: str | None = None  # driver (`kernel.choose`); forward and truncated modes run "xla"
+    objective: str = "mean"  # "mean" (or CVaR at alpha) of J, or "failure": a smooth failure rate against `limits`
+    limits: tuple = ()  # ((metric, limit), ...) of a study, for objective "failure"
+    skip: int = 0  # steps left out of the metrics (a study's settle)
+    temperature: float = 0.1  # "failure": a sample past a limit by a factor e^t counts sigmoid(1)
+
+    def driver(self, plants: bool = False) -> str:
+        """The driver this gradient mode runs on (`kernel.driver`: Pallas only for reverse mode in
+        the gains of one compiled-in plant)."""
+        return kernel.driver(self.impl, grad=self.grad, needs="per-sample plants in a gradient" if plants else "")[0]
+
+
+OBJECTIVES = ("mean", "failure")
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """What is tuned: a scenario, training seeds `keys` (S,), motion weights, `Settings`, and
+    optionally one perturbed plant per seed (`plants`: `rollout.Params` with leaves (S, ...)).
+    `draw` (robust CMA-ES with fresh draws): generation g -> its own S plants, common to the
+    generation's candidates; `plants` then score the final point."""
+
+    scenario: object
+    keys: jax.Array
+    weights: object = None
+    settings: Settings = Settings()
+    plants: object = None
+    draw: object = None
+
+
+def seed_keys(seed: int, seeds: int, eval_seeds: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`coopctl tune --seed`'s noise seeds: (training (seeds,), fresh (eval_seeds,) for the
+    report, held-out (eval_seeds,) for choosing among starts), PRNG keys, disjoint streams."""
+    key = jax.random.key(seed)
+    return (jax.random.split(key, seeds), jax.random.split(jax.random.fold_in(key, streams.TUNE_FRESH), eval_seeds),
+            jax.random.split(jax.random.fold_in(key, streams.TUNE_HELD), eval_seeds))
+
+
+def soft_failure(m: loss.Metrics, limits: tuple, temperature: float):
+    """A smooth stand-in (..., S) for "any failure" of each sample: sigmoid(max log(metric /
+    limit) / temperature); 1 where the sample diverged."""
+    s = loss.excess(m, dict(limits))
+    ok = jnp.isfinite(s)
+    return jnp.where(ok, jax.nn.sigmoid(jnp.where(ok, s, 0.0) / temperature), 1.0)
+
+
+def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plants=None):
+    """(J, per-seed Metrics) at log-gains theta, on the engine (`engine.metrics`)."""
+    gains = decode(theta, scenario.params.plan.selection, rollout.cast(scenario.gains))
+    m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights,
+                       impl=settings.driver(plants is not None), checkpoint=settings.grad != "forward",
+                       window=settings.window if settings.grad == "truncated" else None, plants=plants, skip=settings.skip)
+    if settings.objective == "failure":
+        return jnp.mean(soft_failure(m, settings.limits, settings.temperature), -1), m
+    return loss.reduce(m, settings.alpha), m
+
+
+def strict_j(settings: Settings, j, diverged, xp=jnp):
+    """J as the tuners see it: NaN where a seed diverged, except for the failure objective (which
+    counts it); `xp` NumPy for values already on the host."""
+    return j if settings.objective == "failure" else xp.where(xp.any(diverged, -1), xp.nan, j)
+
+
+def value_and_grad(problem: Problem, theta: Theta):
+    """(J, dJ/dtheta as a Theta, per-seed Metrics) with the problem's gradient mode."""
+    return step_function(problem)(theta)
+
+
+def step_function(problem: Problem):
+    """`theta -> (J, dJ/dtheta, per-seed Metrics)`, jitted once for the problem: the scenario is
+    compiled in as constants (`kernel.Const`)."""
+    st = problem.settings
+    if st.grad not in loss.GRAD_MODES:
+        raise ConfigError([("tune", "grad", f"expected one of {list(loss.GRAD_MODES)}, got {st.grad!r}")])
+    if st.objective not in OBJECTIVES or (st.objective == "failure" and not st.limits):
+        raise ConfigError([("tune", "objective", f"expected one of {list(OBJECTIVES)} (failure needs a study's limits), "
+                                                 f"got {st.objective!r}")])
+    w = engine.weights_of(problem.scenario, problem.weights)
+    f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants)
+    # one plant: XLA's defaults, whose steps are faster (benchmarks/tune_step.py --compare 4: 0.25 s
+    # against 0.28 s a step; they compile 2.7 s slower)
+    opts = kernel.plant_gradient_options() if problem.plants is not None else {}
+    return jax.jit(functools.partial(_value_and_grad, st.grad, f), compiler_options=opts or None)
+
+
+def _value_and_grad(grad: str, f, theta: Theta):
+    """(J, dJ/dtheta, m): theta's leaves may carry a leading axis of starts (K, 6), J then (K,);
+    the starts are independent, so the gradient of their sum is each one's own."""
+    total = lambda th: (lambda j, m: (jnp.sum(j), (j, m)))(*f(th))
+    if grad == "forward":
+        flat, unravel = ravel_pytree(theta)
+        basis = jnp.eye(flat.size, dtype=flat.dtype)
+        jvp = lambda v: jax.jvp(lambda x: total(unravel(x)), (flat,), (v,), has_aux=True)
+        _, tangents, (val, m) = jax.vmap(jvp, out_axes=(None, 0, None))(basis)
+        return val, unravel(tangents), m
+    (_, (val, m)), g = jax.value_and_grad(total, has_aux=True)(theta)
+    return val, g, m
+
+
+def value_function(problem: Problem, strict: bool = True, plants_arg: bool = False):
+    """`theta -> J` (no gradient; leaves (K, 6) give J (K,)), jitted once for the problem;
+    `strict`: NaN where any seed diverged (what the tuners see), else the mean over the rest.
+    `plants_arg`: `(theta, plants) -> J`, the plants an argument (one program for every draw)."""
+    w = engine.weights_of(problem.scenario, problem.weights)  # (remat marks do nothing without a gradient)
+
+    def f(th, plants):
+        j, m = objective_at(problem.settings, problem.scenario, problem.keys, w, th, plants)
+        return strict_j(problem.settings, j, m.diverged) if strict else j
+
+    return jax.jit(f) if plants_arg else jax.jit(functools.partial(f, plants=problem.plants))
+
+
+# -- the search space: log-gains as vectors x (..., 18) = (log M, log D, log K) -------------------
+
+def flat(theta: Theta) -> np.ndarray:
+    """Log-gains as a vector (..., 18): log M, log D, log K."""
+    return np.concatenate([np.asarray(x, np.float64) for x in theta], -1)
+
+
+def unflat(x) -> Theta:
+    """`Theta` from vectors (..., 18) (NumPy arrays are cut in NumPy: no op to compile)."""
+    xp = np if isinstance(x, np.ndarray) else jnp
+    x = xp.asarray(x, rollout.float_dtype())
+    return Theta(*(jnp.asarray(x[..., i:i + 6]) for i in (0, 6, 12)))
+
+
+def plants(scenario, st, seed: int, n: int):
+    """n perturbed plants of study `st` (`rollout.Params` with leaves (n, ...)), sample i of a
+    study seeded `seed` (`montecarlo.draw_sample`); refuses a draw that is not a valid plant."""
+    return plant_drawer(scenario, st, n)(seed)
+
+
+def plant_drawer(scenario, st, n: int):
+    """`seed -> plants(scenario, st, seed, n)`, compiled once for every seed."""
+    from coopctl import montecarlo as mc
+
+    params = rollout.cast(scenario.params)
+    f = jax.jit(lambda seed: jax.vmap(lambda i: mc.draw_sample(st.draws, params, seed, i))(jnp.arange(n)))
+
+    def draw(seed: int, tries: int = 1):
+        """Plants of `seed`; with `tries` > 1, a set with an invalid plant is replaced by that of
+        seed + 2^30 k (k = 1, 2, ...), so a stream never ends a run midway."""
+        for k in range(tries):
+            _, p, _, bad = f(np.int32((seed + k * 2 ** 30) % 2 ** 31))
+            if not bool(np.any(bad)):
+                return p
+        raise ConfigError([(st.source, "perturb", f"a drawn plant of seed {seed} leaves its support in "
+                                                  f"{np.dtype(rollout.float_dtype()).name}; use a different tune seed")])
+
+    return draw
+

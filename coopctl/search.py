@@ -1,0 +1,350 @@
+"""Searchers in optax's style, and the one loop that drives them.
+
+A `Searcher` is a few functions over a NamedTuple state; a candidate is a row x (n,), and a lower
+objective J is better (falsification minimises minus its violation):
+- `init(x0) -> state`: nothing evaluated yet (x0: the start (n,), or starts (K, n));
+- `ask(state) -> (x (P, n), state)`: the candidates to evaluate next;
+- `tell(state, x, j (P,), g (P, n) or None) -> state`: their J (and gradient);
+- `best(state) -> (x (k, n), j (k,))`: the points to keep;
+- `steps(state) -> int`: iterations told (the evaluation of Adam's starts is none);
+- `grad(state) -> bool`: whether the candidates asked need a gradient;
+- `save(state) -> {name: array}` and `restore(saved, x0, where) -> state`: the checkpoint, each
+  field checked against the state that `init(x0)` builds (`ConfigError` naming it).
+
+`drive` is the one loop. Built in: `adam` (projected, step-controlled multi-start Adam), `cma`
+(the one pycma wrapper: its options and the non-finite fitness rule are written here once), and
+`sequence` (one searcher, then another from its best points: the hybrid).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from coopctl.errors import ConfigError
+from coopctl.feasible import Bounds, project, tangent
+
+
+class Searcher(NamedTuple):
+    """The functions of one search (see the module's docstring); `prefix` names its saved fields."""
+
+    init: Callable
+    ask: Callable
+    tell: Callable
+    best: Callable
+    steps: Callable
+    grad: Callable
+    save: Callable
+    restore: Callable
+    prefix: str = ""
+
+
+def drive(searcher: Searcher, objective, state, stop, on_tell=None):
+    """Ask, evaluate and tell until `stop(state)` gives a reason; returns (state, reason).
+    `objective(x (P, n), grad: bool) -> (J (P,), dJ/dx (P, n) or None, aux)` (J may be cut short
+    of P: see `cma`); `on_tell(before, after, x, j, aux)` after each tell, `before` the state
+    before the ask."""
+    while (why := stop(state)) is None:
+        x, asked = searcher.ask(state)
+        j, g, aux = objective(x, searcher.grad(asked))
+        told = searcher.tell(asked, x, j, g)
+        if on_tell is not None:
+            on_tell(state, told, x, j, aux)
+        state = told
+    return state, why
+
+
+def top(x, j, k: int):
+    """The k distinct points of lowest finite J, best first: (x (k', n), J (k',)), k' <= k
+    (a non-finite J ranks last)."""
+    order = np.argsort(np.where(np.isfinite(j), j, np.inf), kind="stable")
+    picked = []
+    for i in order:
+        if not any(np.allclose(x[i], x[p], rtol=0, atol=1e-12) for p in picked):
+            picked.append(i)
+        if len(picked) == k:
+            break
+    return x[picked], j[picked]
+
+
+def refuse(where: str, message: str):
+    """The error of a checkpoint that does not fit the run resuming it."""
+    return ConfigError([(where, "--resume", f"{message}; run without --resume to start afresh")])
+
+
+def check_fields(saved: dict, like: dict, where: str) -> None:
+    """Every field of `like` ({name: array}) is in `saved` with its shape and dtype."""
+    for name, a in like.items():
+        if name not in saved:
+            raise refuse(where, f"the checkpoint has no field {name}")
+        v, a = np.asarray(saved[name]), np.asarray(a)
+        if v.shape != a.shape or v.dtype != a.dtype:
+            raise refuse(where, f"checkpoint field {name}: expected {a.dtype} of shape {a.shape} for this run, "
+                                f"got {v.dtype} of shape {v.shape}")
+
+
+# -- projected, step-controlled multi-start Adam ----------------------------------------------------
+
+class AdamState(NamedTuple):
+    """Multi-start Adam: K points x (K, n) with their J (K,) and gradient (K, n) (None until the
+    starts are told), optax state (leaves (K, ...)), step sizes lr (K,), counts of accepted and
+    rejected steps (K,), each start's best point so far, best_x (K, n), best_j (K,), and the
+    optax state of the steps asked and not yet told (`pending`)."""
+
+    x: np.ndarray
+    j: np.ndarray | None
+    g: np.ndarray | None
+    opt: object
+    lr: np.ndarray
+    accepted: np.ndarray
+    rejected: np.ndarray
+    best_x: np.ndarray
+    best_j: np.ndarray | None
+    pending: object = None
+
+
+def adam_transform(clip: float | None = 1.0) -> optax.GradientTransformation:
+    """The direction of a step (per start): Adam's scaled moments after clipping the gradient's
+    norm (`clip` None: no clipping)."""
+    if clip is None:
+        return optax.scale_by_adam()
+    return optax.chain(optax.clip_by_global_norm(clip), optax.scale_by_adam())
+
+
+@functools.cache
+def _adam_ops(clip, compiled: bool = True):
+    """(init, update, keep) of `adam_transform(clip)` over a leading axis of starts; `compiled`:
+    each one program (run eagerly, their few dozen small ops would each compile on the first
+    step), else op by op (bit for bit `optax.adam`'s own eager update)."""
+    tx = adam_transform(clip)
+    keep = lambda ok, new, old: jax.tree.map(
+        lambda a, b: jnp.where(jnp.reshape(ok, (-1,) + (1,) * (jnp.ndim(b) - 1)), a, b), new, old)
+    ops = jax.vmap(tx.init), jax.vmap(tx.update), keep
+    return tuple(jax.jit(f) for f in ops) if compiled else ops
+
+
+def adam(b: Bounds | None, lr: float, *, clip: float | None = 1.0, lr_max: float = 0.1, grow: float = 1.2,
+         shrink: float = 0.5, tol: float = 0.02, control: bool = True, compiled: bool = True) -> Searcher:
+    """Multi-start Adam over rows x (K, n): x' = project(x - lr * Adam direction), Adam fed the
+    projected gradient (`feasible.tangent`; `b` None: no set, no projection). With `control`, a
+    start whose J at x' is not finite (or its gradient), or above (1 + tol) J, keeps x and its
+    Adam state and shrinks its lr by `shrink`; one that improves takes x' and grows its lr by
+    `grow`, up to lr_max; a rejected start's J never enters, so a run cannot end in NaN. Without
+    it every step is taken at lr. The first ask is the starts themselves; each start's best
+    point so far is kept beside it (`best`: all K, in start order)."""
+    init_op, update, keep = _adam_ops(clip, compiled)
+
+    def init(x0) -> AdamState:
+        x = project(b, x0) if b is not None else np.asarray(x0)
+        k = len(x)
+        return AdamState(x, None, None, None, np.full(k, lr), np.zeros(k, int), np.zeros(k, int), x, None)
+
+    def ask(s: AdamState):
+        if s.j is None:
+            return s.x, s
+        g = np.where(np.isfinite(s.g), s.g, 0.0)
+        if b is not None:
+            g = tangent(b, s.x, g * b.active)
+        upd, opt = update(jnp.asarray(g), s.opt)
+        prop = s.x - s.lr[:, None].astype(s.x.dtype) * np.asarray(upd, s.x.dtype)
+        return (project(b, prop) if b is not None else prop), s._replace(pending=opt)
+
+    def tell(s: AdamState, x, j, g) -> AdamState:
+        if s.j is None:
+            return s._replace(j=j, g=g, opt=init_op(jnp.asarray(x)), best_x=x, best_j=np.where(np.isfinite(j), j, np.inf))
+        if control:
+            ref = np.where(np.isfinite(s.j), s.j, np.inf)  # a start at a non-finite J takes any finite step
+            ok = np.isfinite(j) & np.all(np.isfinite(g), -1) & (j <= ref + tol * np.abs(np.where(np.isfinite(ref), ref, 0)))
+            opt, new_lr = keep(ok, s.pending, s.opt), np.where(ok, np.minimum(s.lr * grow, lr_max), s.lr * shrink)
+        else:
+            ok, opt, new_lr = np.ones(len(x), bool), s.pending, s.lr
+        better = ok & (j < s.best_j)
+        return AdamState(np.where(ok[:, None], x, s.x), np.where(ok, j, s.j), np.where(ok[:, None], g, s.g), opt, new_lr,
+                         s.accepted + ok, s.rejected + ~ok, np.where(better[:, None], x, s.best_x),
+                         np.where(better, j, s.best_j))
+
+    def save(s: AdamState) -> dict:
+        if s.j is None:
+            return {}
+        fields = ("x", "j", "g", "lr", "accepted", "rejected", "best_x", "best_j")
+        return {f"adam_{f}": getattr(s, f) for f in fields} | {
+            f"adam_opt_{k}": np.asarray(v) for k, v in enumerate(jax.tree.leaves(s.opt))}
+
+    def restore(saved: dict, x0, where: str) -> AdamState:
+        like = init(x0)
+        like = tell(like, like.x, np.zeros(len(like.x)), np.zeros_like(like.x))
+        check_fields(saved, save(like), where)
+        steps = saved["adam_accepted"] + saved["adam_rejected"]
+        if np.any(saved["adam_accepted"] < 0) or np.any(saved["adam_rejected"] < 0) or np.any(steps != steps[0]):
+            raise refuse(where, "checkpoint fields adam_accepted/adam_rejected: expected counts >= 0, "
+                                "the same number of steps for every start")
+        if not (np.all(np.isfinite(saved["adam_x"])) and np.all(saved["adam_lr"] > 0)):
+            raise refuse(where, "checkpoint fields adam_x/adam_lr: expected finite points and step sizes > 0")
+        tree = jax.tree.structure(like.opt)
+        opt = jax.tree.unflatten(tree, [jnp.asarray(saved[f"adam_opt_{i}"]) for i in range(tree.num_leaves)])
+        return AdamState(*(saved[f"adam_{f}"] for f in ("x", "j", "g")), opt,
+                         *(saved[f"adam_{f}"] for f in ("lr", "accepted", "rejected", "best_x", "best_j")))
+
+    steps = lambda s: 0 if s.j is None else int(s.accepted[0] + s.rejected[0])
+    return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps, lambda s: True, save, restore, "adam_")
+
+
+# -- CMA-ES (pycma) ---------------------------------------------------------------------------------
+
+class CMAState(NamedTuple):
+    """CMA-ES from x0 (n,): the live pycma strategy `es` (never saved: a restore replays `f`), the fitness
+    told each generation f (G, P) (the replay log), the raw candidates last asked (P, m), the
+    `keep` best distinct points evaluated top_x (k, n) with J top_j (k,), and (`means`) the
+    distribution's mean as a feasible point before each generation and after the last, (G + 1, n)."""
+
+    x0: np.ndarray
+    es: object
+    f: np.ndarray
+    last: np.ndarray | None
+    top_x: np.ndarray
+    top_j: np.ndarray
+    means: np.ndarray | None
+
+
+def fitness(j, nonfinite: str = "last") -> np.ndarray:
+    """What CMA-ES ranks for J (P,): a non-finite J becomes 10 times the largest finite J and
+    ranks last ("last": a diverged gain set is the worst), or minus 10 times the largest finite
+    |J| and ranks first ("first": falsification, J = -violation: a diverged plant is the worst
+    case); 1e30 (or -1e30) where none is finite."""
+    fin = np.isfinite(j)
+    if nonfinite == "last":
+        big = 10 * np.nanmax(np.where(fin, j, np.nan)) if fin.any() else 1e30
+        return np.where(fin, j, big)
+    big = 10 * np.nanmax(np.abs(np.where(fin, j, np.nan))) if fin.any() else 1e30
+    return np.where(fin, j, -big)
+
+
+def cma_options(box: tuple, popsize: int, seed: int) -> dict:
+    """pycma's options: the box (lo, hi), samples from an explicit NumPy generator (no global
+    state), no stopping rule of its own (the caller stops), `popsize` (0: pycma's default)."""
+    rng = np.random.default_rng(seed)
+    opts = {"bounds": [box[0], box[1]], "verbose": -9, "randn": lambda *shape: rng.standard_normal(shape),
+            "tolfun": 0, "tolx": 0, "tolfunhist": 0, "tolflatfitness": 10 ** 9, "tolstagnation": 10 ** 9}
+    if popsize:
+        opts["popsize"] = popsize
+    return opts
+
+
+def cma(sigma: float, popsize: int, seed: int, *, b: Bounds | None = None, box: tuple | None = None, keep: int = 1,
+        means: bool = False, nonfinite: str = "last") -> Searcher:
+    """CMA-ES from x0 (n,) with step `sigma`, a generation of `popsize` per ask. With a feasible
+    set `b`, it searches the tuned entries (`b.active`) in pycma's box [b.lo, b.hi], and each
+    generation's candidates are projected onto `b` and ranked by J there plus the squared distance
+    the projection moved them (so the search stays inside); else it searches x in `box` (lo, hi).
+    Non-finite J ranks by `fitness(j, nonfinite)`. `best` gives the `keep` best distinct points
+    evaluated; `means` (with `b`) keeps the distribution's means too. A generation told fewer J
+    than it asked (a budget cut it short) is not told to pycma."""
+    def embed(x0, raw):
+        if b is None:
+            return raw
+        x = np.repeat(np.asarray(x0, np.float64)[None], len(raw), 0)
+        x[:, b.active] = raw
+        return project(b, x)
+
+    def init(x0) -> CMAState:
+        import cma as pycma
+
+        x0 = np.asarray(x0, np.float64)
+        if b is not None and np.any(b.hi[b.active] <= b.lo[b.active]):
+            raise ConfigError([("tune", "box", "CMA-ES needs room: expected a box factor > 1")])
+        lo_hi = (b.lo[b.active].tolist(), b.hi[b.active].tolist()) if b is not None else box
+        es = pycma.CMAEvolutionStrategy(x0[b.active] if b is not None else x0, sigma, cma_options(lo_hi, popsize, seed))
+        return CMAState(x0, es, np.zeros((0, es.popsize)), None, x0[None], np.asarray([np.inf]), x0[None] if means else None)
+
+    def ask(s: CMAState):
+        raw = np.asarray(s.es.ask())
+        return embed(s.x0, raw), s._replace(last=raw)
+
+    def tell(s: CMAState, x, j, g=None) -> CMAState:
+        if len(j) < len(s.last):
+            return s
+        f = fitness(j, nonfinite)
+        if b is not None:
+            f = f + np.sum((x[:, b.active] - s.last) ** 2, -1)
+        s.es.tell(list(s.last), list(np.asarray(f, np.float64)))
+        tx, tj = top(np.concatenate([s.top_x, x]), np.concatenate([s.top_j, j]), keep)
+        m = s.means
+        if means:
+            mean = s.x0.copy()
+            mean[b.active] = s.es.result.xfavorite  # the mean as pycma maps its samples into the box, projected like them
+            m = np.concatenate([s.means, project(b, mean)[None]])
+        return s._replace(f=np.concatenate([s.f, np.asarray(f, np.float64)[None]]), top_x=tx, top_j=tj, means=m)
+
+    def save(s: CMAState) -> dict:
+        out = {"cma_f": s.f, "cma_last": s.last, "cma_top_x": s.top_x, "cma_top_j": s.top_j}
+        return out | ({"cma_means": s.means} if means else {})
+
+    def restore(saved: dict, x0, where: str) -> CMAState:
+        s = init(x0)
+        f = np.asarray(saved.get("cma_f", np.zeros((0, 0))))
+        n_top = len(np.asarray(saved.get("cma_top_x", ())))
+        if f.ndim != 2 or len(f) < 1 or not 1 <= n_top <= keep:
+            raise refuse(where, f"checkpoint fields cma_f/cma_top_x: expected (G >= 1, {s.es.popsize}) fitness values "
+                                f"and 1 to {keep} points, got shapes {f.shape} and {n_top}")
+        g, m = len(f), int(b.active.sum()) if b is not None else len(np.asarray(x0).ravel())
+        like = {"cma_f": np.zeros((g, s.es.popsize)), "cma_last": np.zeros((s.es.popsize, m)),
+                "cma_top_x": np.zeros((n_top, s.top_x.shape[1])), "cma_top_j": np.zeros(n_top)}
+        check_fields(saved, like | ({"cma_means": np.zeros((g + 1, s.top_x.shape[1]))} if means else {}), where)
+        raw = None
+        for f_g in f:  # replay the saved generations: the same draws, told the same fitness
+            raw = np.asarray(s.es.ask())
+            s.es.tell(list(raw), list(np.asarray(f_g, np.float64)))
+        if not np.allclose(raw, saved["cma_last"], rtol=0, atol=1e-12):
+            raise ConfigError([(where, "--resume", "the saved CMA-ES generations do not replay; run without --resume")])
+        return s._replace(f=f, last=raw, top_x=saved["cma_top_x"], top_j=saved["cma_top_j"],
+                          means=saved["cma_means"] if means else None)
+
+    return Searcher(init, ask, tell, lambda s: (s.top_x, s.top_j), lambda s: len(s.f), lambda s: False, save, restore,
+                    "cma_")
+
+
+# -- composition ------------------------------------------------------------------------------------
+
+class SequenceState(NamedTuple):
+    """The first searcher's state, and the second's (None until the handoff)."""
+
+    first: object
+    second: object = None
+
+
+def sequence(first: Searcher, second: Searcher, n: int) -> Searcher:
+    """`first` for n iterations, then `second` from first's best points (`best`)."""
+
+    def ask(s: SequenceState):
+        if s.second is None and first.steps(s.first) < n:
+            x, f = first.ask(s.first)
+            return x, s._replace(first=f)
+        x, sec = second.ask(s.second if s.second is not None else second.init(first.best(s.first)[0]))
+        return x, s._replace(second=sec)
+
+    def tell(s: SequenceState, x, j, g) -> SequenceState:
+        if s.second is None:
+            return s._replace(first=first.tell(s.first, x, j, g))
+        return s._replace(second=second.tell(s.second, x, j, g))
+
+    def restore(saved: dict, x0, where: str) -> SequenceState:
+        f = first.restore(saved, x0, where)
+        if not any(k.startswith(second.prefix) for k in saved):
+            return SequenceState(f)
+        if first.steps(f) != n:
+            raise refuse(where, f"the checkpoint has {second.prefix}* fields after {first.steps(f)} of the first "
+                                f"search's {n} iterations")
+        return SequenceState(f, second.restore(saved, first.best(f)[0], where))
+
+    active = lambda s: (second, s.second) if s.second is not None else (first, s.first)
+    return Searcher(lambda x0: SequenceState(first.init(x0)), ask, tell,
+                    lambda s: (lambda sr, st: sr.best(st))(*active(s)),
+                    lambda s: first.steps(s.first) + (second.steps(s.second) if s.second is not None else 0),
+                    lambda s: second.grad(s.second) if s.second is not None else first.grad(s.first),
+                    lambda s: first.save(s.first) | (second.save(s.second) if s.second is not None else {}),
+                    restore)
