@@ -18,7 +18,7 @@ import time
 import numpy as np
 
 import coopctl
-from coopctl import metrics, scenario as scn
+from coopctl import logsummary, scenario as scn
 
 
 def main():
@@ -39,7 +39,7 @@ def main():
         t0 = time.perf_counter()
         tr = coopctl.simulate(s, key=a.seed, duration=a.duration, noise=a.noise)
         runs[backend] = tr
-        summ = metrics.summary(tr, np.asarray(sc.params.plan.selection), float(sc.params.plan.pos[1]))
+        summ = logsummary.summary(tr, np.asarray(sc.params.plan.selection), float(sc.params.plan.pos[1]))
         out[backend] = {"wall_s": round(time.perf_counter() - t0, 1), **summ}
         print(f"{backend:9s} {out[backend]['wall_s']:7.1f} s  " + "  ".join(
             f"{k} {v:.4g}" for k, v in summ.items() if isinstance(v, float)))

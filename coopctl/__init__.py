@@ -17,13 +17,19 @@ from coopctl.scenario import Scenario, default_gains, load_scenario
 from coopctl.schedule import Phase, Plan
 from coopctl.tune import Theta
 
-from coopctl import engine, falsify, kernel, loss, montecarlo, study, sweep, tune  # noqa: E402  (submodules as attributes)
-
+from coopctl import (  # noqa: E402  (submodules as attributes)
+    engine, falsify, jobs, kernel, loss, montecarlo, policy, search, stats, streams, study, sweep, tune, uncertainty, work,
+)
 from coopctl.version import __version__  # noqa: E402
 
 __all__ = [
-    "Arms", "ArmTargets", "Body", "Config", "ConfigError", "Gains", "Log", "Material", "Metrics",
-    "ObjectState", "Params", "Phase", "Plan", "Power", "Scenario", "State", "Theta", "Trajectory",
-    "default_gains", "init", "load_gains", "load_scenario", "objective", "run", "save_gains",
-    "simulate", "step", "__version__",
+    # the model: parameters, state, one step, rollouts (array form)
+    "Arms", "ArmTargets", "Body", "Config", "Gains", "Log", "Material", "Metrics", "ObjectState", "Params", "Phase",
+    "Plan", "Power", "State", "Trajectory", "init", "objective", "run", "simulate", "step",
+    # scenarios and gains files
+    "ConfigError", "Scenario", "default_gains", "load_gains", "load_scenario", "save_gains", "Theta",
+    # the layers around the step: commands as jobs, searchers, statistics, uncertainty, PRNG streams
+    "engine", "falsify", "jobs", "kernel", "loss", "montecarlo", "policy", "search", "stats", "streams", "study",
+    "sweep", "tune", "uncertainty", "work",
+    "__version__",
 ]

@@ -2,8 +2,8 @@
 
 Each default is what won a benchmark on that device (benchmarks/README.md says which and how):
 - a batch of 65,536 sample runs on a GPU keeps it busy; 1,024 on a CPU;
-- `tune --method auto`: CMA-ES on a GPU (population 96), multi-start-free Adam on a CPU
-  (population 12 where CMA-ES is asked for);
+- `tune --method auto`: CMA-ES on a GPU (population 96), Adam on a CPU (population 12 where
+  CMA-ES is asked for);
 - 64 gradient starts in one batch on a GPU, 1 on a CPU;
 - a robustness report of 10,000 samples on a GPU, 1,000 on a CPU.
 """

@@ -43,14 +43,14 @@ RECIPE = {  # field: (default, check)
     "seeds": (16, "count"),
     "eval_seeds": (64, "count"),
     "steps": (_OPT["steps"], "count"),
-    "method": ("auto", ("auto",) + METHODS),  # auto: adam on a CPU, cma on a GPU (benchmarks/compare_tuners.py)
-    "starts": (0, "nonneg_int"),  # 0: 64 on a GPU, 1 on a CPU
+    "method": ("auto", ("auto",) + METHODS),  # auto: `policy.tune_method`
+    "starts": (0, "nonneg_int"),  # 0: `policy.tune_starts`
     "lr": (_OPT["lr"], "pos"),
     "lr_max": (_OPT["lr_max"], "pos"),
     "clip": (_OPT["clip"], "pos"),
     "tol": (_OPT["tol"], "nonneg"),
     "spread": (_OPT["spread"], "factor"),
-    "popsize": (0, "nonneg_int"),  # 0: 48 on a GPU, 12 on a CPU
+    "popsize": (0, "nonneg_int"),  # 0: `policy.tune_popsize`
     "seconds": (_OPT["seconds"], "nonneg"),
     "cma_steps": (_OPT["cma_steps"], "count"),  # hybrid: CMA-ES generations first
     "ftol": (_OPT["ftol"], "nonneg"),  # gradient steps stop once the best J fell by at most this fraction in `patience` steps
@@ -59,7 +59,7 @@ RECIPE = {  # field: (default, check)
     "box": (100.0, "factor"),
     "margin": (1.0, "margin"),
     "robustness": ("peel_off_robustness", "str"),  # a study (file or bundled name), or "none"
-    "robust_samples": (0, "nonneg_int"),  # 0: 10,000 on a GPU, 1,000 on a CPU
+    "robust_samples": (0, "nonneg_int"),  # 0: `policy.robust_samples`
     "study": ("none", "str"),  # robust tuning: a study whose [perturb] plants train beside the seeds, or "none"
     "draws": ("auto", ("auto", "fixed", "fresh")),  # robust tuning's plants: one training set, or fresh ones each CMA-ES
     # generation; auto: fresh for CMA-ES (benchmarks/robust_tuning.py), fixed for the gradient methods

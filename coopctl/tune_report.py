@@ -86,7 +86,7 @@ def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> 
     the steps before the run diverged (`metrics.divergence`, also recorded), with the time of the
     largest peak / limit and the fraction of those steps where a joint asks past its limit (the
     motors clip it); None where the scene has no arms."""
-    from coopctl import metrics
+    from coopctl import logsummary
     from coopctl import scenario as scn
 
     try:
@@ -97,7 +97,7 @@ def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> 
     out = {"limit": lim.tolist()}
     for name, g in (("start", start), ("tuned", tuned)):
         traj = rollout.simulate(sa, g, key, duration=duration)
-        div = metrics.divergence(traj, sa.params.init.pos)
+        div = logsummary.divergence(traj, sa.params.init.pos)
         t = np.asarray(traj.t, np.float64)
         r = np.abs(np.asarray(traj.joint_torque, np.float64).reshape(len(t), -1)) / lim
         if div["diverged"]:

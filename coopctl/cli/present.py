@@ -93,11 +93,11 @@ def table(title: str, columns, rows) -> None:
 
 
 def simulate(res, seed: int, noise: bool) -> None:
-    from coopctl import metrics
+    from coopctl import logsummary
 
     rows = []
     for k, v in res.summary.items():
-        u, scale = metrics.unit(k)
+        u, scale = logsummary.unit(k)
         rows.append((k, f"{v * scale:.4g}" if isinstance(v, float) else str(v), u))
     title = f"{res.name}: {res.steps * res.dt:g} s, seed {seed}, noise {'on' if noise else 'off'}"
     table(title, ("metric", "value", "unit"), rows)

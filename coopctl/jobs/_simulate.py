@@ -109,10 +109,10 @@ def _rollout(req, sc, gains, n, run, progress):
 
 def _summary(req, sc, traj, g_used, n) -> dict:
     """The run's metrics, divergence and (where the scenario asks) study metrics."""
-    from coopctl import metrics
+    from coopctl import logsummary
 
-    summ = metrics.summary(traj, sc.params.plan.selection, float(sc.params.plan.pos[1]))
-    summ |= metrics.divergence(traj, sc.params.init.pos)
+    summ = logsummary.summary(traj, sc.params.plan.selection, float(sc.params.plan.pos[1]))
+    summ |= logsummary.divergence(traj, sc.params.init.pos)
     if sc.metrics:  # the scenario asks for the study metrics of this run (e.g. a falsification's worst case)
         summ |= study_metrics(sc, g_used, req.seed, n * sc.config.dt, not req.no_noise)
     return summ
