@@ -73,7 +73,7 @@ def main():
         seeds = list(dict.fromkeys(int(x) for x in a.seeds.split(",")))
     except ValueError:
         sys.exit(f"--seeds: expected comma-separated integers, got {a.seeds!r}")
-    from coopctl import gainfile, montecarlo as mc, scenario, study
+    from coopctl import gainfile, montecarlo as mc, scenario, stats, study
 
     sc = scenario.load_scenario(a.scenario)
     gains = gainfile.load_gains(a.gains) if a.gains else sc.gains
@@ -99,7 +99,7 @@ def main():
     rest = j[a.pick:] > limit
     k, n = int(rest.sum()), len(rest)
     first = int(np.argmax(rest)) + 1 if k else None
-    plain = {"count": k, "n": n, "p": k / n, "ci95": list(mc.wilson(k, n)), "seconds": t_plain,
+    plain = {"count": k, "n": n, "p": k / n, "ci95": list(stats.wilson(k, n)), "seconds": t_plain,
              "rollouts_to_first_failure": first, "expected_rollouts_to_first_failure": n / k if k else None}
     print(f"limit J > {limit:.6g}; plain: {k}/{n} = {k / n:.3g} {plain['ci95']}, first failure at {first}", file=sys.stderr)
 

@@ -35,7 +35,7 @@ def main():
     ap.add_argument("--quantile", type=float, default=0.999)
     ap.add_argument("--out")
     a = ap.parse_args()
-    from coopctl import montecarlo as mc, scenario, study
+    from coopctl import montecarlo as mc, scenario, stats, study
 
     st0 = study.load(a.study, 3)
     sc = scenario.load_scenario(st0.scenario if Path(st0.scenario).is_absolute() else study.scenario_of(a.study))
@@ -46,7 +46,7 @@ def main():
     j = np.where(np.asarray(m.diverged)[:, 0], np.inf, np.asarray(m.objective)[:, 0])
     limit = float(np.quantile(j[:a.pick], a.quantile))
     k, n = int(np.sum(j[a.pick:] > limit)), a.plain - a.pick
-    plain = {"count": k, "n": n, "p": k / n, "ci95": list(mc.wilson(k, n)), "seconds": t_plain}
+    plain = {"count": k, "n": n, "p": k / n, "ci95": list(stats.wilson(k, n)), "seconds": t_plain}
     text = Path(a.study).read_text()
     text = re.sub(r"\[limits\][^\[]*", f"[limits]\nobjective = {limit!r}\n\n", text)
     work = Path(tempfile.mkdtemp(prefix="importance_check_"))
@@ -61,7 +61,7 @@ def main():
     est = s["failures"]["objective"] | {"seconds": time.perf_counter() - t0,
                                         "cross_entropy_samples": a.ce_samples * len(s["importance"]["cross_entropy"])}
     width = est["ci95"][1] - est["ci95"][0]
-    need = est["p"] * (1 - est["p"]) * (2 * mc.Z95 / width) ** 2 if width > 0 else float("nan")
+    need = est["p"] * (1 - est["p"]) * (2 * stats.Z95 / width) ** 2 if width > 0 else float("nan")
     out = {"limit": limit, "quantile": a.quantile, "plain": plain, "importance": est,
            "plain_samples_for_the_same_width": need, "cross_entropy": s["importance"]["cross_entropy"]}
     print(json.dumps(out, indent=2))

@@ -56,12 +56,20 @@ def imports(name: str, path: Path, tree: ast.AST, known: dict) -> set[str]:
 
 
 def private_imports(name: str, tree: ast.AST, known: dict) -> list[str]:
-    """`from coopctl.x import _y` of another module's private name."""
-    out = []
+    """`from coopctl.x import _y`, or `x._y` on an imported coopctl module x, of another module's private name."""
+    out, alias = [], {}
+    private = lambda n: n.startswith("_") and not n.startswith("__")
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module in known and node.module != name:
             out += [f"{name}:{node.lineno} imports {node.module}.{a.name}" for a in node.names
-                    if a.name.startswith("_") and not a.name.startswith("__") and f"{node.module}.{a.name}" not in known]
+                    if private(a.name) and f"{node.module}.{a.name}" not in known]
+            alias |= {a.asname or a.name: f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in known}
+        elif isinstance(node, ast.Import):
+            alias |= {a.asname or a.name: a.name for a in node.names if a.name in known}
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and private(node.attr)
+                and alias.get(node.value.id, name) != name and f"{alias[node.value.id]}.{node.attr}" not in known):
+            out.append(f"{name}:{node.lineno} uses {alias[node.value.id]}.{node.attr}")
     return out
 
 

@@ -22,7 +22,7 @@ import time
 import jax
 import numpy as np
 
-from coopctl import kernel, montecarlo as mc, scenario as scn, study
+from coopctl import montecarlo as mc, policy, scenario as scn, stats, study
 
 
 def main():
@@ -44,7 +44,7 @@ def main():
     n, c = a.samples, min(a.chunk, a.samples)
     st = study.load(path, sc.n_arms)._replace(samples=n, chunk=c)
     gains = type(sc.gains)(*(np.asarray(x)[None] for x in sc.gains))
-    impl = kernel.choose(None if a.impl == "auto" else a.impl)
+    impl = policy.choose(None if a.impl == "auto" else a.impl)
     idx, js, blocks = np.arange(n), [], []
     for s in range(0, n, 4 * c):
         t1 = time.time()
@@ -58,7 +58,7 @@ def main():
     dev = jax.devices()[0]
     out = {"device": getattr(dev, "device_kind", dev.platform), "impl": impl, "study": str(path), "limit": a.limit,
            "samples": n, "skip": a.skip, "count_first": int((j[:a.skip] > a.limit).sum()), "n": int(held.size),
-           "count": k, "p": k / held.size, "ci95": list(mc.wilson(k, int(held.size))), "diverged": int(np.isinf(j).sum()),
+           "count": k, "p": k / held.size, "ci95": list(stats.wilson(k, int(held.size))), "diverged": int(np.isinf(j).sum()),
            "blocks_s": blocks, "seconds": round(time.time() - t0, 2)}
     print(json.dumps(out))
     with open(a.out, "w") as f:

@@ -1,6 +1,6 @@
 """The reverse-mode gradient through per-sample plants (falsification's ascent step; robust
 tuning's gradient is the same kind of program) compiled with XLA's default CPU options and with
-those of `kernel.plant_gradient_options`: compile seconds and seconds a call, side by side.
+those of `policy.plant_gradient_options`: compile seconds and seconds a call, side by side.
 
     python benchmarks/plant_gradient.py [--study tuning/peel_off_robustness.toml]
         [--scenario peel_off_short] [--duration 1] [--restarts 16] [--calls 2] [--limit 1200]

@@ -6,7 +6,7 @@
 
 Forward: the objective accumulated along the scan (nothing stored) for B different gain sets
 (so the batch is real work), one noise seed each: impl "objective" is the public API
-(`coopctl.objective`, its driver chosen by `kernel.choose`), "xla" and "pallas" `kernel.metrics`
+(`coopctl.objective`, its driver chosen by `policy.choose`), "xla" and "pallas" `kernel.metrics`
 with the scene compiled in (`kernel.Const`), "traced" the XLA driver with the scene's parameters
 traced. Gradient: the tuning objective's value and gradient over B seeds (`tune.value_and_grad`)
 in each mode; with --soa-grad-batches, the gradient of B gain sets' summed objective through

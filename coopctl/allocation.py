@@ -17,7 +17,7 @@ from coopctl import linalg as la
 @la.lift("Vv->V")
 def split(r, h_o):
     """Moore-Penrose split: N arm wrenches (6) from offsets r (N x 3) and object wrench h_o (6)."""
-    y = la.solve6(grasp._gram(r), h_o)
+    y = la.solve6(grasp.gram.tuple_form(r), h_o)
     return [grasp.twist_at(ri, y) for ri in r]
 
 

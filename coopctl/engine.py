@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, kernel, loss, rollout
+from coopctl import hic, kernel, loss, policy, rollout
 
 
 def weights_of(scenario, weights=None):
@@ -32,14 +32,14 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
     `plants` (`rollout.Params` with leaves (S, ...), e.g. perturbed plants of a study) seed i
     runs on plant i.
 
-    impl: "xla", "pallas" or None (`kernel.choose`: Pallas on a GPU). The scenario's plant is
+    impl: "xla", "pallas" or None (`policy.choose`: Pallas on a GPU). The scenario's plant is
     compiled in (`kernel.Const`) where the parameters are concrete; under a trace of the
     parameters (e.g. a gradient in them) they travel as arrays. `checkpoint` and `window`:
     reverse-mode memory and truncation (`kernel.run`). Differentiable in the gains.
     """
     n = rollout.n_steps_of(scenario, duration)
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
-    impl = kernel.choose(impl)
+    impl = policy.choose(impl)
     gains = rollout.cast(hic.Gains(*gains))
     w = weights_of(scenario, weights)
     b = gains.M.shape[:-1]

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, kernel, loss, montecarlo as mc, rollout, search, streams, study
+from coopctl import hic, loss, montecarlo as mc, policy, rollout, search, streams, study
 from coopctl.errors import ConfigError
 
 K_SIGMA = 4.0
@@ -89,8 +89,8 @@ def _score(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, tar
 
 def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
     """(scores (R,), d score / dy (R, dim), z (R, dim)) of restarts y, jitted with the XLA options
-    of a gradient through per-sample plants (`kernel.plant_gradient_options`)."""
-    return _ascent_jit(tuple(kernel.plant_gradient_options().items()))(
+    of a gradient through per-sample plants (`policy.plant_gradient_options`)."""
+    return _ascent_jit(tuple(policy.plant_gradient_options().items()))(
         cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds)
 
 
@@ -190,7 +190,7 @@ def gradient(s: Setup, budget: int, restarts: int = 8, lr: float = 0.3, seed: in
     restarts = min(restarts, budget)
     z0 = np.asarray(jax.random.normal(jax.random.key(seed), (restarts, s.dim)), np.float64)
     y = jnp.asarray(np.arctanh(np.clip(z0 / K_SIGMA, -0.95, 0.95)), rollout.float_dtype())
-    seeds = jnp.asarray((seed + np.arange(restarts)) % streams.SEED_MOD, jnp.int32)
+    seeds = jnp.asarray((seed + streams.FALSIFY_RESTART + np.arange(restarts)) % streams.SEED_MOD, jnp.int32)
     adam = search.adam(None, lr, clip=None, control=False, compiled=False)  # op by op: optax.adam's own bits
     evaluations = max(1, budget // restarts)
 

@@ -23,11 +23,7 @@ import numpy as np
 
 from coopctl import dynamics, loss, rollout
 from coopctl import linalg as la, policy
-from coopctl.policy import IMPLS, choose, driver, plant_gradient_options  # noqa: F401 (kernel's names)
 from coopctl.errors import ConfigError
-
-# the driver policy (`choose`, `driver`) lives in `policy`, named here for the callers of old
-
 
 # -- XLA ----------------------------------------------------------------------------------------
 
@@ -359,7 +355,7 @@ def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, 
       checkpoint, window: for impl "xla", recompute each step in reverse mode (`run`); stop the
         gradient every `window` steps.
     """
-    impl = choose(impl)
+    impl = policy.choose(impl)
     check(cfg, plant, impl)
     if not isinstance(params, Const):
         dynamics.check_diagonal(params.arms)  # concrete here; under the jit below it could not be read

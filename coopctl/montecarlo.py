@@ -19,12 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, kernel, loss, rollout, stats, study
+from coopctl import hic, kernel, loss, rollout, stats, streams, study
 from coopctl import linalg as la
-from coopctl.stats import (Z95, describe, failure_flags, failures, metric_stats, paired,  # noqa: F401  (callers not yet
-                           sensitivity, spearman, t975, weighted_failures, width, wilson)  # moved to coopctl.stats)
-from coopctl.study import Draw  # noqa: F401
-from coopctl.uncertainty import draw_sample, perturb, sample_keys, sample_params  # noqa: F401  (callers)
+from coopctl.uncertainty import draw_sample, perturb
 
 
 def evaluate(cfg, plant, draws, n_steps, skip, params, gains, weights, seed, idx, impl="xla"):
@@ -101,11 +98,11 @@ def shifted_sample(draws, params, seed, i, shift):
     the defensive mixture (1 - DEFENSIVE) N(shift, I) + DEFENSIVE N(0, I), its noise key (as
     plain sampling's), and log w = log N(z; 0, I) - log(mixture density at z), w <= 1 / DEFENSIVE."""
     k = jax.random.fold_in(jax.random.key(seed), i)
-    e = jax.random.normal(jax.random.fold_in(k, 2), shift.shape, shift.dtype)
-    near = jax.random.uniform(jax.random.fold_in(k, 3), (), shift.dtype) < DEFENSIVE
+    e = jax.random.normal(jax.random.fold_in(k, streams.SAMPLE_SHIFTED), shift.shape, shift.dtype)
+    near = jax.random.uniform(jax.random.fold_in(k, streams.SAMPLE_DEFENSIVE), (), shift.dtype) < DEFENSIVE
     z = jnp.where(near, e, shift + e)
     lr = jnp.dot(shift, z) - 0.5 * jnp.dot(shift, shift)  # log N(z; shift, I) / N(z; 0, I)
-    return z, jax.random.fold_in(k, 1), -jnp.logaddexp(jnp.log1p(-DEFENSIVE) + lr, jnp.log(DEFENSIVE))
+    return z, jax.random.fold_in(k, streams.SAMPLE_NOISE), -jnp.logaddexp(jnp.log1p(-DEFENSIVE) + lr, jnp.log(DEFENSIVE))
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "draws", "n_steps", "skip", "impl"))
@@ -262,7 +259,7 @@ def stopped(vals, mets, limits, until_ci, have, event=None) -> dict | None:
     return w if w and max(w.values()) < until_ci else None
 
 
-class Study(NamedTuple):
+class StudyResult(NamedTuple):
     """A finished study: per gain-set metrics `by` ({label: Metrics (S,)}), their statistics `per`,
     the drawn values as a table (S, columns) with column `names`, and `summary` (JSON-ready)."""
 
@@ -274,7 +271,7 @@ class Study(NamedTuple):
     log_w: np.ndarray | None = None  # importance-sampling log weights (S,)
 
 
-def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_w=None) -> Study:
+def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_w=None) -> StudyResult:
     """Statistics of a study from its chunks: `sets` [(label, Gains)], per chunk drawn `values`
     ({name: (C, ...)}) and `metrics` (Metrics of (C, G)); the first gain set is the base of paired
     differences. `log_w` (S,): importance-sampling log weights; the failure rates are then
@@ -299,10 +296,10 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_
     if len(labels) > 1:
         summary["by_gains"] = per
         summary["paired"] = {f"{l} - {base}": stats.paired(by[base], by[l], st.limits) for l in labels[1:]}
-    return Study(by, per, table, names, summary, None if log_w is None else np.asarray(log_w, np.float64))
+    return StudyResult(by, per, table, names, summary, None if log_w is None else np.asarray(log_w, np.float64))
 
 
-def samples_table(res: Study) -> tuple[list, np.ndarray, list[int]]:
+def samples_table(res: StudyResult) -> tuple[list, np.ndarray, list[int]]:
     """CSV header, table and whole-number columns (`files.save_csv`) of a study: index, drawn
     values, each gain set's metrics (flags as 0/1)."""
     labels = list(res.by)
@@ -319,7 +316,7 @@ def samples_table(res: Study) -> tuple[list, np.ndarray, list[int]]:
     return header, np.concatenate(cols, 1), ints
 
 
-def worst(res: Study, k: int) -> list[int]:
+def worst(res: StudyResult, k: int) -> list[int]:
     """Indices of the `k` worst samples of the base gain set by J (diverged ones first)."""
     m = next(iter(res.by.values()))
     j_all = np.where(np.asarray(m.diverged, bool), np.inf, np.asarray(m.objective))

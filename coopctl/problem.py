@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from coopctl import engine, hic, kernel, loss, rollout, streams
+from coopctl import engine, hic, loss, policy, rollout, streams
 from coopctl.errors import ConfigError
 
 
@@ -70,16 +70,16 @@ class Settings:
     alpha: float | None = None
     grad: str = "reverse"
     window: int = 1000  # truncated mode: gradient stopped every `window` steps
-    impl: str | None = None  # driver (`kernel.choose`); forward and truncated modes run "xla"
+    impl: str | None = None  # driver (`policy.choose`); forward and truncated modes run "xla"
     objective: str = "mean"  # "mean" (or CVaR at alpha) of J, or "failure": a smooth failure rate against `limits`
     limits: tuple = ()  # ((metric, limit), ...) of a study, for objective "failure"
     skip: int = 0  # steps left out of the metrics (a study's settle)
     temperature: float = 0.1  # "failure": a sample past a limit by a factor e^t counts sigmoid(1)
 
     def driver(self, plants: bool = False) -> str:
-        """The driver this gradient mode runs on (`kernel.driver`: Pallas only for reverse mode in
+        """The driver this gradient mode runs on (`policy.driver`: Pallas only for reverse mode in
         the gains of one compiled-in plant)."""
-        return kernel.driver(self.impl, grad=self.grad, needs="per-sample plants in a gradient" if plants else "")[0]
+        return policy.driver(self.impl, grad=self.grad, needs="per-sample plants in a gradient" if plants else "")[0]
 
 
 OBJECTIVES = ("mean", "failure")
@@ -151,7 +151,7 @@ def step_function(problem: Problem):
     f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants)
     # one plant: XLA's defaults, whose steps are faster (benchmarks/tune_step.py --compare 4: 0.25 s
     # against 0.28 s a step; they compile 2.7 s slower)
-    opts = kernel.plant_gradient_options() if problem.plants is not None else {}
+    opts = policy.plant_gradient_options() if problem.plants is not None else {}
     return jax.jit(functools.partial(_value_and_grad, st.grad, f), compiler_options=opts or None)
 
 
@@ -204,16 +204,16 @@ def plants(scenario, st, seed: int, n: int):
 
 def plant_drawer(scenario, st, n: int):
     """`seed -> plants(scenario, st, seed, n)`, compiled once for every seed."""
-    from coopctl import montecarlo as mc
+    from coopctl import uncertainty
 
     params = rollout.cast(scenario.params)
-    f = jax.jit(lambda seed: jax.vmap(lambda i: mc.draw_sample(st.draws, params, seed, i))(jnp.arange(n)))
+    f = jax.jit(lambda seed: jax.vmap(lambda i: uncertainty.draw_sample(st.draws, params, seed, i))(jnp.arange(n)))
 
     def draw(seed: int, tries: int = 1):
         """Plants of `seed`; with `tries` > 1, a set with an invalid plant is replaced by that of
         seed + 2^30 k (k = 1, 2, ...), so a stream never ends a run midway."""
         for k in range(tries):
-            _, p, _, bad = f(np.int32((seed + k * 2 ** 30) % 2 ** 31))
+            _, p, _, bad = f(np.int32(streams.wrap(seed + k * streams.PLANT_RETRY)))
             if not bool(np.any(bad)):
                 return p
         raise ConfigError([(st.source, "perturb", f"a drawn plant of seed {seed} leaves its support in "

@@ -54,7 +54,7 @@ def draw(scene_file: str, object_name: str, surface_pos, surface_quat, run: dict
     ipos = m.body_ipos[body]
     n = len(run["obj_pos"])
     rows = frame_rows(n, every)
-    trail = np.linspace(0, n - 1, min(n, 400)).astype(int)  # only the rows drawn are read and converted
+    trail = np.linspace(0, n - 1, min(n, 400)).astype(int)  # only the rows drawn are converted and rotated
     com, quat = np.asarray(run["obj_pos"][rows], float), np.asarray(run["obj_quat"][rows], float)
     tool_w = np.asarray(surface_pos, float) + _rotate(np.asarray(surface_quat, float),
                                                       np.asarray(run["tool_pos_c"][trail], float))

@@ -18,7 +18,7 @@ from typing import Callable, NamedTuple
 import jax
 import numpy as np
 
-from coopctl import files, hic, kernel, loss, montecarlo as mc, rollout, runs, scenario as scn, study, sweep as sw, work
+from coopctl import files, hic, loss, montecarlo as mc, policy, rollout, runs, scenario as scn, study, sweep as sw, work
 from coopctl.errors import ConfigError
 
 MAX_SEEDS = 1_000_000
@@ -157,8 +157,8 @@ def _setting(where, ident, name, kind, hi=None):
 def _impl(where, ident) -> str:
     """The driver the run recorded (runs before drivers were recorded: XLA)."""
     v = ident.get("setting impl", "xla")
-    if v not in kernel.IMPLS:
-        raise ConfigError([(where, "run.identity.setting impl", f"expected one of {kernel.IMPLS}, got {v!r}")])
+    if v not in policy.IMPLS:
+        raise ConfigError([(where, "run.identity.setting impl", f"expected one of {policy.IMPLS}, got {v!r}")])
     return v
 
 

@@ -10,7 +10,7 @@ checkpoints, resume, and lock their output.
   on the same output is refused) and the chunks, each an npz carrying the fingerprint and a
   checksum of its arrays. `--resume` goes on only when the identity matches; a damaged chunk is
   recomputed.
-- Work is estimated before it starts (`check_work`) and refused past `Limits`.
+- Work is estimated before it starts and refused past the limits (`work.check`).
 """
 
 from __future__ import annotations
@@ -22,22 +22,11 @@ import os
 import re
 import zipfile
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import files, work
+from coopctl import files
 from coopctl.errors import ConfigError
-
-GIB = work.GIB
-Limits = work.Limits
-default_limits = work.default_limits
-
-
-def check_work(limits: Limits, what: str, *, sample_steps: float, memory: float = 0.0, disk: float = 0.0) -> str:
-    """Refuse work past `limits` with its estimate (`work.check`); else the estimate, for the terminal."""
-    return work.check(limits, what, work.Estimate(sample_steps, memory, disk))
-
 
 def source() -> str:
     """SHA-256 of coopctl's own modules (their names and bytes): the version number alone does
@@ -220,9 +209,12 @@ class Run:
             inputs_doc = {k: str(Path(v).resolve()) for k, v in inputs.items() if v is not None}
             if resume:
                 try:
-                    old = json.loads(run_json.read_text())["identity"]
+                    doc = json.loads(run_json.read_text())
+                    old = doc["identity"]
                     if not isinstance(old, dict):
                         raise TypeError
+                    stale = {Path(t): tuple(v) for t, v in doc.get("stale", {}).items()
+                             if isinstance(v, list) and len(v) == 3 and Path(t) in map(Path, targets)}
                 except (OSError, ValueError, KeyError, TypeError):
                     raise ConfigError([(str(out), "--resume", "no interrupted run of this command to resume here")]) from None
                 diff = differences(old, ident)
@@ -233,7 +225,8 @@ class Run:
                 stale = {Path(t): _inode(t) for t in targets if files.owned(t)}
                 _clear(state)
                 (state / "checkpoint.npz").unlink(missing_ok=True)
-                files.save_json(run_json, {"identity": ident, "fingerprint": fingerprint(ident), "inputs": inputs_doc})
+                files.save_json(run_json, {"identity": ident, "fingerprint": fingerprint(ident), "inputs": inputs_doc,
+                                           "stale": {str(t): list(v) for t, v in stale.items()}})
             for f in state.glob(".*.tmp"):  # temporary files of a killed run
                 f.unlink(missing_ok=True)
         except BaseException:
@@ -241,7 +234,7 @@ class Run:
                 f.close()
             raise
         run = cls(state, ident, inputs_doc, locks)
-        run._stale = {} if resume else stale
+        run._stale = stale  # the last fresh run's predecessor's results, kept across its resumes in run.json
         return run
 
     def __enter__(self):

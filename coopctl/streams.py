@@ -14,6 +14,8 @@ stream at the end, never renumber or reorder one.
 | `CE_STAGE` | study seed + 1 + stage | the cross-entropy stages of importance sampling |
 | `FALSIFY_MC`, `FALSIFY_CMA` | seed + 1_000_000 or 2_000_000 + rollout | falsify's noise seeds |
 | `FALSIFY_MC_Z` | fold_in(key(seed), 1) | falsify's Monte Carlo draws |
+| `FALSIFY_RESTART` | seed + restart r; the starts from key(seed) | falsify's gradient restarts |
+| `PLANT_RETRY` | seed + 2^30 k | a robust-tuning plant set redrawn after an invalid plant (k = 1, 2, ...) |
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ ROBUST_FRESH_DRAWS = 1_000_000
 FALSIFY_MC = 1_000_000
 FALSIFY_CMA = 2_000_000
 FALSIFY_MC_Z = 1
+FALSIFY_RESTART = 0
+PLANT_RETRY = 2 ** 30
 
 
 def wrap(seed: int) -> int:

@@ -224,12 +224,12 @@ def _shown(before, after, x, j, fresh: bool):
     return after.top_j[0], after.top_x[0], math.nan, 0
 
 
-def _score_means(vf, plants, means, size: int):
-    """The best (x (1, 18), J (1,)) of CMA-ES's means (G, 18) on `plants`, scored in batches of
+def _score_means(vf, train, means, size: int):
+    """The best (x (1, 18), J (1,)) of CMA-ES's means (G, 18) on the plants `train`, scored in batches of
     `size` (padded: the generations' own program)."""
     pad = -len(means) % size
     xs = np.concatenate([means, np.repeat(means[-1:], pad, 0)])
-    j = np.concatenate([np.asarray(vf(unflat(c), plants), np.float64) for c in np.split(xs, len(xs) // size)])
+    j = np.concatenate([np.asarray(vf(unflat(c), train), np.float64) for c in np.split(xs, len(xs) // size)])
     return search.top(means, j[:len(means)], 1)
 
 

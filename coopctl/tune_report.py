@@ -66,7 +66,7 @@ def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> 
     """Monte Carlo failure rates of the start and the tuned gains on the same `samples` draws of
     a study (its own scenario, duration and limits), with Wilson 95 % intervals, and the paired
     counts (failures only one of them has)."""
-    from coopctl import montecarlo as mc, scenario as scn, study
+    from coopctl import montecarlo as mc, scenario as scn, stats, study
 
     study_path = study.resolve(study_path)
     sc = scn.load_scenario(study.scenario_of(study_path))
@@ -75,9 +75,9 @@ def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> 
     g = hic.Gains(*(np.stack([np.asarray(getattr(x, f), np.float64) for x in (start, tuned)]) for f in hic.Gains._fields))
     _, m = mc.run_chunk(sc, st, g, np.arange(samples))
     a, b = (loss.Metrics(*(np.asarray(x)[:, i] for x in m)) for i in (0, 1))
-    ra, rb = mc.failures(a, st.limits), mc.failures(b, st.limits)
+    ra, rb = stats.failures(a, st.limits), stats.failures(b, st.limits)
     return {"study": str(study_path), "samples": samples, "limits": dict(st.limits),
-            "start": ra, "tuned": rb, "paired": mc.paired(a, b, st.limits)["failures"]}
+            "start": ra, "tuned": rb, "paired": stats.paired(a, b, st.limits)["failures"]}
 
 
 def arm_torques(scenario, start: hic.Gains, tuned: hic.Gains, key, duration) -> dict | None:

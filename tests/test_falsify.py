@@ -15,7 +15,8 @@ import pytest
 from click.testing import CliRunner
 from scipy import stats
 
-from coopctl import falsify as fz, loss, montecarlo as mc, rollout, scenario as scn, search, study
+from coopctl import falsify as fz, loss, montecarlo as mc, rollout, scenario as scn, search, study, uncertainty
+from coopctl import stats as cstats
 from coopctl.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,20 +105,20 @@ def test_importance_sampling_matches_the_closed_form_of_a_rare_linear_event():
     assert log[-1]["level"] == 0 and len(log) < 10
     assert np.linalg.norm(shift[[0, 2, 3, 4, 6, 7, 8, 9, 10, 11]]) < 0.5  # the directions that do not matter stay put
     z, lw, m = sample(shift, 0, n=4000, seed=0)
-    est = mc.weighted_failures(m, limits, lw)["objective"]
+    est = cstats.weighted_failures(m, limits, lw)["objective"]
     exact = stats.norm.sf(level)
     assert est["ci95"][0] <= exact <= est["ci95"][1]
     assert abs(est["p"] / exact - 1) < 0.2 and est["ess"] > 200
     # plain sampling would need ~ 1 / p = 30,000 samples to see one failure; 4,000 + CE gave a 20 % estimate
     z0, lw0, m0 = sample(np.zeros(dim), 0, n=4000, seed=0)
-    assert mc.weighted_failures(m0, limits, lw0)["objective"]["count"] <= 2
+    assert cstats.weighted_failures(m0, limits, lw0)["objective"]["count"] <= 2
 
 
 def test_zero_log_weights_are_plain_monte_carlo():
     m = _metrics(objective=np.array([1.0, 5.0, 2.0, 7.0]), diverged=np.array([False, False, True, False]))
     lim = {"objective": 4.0}
-    w = mc.weighted_failures(m, lim, np.zeros(4))
-    p = mc.failures(m, lim)
+    w = cstats.weighted_failures(m, lim, np.zeros(4))
+    p = cstats.failures(m, lim)
     for k in p:
         assert w[k]["p"] == p[k]["p"] and w[k]["count"] == p[k]["count"]
     assert mc.scores(m, lim)[2] == math.inf and mc.scores(m, lim)[3] == pytest.approx(math.log(7 / 4))
@@ -341,7 +342,7 @@ def test_robust_tuning_with_fresh_draws_scores_its_result_on_the_training_plants
     sc = scn.load_scenario("peel_off_short")
     st = study.load(p, sc.n_arms)
     params = rollout.cast(sc.params)  # the drawer (seed an argument) gives the plants of the seed compiled in
-    _, old, _, _ = jax.jit(jax.vmap(lambda i: mc.draw_sample(st.draws, params, np.int32(gen[0]), i)))(jnp.arange(3))
+    _, old, _, _ = jax.jit(jax.vmap(lambda i: uncertainty.draw_sample(st.draws, params, np.int32(gen[0]), i)))(jnp.arange(3))
     new = tn.plants(sc, st, gen[0], 3)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(old), jax.tree.leaves(new)))
 
@@ -416,7 +417,7 @@ def test_weighted_tail_at_the_limit_is_the_weighted_rate():
     div = rng.random(n) < 0.05
     lw = rng.normal(-1.0, 1.0, n)  # mean weight about 0.6
     m = _metrics(objective=obj, diverged=div)
-    p = mc.weighted_failures(m, {"objective": 30.0}, lw)["objective"]["p"]
+    p = cstats.weighted_failures(m, {"objective": 30.0}, lw)["objective"]["p"]
     x, tail, w = plots.distribution(obj, div, lw)
     assert np.all(np.diff(x) >= 0) and x.size == (~div).sum() and np.all(np.diff(tail) <= 0)
     assert tail[np.searchsorted(x, 30.0, side="right") - 1] == pytest.approx(p, rel=1e-12)

@@ -191,3 +191,39 @@ def test_plots_and_robustness_errors_name_their_own_options(tmp_path):
     assert r.exit_code == 2 and "--plots" in r.output and "--out" not in r.output, r.output
     r = CliRunner().invoke(main, ["tune", "peel_off_short", "--robustness", "no_such_study", "--out", str(tmp_path / "t")])
     assert r.exit_code == 2 and "--robustness" in r.output and "--study" not in r.output, r.output
+
+
+def test_a_resumed_run_also_removes_the_results_its_fresh_start_kept(tmp_path):
+    """A fresh run interrupted and then resumed ends as an unbroken one: the run before it leaves
+    none of its results beside the new ones (the list of them is kept in run.json)."""
+    ident = runs.identity("test", inputs={}, settings={})
+    out = tmp_path / "o"
+    with runs.folder_run(out, "test", ident, {}, resume=False, targets=["a.txt", "b.txt"]):
+        for name in ("a.txt", "b.txt"):
+            with files.atomic(out / name, "w") as f:
+                f.write("first")
+    with pytest.raises(KeyboardInterrupt), runs.folder_run(out, "test", ident, {}, resume=False, targets=["a.txt", "b.txt"]):
+        raise KeyboardInterrupt
+    assert (out / "a.txt").read_text() == (out / "b.txt").read_text() == "first"  # interrupted: left as they were
+    with runs.folder_run(out, "test", ident, {}, resume=True, targets=["a.txt", "b.txt"]):
+        with files.atomic(out / "a.txt", "w") as f:
+            f.write("second")
+    assert (out / "a.txt").read_text() == "second" and not (out / "b.txt").exists()
+
+
+@pytest.mark.parametrize("make, option", [
+    (lambda: jobs.SweepRequest(n_random=0), "--random"),
+    (lambda: jobs.SimulateRequest(log_every=0), "--log-every"),
+    (lambda: jobs.SimulateRequest(duration=float("nan")), "--duration"),
+    (lambda: jobs.MonteCarloRequest("s.toml", until_ci=1.5), "--until-ci"),
+    (lambda: jobs.MonteCarloRequest("s.toml", event="any"), "--event"),
+    (lambda: jobs.FalsifyRequest("s.toml", "g.toml", budget=-1), "--budget"),
+    (lambda: jobs.RenderRequest("r.npz", width=8), "--width"),
+])
+def test_a_request_refuses_what_the_command_line_refuses(make, option):
+    """The library's requests check their numbers as the options do, naming the option."""
+    from coopctl.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        make()
+    assert [p[1] for p in e.value.problems] == [option]

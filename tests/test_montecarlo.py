@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from coopctl import montecarlo as mc, quat, rollout, stats, study
+from coopctl import montecarlo as mc, quat, rollout, stats, study, uncertainty
 from coopctl.cli import main
 from coopctl.errors import ConfigError
 
@@ -66,7 +66,7 @@ def test_perturbations_apply_to_the_plant_only_unless_told(scenario):
                                      "inertia_scale": {"dist": "constant", "value": 2.0, "apply": "both"},
                                      "grasp_pos_error": {"dist": "constant", "value": 0.01, "apply": "model"}}}, 3).draws
     vals = {"mass_scale": 1.5, "inertia_scale": 2.0, "grasp_pos_error": np.full((3, 3), 0.01)}
-    q = mc.perturb(p, vals, draws)
+    q = uncertainty.perturb(p, vals, draws)
     assert float(q.plant.mass) == pytest.approx(15.0) and float(q.model.mass) == pytest.approx(10.0)
     np.testing.assert_allclose(q.plant.inertia, 2 * p.plant.inertia)
     np.testing.assert_allclose(q.model.inertia, 2 * p.model.inertia)
@@ -79,7 +79,7 @@ def test_com_offset_moves_the_mass_not_the_body(scenario):
     point it takes for the COM, so the initial measured tool pose is the nominal one."""
     p = rollout.cast(jax.tree.map(np.asarray, scenario.params))
     draws = study.parse({"perturb": {"com_offset": {"dist": "constant", "value": [0.1, -0.05, 0.02]}}}, 3).draws
-    q = mc.perturb(p, {"com_offset": np.array([0.1, -0.05, 0.02])}, draws)
+    q = uncertainty.perturb(p, {"com_offset": np.array([0.1, -0.05, 0.02])}, draws)
     world = lambda params, body: params.init.pos + quat.rotate(params.init.quat, body.tool_pos)
     np.testing.assert_allclose(world(q, q.plant), world(p, p.plant), atol=1e-6)
     assert np.linalg.norm(q.init.pos - p.init.pos) > 0.05
@@ -94,7 +94,7 @@ def test_draws_do_not_depend_on_chunking_or_other_parameters(scenario):
     one = study.parse({"perturb": {"mass_scale": {"dist": "uniform", "low": 0.5, "high": 1.5}}}, 3).draws
     two = study.parse({"perturb": {"mass_scale": {"dist": "uniform", "low": 0.5, "high": 1.5},
                                    "A_f_scale": {"dist": "uniform", "low": 0.5, "high": 1.5}}}, 3).draws
-    f = lambda draws, i: study.draw(draws, mc.sample_keys(0, i)[0], 3, np.float32)["mass_scale"]
+    f = lambda draws, i: study.draw(draws, uncertainty.sample_keys(0, i)[0], 3, np.float32)["mass_scale"]
     a = [float(f(one, i)) for i in range(5)]
     assert a == [float(f(two, i)) for i in range(5)]
     assert len(set(a)) == 5 and all(0.5 <= x <= 1.5 for x in a)
@@ -106,7 +106,7 @@ def test_distributions_have_their_moments():
             "d": {"dist": "uniform", "low": -1.0, "high": 3.0}}
     names = {"a": "com_offset", "b": "mass_scale", "c": "init_pos_error", "d": "sensor_bias"}
     st = study.parse({"perturb": {names[k]: v for k, v in spec.items()}}, 3)
-    keys = jax.vmap(lambda i: mc.sample_keys(7, i)[0])(np.arange(20000))
+    keys = jax.vmap(lambda i: uncertainty.sample_keys(7, i)[0])(np.arange(20000))
     v = jax.vmap(lambda k: study.draw(st.draws, k, 3, np.float32))(keys)
     a, b, c, d = (np.asarray(v[names[k]]).ravel() for k in "abcd")
     assert abs(a.mean() - 2.0) < 0.01 and abs(a.std() - 0.5) < 0.01
@@ -150,7 +150,7 @@ def test_heavier_plant_tracks_force_worse(scenario):
 def test_no_perturbation_is_the_batched_objective(scenario):
     st = study.parse({"study": {"duration": 0.3}}, 3)
     m = mc.run_chunk(scenario, st, scenario.gains, np.arange(3))[1]
-    keys = jax.vmap(lambda i: mc.sample_keys(0, i)[1])(np.arange(3))
+    keys = jax.vmap(lambda i: uncertainty.sample_keys(0, i)[1])(np.arange(3))
     ref = coopctl_metrics(scenario, keys)
     np.testing.assert_allclose(m.objective[:, 0], ref.objective, rtol=1e-5)  # another batch shape: ulps
 

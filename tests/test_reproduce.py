@@ -57,7 +57,7 @@ def test_importance_sample_reproduces_with_its_proposal(tmp_path):
     study.write_text(STUDY)
     mc = tmp_path / "imp"
     r = CliRunner().invoke(main, ["montecarlo", "peel_off", "--study", str(study), "--estimator", "importance",
-                                  "--ce-samples", "10", "--out", str(mc)])
+                                  "--ce-samples", "100", "--out", str(mc)])
     assert r.exit_code == 0, r.output
     doc = json.loads((mc / "summary.json").read_text())
     assert doc["estimator"] == "importance" and any(doc["importance"]["shift"]), "the test needs a moved proposal"

@@ -7,15 +7,14 @@ from __future__ import annotations
 import csv
 import json
 import os
-import subprocess
-import sys
 
+import jax
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from conftest import ROOT, scenario_file
-from coopctl import files, runs
+from coopctl import files, jobs, runs
 from coopctl.cli import main
 from coopctl.errors import ConfigError
 from test_montecarlo import SHORT
@@ -36,11 +35,6 @@ def _refused(args, *words):
     for w in words:
         assert w in flat, (w, r.output)
     return flat
-
-
-def _cli(args):
-    """`coopctl ARGS` in a fresh interpreter (for float64, which is global to a process)."""
-    return subprocess.run([sys.executable, "-m", "coopctl", *map(str, args)], capture_output=True, text=True, timeout=600)
 
 
 def _rows(path):
@@ -80,8 +74,10 @@ def test_resume_refuses_changed_scenario_mjcf_gains_and_dtype(tmp_path):
     args = ["sweep", path, "--random", "2", "--seeds", "1", "--duration", "0.02", "--init", gains, "--out", out]
     assert _run(args).exit_code == 0
     assert _run(args + ["--resume"]).exit_code == 0  # the same run resumes
-    r = _cli(["--x64", *args, "--resume"])  # float64 in a fresh interpreter
-    assert r.returncode == 2 and 'dtype ("float32" -> "float64")' in " ".join(r.stderr.split()), r.stderr
+    with jax.enable_x64(True), pytest.raises(ConfigError) as e:  # float64: the job in this process
+        jobs.sweep(jobs.SweepRequest(str(path), n_random=2, seeds=1, duration=0.02, init_file=str(gains), out=str(out),
+                                     resume=True))
+    assert 'dtype ("float32" -> "float64")' in " ".join(str(e.value).split()), e.value
     (tmp_path / "scene.xml").write_text(xml.replace("<mujoco", "<!-- edited -->\n<mujoco", 1))
     _refused(args + ["--resume"], "file mjcf (contents changed)")
     (tmp_path / "scene.xml").write_text(xml)
@@ -297,11 +293,11 @@ def test_reproduce_untouched_grid_from_anywhere_and_in_its_dtype(tmp_path, monke
     monkeypatch.chdir(ROOT)
     r = _run(["reproduce", out, "--sample", "1"])
     assert r.exit_code == 0 and "bit for bit" in r.output, r.output
-    x64 = tmp_path / "sw64"  # float64, each in a fresh interpreter: reproduce turns x64 on itself
-    r = _cli(["--x64", "sweep", "--grid", "M.y=10:20:2", "--seeds", "1", "--duration", "0.05", "--out", x64])
-    assert r.returncode == 0, r.stderr
-    r = _cli(["reproduce", x64, "--sample", "0"])
-    assert r.returncode == 0 and "bit for bit" in r.stderr, r.stderr
+    x64 = tmp_path / "sw64"  # a float64 run: reproduce turns x64 on itself, and leaves the caller's setting as it was
+    with jax.enable_x64(True):
+        jobs.sweep(jobs.SweepRequest(grid_spec="M.y=10:20:2", seeds=1, duration=0.05, out=str(x64)))
+    res = jobs.reproduce(jobs.ReproduceRequest(str(x64), 0))
+    assert res.same and not jax.config.jax_enable_x64
 
 
 def test_reproduce_validates_what_it_reads(tmp_path):

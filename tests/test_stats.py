@@ -84,7 +84,7 @@ def test_importance_interval_at_ess_1_is_not_reported_and_does_not_stop():
     """Issue 36, defect 1: a far proposal (|shift| = 4.4 past a 17 % event) and 2 samples gave a
     normal interval of a few 1e-6 around a rate of 2.7e-6 at ESS 1, and --until-ci stopped on it."""
     _, lw, m = _importance(4.4 * A, 2, seed=3)
-    r = mc.weighted_failures(m, LIMITS, lw)["objective"]
+    r = stats.weighted_failures(m, LIMITS, lw)["objective"]
     assert r["p"] < 1e-4 and r["ess"] < 2  # the estimate itself is as bad as the issue's
     assert r["ci95"][0] <= P_TRUE <= r["ci95"][1]
     assert r["reliable"] is False and r["ci95"] == [0.0, 1.0]

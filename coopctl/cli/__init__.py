@@ -6,7 +6,6 @@ import functools
 import math
 import os
 import sys
-from pathlib import Path
 
 import click
 
@@ -43,18 +42,21 @@ def _guard(fn):
         except (ConfigError, KeyboardInterrupt, OSError) as e:
             if ctx.find_root().obj.get("debug"):
                 raise
-            ctx.exit(present.failure(e, "resume" in ctx.params))
+            ctx.exit(present.failure(e, "resume" in ctx.params, ctx.command.name == "falsify"))
 
     return wrapper
 
 
-def _call(job, request, **extra):
-    """Run a job with this command line's limits and progress."""
+def _call(job, request, show=lambda res: None):
+    """Run a job with this command line's limits and progress, `show` its result, then its warnings."""
     shown = present.Shown()
     try:
-        return job(request, limits=click.get_current_context().find_root().obj["limits"], progress=shown, **extra)
-    finally:
+        res = job(request, limits=click.get_current_context().find_root().obj["limits"], progress=shown)
         shown.close()
+        show(res)
+        return res
+    finally:
+        shown.close(warnings=True)
 
 
 def _backend(fn):
@@ -114,8 +116,7 @@ def simulate(**kw):
     """Run SCENARIO (a TOML path or a bundled name; default: the paper's peel_off, 200 s)."""
     from coopctl import jobs
 
-    res = _call(jobs.simulate, jobs.SimulateRequest(**kw))
-    present.simulate(res, kw["seed"], not kw["no_noise"])
+    res = _call(jobs.simulate, jobs.SimulateRequest(**kw), lambda r: present.simulate(r, kw["seed"], not kw["no_noise"]))
     if res.summary["diverged"]:
         sys.exit(1)
 
@@ -144,7 +145,7 @@ def sweep(**kw):
     """Run many target-impedance gain sets at once and rank them by the tuning objective."""
     from coopctl import jobs
 
-    present.sweep(_call(jobs.sweep, jobs.SweepRequest(**kw)), kw["alpha"])
+    _call(jobs.sweep, jobs.SweepRequest(**kw), lambda r: present.sweep(r, kw["alpha"]))
 
 
 @main.command()
@@ -192,7 +193,7 @@ def tune(**kw):
     (optax), CMA-ES (pycma), or a hybrid, inside a box and a discrete-stability margin."""
     from coopctl import jobs
 
-    present.tune(_call(jobs.tune, jobs.TuneRequest(**kw)))
+    _call(jobs.tune, jobs.TuneRequest(**kw), present.tune)
 
 
 @main.command()
@@ -211,10 +212,9 @@ def tune(**kw):
               "is narrower than this (checked after each chunk); --samples is then the budget.")
 @click.option("--estimator", type=click.Choice(["plain", "importance"]), default="plain", show_default=True,
               help="importance: sample a mean-shifted proposal found by the cross-entropy method, weight the samples.")
-@click.option("--event", default="any", show_default=True,
-              help="Importance sampling: the failure the proposal aims at ('any' or a limited metric).")
-@click.option("--ce-samples", type=_int32(10), default=1000, show_default=True,
-              help="Importance sampling: samples per cross-entropy stage (at most 10 stages).")
+@click.option("--event", help="Importance sampling: the failure the proposal aims at ('any' or a limited metric) [any].")
+@click.option("--ce-samples", type=_int32(10), help="Importance sampling: samples per cross-entropy stage (at most 10 "
+              "stages) [1000].")
 @click.option("--coordinator", help="jax.distributed: host:port of process 0 (with --num-processes, --process-id).")
 @click.option("--num-processes", type=click.IntRange(min=1), help="jax.distributed: number of processes.")
 @click.option("--process-id", type=click.IntRange(min=0), help="jax.distributed: this process's rank.")
@@ -223,15 +223,7 @@ def montecarlo(**kw):
     """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
     from coopctl import jobs
 
-    ctx = click.get_current_context()
-    for name in ("event", "ce_samples"):
-        if kw["estimator"] != "importance" and ctx.get_parameter_source(name) == click.core.ParameterSource.COMMANDLINE:
-            opt = "--" + name.replace("_", "-")
-            raise ConfigError([("montecarlo", opt, f"{opt} is an option of --estimator importance; add that or leave "
-                                                   f"{opt} out")])
-    res = _call(jobs.montecarlo, jobs.MonteCarloRequest(**kw))
-    if res is not None:  # the lead process of a distributed run
-        present.montecarlo(res)
+    _call(jobs.montecarlo, jobs.MonteCarloRequest(**kw), lambda r: r is None or present.montecarlo(r))  # None: not the lead
 
 
 @main.command()
@@ -254,7 +246,7 @@ def falsify(**kw):
     ascent from batched restarts, beside plain Monte Carlo and CMA-ES on the same budget."""
     from coopctl import jobs
 
-    present.falsify(_call(jobs.falsify, jobs.FalsifyRequest(**kw)), kw["target"])
+    _call(jobs.falsify, jobs.FalsifyRequest(**kw), lambda r: present.falsify(r, kw["target"]))
 
 
 @main.command()
@@ -266,16 +258,11 @@ def falsify(**kw):
 @click.option("--atol", type=_Finite(min=0), default=1e-9, show_default=True,
               help="Absolute difference always accepted (SI units of each quantity).")
 @_guard
-def reproduce(result, index, rtol, atol):
+def reproduce(**kw):
     """Re-run one recorded sample of a montecarlo or sweep folder and check it matches (exit 1 if not)."""
-    import jax
+    from coopctl import jobs
 
-    from coopctl import reproduce as rp
-
-    jax.config.update("jax_enable_x64", rp.recorded_dtype(result) == "float64" or jax.config.jax_enable_x64)
-    plan = rp.prepare(result, index, limits=click.get_current_context().find_root().obj["limits"])
-    present.say(f"re-running {plan.what}: {plan.estimate}")
-    if not present.reproduce(rp.run(plan, rtol, atol), rtol, atol):
+    if not present.reproduce(_call(jobs.reproduce, jobs.ReproduceRequest(**kw)), kw["rtol"], kw["atol"]):
         raise SystemExit(1)
 
 

@@ -22,11 +22,11 @@ def say(text: str, kind: str = "info") -> None:
     err.print(STYLES[kind].format(escape(str(text))), highlight=False)
 
 
-def failure(e: BaseException, resumable: bool) -> int:
+def failure(e: BaseException, resumable: bool, keeps: bool) -> int:
     """Say why a command stopped; its exit status (2: bad input or a file it could not use, 130: Ctrl-C)."""
     if isinstance(e, KeyboardInterrupt):
-        say("interrupted: " + ("the chunks saved so far are whole; run the same command with --resume to go on"
-                               if resumable else "the last run's results are left as they were"), "warning")
+        say("interrupted" + (": the chunks saved so far are whole; run the same command with --resume to go on"
+                             if resumable else ": the last run's results are left as they were" if keeps else ""), "warning")
         return 130
     problems = e.problems if hasattr(e, "problems") else [(e.filename or "coopctl", "file", e.strerror or e)]
     for f, field, msg in problems:
@@ -63,7 +63,7 @@ class Shown:
     """`runner.Progress` on stderr: rich bars on a terminal, lines in a log; notes as lines."""
 
     def __init__(self):
-        self.bars = None
+        self.bars, self.later = None, []
         if err.is_terminal:
             self.bars = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"),
                                  TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=False)
@@ -75,11 +75,17 @@ class Shown:
         return _Bar(self.bars, self.bars.add_task(description, total=total, completed=completed, info=info))
 
     def note(self, text, kind="info"):
+        if kind == "warning":  # said after the result, where a reader looks last
+            self.later.append(text)
+            return
         (self.bars.console.print if self.bars else err.print)(STYLES[kind].format(escape(str(text))), highlight=False)
 
-    def close(self):
+    def close(self, warnings=False):
         if self.bars is not None:
             self.bars.stop()
+        for text in self.later if warnings else ():
+            say(text, "warning")
+        self.later = [] if warnings else self.later
 
 
 def table(title: str, columns, rows) -> None:

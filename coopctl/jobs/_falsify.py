@@ -29,6 +29,9 @@ class FalsifyRequest:
     seed: int = 0
     out: str | None = None
 
+    def __post_init__(self):
+        common.ranges(self, budget=(1, None), restarts=(1, None), lr=((0.0,), None), seed=(0, None))
+
 
 @dataclasses.dataclass(frozen=True)
 class FalsifyResult:
@@ -89,7 +92,10 @@ def _again(worst, text, st, gains, s, target, staged: Path, progress) -> dict:
 
     with open(staged, "w") as f:
         f.write(text)
-    again = study_metrics(scn.load_scenario(staged), gains, worst.seed, st.duration, st.noise)
+    try:
+        again = study_metrics(scn.load_scenario(staged), gains, worst.seed, st.duration, st.noise)
+    finally:
+        staged.unlink(missing_ok=True)
     m_again = loss.Metrics(*(np.asarray([again[f"study_{f}"]]) for f in loss.Metrics._fields))
     again["score"] = float(fz.violation(m_again, s.limits, target)[0])
     if (again["score"] >= 0) != (worst.best >= 0):
@@ -129,7 +135,7 @@ def falsify(req: FalsifyRequest, *, limits: work.Limits | None = None,
     est = work.check(limits or work.default_limits(), "falsify", work.Estimate(
         req.budget * len(chosen) * s.n_steps * work.FALSIFY_STEP_COST,
         work.BASE_MEMORY + held * s.n_steps * work.TAPE_STEP, work.TUNE_DISK))
-    out = Path(req.out or Path("runs") / sc.name / "falsify")
+    out = common.out_folder(req.out, sc, "falsify")
     inputs = runs.scenario_files(sc) | {"study": study_file, "gains": req.gains_file}
     ident = runs.identity("falsify", inputs=inputs, arrays={"gains": list(gains)},
                           settings={"target": req.target, "budget": req.budget, "restarts": req.restarts, "lr": req.lr,

@@ -15,8 +15,6 @@ from coopctl.errors import ConfigError
 from coopctl.jobs import common, runner
 from coopctl.jobs._montecarlo_report import MonteCarloResult, finish
 
-BODY_DRAWS = ("mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale")
-# ^ the perturbations a MuJoCo backend cannot take: it builds its bodies from the scene once
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,13 +32,26 @@ class MonteCarloRequest:
     worst: int = 0
     until_ci: float | None = None
     estimator: str = "plain"
-    event: str = "any"
-    ce_samples: int = 1000
+    event: str | None = None  # importance sampling's: "any" where not given
+    ce_samples: int | None = None  # importance sampling's: 1000 where not given
     coordinator: str | None = None
     num_processes: int | None = None
     process_id: int | None = None
     backend: str | None = None
     impl: str = "auto"
+
+    def __post_init__(self):
+        common.ranges(self, samples=(1, None), chunk=(1, None), worst=(0, None), until_ci=((0.0,), 1.0),
+                      ce_samples=(10, None))
+        if self.estimator not in ("plain", "importance"):
+            raise ConfigError([("MonteCarloRequest", "--estimator", f"expected plain or importance, got {self.estimator!r}")])
+        for f, default in (("event", "any"), ("ce_samples", 1000)):
+            opt = "--" + f.replace("_", "-")
+            if self.estimator == "importance":
+                object.__setattr__(self, f, default if getattr(self, f) is None else getattr(self, f))
+            elif getattr(self, f) is not None:
+                raise ConfigError([("montecarlo", opt, f"{opt} is an option of --estimator importance; add that or "
+                                                       f"leave {opt} out")])
 
 
 def gain_sets(files_) -> list:
@@ -58,6 +69,8 @@ def gain_sets(files_) -> list:
 
 def _check(req, sc, st) -> None:
     """Refuse what the backend, the estimator or the process count cannot run."""
+    from coopctl.uncertainty import BODY_DRAWS  # the perturbations a MuJoCo backend cannot take
+
     bad = [d.name for d in st.draws if d.name in BODY_DRAWS] if sc.config.backend != "analytic" else []
     if bad:
         raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.config.backend} backend builds its bodies from "
@@ -149,7 +162,7 @@ def shift(sc, st, gains, impl, event, ce_samples, run, progress):
         task.update(advance=ce_samples, info=f"stage {stage + 1}")
         return v["z"], v["log_weight"], loss.gain_set(m)
 
-    mu, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples)
+    mu, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples, stages=work.CE_STAGES)
     task.update(completed=work.CE_STAGES * ce_samples, info=f"{len(log)} stage(s), |shift| {np.linalg.norm(mu):.3g}")
     run.save("shift", {"shift": mu, "log": np.asarray(json.dumps(log))})
     return mu, log
@@ -187,7 +200,7 @@ class _Setup:
         self.n_chunks = -(-self.n // self.c)
         ce = work.CE_STAGES * req.ce_samples if req.estimator == "importance" else 0
         self.estimate = work.check(limits, "montecarlo", _estimate(
-            self.n, ce, req.ce_samples, len(self.sets), len(study.columns(st.draws, sc.n_arms)), self.c, self.steps,
+            self.n, ce, req.ce_samples or 0, len(self.sets), len(study.columns(st.draws, sc.n_arms)), self.c, self.steps,
             self.n_chunks))
         self.sc, self.st = sc, st
         self.extra = ["log_weight"] if req.estimator == "importance" else []
@@ -212,10 +225,13 @@ def _loop(req, s: _Setup, run, mu, progress):
                         **{x: v[x] for x in s.extra}, **{f"m_{a}": b for a, b in m._asdict().items()}})
         return out
 
+    ran = [0]  # samples run (not resumed) so far
+
     def info(ks, old):
-        done = sum(len(index(k)) for k in ks)
-        return "resumed" if old else (f"chunk {ks[-1] + 1}/{s.n_chunks}, "
-                                      f"{done * s.steps * len(s.sets) / (time.perf_counter() - t0):.3g} sample-steps/s")
+        if old:
+            return "resumed"
+        ran[0] += sum(len(index(k)) for k in ks)
+        return f"chunk {ks[-1] + 1}/{s.n_chunks}, {ran[0] * s.steps * len(s.sets) / (time.perf_counter() - t0):.3g} sample-steps/s"
 
     def stop(parts, mask):
         if req.until_ci is None:

@@ -12,7 +12,7 @@ import numpy as np
 
 @dataclasses.dataclass(frozen=True)
 class MonteCarloResult:
-    """The study's statistics (`montecarlo.Study`: per gain set, summary.json's content) and files."""
+    """The study's statistics (`montecarlo.StudyResult`: per gain set, summary.json's content) and files."""
 
     study: object
     summary: dict
@@ -26,11 +26,11 @@ class MonteCarloResult:
 def rerun_worst(sc, st, res, gains, k: int, out: Path) -> list[str]:
     """Re-simulate the `k` worst samples (by J) of the base gain set with full logs and figures
     (worst/sample_I.npz and worst/sample_I/); the files written, relative to `out`."""
-    from coopctl import files, hic, montecarlo as mc, plots as figs, rollout
+    from coopctl import files, hic, montecarlo as mc, plots as figs, rollout, uncertainty
 
     written = []
     for i in mc.worst(res, k):
-        params, key, _ = mc.sample_params(sc, st, i)
+        params, key, _ = uncertainty.sample_params(sc, st, i)
         one = dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, noise=st.noise))
         traj = rollout.simulate(one, hic.Gains(*(np.asarray(x[0]) for x in gains)), key, duration=st.duration,
                                 noise=st.noise)

@@ -16,7 +16,7 @@ import numpy as np
 
 from coopctl import work
 from coopctl.errors import ConfigError
-from coopctl.jobs import runner
+from coopctl.jobs import common, runner
 
 MAX_FRAMES = 300  # frames drawn when `every` is not given
 RENDER_COPIES = 2  # the child holds the run's arrays and their float64 copies
@@ -35,6 +35,9 @@ class RenderRequest:
     fps: int = 30
     width: int = 640
     height: int = 360
+
+    def __post_init__(self):
+        common.ranges(self, every=(1, None), fps=(1, None), width=(16, 4096), height=(16, 4096))
 
 
 @dataclasses.dataclass(frozen=True)

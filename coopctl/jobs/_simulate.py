@@ -31,6 +31,9 @@ class SimulateRequest:
     backend: str | None = None
     impl: str = "auto"
 
+    def __post_init__(self):
+        common.ranges(self, duration=((0.0,), None), seed=(0, None), log_every=(1, None), chunk_steps=(1, None))
+
 
 @dataclasses.dataclass(frozen=True)
 class SimulateResult:

@@ -35,6 +35,10 @@ class SweepRequest:
     backend: str | None = None
     impl: str = "auto"
 
+    def __post_init__(self):
+        common.ranges(self, n_random=(1, None), n_lhs=(1, None), seeds=(1, None), seed=(0, None),
+                      duration=((0.0,), None), w_motion=(0.0, None), alpha=((0.0,), 1.0), chunk=(1, None))
+
 
 @dataclasses.dataclass(frozen=True)
 class SweepResult:

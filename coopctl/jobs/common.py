@@ -3,9 +3,37 @@ a field in a refusal, the output folder's default."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from coopctl.errors import ConfigError
+
+INT32_MAX = 2 ** 31 - 1
+OPTION = {"n_random": "--random", "n_lhs": "--lhs", "index": "--sample"}  # fields whose option is named otherwise
+
+
+def ranges(req, **rules) -> None:
+    """Refuse a request's numbers outside their ranges, as the command line does: `rules` maps a
+    field to (lo, hi) (None: unbounded; lo given as (lo,) is open: the value must exceed it); a
+    field left None is not checked. Counts and seeds must be whole numbers below 2^31."""
+    problems = []
+    for f, (lo, hi) in rules.items():
+        v = getattr(req, f)
+        if v is None:
+            continue
+        opened = isinstance(lo, tuple)
+        low = lo[0] if opened else lo
+        whole = isinstance(low, int) and not opened and isinstance(hi, (int, type(None)))
+        bad = (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+               or (whole and (v != int(v) or v > INT32_MAX)) or (low is not None and (v <= low if opened else v < low))
+               or (hi is not None and v > hi))
+        if bad:
+            what = "a whole number" if whole else "a finite number"
+            span = f"{'>' if opened else '>='} {low}" if hi is None else f"in {'(' if opened else '['}{low}, {hi}]"
+            problems.append((type(req).__name__, OPTION.get(f, "--" + f.replace("_", "-")), f"expected {what} {span}, "
+                                                                                         f"got {v!r}"))
+    if problems:
+        raise ConfigError(problems)
 
 
 def load(name, backend: str | None = None):
@@ -17,12 +45,12 @@ def load(name, backend: str | None = None):
 
 
 def driver(sc, impl: str, progress, needs: str = "", grad: str = "reverse") -> str:
-    """The driver a job runs (`kernel.driver` of `impl`), said on `progress`."""
+    """The driver a job runs (`policy.driver` of `impl`), said on `progress`."""
     import jax
 
-    from coopctl import kernel, policy
+    from coopctl import policy
 
-    chosen, why = kernel.driver(impl, sc.config.backend, grad, needs)
+    chosen, why = policy.driver(impl, sc.config.backend, grad, needs)
     dev = jax.devices()[0]
     progress.note(f"driver: {chosen} on {dev.platform} ({getattr(dev, 'device_kind', dev.platform)})"
                   + (f"; Pallas cannot run {why}" if why and policy.gpu() else ""))

@@ -1,14 +1,15 @@
-"""The one runner of coopctl's commands: progress, the multi-process lead, and the chunk loop with
+"""The runner of coopctl's commands: progress, the multi-process lead, and the chunk loop with
 its resume, recompute of damaged chunks and stopping-rule replay.
 
-A command is a job on this runner: it opens its `runs.Run` (identity, lock, chunk store), asks
-`work.check` for its estimate, and runs its chunks through `chunks`, which owns:
+A job opens its `runs.Run` (identity, lock, chunk store), asks `work.check` for its estimate, and
+runs its chunks through `chunks`, which owns:
 - resume: the chunks of an interrupted run that prove they belong to it are reused, the others
   (damaged, foreign, missing) recomputed;
 - the stopping rule, checked where an unbroken run checks it (after every `group` chunks), so a
   resumed run stops at the same prefix;
+- in a distributed run, the lead's view of what is saved (`share`), so every process runs the
+  same blocks;
 - progress.
-Iterative jobs (tune, the cross-entropy shift) keep their state as one checkpoint of the same run.
 """
 
 from __future__ import annotations
