@@ -92,6 +92,10 @@ JSON_IGNORED = [
     ("*/.coopctl/files.json", "files.worst.toml", "SHA-256 of worst.toml, which names its scenario by absolute path"),
     ("*/report.json", "search.seconds", "wall-clock seconds of the search (tune)"),
     ("*/summary.json", "methods.*.seconds", "wall-clock seconds of each search (falsify)"),
+    ("montecarlo_importance/summary.json", "failures.*.ci95", "issue 36, defect 1: the importance-weighted "
+     "interval is none ([0, 1]) below stats.MIN_SAMPLES or MIN_ESS, else the hull of normal and Wilson (was normal)"),
+    ("montecarlo_importance/summary.json", "failures.*.reliable", "issue 36, defect 1: new, whether an interval is given"),
+    ("montecarlo_importance/summary.json", "stopping.interval", "issue 36, defect 1: the interval's name"),
     ("log/commands.json", "cache", "where the compile cache was: it changes no bits"),
     ("log/commands.json", "seconds", "wall-clock seconds of the set"),
     ("log/commands.json", "cpu_seconds", "CPU seconds of the set"),
