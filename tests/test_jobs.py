@@ -144,14 +144,20 @@ def test_an_interrupted_falsify_leaves_the_last_runs_results_whole(tmp_path, mon
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
-def test_a_whole_fresh_run_removes_the_last_runs_results_it_did_not_write(tmp_path):
-    """The other half of that rule: a finished run leaves none of the last run's results beside its own."""
+def _two_results(tmp_path):
+    """An output folder with a finished run's results a.txt and b.txt; (folder, the run's identity)."""
     ident = runs.identity("test", inputs={}, settings={})
     out = tmp_path / "o"
     with runs.folder_run(out, "test", ident, {}, resume=False, targets=["a.txt", "b.txt"]):
         for name in ("a.txt", "b.txt"):
             with files.atomic(out / name, "w") as f:
                 f.write("first")
+    return out, ident
+
+
+def test_a_whole_fresh_run_removes_the_last_runs_results_it_did_not_write(tmp_path):
+    """The other half of that rule: a finished run leaves none of the last run's results beside its own."""
+    out, ident = _two_results(tmp_path)
     with runs.folder_run(out, "test", ident, {}, resume=False, targets=["a.txt", "b.txt"]):
         assert (out / "b.txt").is_file()  # kept while the run lives
         with files.atomic(out / "a.txt", "w") as f:
@@ -196,12 +202,7 @@ def test_plots_and_robustness_errors_name_their_own_options(tmp_path):
 def test_a_resumed_run_also_removes_the_results_its_fresh_start_kept(tmp_path):
     """A fresh run interrupted and then resumed ends as an unbroken one: the run before it leaves
     none of its results beside the new ones (the list of them is kept in run.json)."""
-    ident = runs.identity("test", inputs={}, settings={})
-    out = tmp_path / "o"
-    with runs.folder_run(out, "test", ident, {}, resume=False, targets=["a.txt", "b.txt"]):
-        for name in ("a.txt", "b.txt"):
-            with files.atomic(out / name, "w") as f:
-                f.write("first")
+    out, ident = _two_results(tmp_path)
     with pytest.raises(KeyboardInterrupt), runs.folder_run(out, "test", ident, {}, resume=False, targets=["a.txt", "b.txt"]):
         raise KeyboardInterrupt
     assert (out / "a.txt").read_text() == (out / "b.txt").read_text() == "first"  # interrupted: left as they were

@@ -11,8 +11,7 @@ import click
 
 from coopctl.cli import present
 from coopctl.errors import ConfigError
-
-INT32_MAX = 2 ** 31 - 1  # counts and seeds live in int32 on the device (`rollout.INT32_MAX`)
+from coopctl.rollout import INT32_MAX  # counts and seeds live in int32 on the device
 
 
 class _Finite(click.FloatRange):

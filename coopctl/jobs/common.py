@@ -7,8 +7,7 @@ import math
 from pathlib import Path
 
 from coopctl.errors import ConfigError
-
-INT32_MAX = 2 ** 31 - 1
+from coopctl.rollout import INT32_MAX
 OPTION = {"n_random": "--random", "n_lhs": "--lhs", "index": "--sample"}  # fields whose option is named otherwise
 
 
