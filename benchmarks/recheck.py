@@ -36,8 +36,8 @@ def recheck(run: Path, arms_scene: str, arm_seeds: int) -> dict:
         sys.exit(f"{run}: not a coopctl tune run: {e}")
     st = rep["settings"]
     sc = coopctl.load_scenario(st["scenario"])
-    if sc.config.backend != "analytic":
-        sys.exit(f"{run}: backend {sc.config.backend!r}; the step check re-runs analytic scenes only")
+    if sc.plant.name != "analytic":
+        sys.exit(f"{run}: backend {sc.plant.name!r}; the step check re-runs analytic scenes only")
     _, fresh, _ = tune.seed_keys(st["seed"], st["seeds"], st["eval_seeds"])
     if arm_seeds > len(fresh):
         sys.exit(f"--arm-seeds {arm_seeds}: the run has only {len(fresh)} fresh seeds")
@@ -56,8 +56,8 @@ def recheck(run: Path, arms_scene: str, arm_seeds: int) -> dict:
     if arms_scene == "none":
         return row
     sa = coopctl.load_scenario(arms_scene)
-    if sa.config.backend != "arms":
-        sys.exit(f"--arms-scene {arms_scene}: backend {sa.config.backend!r}, expected 'arms'")
+    if sa.plant.name != "arms":
+        sys.exit(f"--arms-scene {arms_scene}: backend {sa.plant.name!r}, expected 'arms'")
     for name, s in (("analytic", scn.with_backend(sa, "analytic")), ("arms", sa)):
         m = engine.metrics(s, both, fresh[:arm_seeds], **ev)
         j, div = np.asarray(loss.reduce(m, alpha), np.float64), np.asarray(m.diverged).sum(-1)

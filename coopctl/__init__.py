@@ -10,7 +10,8 @@ from coopctl.errors import ConfigError
 from coopctl.gainfile import load_gains, save_gains
 from coopctl.hic import Gains
 from coopctl.engine import objective
-from coopctl.loss import Metrics
+from coopctl.loss import RESULTS, Metrics
+from coopctl.plants import Plant
 from coopctl.noise import Power
 from coopctl.rollout import Config, Log, Params, State, Trajectory, init, run, simulate, step
 from coopctl.scenario import Scenario, default_gains, load_scenario
@@ -18,18 +19,18 @@ from coopctl.schedule import Phase, Plan
 from coopctl.tune import Theta
 
 from coopctl import (  # noqa: E402  (submodules as attributes)
-    engine, falsify, jobs, kernel, loss, montecarlo, policy, search, stats, streams, study, sweep, tune, uncertainty, work,
+    engine, falsify, jobs, kernel, loss, montecarlo, plants, policy, search, stats, streams, study, sweep, tune, uncertainty, work,
 )
 from coopctl.version import __version__  # noqa: E402
 
 __all__ = [
     # the model: parameters, state, one step, rollouts (array form)
     "Arms", "ArmTargets", "Body", "Config", "Gains", "Log", "Material", "Metrics", "ObjectState", "Params", "Phase",
-    "Plan", "Power", "State", "Trajectory", "init", "objective", "run", "simulate", "step",
+    "Plan", "Plant", "Power", "RESULTS", "State", "Trajectory", "init", "objective", "run", "simulate", "step",
     # scenarios and gains files
     "ConfigError", "Scenario", "default_gains", "load_gains", "load_scenario", "save_gains", "Theta",
     # the layers around the step: commands as jobs, searchers, statistics, uncertainty, PRNG streams
-    "engine", "falsify", "jobs", "kernel", "loss", "montecarlo", "policy", "search", "stats", "streams", "study",
+    "engine", "falsify", "jobs", "kernel", "loss", "montecarlo", "plants", "policy", "search", "stats", "streams", "study",
     "sweep", "tune", "uncertainty", "work",
     "__version__",
 ]

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import allocation, dynamics, grasp, quat
+from coopctl import allocation, dynamics, grasp, plants, quat
 from coopctl import linalg as la
 from coopctl.errors import ConfigError
 
@@ -47,6 +47,7 @@ class Rig:
     qpos0: jax.Array  # (nq,) the object at its initial pose, the arms on it (inverse kinematics)
     h0: jax.Array  # (N, 6) the sensors' first reading: the object's weight split by G⁺
     obj_ipos: jax.Array  # (3,) the object's COM in its body frame
+    dt: float = dataclasses.field(metadata=dict(static=True))  # s, the model's timestep (`plants.same_step`)
     obj_body: int = dataclasses.field(metadata=dict(static=True))
     obj_qadr: int = dataclasses.field(metadata=dict(static=True))
     obj_dadr: int = dataclasses.field(metadata=dict(static=True))
@@ -208,7 +209,7 @@ def build(mjcf, grasps, object_name, init, mass, gravity, dt) -> Rig:
     tup = lambda rows_: tuple(tuple(int(x) for x in row) for row in rows_)
     return Rig(
         model=mjx.put_model(m), qpos0=jnp.asarray(d.qpos.copy()), h0=jnp.asarray(h0), obj_ipos=jnp.asarray(m.body_ipos[obj].copy()),
-        obj_body=int(obj), obj_qadr=int(qa), obj_dadr=int(m.jnt_dofadr[jnt]),
+        dt=float(m.opt.timestep),        obj_body=int(obj), obj_qadr=int(qa), obj_dadr=int(m.jnt_dofadr[jnt]),
         ee_site=tuple(int(r_[0]) for r_ in rows), ee_body=tuple(int(m.site_bodyid[r_[0]]) for r_ in rows),
         dof=tup([[m.jnt_dofadr[j] for j in r_[3]] for r_ in rows]), qadr=tup([[m.jnt_qposadr[j] for j in r_[3]] for r_ in rows]),
         act=tup([r_[4] for r_ in rows]), names=tuple(names),
@@ -327,6 +328,7 @@ class Plant:
 
     def step(self, params, state, obj, targets, h_env, h_obj, h_arm, dt):
         """One step of the arms and the object (`dynamics.Step`, tuple form)."""
+        plants.same_step(self.rig.dt, dt)
         r_t = quat.rotate(obj.quat, params.plant.tool_pos)
         w_obj = la.scale(-1.0, grasp.wrench_to_origin(r_t, h_env))
         if h_obj is not None:

@@ -261,7 +261,7 @@ class Step(NamedTuple):
 class Plant:
     """The analytic plant: the joint solve of `acceleration`, semi-implicit Euler."""
 
-    name = "analytic"
+    name = "analytic"  # a `coopctl.plants.Plant`
 
     def init(self, params, obj, dtype):
         """The plant's own state (none)."""

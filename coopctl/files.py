@@ -368,7 +368,7 @@ def provenance(scenario=None) -> dict:
            "x64": bool(jax.config.jax_enable_x64), "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     if scenario is not None:
         out["scenario"] = str(Path(scenario.source).resolve())
-        out["backend"] = scenario.config.backend
+        out["backend"] = scenario.plant.name
         out["scene"] = str(Path(scenario.scene).resolve()) if scenario.scene else ""
         for key, path in (("scenario_sha256", out["scenario"]), ("scene_sha256", out["scene"])):
             try:

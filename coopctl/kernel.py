@@ -37,7 +37,7 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
     takes minutes on a CPU. With `window`, the gradient is stopped at the first hold start of
     every `window` steps (truncated backpropagation through time).
     """
-    hold = cfg.noise_hold if cfg.noise else min(window or n_steps, n_steps)  # truncation cuts at hold starts
+    hold, full, rem = rollout.holds(cfg, n_steps, window)  # truncation cuts at hold starts
 
     def steps(c, idx, length):
         held = rollout.hold_noise(cfg, p, key, idx, dtype)
@@ -50,7 +50,6 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
         return jax.lax.scan(lambda c, _: (body(c), None), c, None, length=length, unroll=unroll)[0]
 
     dtype = carry[1].force_sq.dtype
-    full, rem = divmod(n_steps, hold)
     carry = jax.lax.scan(lambda c, idx: (steps(c, idx, hold), None), carry, jnp.arange(full))[0] if full else carry
     return steps(carry, full, rem) if rem else carry
 
@@ -127,17 +126,11 @@ def _with_floats(xs, fl, mask):
     return [next(it) if m else x for x, m in zip(xs, mask)]
 
 
-def _flag(carry, dtype):
-    """The diverged and non-finite flags as int32 (Pallas refs) or bool."""
-    s, a = carry
-    return s, a._replace(diverged=a.diverged.astype(dtype), nonfinite=a.nonfinite.astype(dtype))
-
-
 def _pallas_steps(cfg, plant, scene, gains, carry, held, length, skip: int, block: int, interpret: bool):
     """`length` steps of every sample in one Pallas kernel: the state stays in registers.
     Each leaf of the scene (`(p, weights)`) is compiled in (a known float, `Const`), travels as
     a traced scalar (one value for the batch) or, batched (B,), as one more row per sample."""
-    leaves, tree = jax.tree.flatten(_flag(carry, jnp.int32))
+    leaves, tree = jax.tree.flatten(carry)
     p_leaves, p_tree = jax.tree.flatten(scene)
     h_leaves, h_tree = jax.tree.flatten(held)
     kind = ["known" if la.known(x) else "row" if jnp.ndim(x) else "scalar" for x in p_leaves]
@@ -150,16 +143,16 @@ def _pallas_steps(cfg, plant, scene, gains, carry, held, length, skip: int, bloc
         it_s, it_r = iter(pv[:len(scalars)]), iter(vals[n_state + 18 + n_held:])
         p, w = jax.tree.unflatten(p_tree, [x if k == "known" else next(it_s) if k == "scalar" else next(it_r)
                                            for x, k in zip(p_leaves, kind)])
-        st = _flag(jax.tree.unflatten(tree, vals[:n_state]), bool)
+        st = jax.tree.unflatten(tree, vals[:n_state])
         gn = _gains_of(vals[n_state:n_state + 18])
         hv = jax.tree.unflatten(h_tree, vals[n_state + 18:n_state + 18 + n_held])
         st = jax.lax.fori_loop(0, count, lambda _, c: loss.guarded_step(cfg, plant, p, gn, w, hv, c, skip), st)
-        return jax.tree.leaves(_flag(st, jnp.int32))
+        return jax.tree.leaves(st)
 
     ins = leaves + _gain_leaves(gains) + h_leaves + rows
     p_vec = jnp.stack([jnp.asarray(x, dtype) for x in scalars]) if scalars else None
     out = _pallas(body, ins, [x.dtype for x in leaves], length, block, interpret, dtype, p_vec)
-    return _flag(jax.tree.unflatten(tree, out), bool)
+    return jax.tree.unflatten(tree, out)
 
 
 def _gain_leaves(gains):
@@ -185,7 +178,7 @@ def _float_mask(dtypes):
 def _pallas_adjoint(cfg, plant, scene, gains, carry, held, ct, length, skip: int, block: int, interpret: bool):
     """Cotangents of the float leaves of the carry at a hold's start and of the 18 gains
     (summed over the hold's `length` steps), from the cotangents `ct` of the carry after it."""
-    leaves, tree = jax.tree.flatten(_flag(carry, jnp.int32))
+    leaves, tree = jax.tree.flatten(carry)
     h_leaves, h_tree = jax.tree.flatten(held)
     mask = _float_mask([x.dtype for x in leaves])
     g_in = _gain_leaves(gains)
@@ -195,8 +188,8 @@ def _pallas_adjoint(cfg, plant, scene, gains, carry, held, ct, length, skip: int
     def body(count, _, vals):
         st0, g = vals[:n_state], vals[n_state:n_state + 18]
         hv, c0 = jax.tree.unflatten(h_tree, vals[n_state + 18:len(vals) - n_ct]), vals[len(vals) - n_ct:]
-        advance = lambda x, gg: jax.tree.leaves(_flag(loss.guarded_step(
-            cfg, plant, p, _gains_of(gg), w, hv, _flag(jax.tree.unflatten(tree, x), bool), skip), jnp.int32))
+        advance = lambda x, gg: jax.tree.leaves(loss.guarded_step(
+            cfg, plant, p, _gains_of(gg), w, hv, jax.tree.unflatten(tree, x), skip))
 
         def one(i, carry):
             c, cg = carry
@@ -215,11 +208,13 @@ def _pallas_adjoint(cfg, plant, scene, gains, carry, held, ct, length, skip: int
     return out[:n_ct], out[n_ct:]
 
 
+PALLAS_STRETCH = 10  # steps a kernel launch without noise, in reverse mode (the adjoint recomputes (n - 1) / 2 a step)
+
+
 def _pallas_rollout(cfg, plant, scene, n_steps: int, skip: int, block: int, interpret: bool):
     """`(gains 18 arrays (B,), keys (B,), carry) -> carry` after `n_steps`, differentiable in the
     gains in reverse mode (the scene `(p, weights)` compiled in)."""
-    hold = cfg.noise_hold if cfg.noise else 10  # without noise, any stretch (the adjoint recomputes
-    # (hold - 1) / 2 steps per step)
+    hold = rollout.holds(cfg, n_steps, PALLAS_STRETCH)[0]
     n_holds = -(-n_steps // hold)
     seg = loss.segment_length(n_holds)
     n_seg = -(-n_holds // seg)
@@ -293,8 +288,7 @@ def _pallas_state(cfg, plant, scene, gains, keys, carry, n_steps, *, skip, block
     interpret = policy.cpu()
     if all(la.known(x) for x in jax.tree.leaves(scene)):  # `Const`: differentiable (custom VJP)
         return _pallas_rollout(cfg, plant, scene, n_steps, skip, block, interpret)(_gain_leaves(gains), keys, carry)
-    hold = cfg.noise_hold if cfg.noise else n_steps
-    full, rem = divmod(n_steps, hold)
+    hold, full, rem = rollout.holds(cfg, n_steps)
 
     def one(c, idx):
         held = _draw(cfg, scene[0], keys, idx, c[1].force_sq.dtype)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from coopctl import loss
+
 AXES = ("x", "y", "z", "rx", "ry", "rz")
 
 
@@ -57,10 +59,9 @@ def summary(traj, selection, depth) -> dict:
 
 
 def divergence(traj, init_pos) -> dict:
-    """Whether a logged run diverged, by the bounds of sweeps and studies (`loss.BOUND_POS` m from
-    the start, `loss.BOUND_SPEED` m/s or rad/s, or a non-finite value), and the first time it did."""
-    from coopctl.loss import BOUND_POS, BOUND_SPEED
-
+    """Whether a logged run diverged, by the rule of the one guard (`loss.beyond`, `loss.code`:
+    non-finite, or `loss.BOUND_POS` m from the start or `loss.BOUND_SPEED` m/s or rad/s), its
+    result (`loss.RESULTS`) and the first time it diverged."""
     tr = {k: np.asarray(v, np.float64) for k, v in traj._asdict().items()}
     rows = len(tr["t"])
     nonfin = np.zeros(rows, bool)
@@ -68,12 +69,11 @@ def divergence(traj, init_pos) -> dict:
         if v.size:
             nonfin |= ~np.isfinite(v.reshape(rows, -1)).all(1)
     with np.errstate(invalid="ignore"):
-        far = np.abs(tr["obj_pos"] - np.asarray(init_pos, np.float64)).max(1) > BOUND_POS
-        fast = np.abs(tr["obj_twist"]).max(1) > BOUND_SPEED
-    bad = nonfin | far | fast
-    first = int(np.argmax(bad)) if bad.any() else None
-    return {"diverged": bool(bad.any()), "nonfinite": bool(nonfin.any()),
-            "out_of_bounds": bool((far | fast).any()),
+        out = loss.beyond(np.abs(tr["obj_pos"] - np.asarray(init_pos, np.float64)).max(1), np.abs(tr["obj_twist"]).max(1))
+    codes = loss.code(nonfin, out, np)
+    first = int(np.argmax(codes != loss.OK)) if (codes != loss.OK).any() else None
+    return {"result": loss.RESULTS[loss.OK if first is None else int(codes[first])], "diverged": first is not None,
+            "nonfinite": bool(nonfin.any()), "out_of_bounds": bool(out.any()),
             "diverged_at": None if first is None else float(tr["t"][first])}
 
 

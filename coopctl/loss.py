@@ -8,9 +8,9 @@ with `e` the true tool pose error in {C} and `w_j` per-axis weights in N/m or N/
 `w_m = 1e3` by default: a millimetre of depth error weighs as a newton). With equal weights
 the second term is `w_m * RMS(e)` over the motion axes.
 
-A sample whose state leaves documented bounds (`BOUND_POS` metres from the origin of {C},
+A sample whose state leaves documented bounds (`BOUND_POS` metres from its start,
 `BOUND_SPEED` m/s or rad/s) or stops being finite is *diverged*: from that step on its state
-is frozen (so nothing downstream turns into NaN) and its objective is flagged.
+is frozen (so nothing downstream turns into NaN) and its result code (`RESULTS`) says why.
 """
 
 from __future__ import annotations
@@ -31,38 +31,72 @@ W_MOTION = 1e3
 GRAD_MODES = ("reverse", "forward", "truncated")
 
 
+OK, NONFINITE, OUT_OF_BOUNDS, INVALID_PLANT = range(4)
+RESULTS = ("ok", "nonfinite", "out_of_bounds", "invalid_plant")  # a sample's result code, by value
+
+
 class Acc(NamedTuple):
     """Running sums over a rollout: squared force errors (force axes), squared weighted
     motion errors (motion axes), squared depth error (y of {C}), max internal force, the number
-    of steps summed, whether the sample diverged, and whether it did so by turning non-finite
-    (else it left the documented bounds)."""
+    of steps summed, and the sample's result code (int32, `RESULTS`: set once, by the guard)."""
 
     force_sq: jax.Array
     motion_sq: jax.Array
     depth_sq: jax.Array
     internal_max: jax.Array
     steps: jax.Array
-    diverged: jax.Array
-    nonfinite: jax.Array
+    result: jax.Array
 
 
 class Metrics(NamedTuple):
     """Per-sample results: objective J, RMS force error (N), RMS depth error (m), max internal
-    force (N), diverged flag, and (of a diverged sample) whether its state turned non-finite;
-    `diverged & ~nonfinite` is a sample that left the documented bounds."""
+    force (N), and the result code (`RESULTS`): ok, non-finite, out of the documented bounds,
+    or not a valid plant (a drawn plant refused before any step). Every sample that is not ok
+    is *diverged*: left out of the statistics and counted as a failure."""
 
     objective: jax.Array
     rms_force: jax.Array
     rms_depth: jax.Array
     internal_max: jax.Array
-    diverged: jax.Array
-    nonfinite: jax.Array
+    result: jax.Array
+
+    @property
+    def diverged(self):
+        return self.result != OK
+
+    @property
+    def nonfinite(self):
+        return self.result == NONFINITE
+
+    @property
+    def out_of_bounds(self):
+        return self.result == OUT_OF_BOUNDS
+
+    @property
+    def invalid_plant(self):
+        return self.result == INVALID_PLANT
+
+
+COLUMNS = ("objective", "rms_force", "rms_depth", "internal_max", "diverged", "nonfinite")  # of tables and summaries
+
+
+def columns(m: Metrics) -> dict:
+    """{column: array} of `COLUMNS` (the flags as bool), as sample tables and summaries write them."""
+    return {c: getattr(m, c) for c in COLUMNS}
+
+
+def from_columns(cols: dict) -> Metrics:
+    """`Metrics` from `columns`' dict (a diverged sample that is not non-finite is out of bounds)."""
+    div, nonfin = np.asarray(cols["diverged"], bool), np.asarray(cols["nonfinite"], bool)
+    code = np.where(div, np.where(nonfin, NONFINITE, OUT_OF_BOUNDS), OK).astype(np.int32)
+    return Metrics(*(np.asarray(cols[c]) for c in COLUMNS[:4]), code)
 
 
 def faults(m: Metrics) -> dict:
-    """Counts of diverged samples (host side), split into non-finite and out-of-bounds ones."""
-    div, nonfin = np.asarray(m.diverged, bool), np.asarray(m.nonfinite, bool)
-    return {"diverged": int(div.sum()), "nonfinite": int((div & nonfin).sum()), "out_of_bounds": int((div & ~nonfin).sum())}
+    """Counts of diverged samples (host side), by result code; `invalid_plant` only where one was."""
+    r = np.asarray(m.result)
+    out = {"diverged": int((r != OK).sum())} | {k: int((r == c).sum()) for c, k in enumerate(RESULTS) if c}
+    return out if out["invalid_plant"] else {k: v for k, v in out.items() if k != "invalid_plant"}
 
 
 def excess(m: Metrics, limits: dict, xp=jnp):
@@ -82,8 +116,8 @@ def gain_set(m: Metrics, i: int = 0) -> Metrics:
 
 def zeros(dtype, shape=()) -> Acc:
     z = jnp.zeros(shape, dtype)
-    f = jnp.zeros(shape, bool)
-    return Acc(z, z, z, z, jnp.zeros(shape, jnp.int32), f, f)
+    i = jnp.zeros(shape, jnp.int32)
+    return Acc(z, z, z, z, i, i)
 
 
 def motion_error(plan, pos_c, quat_c):
@@ -114,7 +148,7 @@ def add(acc: Acc, plan, weights, row, on=True) -> Acc:
     return Acc(
         acc.force_sq + la.mul(won, fsq), acc.motion_sq + la.mul(won, msq), acc.depth_sq + la.mul(won, e[1] * e[1]),
         internal if on is True else jnp.where(on, internal, acc.internal_max),
-        acc.steps + (1 if on is True else jnp.where(on, 1, 0)), acc.diverged, acc.nonfinite)
+        acc.steps + (1 if on is True else jnp.where(on, 1, 0)), acc.result)
 
 
 def _sqrt(x):
@@ -131,31 +165,43 @@ def finish(acc: Acc, plan) -> Metrics:
     n_motion = jnp.maximum(jnp.sum(sel, -1), 1)
     rms_force = _sqrt(acc.force_sq / (n * n_force))
     j = rms_force + _sqrt(acc.motion_sq / (n * n_motion))
-    return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.diverged, acc.nonfinite)
+    return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.result)
+
+
+def beyond(offset, speed):
+    """Whether a state is out of the documented bounds: its largest position offset from the
+    start (m) over `BOUND_POS` or its largest speed (m/s, rad/s) over `BOUND_SPEED` (jnp or np)."""
+    return (offset > BOUND_POS) | (speed > BOUND_SPEED)
+
+
+def code(nonfinite, out, xp=jnp):
+    """The result code of a check: non-finite before out of bounds, else ok."""
+    return xp.where(nonfinite, NONFINITE, xp.where(out, OUT_OF_BOUNDS, OK)).astype(xp.int32)
 
 
 def bad(s: rollout.State, init_pos):
     """(non-finite, outside the documented bounds) of a state (tuple form)."""
     leaves = jax.tree.leaves((s.plant, s.ref))
     finite = functools.reduce(lambda a, b: a + b, [0.0 * x for x in leaves]) == 0.0  # 0 x is NaN unless x is finite
-    far = functools.reduce(jnp.maximum, [jnp.abs(la.sub(a, b)) for a, b in zip(s.plant.pos, init_pos)]) > BOUND_POS
-    fast = functools.reduce(jnp.maximum, [jnp.abs(x) for x in s.plant.twist]) > BOUND_SPEED
-    return ~finite, far | fast
+    far = functools.reduce(jnp.maximum, [jnp.abs(la.sub(a, b)) for a, b in zip(s.plant.pos, init_pos)])
+    fast = functools.reduce(jnp.maximum, [jnp.abs(x) for x in s.plant.twist])
+    return ~finite, beyond(far, fast)
 
 
 def guarded_step(cfg, plant, p, gains, weights, held, carry, skip: int = 0):
     """One step (`rollout.step`) that adds to the sums (from step `skip` on) and freezes a
-    diverged sample: its state stops where it was and its sums stop growing, so nothing
-    downstream turns into NaN. Tuple form; `carry` is (state, `Acc`)."""
+    diverged sample: its state stops where it was, its sums stop growing and its result code
+    is the first fault's, so nothing downstream turns into NaN. This is the one guard: every
+    driver steps through it. Tuple form; `carry` is (state, `Acc`)."""
     s, acc = carry
     s2, row = rollout.step(cfg, plant, p, gains, s, held)
-    nonfinite, out = bad(s2, p.init.pos)
-    dead = acc.diverged | nonfinite | out
+    dead = acc.result != OK
+    result = jnp.where(dead, acc.result, code(*bad(s2, p.init.pos)))
     acc2 = add(acc, p.plan, weights, row, True if not skip else s.step >= skip)
-    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(dead, b, a).astype(jnp.result_type(b)), new, old)
+    stop = result != OK
+    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(stop, b, a).astype(jnp.result_type(b)), new, old)
     # The step count advances regardless, so that it stays one number for the whole batch.
-    return keep(s2, s)._replace(step=s.step + 1), keep(acc2, acc)._replace(
-        diverged=dead, nonfinite=acc.nonfinite | (~acc.diverged & nonfinite))
+    return keep(s2, s)._replace(step=s.step + 1), keep(acc2, acc)._replace(result=result)
 
 
 def segment_length(n: int) -> int:

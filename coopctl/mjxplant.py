@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import allocation, dynamics, grasp, quat
+from coopctl import allocation, dynamics, grasp, plants, quat
 from coopctl import linalg as la
 from coopctl.errors import ConfigError
 
@@ -66,6 +66,7 @@ class Plant:
     outside the traced scenario parameters); its state is the `mjx.Data`, carried step to step."""
 
     model: object
+    dt: float = dataclasses.field(metadata=dict(static=True))  # s, the model's timestep (`plants.same_step`)
     name = "mjx"
 
     def init(self, params, obj, dtype):
@@ -78,6 +79,7 @@ class Plant:
 
     def step(self, params, data, obj, targets, h_env, h_obj, h_arm, dt):
         """One plant step in MJX (`dynamics.Step`, tuple form)."""
+        plants.same_step(self.dt, dt)
         mjx = load_mjx()
         body, arms = params.plant, params.arms
         obj, targets = dynamics.join(obj), dynamics.join(targets)

@@ -61,8 +61,7 @@ def _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, k
     met = kernel.evaluate(cfg, plant, scene, True, plan, flat, rep(kn), n_steps=n_steps, skip=skip, impl=impl,
                           checkpoint=checkpoint)
     met = loss.Metrics(*(x.reshape(c, g) for x in met))
-    bad = bad[:, None]  # counted as a failure of its own kind (non-finite), never as a valid plant
-    return met._replace(diverged=met.diverged | bad, nonfinite=met.nonfinite | bad)
+    return met._replace(result=jnp.where(bad[:, None], loss.INVALID_PLANT, met.result))  # never a valid plant
 
 
 def _mixed(params, values, draws, rep, c: int):
@@ -179,7 +178,7 @@ def scores(met: loss.Metrics, limits: dict, event: str = "any") -> np.ndarray:
 
 
 def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1000, rho: float = 0.1,
-                  stages: int = 10) -> tuple[np.ndarray, list]:
+                  stages: int = 10, start=None, on_stage=None) -> tuple[np.ndarray, list]:
     """A mean shift (dim,) for importance sampling towards the failures of `event`, by the
     multilevel cross-entropy method: from shift 0, each stage draws `n` samples of N(shift, I)
     (`sample(shift, stage)` -> (z (n, dim), log w (n,), Metrics (n,))), takes as elite the samples
@@ -188,9 +187,13 @@ def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1
     moved the shift by a whole draw, |z| = 4.4 on a 17 % event), and moves the shift to their
     likelihood-weighted mean z, keeping only the entries more than 3 standard errors from 0 (the
     rest are noise of a finite elite, which would only spread the weights); it stops at the stage
-    whose level reaches 0 (then the elite are the failures). Returns (shift, [{stage, level, failures, shift_norm}])."""
-    shift, log = np.zeros(dim), []
-    for stage in range(stages):
+    whose level reaches 0 (then the elite are the failures). Returns (shift, [{stage, level, failures, shift_norm}]).
+    Its state after each stage, (shift, log), goes to `on_stage`; `start` resumes from one (each
+    stage's draws depend on its shift and number only, so a resumed search ends where an unbroken one does)."""
+    shift, log = (np.zeros(dim), []) if start is None else (np.asarray(start[0], np.float64), list(start[1]))
+    if log and log[-1]["level"] >= 0:
+        return shift, log
+    for stage in range(len(log), stages):
         z, lw, met = sample(shift, stage)
         s = scores(met, limits, event)
         level = min(0.0, float(np.quantile(s, 1 - max(rho, min(1.0, MIN_ELITE / len(s))))))
@@ -202,6 +205,8 @@ def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1
         se = np.sqrt(np.maximum(w @ (ze - mean) ** 2, 0) * np.sum(w * w))  # of the weighted mean, per entry
         shift = np.where(np.abs(mean) > 3 * se, mean, 0.0)  # entries the elite do not move are noise: keep them 0
         log.append(dict(stage=stage, level=level, failures=int(np.sum(s >= 0)), shift_norm=float(np.linalg.norm(shift))))
+        if on_stage is not None:
+            on_stage(shift, log)
         if level >= 0:
             break
     return shift, log
@@ -304,12 +309,12 @@ def samples_table(res: StudyResult) -> tuple[list, np.ndarray, list[int]]:
     values, each gain set's metrics (flags as 0/1)."""
     labels = list(res.by)
     suffix = (lambda l: "") if len(labels) == 1 else (lambda l: f"@{l}")
-    header = ["index", *res.names, *[f"{f}{suffix(l)}" for l in labels for f in loss.Metrics._fields]]
+    header = ["index", *res.names, *[f"{f}{suffix(l)}" for l in labels for f in loss.COLUMNS]]
     n = len(res.table)
     cols = [np.arange(n)[:, None], np.asarray(res.table, np.float64).reshape(n, -1)] + [
-        np.stack([np.asarray(getattr(res.by[l], f), np.float64) for f in loss.Metrics._fields], 1) for l in labels]
-    nf = len(loss.Metrics._fields)
-    flag_at = [loss.Metrics._fields.index(f) for f in ("diverged", "nonfinite")]
+        np.stack([np.asarray(x, np.float64) for x in loss.columns(res.by[l]).values()], 1) for l in labels]
+    nf = len(loss.COLUMNS)
+    flag_at = [loss.COLUMNS.index(f) for f in ("diverged", "nonfinite")]
     ints = [0] + [len(res.names) + 1 + j * nf + k for j in range(len(labels)) for k in flag_at]
     if res.log_w is not None:
         header, cols = header + ["log_weight"], cols + [res.log_w[:, None]]

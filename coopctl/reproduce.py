@@ -217,7 +217,7 @@ def _setup(folder: Path, limits: work.Limits | None) -> _Run:
     if changed:  # what the scenario loads now (its `extends`, its MJCF) is not what the run loaded
         raise ConfigError([(paths["scenario"], changed[0][5:], "the file the scenario loads now differs from the run's")])
     backend = _setting(where, ident, "backend", "str")
-    if backend != sc.config.backend:
+    if backend != sc.plant.name:
         sc = scn.with_backend(sc, backend)
     steps = _setting(where, ident, "steps", "count", rollout.INT32_MAX)
     notes = tuple(f"{k}: the run had {ident.get(k)}, this is {v}" for k, v in runs.versions().items() if ident.get(k) != v)
@@ -289,7 +289,7 @@ def _montecarlo(r: _Run, index: int) -> Plan:
         suffix = "" if len(labels) == 1 else f"@{labels[0]}"
         got = dict(zip(header, row[0])) if row else {}
         pairs = []
-        for f in loss.Metrics._fields:
+        for f in loss.COLUMNS:
             if f + suffix not in got:
                 raise ConfigError([(str(path), f + suffix, "missing column")])
             pairs.append((f, _number(path, f + suffix, got[f + suffix]), float(np.asarray(getattr(m, f))[index - start, 0])))

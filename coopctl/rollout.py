@@ -37,8 +37,7 @@ class Config:
     feedback: str = "measured"
     noise: bool = True
     arm_law: str = "natural"  # backend "arms": "natural" or "sensor" (see `coopctl.arms`)
-    backend: str = "analytic"  # "analytic" (the solve of `dynamics`), "mjx" (mujoco.mjx steps the plant) or
-    # "arms" (mujoco.mjx steps the scene's articulated arms under operational-space control; `coopctl.arms`)
+    # The physics backend is the plant object (`coopctl.plants`), chosen once: its `name` says which.
 
     @property
     def noise_hold(self) -> int:
@@ -209,6 +208,15 @@ def step(cfg: Config, plant, p: Params, gains, s: State, held):
     return State(out.obj, ref, phase, s.step + 1, out.state), log
 
 
+def holds(cfg: Config, n_steps: int, stretch: int | None = None) -> tuple[int, int, int]:
+    """The one noise-hold schedule of `n_steps` steps: (steps a hold, whole holds, steps of a last
+    short hold). Hold k covers steps [k hold, (k + 1) hold) and holds the noise of index k
+    (`hold_noise`). With noise off the holds are stretches of `stretch` steps (all of them if
+    None) that a driver uses only to cut its loops."""
+    hold = cfg.noise_hold if cfg.noise else max(1, min(stretch or n_steps, n_steps))
+    return (hold, *divmod(n_steps, hold))
+
+
 def hold_noise(cfg: Config, p: Params, key, index, dtype):
     """The noise held over hold `index` (`noise.draw`) of one sample's key, or None with noise off."""
     if not cfg.noise:
@@ -222,7 +230,7 @@ def run(cfg: Config, plant, p: Params, gains, key, state: State, n_steps: int, l
     if n_steps % log_every:
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of log_every ({log_every})")
     dtype = state.phase.z_mark.dtype
-    hold = cfg.noise_hold
+    hold = holds(cfg, n_steps)[0]
 
     def one(s):
         held = hold_noise(cfg, p, key, s.step // hold, dtype)

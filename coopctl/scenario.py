@@ -17,7 +17,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from coopctl import dynamics, environment, files, grasp, hic, mjcf, noise, quat, rollout, schedule, uncertainty
+from coopctl import dynamics, environment, files, grasp, hic, mjcf, noise, plants, quat, rollout, schedule, uncertainty
 from coopctl.errors import ConfigError, Problems
 from coopctl.tomlfile import REQUIRED, check_fields, number, read_toml, vector  # noqa: F401  (read_toml: callers)
 
@@ -96,7 +96,7 @@ class Scenario:
     scene: str = dataclasses.field(default="", metadata=dict(static=True))  # the MJCF file
     files: tuple = dataclasses.field(default=(), metadata=dict(static=True))  # the TOML files it was read from
     body: str = dataclasses.field(default="", metadata=dict(static=True))  # the object's body in it
-    plant: object = dynamics.Plant()  # the physics backend (`dynamics.Plant`, `mjxplant.Plant`, `arms.Plant`)
+    plant: plants.Plant = dynamics.Plant()  # the physics backend (`coopctl.plants`)
     metrics: tuple = dataclasses.field(default=(), metadata=dict(static=True))  # ([metrics] settle s, w_motion) or ()
 
     @property
@@ -408,8 +408,9 @@ def with_backend(sc: Scenario, backend: str) -> Scenario:
         from coopctl import mjxplant
 
         p = sc.params
-        plant = mjxplant.Plant(mjxplant.build(p.plant, p.arms, p.gravity, sc.config.dt))
-    return dataclasses.replace(sc, plant=plant, config=dataclasses.replace(sc.config, backend=backend))
+        model = mjxplant.build(p.plant, p.arms, p.gravity, sc.config.dt)
+        plant = mjxplant.Plant(model, float(model.opt.timestep))
+    return dataclasses.replace(sc, plant=plant)
 
 
 def default_gains(scenario: Scenario) -> hic.Gains:

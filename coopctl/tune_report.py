@@ -117,7 +117,7 @@ def finer(scenario, n: int = 2):
     from coopctl import scenario as scn
 
     sc = dataclasses.replace(scenario, config=dataclasses.replace(scenario.config, dt=scenario.config.dt / n))
-    return sc if scenario.config.backend == "analytic" else scn.with_backend(sc, scenario.config.backend)
+    return sc if scenario.plant.name == "analytic" else scn.with_backend(sc, scenario.plant.name)
 
 
 def history_table(history) -> tuple[list, np.ndarray, list[int]]:

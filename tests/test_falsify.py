@@ -53,8 +53,8 @@ def _gains(tmp_path, gains=None, name="gains.toml"):
 
 def _metrics(**kw):
     n = len(next(iter(kw.values())))
-    base = {f: np.zeros(n) for f in loss.Metrics._fields} | {f: np.zeros(n, bool) for f in ("diverged", "nonfinite")}
-    return loss.Metrics(**(base | kw))
+    base = {f: np.zeros(n) for f in loss.COLUMNS} | {f: np.zeros(n, bool) for f in ("diverged", "nonfinite")}
+    return loss.from_columns(base | kw)
 
 
 # ------------------------------------------------------------------------------- z coordinates

@@ -29,8 +29,7 @@ def _close(a, b, rtol):
     for f in ("objective", "rms_force", "rms_depth", "internal_max"):
         np.testing.assert_allclose(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)), rtol=rtol, atol=FLOOR[f],
                                    err_msg=f)
-    np.testing.assert_array_equal(np.asarray(a.diverged), np.asarray(b.diverged))
-    np.testing.assert_array_equal(np.asarray(a.nonfinite), np.asarray(b.nonfinite))
+    np.testing.assert_array_equal(np.asarray(a.result), np.asarray(b.result))
 
 
 def test_per_sample_plants_match_one_plant_at_a_time(scenario):

@@ -41,7 +41,7 @@ def test_unknown_backend_is_refused(tmp_path):
 
 def test_scenario_can_name_the_backend(tmp_path):
     sc = coopctl.load_scenario(scenario_file(tmp_path, {"sim": {"backend": "mjx"}}))
-    assert sc.config.backend == "mjx" and sc.plant.name == "mjx"
+    assert sc.plant.name == "mjx" and not hasattr(sc.config, "backend")  # the plant is the one truth
 
 
 @pytest.mark.slow

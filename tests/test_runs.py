@@ -257,7 +257,7 @@ def test_values_that_cannot_run_in_float32_are_refused(tmp_path):
 
 
 def test_a_plant_drawn_out_of_its_support_is_flagged(scenario):
-    from coopctl import montecarlo as mc, study as stm
+    from coopctl import loss, montecarlo as mc, study as stm
 
     st = stm.parse({"study": {"samples": 8, "duration": 0.01, "chunk": 8},
                     "perturb": {"mass_scale": {"dist": "lognormal", "median": 1.0, "sigma": 1000.0}}}, scenario.n_arms)
@@ -266,7 +266,8 @@ def test_a_plant_drawn_out_of_its_support_is_flagged(scenario):
     bad = ~(np.isfinite(v) & (v > 0))
     assert (v == 0).any(), "expected a draw that rounds to 0 in float32 at sigma = 1000"
     np.testing.assert_array_equal(np.asarray(met.diverged)[:, 0], bad)
-    np.testing.assert_array_equal(np.asarray(met.nonfinite)[:, 0], bad)
+    np.testing.assert_array_equal(np.asarray(met.result)[:, 0], np.where(bad, loss.INVALID_PLANT, loss.OK))
+    assert not np.asarray(met.nonfinite).any() and loss.faults(loss.gain_set(met))["invalid_plant"] == bad.sum()
 
 
 def test_simulate_reports_divergence_like_sweeps(tmp_path):
@@ -277,7 +278,7 @@ def test_simulate_reports_divergence_like_sweeps(tmp_path):
     r = _run(["simulate", "--gains", gains, "--duration", "1", "--out", out])
     assert r.exit_code == 1 and "diverged" in r.output, r.output
     summ = json.loads((tmp_path / "summary.json").read_text())["metrics"]
-    assert summ["diverged"] and summ["diverged_at"] is not None
+    assert summ["diverged"] and summ["diverged_at"] is not None and summ["result"] in ("nonfinite", "out_of_bounds")
     sw = _run(["sweep", "--grid", "M.y=0.0625:0.07:2", "--init", gains, "--seeds", "1", "--duration", "1", "--no-noise",
                "--out", tmp_path / "sw"])
     assert sw.exit_code == 0 and "diverged" in sw.output

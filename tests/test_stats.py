@@ -20,7 +20,7 @@ LIMITS = {"objective": LEVEL}
 
 def _metrics(j, diverged=None):
     d = np.zeros(j.shape, bool) if diverged is None else diverged
-    return loss.Metrics(j, j, j, j, d, d)
+    return loss.Metrics(j, j, j, j, np.where(d, loss.NONFINITE, loss.OK))
 
 
 _draw = jax.jit(jax.vmap(lambda i, s, mu: mc.shifted_sample((), None, s, i, mu)[::2], in_axes=(0, None, None)))
@@ -144,13 +144,41 @@ def test_cross_entropy_at_ten_samples_does_not_jump_to_a_single_draw():
         assert np.linalg.norm(shift) < 1.5, (s0, log)
 
 
+def test_cross_entropy_resumed_after_a_stage_ends_where_an_unbroken_search_does():
+    """Its state after each stage is a checkpoint: stopped after its first stage, resumed from what
+    `on_stage` kept, it ends on the unbroken search's shift and log, and draws no stage twice."""
+    rare = {"objective": float(ss.norm.isf(1e-4))}  # a rare event: several stages
+    drawn = []
+
+    def sample(shift, stage):
+        drawn.append(stage)
+        return _importance(shift, 200, seed=stage)
+
+    whole = mc.cross_entropy(sample, DIM, rare, n=200)
+    assert len(whole[1]) >= 2, whole[1]
+    kept, drawn[:] = [], []
+
+    def stop_after_one(shift, log):
+        kept.append((shift.copy(), [dict(x) for x in log]))
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        mc.cross_entropy(sample, DIM, rare, n=200, on_stage=stop_after_one)
+    again = mc.cross_entropy(sample, DIM, rare, n=200, start=kept[-1])
+    np.testing.assert_array_equal(again[0], whole[0])
+    assert again[1] == whole[1] and drawn == list(range(len(whole[1])))
+    done = mc.cross_entropy(sample, DIM, rare, n=200, start=whole)  # a finished search draws nothing more
+    np.testing.assert_array_equal(done[0], whole[0])
+    assert done[1] == whole[1] and len(drawn) == len(whole[1])
+
+
 # ----------------------------------------------------------------------------- plain rates and stopping
 
 
 def test_plain_stopping_takes_the_widest_wilson_interval_of_every_gain_set():
     rng = np.random.default_rng(3)
     j = rng.normal(size=(3, 40, 2))  # 3 chunks of 40 samples, 2 gain sets
-    mets = [loss.Metrics(x, x, x, x, np.zeros(x.shape, bool), np.zeros(x.shape, bool)) for x in j]
+    mets = [loss.Metrics(x, x, x, x, np.zeros(x.shape, np.int32)) for x in j]
     vals = [{} for _ in mets]
     have = np.array([True, True, False])
     k = (j[:2] > LEVEL).reshape(80, 2).sum(0)

@@ -219,11 +219,11 @@ def test_divergence_cause_is_recorded(scenario):
     _, a = step((nan, z))
     _, b = step((far, z))
     _, c = step((s, z))
-    assert bool(a.diverged) and bool(a.nonfinite)
-    assert bool(b.diverged) and not bool(b.nonfinite)
-    assert not bool(c.diverged) and not bool(c.nonfinite)
+    assert int(a.result) == loss.NONFINITE
+    assert int(b.result) == loss.OUT_OF_BOUNDS
+    assert int(c.result) == loss.OK
     _, a2 = step((far, a))  # the cause is the first one: a sample stays non-finite
-    assert bool(a2.nonfinite)
+    assert int(a2.result) == loss.NONFINITE
 
 
 def test_recipe_segment_field_is_refused_by_name():

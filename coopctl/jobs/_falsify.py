@@ -50,7 +50,7 @@ def _setup(req):
 
     study_file = str(study.resolve(req.study_file))
     sc = common.load(req.scenario or study.scenario_of(study_file))
-    if sc.config.backend != "analytic":
+    if sc.plant.name != "analytic":
         raise ConfigError([(sc.source, "sim.backend", "falsify differentiates the analytic plant; expected \"analytic\"")])
     st = study.load(study_file, sc.n_arms)
     study.steps(st, sc)
@@ -96,7 +96,7 @@ def _again(worst, text, st, gains, s, target, staged: Path, progress) -> dict:
         again = study_metrics(scn.load_scenario(staged), gains, worst.seed, st.duration, st.noise)
     finally:
         staged.unlink(missing_ok=True)
-    m_again = loss.Metrics(*(np.asarray([again[f"study_{f}"]]) for f in loss.Metrics._fields))
+    m_again = loss.from_columns({f: np.asarray([again[f"study_{f}"]]) for f in loss.COLUMNS})
     again["score"] = float(fz.violation(m_again, s.limits, target)[0])
     if (again["score"] >= 0) != (worst.best >= 0):
         progress.note(f"re-run from worst.toml, the score is {again['score']:.4g} against the search's "

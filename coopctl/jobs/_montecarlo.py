@@ -71,9 +71,9 @@ def _check(req, sc, st) -> None:
     """Refuse what the backend, the estimator or the process count cannot run."""
     from coopctl.uncertainty import BODY_DRAWS  # the perturbations a MuJoCo backend cannot take
 
-    bad = [d.name for d in st.draws if d.name in BODY_DRAWS] if sc.config.backend != "analytic" else []
+    bad = [d.name for d in st.draws if d.name in BODY_DRAWS] if sc.plant.name != "analytic" else []
     if bad:
-        raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.config.backend} backend builds its bodies from "
+        raise ConfigError([(st.source, f"perturb.{bad[0]}", f"the {sc.plant.name} backend builds its bodies from "
                             "the scene once; perturb masses, inertias and grasp geometry with --backend analytic")])
     if req.estimator == "importance":
         if not st.limits:
@@ -127,7 +127,7 @@ def _open(req, sc, st, out, sets, impl, n, c, steps):
     inputs = runs.scenario_files(sc) | {"study": req.study_file} | {
         f"gains {l}": f for (l, _), f in zip(sets, req.gains_files)}
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
-                          settings={"backend": sc.config.backend, "impl": impl, "samples": n, "chunk": c, "steps": steps}
+                          settings={"backend": sc.plant.name, "impl": impl, "samples": n, "chunk": c, "steps": steps}
                           | ({"estimator": req.estimator, "event": req.event, "ce_samples": req.ce_samples}
                              if importance else {}))
     targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES, *worst_targets(out)]
@@ -155,6 +155,11 @@ def shift(sc, st, gains, impl, event, ce_samples, run, progress):
         return np.asarray(z["shift"], np.float64), json.loads(str(z["log"]))
     dim = study.dims(st.draws, sc.n_arms)
     task = progress.task("cross-entropy", total=work.CE_STAGES * ce_samples, info="compiling")
+    part = run.load("ce_stage", ["shift", "log"])  # the search's state after its last finished stage
+    start = None if part is None else (part["shift"], json.loads(str(part["log"])))
+    if start is not None:
+        task.update(advance=len(start[1]) * ce_samples, info=f"resumed after stage {len(start[1])}")
+    save = lambda mu, lg: run.save("ce_stage", {"shift": mu, "log": np.asarray(json.dumps(lg))})
 
     def sample(mu, stage):  # none of the stages enter the estimate
         s = st._replace(seed=streams.ce_stage(st.seed, stage), chunk=min(st.chunk, ce_samples))
@@ -162,7 +167,8 @@ def shift(sc, st, gains, impl, event, ce_samples, run, progress):
         task.update(advance=ce_samples, info=f"stage {stage + 1}")
         return v["z"], v["log_weight"], loss.gain_set(m)
 
-    mu, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples, stages=work.CE_STAGES)
+    mu, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples, stages=work.CE_STAGES, start=start,
+                               on_stage=save)
     task.update(completed=work.CE_STAGES * ce_samples, info=f"{len(log)} stage(s), |shift| {np.linalg.norm(mu):.3g}")
     run.save("shift", {"shift": mu, "log": np.asarray(json.dumps(log))})
     return mu, log

@@ -50,7 +50,7 @@ def finish(req, s, st, vals, mets, run, t0, stopping=None, imp=None, progress=No
     summary = res.summary | {"estimator": "importance" if imp else "plain"} | ({"importance": imp} if imp else {}) | (
         {"stopping": stopping} if stopping else {}) | {
         "study": str(Path(req.study_file).resolve()), "scenario": str(Path(sc.source).resolve()),
-        "chunk": min(st.chunk, st.samples), "backend": sc.config.backend,
+        "chunk": min(st.chunk, st.samples), "backend": sc.plant.name,
         "run": {"identity": run.identity, "inputs": run.inputs}, "provenance": files.provenance(sc)}
     files.save_json(out / "summary.json", summary)
     files.save_csv(out / "samples.csv", *mc.samples_table(res))
@@ -59,7 +59,8 @@ def finish(req, s, st, vals, mets, run, t0, stopping=None, imp=None, progress=No
     written += rerun_worst(sc, st, res, s.gains, req.worst, out)
     fl = summary["faults"]
     if fl["diverged"] and progress is not None:
-        progress.note(f"{fl['diverged']} sample(s) diverged ({fl['nonfinite']} non-finite or not a valid plant, "
+        invalid = f"{fl['invalid_plant']} not a valid plant, " if "invalid_plant" in fl else ""
+        progress.note(f"{fl['diverged']} sample(s) diverged ({fl['nonfinite']} non-finite, {invalid}"
                       f"{fl['out_of_bounds']} out of bounds): counted as failures, left out of the metric statistics",
                       "warning")
     return MonteCarloResult(res, summary, st.limits, out, written, time.perf_counter() - t0, imp is not None)

@@ -165,7 +165,7 @@ def render(req: RenderRequest, *, limits: work.Limits | None = None,
     if with_arms and Path(scene) != Path(sc.scene).resolve():
         progress.note(f"{scene} is not the run's scene; the arms are not drawn", "note")
         with_arms = False
-    if with_arms and sc.config.backend != "arms":
+    if with_arms and sc.plant.name != "arms":
         sc = scn.with_backend(sc, "arms")
     video, frames = _target(req, run_path, scene)
     spec = {"run": str(run_path), "scene": scene, "object": sc.body, "out": str(frames), "every": every,

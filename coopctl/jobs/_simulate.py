@@ -56,12 +56,12 @@ def study_metrics(sc, gains, seed: int, duration: float, noise: bool) -> dict:
     of one rollout of seed `seed`, with the scenario's [metrics] settle and w_motion, on the engine."""
     import jax
 
-    from coopctl import engine
+    from coopctl import engine, loss
 
     settle, w = sc.metrics
     m = engine.metrics(sc, gains, jax.random.key(seed)[None], duration=duration, weights=w, noise=noise,
                        impl="xla", skip=round(settle / sc.config.dt))
-    return {f"study_{f}": (bool(x[0]) if x.dtype == bool else float(x[0])) for f, x in m._asdict().items()}
+    return {f"study_{f}": (bool(x[0]) if x.dtype == bool else float(x[0])) for f, x in loss.columns(m).items()}
 
 
 def _resume(run, sc, progress):
@@ -142,7 +142,7 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
     inputs = runs.scenario_files(sc) | {"gains": req.gains_file}
     g_used = gains if gains is not None else sc.gains
     ident = runs.identity("simulate", inputs=inputs, arrays={"gains": list(g_used)},
-                          settings={"backend": sc.config.backend, "seed": req.seed, "steps": n, "noise": not req.no_noise,
+                          settings={"backend": sc.plant.name, "seed": req.seed, "steps": n, "noise": not req.no_noise,
                                     "log_every": req.log_every, "chunk_steps": req.chunk_steps})
     targets = [plots / f for f in (*figs.FIGURES, "summary.json")] if plots else []
     if plots is not None:  # before the run's own checks, which name --out

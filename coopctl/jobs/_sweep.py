@@ -103,7 +103,7 @@ def sweep(req: SweepRequest, *, limits: work.Limits | None = None,
     n_chunks = -(-b // chunk)
     inputs = runs.scenario_files(sc) | {"init": req.init_file}
     ident = runs.identity("sweep", inputs=inputs, arrays={"gain_sets": gain_sets},
-                          settings={"backend": sc.config.backend, "impl": impl, "mode": mode,
+                          settings={"backend": sc.plant.name, "impl": impl, "mode": mode,
                                     "ranges": [r._asdict() for r in ranges], "seeds": req.seeds, "seed": req.seed,
                                     "steps": n, "noise": not req.no_noise, "w_motion": req.w_motion,
                                     "chunk": chunk})  # alpha: only the tables, made anew
@@ -150,7 +150,7 @@ def _finish(req, sc, out, mode, ranges, gain_sets, parts, n, chunk, run) -> Swee
     written += figs.sweep_figures(gain_sets, [r.objective_mean for r in stats], ranges, out, grid=mode == "grid")
     summary = core | {"scenario": str(Path(sc.source).resolve()), "mode": mode, "seeds": req.seeds, "seed": req.seed,
                       "duration": n * sc.config.dt, "steps": n, "noise": not req.no_noise, "w_motion": req.w_motion,
-                      "alpha": req.alpha, "chunk": chunk, "backend": sc.config.backend,
+                      "alpha": req.alpha, "chunk": chunk, "backend": sc.plant.name,
                       "run": {"identity": run.identity, "inputs": run.inputs}, "ranges": [r._asdict() for r in ranges]}
     i_best = core["best_index"]
     if i_best is not None:

@@ -130,7 +130,7 @@ def _study(sc, opts, set_here):
         raise ConfigError([(st.source, "perturb", "robust tuning needs at least one random perturbation")])
     if opts["objective"] == "failure" and not st.limits:
         raise ConfigError([(st.source, "limits", "--objective failure needs at least one limit")])
-    if sc.config.backend != "analytic":
+    if sc.plant.name != "analytic":
         raise ConfigError([(sc.source, "sim.backend", "robust tuning draws plants of the analytic backend; "
                                                       "expected \"analytic\"")])
     for k, v in (("duration", st.duration), ("w_motion", st.w_motion)):
@@ -204,7 +204,7 @@ class Setup:
             {"study": opts["study"]} if st is not None else {})
         self.identity = runs.identity("tune", inputs=self.inputs, arrays={"start_gains": list(start)},
                                       settings={k: v for k, v in opts.items() if k not in (*FREE, "scenario")}
-                                      | {"backend": sc.config.backend})  # the scenario's files are hashed
+                                      | {"backend": sc.plant.name})  # the scenario's files are hashed
         self.sc, self.st, self.opts, self.x0, self.bounds = sc, st, opts, x0, b
         self.keys, self.fresh, self.held, self.weights, self.settings, self.sets = keys, fresh, held, weights, settings, sets
 

@@ -40,7 +40,7 @@ def load(name, backend: str | None = None):
     from coopctl import scenario as scn
 
     sc = scn.load_scenario(name)
-    return scn.with_backend(sc, backend) if backend and backend != sc.config.backend else sc
+    return scn.with_backend(sc, backend) if backend and backend != sc.plant.name else sc
 
 
 def driver(sc, impl: str, progress, needs: str = "", grad: str = "reverse") -> str:
@@ -49,7 +49,7 @@ def driver(sc, impl: str, progress, needs: str = "", grad: str = "reverse") -> s
 
     from coopctl import policy
 
-    chosen, why = policy.driver(impl, sc.config.backend, grad, needs)
+    chosen, why = policy.driver(impl, sc.plant.name, grad, needs)
     dev = jax.devices()[0]
     progress.note(f"driver: {chosen} on {dev.platform} ({getattr(dev, 'device_kind', dev.platform)})"
                   + (f"; Pallas cannot run {why}" if why and policy.gpu() else ""))
