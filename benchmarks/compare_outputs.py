@@ -96,7 +96,8 @@ JSON_IGNORED = [
      "interval is none ([0, 1]) below stats.MIN_SAMPLES or MIN_ESS, else the hull of normal and Wilson (was normal)"),
     ("montecarlo_importance/summary.json", "failures.*.reliable", "issue 36, defect 1: new, whether an interval is given"),
     ("montecarlo_importance/summary.json", "stopping.interval", "issue 36, defect 1: the interval's name"),
-    ("simulate/*.json", "result", "issue 36, step 2: new, the run's result code (ok, nonfinite, out_of_bounds)"),
+    ("simulate/summary.json", "metrics.result", "issue 36, step 2: new, the run's result code (the first fault's: "
+     "ok, nonfinite or out_of_bounds)"),
     ("log/commands.json", "cache", "where the compile cache was: it changes no bits"),
     ("log/commands.json", "seconds", "wall-clock seconds of the set"),
     ("log/commands.json", "cpu_seconds", "CPU seconds of the set"),

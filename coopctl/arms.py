@@ -209,7 +209,7 @@ def build(mjcf, grasps, object_name, init, mass, gravity, dt) -> Rig:
     tup = lambda rows_: tuple(tuple(int(x) for x in row) for row in rows_)
     return Rig(
         model=mjx.put_model(m), qpos0=jnp.asarray(d.qpos.copy()), h0=jnp.asarray(h0), obj_ipos=jnp.asarray(m.body_ipos[obj].copy()),
-        dt=float(m.opt.timestep),        obj_body=int(obj), obj_qadr=int(qa), obj_dadr=int(m.jnt_dofadr[jnt]),
+        dt=float(m.opt.timestep), obj_body=int(obj), obj_qadr=int(qa), obj_dadr=int(m.jnt_dofadr[jnt]),
         ee_site=tuple(int(r_[0]) for r_ in rows), ee_body=tuple(int(m.site_bodyid[r_[0]]) for r_ in rows),
         dof=tup([[m.jnt_dofadr[j] for j in r_[3]] for r_ in rows]), qadr=tup([[m.jnt_qposadr[j] for j in r_[3]] for r_ in rows]),
         act=tup([r_[4] for r_ in rows]), names=tuple(names),

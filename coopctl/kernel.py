@@ -225,7 +225,7 @@ def _pallas_rollout(cfg, plant, scene, n_steps: int, skip: int, block: int, inte
     def length(idx):  # steps of hold `idx`: the last may be short, those past the end (segment padding) 0
         return jnp.clip(n_steps - idx * hold, 0, hold)
 
-    def holds(g, keys, s, first, count, collect=False):
+    def run_holds(g, keys, s, first, count, collect=False):
         """`count` holds from hold `first` (traced); with `collect`, the state at each hold's start."""
         def one(st, idx):
             nxt = _pallas_steps(cfg, plant, scene, _gains_of(g), st, draw(keys, idx, st[1].force_sq.dtype), length(idx),
@@ -236,11 +236,11 @@ def _pallas_rollout(cfg, plant, scene, n_steps: int, skip: int, block: int, inte
 
     @jax.custom_vjp
     def run(g, keys, s):
-        return holds(g, keys, s, 0, n_holds)[0]
+        return run_holds(g, keys, s, 0, n_holds)[0]
 
     def fwd(g, keys, s):
         def segment(st, j):
-            return holds(g, keys, st, j * seg, seg)[0], st
+            return run_holds(g, keys, st, j * seg, seg)[0], st
 
         out, starts = jax.lax.scan(segment, s, jnp.arange(n_seg))
         return out, (g, keys, starts)
@@ -261,7 +261,7 @@ def _pallas_rollout(cfg, plant, scene, n_steps: int, skip: int, block: int, inte
 
         def segment_back(carry, j):
             st0 = jax.tree.map(lambda x: x[j], starts)
-            _, hold_starts = holds(g, keys, st0, j * seg, seg, collect=True)
+            _, hold_starts = run_holds(g, keys, st0, j * seg, seg, collect=True)
             idx = j * seg + jnp.arange(seg)
             return jax.lax.scan(hold_back, carry, (hold_starts, idx), reverse=True)[0], None
 

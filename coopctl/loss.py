@@ -50,9 +50,10 @@ class Acc(NamedTuple):
 
 class Metrics(NamedTuple):
     """Per-sample results: objective J, RMS force error (N), RMS depth error (m), max internal
-    force (N), and the result code (`RESULTS`): ok, non-finite, out of the documented bounds,
-    or not a valid plant (a drawn plant refused before any step). Every sample that is not ok
-    is *diverged*: left out of the statistics and counted as a failure."""
+    force (N), and the result code (`RESULTS`): ok, non-finite, out of the documented bounds
+    (the guard's, `guarded_step`), or not a valid plant (a drawn plant outside its support, set
+    by `montecarlo` over whatever its rollout gave). Every sample that is not ok is *diverged*:
+    left out of the statistics and counted as a failure."""
 
     objective: jax.Array
     rms_force: jax.Array

@@ -1,7 +1,8 @@
 """The plant backend protocol: what `rollout.step` asks of the physics that moves the object.
 
-A plant is chosen once, when a scenario is loaded (`scenario.with_backend`), and closed over by
-the traced step; it is never chosen inside it. Three implement it: `dynamics.Plant` (the
+A plant is chosen once, when a scenario is loaded (`scenario.with_backend`), and passed to the
+jitted entry points as a pytree argument (its static fields and class fix the program); it is
+never chosen inside the traced step. Three implement it: `dynamics.Plant` (the
 analytic solve), `mjxplant.Plant` (MuJoCo MJX steps the object and the arm inertias) and
 `arms.Plant` (MJX steps the scene's articulated arms). A MuJoCo plant is built from the
 scenario's `sim.dt` and gravity (`Params.gravity`) and keeps the step it was built for

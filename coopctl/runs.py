@@ -189,8 +189,8 @@ class Run:
              folders=(), field="--out"):
         """Take `state` (a folder under a `.coopctl`) for this run: refuse outputs that would replace an
         input or a file coopctl did not make, refuse output `folders` in use by another run or holding another
-        command's results, and (resume) a run of another identity; a fresh run removes the last run's
-        chunks, and its `targets` once it ends whole (`finish`)."""
+        command's results, and (resume) a run of another identity; a fresh run removes all the last
+        run saved (chunks, checkpoints), and its `targets` once it ends whole (`finish`)."""
         hit = files.is_input(out, inputs.values())
         if hit:
             raise ConfigError([(str(out), field, f"is an input of this run ({hit}); choose another output")])
@@ -223,8 +223,8 @@ class Run:
                                         + " (run without --resume to start afresh)")])
             else:  # the last run's results (coopctl's own, checked above) stay until this run has replaced them
                 stale = {Path(t): _inode(t) for t in targets if files.owned(t)}
-                _clear(state)
-                (state / "checkpoint.npz").unlink(missing_ok=True)
+                for f in state.glob("*.npz"):  # all the last run saved: chunks, checkpoints, a stage's state
+                    f.unlink()
                 files.save_json(run_json, {"identity": ident, "fingerprint": fingerprint(ident), "inputs": inputs_doc,
                                            "stale": {str(t): list(v) for t, v in stale.items()}})
             for f in state.glob(".*.tmp"):  # temporary files of a killed run

@@ -172,6 +172,42 @@ def test_cross_entropy_resumed_after_a_stage_ends_where_an_unbroken_search_does(
     assert done[1] == whole[1] and len(drawn) == len(whole[1])
 
 
+def test_an_importance_study_killed_in_its_cross_entropy_search_resumes_to_the_same_files(tmp_path, monkeypatch):
+    """The job saves the cross-entropy state after every stage (`ce_stage`): killed after its
+    first stage and resumed, the study writes the unbroken run's shift, log and samples, and the
+    resumed search draws only the stages the killed one did not finish."""
+    from pathlib import Path
+
+    from coopctl import jobs
+
+    study = tmp_path / "study.toml"
+    scene = Path(__file__).resolve().parents[1] / "scenes" / "peel_off_short.toml"
+    study.write_text(f'[study]\nscenario = "{scene}"\nsamples = 20\nduration = 0.05\nchunk = 10\n'
+                     '[limits]\nobjective = 1e6\n[perturb]\nmass_scale = { dist = "lognormal", median = 1.0, sigma = 0.1 }\n')
+    req = lambda out, resume=False: jobs.MonteCarloRequest(str(study), out=str(tmp_path / out), estimator="importance",
+                                                           ce_samples=10, resume=resume, impl="xla")
+    whole = jobs.montecarlo(req("whole")).summary["importance"]
+    assert len(whole["cross_entropy"]) >= 2  # no failures: every stage runs
+    real, stages = mc.cross_entropy, []
+
+    def killed(sample, *a, on_stage=None, **kw):
+        def stop(shift, log):
+            on_stage(shift, log)
+            raise KeyboardInterrupt
+
+        return real(lambda mu, k: stages.append(k) or sample(mu, k), *a, on_stage=stop, **kw)
+
+    monkeypatch.setattr(mc, "cross_entropy", killed)
+    with pytest.raises(KeyboardInterrupt):
+        jobs.montecarlo(req("broken"))
+    monkeypatch.setattr(mc, "cross_entropy", lambda sample, *a, **kw: real(
+        lambda mu, k: stages.append(k) or sample(mu, k), *a, **kw))
+    again = jobs.montecarlo(req("broken", resume=True)).summary["importance"]
+    assert again["shift"] == whole["shift"] and again["cross_entropy"] == whole["cross_entropy"]
+    assert stages == list(range(len(whole["cross_entropy"])))
+    assert (tmp_path / "broken" / "samples.csv").read_bytes() == (tmp_path / "whole" / "samples.csv").read_bytes()
+
+
 # ----------------------------------------------------------------------------- plain rates and stopping
 
 

@@ -169,7 +169,7 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
                 "metrics": summ})
             written.append(plots / "summary.json")
     if summ["diverged"]:
-        why = "non-finite values" if summ["nonfinite"] else f"the object went past {common.bounds_text()}"
+        why = "non-finite values" if summ["result"] == "nonfinite" else f"the object went past {common.bounds_text()}"
         progress.note(f"warning: the run diverged at t = {summ['diverged_at']:g} s ({why}); its metrics are not "
                       "meaningful", "warning")
     return SimulateResult(sc.name, summ, traj, out, plots, written, n, sc.config.dt, wall, est)
