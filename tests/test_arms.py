@@ -129,9 +129,9 @@ def test_tune_on_a_scene_with_arms_reports_them(tmp_path):
     import json
 
     out = tmp_path / "t"
-    res = CliRunner().invoke(main, ["tune", "peel_off_arms", "--backend", "analytic", "--duration", "0.1", "--seeds", "1",
+    res = CliRunner().invoke(main, ["tune", "peel_off_arms", "--backend", "analytic", "--duration", "0.1", "--seeds", "2",
                                     "--eval-seeds", "1", "--starts", "1", "--steps", "1", "--robustness", "none",
-                                    "--out", str(out)])
+                                    "--out", str(out)])  # 2 seeds: a gradient over a batch of one compiles far slower
     assert res.exit_code == 0, res.output
     assert "articulated arms, peak joint torque / limit:" in res.output and "(start)" in res.output
     tq = json.loads((out / "report.json").read_text())["arm_torques"]

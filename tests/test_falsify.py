@@ -159,13 +159,17 @@ def test_importance_refuses_what_it_cannot_aim_at(tmp_path, args, field):
 
 def test_until_ci_stops_at_the_first_chunk_narrow_enough(tmp_path):
     p = _study(tmp_path, limit=1e6)
-    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--until-ci", "0.1", "--out", str(tmp_path / "a")])
+    # chunks of 20 (the next test's: one program for both); the stop is checked after each chunk
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--chunk", "20", "--until-ci", "0.1",
+                                  "--out", str(tmp_path / "a")])
     assert r.exit_code == 0, r.output
     s = json.loads((tmp_path / "a" / "summary.json").read_text())
-    # no failure: the Wilson width after n samples is about z^2 / n = 3.84 / n, under 0.1 from n = 40 (one chunk)
+    # no failure: the Wilson width after n samples is about z^2 / n = 3.84 / n, under 0.1 from n = 40 (two chunks;
+    # after the first, n = 20, it is not)
     assert s["stopping"]["stopped_by"] == "width" and s["samples"] == 40 == s["stopping"]["samples"]
     assert max(s["stopping"]["widest"].values()) < 0.1
-    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--until-ci", "0.001", "--out", str(tmp_path / "b")])
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--chunk", "20", "--until-ci", "0.001",
+                                  "--out", str(tmp_path / "b")])
     s = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert s["stopping"]["stopped_by"] == "budget" and s["samples"] == 120
 
@@ -288,8 +292,9 @@ def test_falsify_gradient_matches_finite_differences(tmp_path):
     base = scn.load_scenario("peel_off_short")
     st = study.load(_study(tmp_path), base.n_arms)._replace(duration=0.05, settle=0.0)
     s = fz.setup(base, st, base.gains, "objective")
-    y = jnp.asarray(np.random.default_rng(0).normal(size=(1, s.dim)) * 0.3, jnp.float32)
-    seeds = jnp.asarray([3], jnp.int32)
+    # two restarts, the first checked (the second: a batch of one compiles 2.5x slower on a CPU)
+    y = jnp.asarray(np.random.default_rng(0).normal(size=(2, s.dim)) * 0.3, jnp.float32)
+    seeds = jnp.asarray([3, 4], jnp.int32)
     args = (s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target)
     v, g, _ = fz._ascent(*args, y, seeds)
     f = lambda yy: float(fz._score(*args, fz.K_SIGMA * jnp.tanh(yy), seeds)[0][0])

@@ -53,9 +53,10 @@ def test_per_sample_plants_match_one_plant_at_a_time(scenario):
         noise=params.noise._replace(arm=jnp.full((b,), 0.05, jnp.float32)))
     w = loss.default_weights(scenario)
     batched = kernel.metrics(scenario.config, PLANT, params, gains, keys, w, n, skip=50, impl="xla")
+    # each plant alone runs its sample twice (a batch of one compiles 2.5x slower on a CPU); one compile for all
     one = [kernel.metrics(scenario.config, PLANT, jax.tree.map(lambda x: x[i], params), jax.tree.map(
-        lambda x: x[i:i + 1], gains), keys[i:i + 1], w, n, skip=50, impl="xla") for i in range(b)]  # one compile
-    alone = loss.Metrics(*(np.concatenate([np.asarray(getattr(m, f)) for m in one]) for f in loss.Metrics._fields))
+        lambda x: x[np.array([i, i])], gains), keys[np.array([i, i])], w, n, skip=50, impl="xla") for i in range(b)]
+    alone = loss.Metrics(*(np.concatenate([np.asarray(getattr(m, f))[:1] for m in one]) for f in loss.Metrics._fields))
     assert np.asarray(batched.diverged).tolist() == [False, True, False, False, False]
     assert np.all(np.isfinite(np.asarray(batched.objective)))
     _close(batched, alone, 2e-4)

@@ -83,8 +83,9 @@ def test_simulate_sigkilled_then_resumed_is_byte_identical(tmp_path):
 
 @pytest.mark.slow
 def test_tune_killed_then_resumed_equals_uninterrupted(tmp_path):
-    common = ["tune", "peel_off", "--robustness", "none", "--seeds", "2", "--eval-seeds", "2", "--duration", "0.5", "--steps", "6",
-              "--checkpoint-every", "1"]
+    # the tune settings of test_runs', test_sweep's and test_tune's CLI runs: their programs compile once
+    common = ["tune", "peel_off", "--robustness", "none", "--seeds", "2", "--eval-seeds", "2", "--duration", "0.2", "--starts", "2",
+              "--steps", "6", "--checkpoint-every", "1"]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     r = CliRunner().invoke(main, common + ["--out", str(whole)])
     assert r.exit_code == 0, r.output

@@ -138,13 +138,20 @@ def test_cutting_coefficient_changes_the_steady_force_error_as_the_formula_says(
 
 
 def test_heavier_plant_tracks_force_worse(scenario):
-    """+50 % object mass in the plant alone: uncompensated weight on the z force axis."""
+    """+50 % object mass in the plant alone: uncompensated weight on the z force axis.
+
+    One compiled study for both runs (the plant's parameters are traced, the draws static): the
+    nominal plant is the same study's x1.5 applied to a plant of 1/1.5 the mass. Two samples a
+    run (identical with noise off): XLA on a CPU compiles a batch of one 2.5x slower."""
+    import dataclasses
+
     heavy = study.parse({"study": {"duration": 2.0, "noise": False},
                          "perturb": {"mass_scale": {"dist": "constant", "value": 1.5}}}, 3)
-    nominal = study.parse({"study": {"duration": 2.0, "noise": False}}, 3)
-    f_heavy = mc.run_chunk(scenario, heavy, scenario.gains, np.arange(1))[1].rms_force[0, 0]
-    f_nom = mc.run_chunk(scenario, nominal, scenario.gains, np.arange(1))[1].rms_force[0, 0]
-    assert f_heavy > 1.3 * f_nom
+    p = scenario.params
+    light = dataclasses.replace(scenario, params=p._replace(plant=p.plant._replace(mass=p.plant.mass / 1.5)))
+    f_heavy = mc.run_chunk(scenario, heavy, scenario.gains, np.arange(2))[1].rms_force[:, 0]
+    f_nom = mc.run_chunk(light, heavy, scenario.gains, np.arange(2))[1].rms_force[:, 0]
+    assert np.all(f_heavy > 1.3 * f_nom)
 
 
 def test_no_perturbation_is_the_batched_objective(scenario):

@@ -20,6 +20,9 @@ from coopctl.errors import ConfigError
 from test_montecarlo import SHORT
 
 SWEEP = ["sweep", "peel_off", "--random", "3", "--seeds", "2", "--duration", "0.05", "--chunk", "2"]
+# test_kill's, test_sweep's and test_tune's tune settings (their compiled programs are shared through the
+# session's compilation cache); 2 seeds, not 1: a batch of one sample compiles 2.5x slower on a CPU
+TUNE = ["tune", "peel_off", "--robustness", "none", "--seeds", "2", "--eval-seeds", "2", "--duration", "0.2", "--starts", "2"]
 
 
 def _run(args):
@@ -90,7 +93,7 @@ def test_resume_refuses_changed_scenario_mjcf_gains_and_dtype(tmp_path):
 
 def test_resume_refuses_a_changed_study(tmp_path):
     study = tmp_path / "study.toml"
-    study.write_text(SHORT.replace("samples = 6", "samples = 2").replace("chunk = 3", "chunk = 1"))
+    study.write_text(SHORT)  # test_montecarlo's study as it is: its program compiled once for both
     out = tmp_path / "mc"
     args = ["montecarlo", "peel_off", "--study", study, "--out", out]
     assert _run(args).exit_code == 0
@@ -365,7 +368,7 @@ def test_reproduce_takes_the_summary_file_too(tmp_path):
 
 def test_a_damaged_tune_checkpoint_is_refused_by_name(tmp_path):
     out = tmp_path / "tu"
-    args = ["tune", "peel_off", "--robustness", "none", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.05", "--steps", "1", "--out", out]
+    args = [*TUNE, "--steps", "1", "--out", out]
     assert _run(args).exit_code == 0
     ck = out / ".coopctl" / "tune" / "checkpoint.npz"
     ck.write_bytes(ck.read_bytes()[:-50])
@@ -394,16 +397,14 @@ def test_one_folder_holds_one_command(tmp_path):
 
 def test_tune_resume_needs_at_least_the_saved_steps(tmp_path):
     out = tmp_path / "tu"
-    args = ["tune", "peel_off", "--robustness", "none", "--seeds", "1", "--eval-seeds", "1", "--duration", "0.02", "--checkpoint-every", "2",
-            "--out", out]
+    args = [*TUNE, "--checkpoint-every", "2", "--out", out]
     assert _run(args + ["--steps", "4"]).exit_code == 0
     _refused(args + ["--steps", "2", "--resume"], "--steps", "at step 4")
 
 
 def test_montecarlo_worst_samples_rerun_over_their_own_files(tmp_path):
     study = tmp_path / "study.toml"
-    study.write_text(SHORT.replace("samples = 6", "samples = 2").replace("chunk = 3", "chunk = 2")
-                     .replace("duration = 0.2", "duration = 0.05"))
+    study.write_text(SHORT)  # test_montecarlo's study and --worst as they are: their programs compiled once for both
     args = ["montecarlo", "--study", study, "--out", tmp_path / "mc", "--worst", "1"]
     assert _run(args).exit_code == 0
     assert _run(args).exit_code == 0

@@ -92,6 +92,7 @@ def test_sweep_bad_input_exits_2(tmp_path, args, words):
 
 def test_tune_cli_end_to_end_with_resume(tmp_path):
     out = tmp_path / "tu"
+    # test_kill's, test_runs' and test_tune's tune settings too: one set of programs compiled for them all
     common = ["tune", "--seeds", "2", "--eval-seeds", "2", "--duration", "0.2", "--out", str(out),
               "--checkpoint-every", "1", "--starts", "2", "--robust-samples", "3"]
     res = CliRunner().invoke(main, common + ["--steps", "2"])

@@ -86,6 +86,8 @@ def test_diverged_samples_are_flagged_and_never_poison_the_mean(scenario):
 
 
 def _search(scenario, **kw):
+    # The searches below use 2 Adam starts (and CMA-ES populations of 4) wherever the number does not
+    # matter: each start count is another program of ~25 s to compile, the same count one for them all.
     keys = jax.random.split(jax.random.key(1), 2)
     pb = tune.Problem(scenario, keys, settings=tune.Settings(duration=0.3))
     sel = scenario.params.plan.selection
@@ -119,14 +121,14 @@ def test_tune_lowers_the_objective_and_resumes_exactly(tmp_path, scenario):
 def test_gradient_steps_stop_once_converged(scenario):
     """`ftol`: a run stops after the first step whose best J fell by at most ftol of itself over
     the last `patience` steps, and says so; ftol 0 runs every step."""
-    pb, b, x0, opt = _search(scenario, method="adam", steps=6, ftol=10.0, patience=2)
+    pb, b, x0, opt = _search(scenario, method="adam", steps=6, starts=2, ftol=10.0, patience=2)  # 2 starts: one program
     res = tune.run(pb, b, x0, opt)
     assert res.stopped == "converged" and len(res.history) == 3
     assert not tune._converged(opt, res.history[:2], 2) and tune._converged(opt, res.history, 3)
     full = tune.run(pb, b, x0, opt._replace(ftol=0.0))
     assert full.stopped == "steps" and len(full.history) == 6
     assert [r.loss for r in full.history[:3]] == [r.loss for r in res.history]
-    pb, b, x0, opt = _search(scenario, method="hybrid", steps=4, cma_steps=2, popsize=4)
+    pb, b, x0, opt = _search(scenario, method="hybrid", steps=4, cma_steps=2, popsize=4, starts=2)
     saved = {}
     tune.run(pb, b, x0, opt._replace(steps=3), callback=lambda r, a: saved.setdefault(r.step, a))
     out = tune.run(pb, b, x0, opt._replace(seconds=1e-9), saved=saved[1])  # resumed at the end of CMA-ES, out of time
@@ -151,7 +153,7 @@ def test_cma_resume_replays_its_generations(scenario):
 def test_steps_that_blow_up_are_rejected_and_nothing_ends_in_nan(scenario):
     """At a step size 100x the default every start overshoots: those steps are rejected and
     retried smaller, the kept J stays finite and never rises, and every point stays feasible."""
-    pb, b, x0, opt = _search(scenario, method="adam", steps=4, starts=3, lr=20.0, lr_max=40.0)
+    pb, b, x0, opt = _search(scenario, method="adam", steps=4, starts=2, lr=20.0, lr_max=40.0)
     res = tune.run(pb, b, x0, opt)
     assert res.rejected > 0 and np.all(np.isfinite(res.j))
     losses = [r.loss for r in res.history]
@@ -242,7 +244,7 @@ def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario, 
     from coopctl.jobs import _tune as tj
 
     assert tj.Ahead(lambda: 3).result() == 3 and tj.Ahead(lambda: 1 / 0).result() is None
-    pb, b, x0, opt = _search(scenario, method="adam", steps=3)
+    pb, b, x0, opt = _search(scenario, method="adam", steps=3, starts=2)
     fresh = jax.random.split(jax.random.key(2), 3)
     opts = tune.recipe_defaults() | {"duration": 0.3, "impl": None}
     alone = tune.run(pb, b, x0, opt)
@@ -259,8 +261,8 @@ def test_report_work_ahead_runs_beside_the_search_and_changes_nothing(scenario, 
 
     monkeypatch.setattr(tj, "report_ahead", broken)
     out = tmp_path / "t"
-    r = CliRunner().invoke(cli.main, ["tune", "peel_off_short", "--duration", "0.3", "--seeds", "2", "--eval-seeds", "2",
-                                      "--robustness", "none", "--steps", "2", "--out", str(out)])
+    r = CliRunner().invoke(cli.main, ["tune", "peel_off", "--duration", "0.2", "--seeds", "2", "--eval-seeds", "2",
+                                      "--starts", "2", "--robustness", "none", "--steps", "2", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert all((out / f).is_file() for f in ("gains.toml", "report.json", "force_before_after.png", "loss.png"))
 
