@@ -5,7 +5,7 @@ same objective, bounds, stability margin, training seeds and device.
         [--eval-seeds 16] [--runs adam:100,cma:400,hybrid:100] [--starts 1] [--popsize 12]
         [--tag cpu] [--out-dir benchmarks/results] [--figures docs/figures]
 
-`--runs` lists method:iterations (Adam steps or CMA-ES generations); `cma` with popsize 12
+`--runs` lists method:iterations (Adam or LM steps, or CMA-ES generations); `cma` with popsize 12
 and sigma 0.3 is stock pycma (400 generations x 12 x 4 seeds = 19,200 rollouts; it passes
 4,800 at generation 100). For each run it records the best training J so far against
 rollouts and wall time (compile included: `tune.run` starts its clock before the first
@@ -40,6 +40,8 @@ def main():
     ap.add_argument("--starts", type=int, default=1)
     ap.add_argument("--popsize", type=int, default=12)
     ap.add_argument("--lr", type=float, default=tune.Options().lr)
+    ap.add_argument("--damping", type=float, default=tune.Options().damping)
+    ap.add_argument("--trust", type=float, default=tune.Options().trust)
     ap.add_argument("--impl", default=None)
     ap.add_argument("--tag", default="cpu")
     ap.add_argument("--out-dir", default="benchmarks/results")
@@ -62,14 +64,14 @@ def main():
     for spec in a.runs.split(","):
         method, steps = spec.split(":")
         opt = tune.Options(method=method, steps=int(steps), starts=a.starts, popsize=a.popsize, lr=a.lr,
-                           ftol=0.0)  # every run to the end of its budget
+                           damping=a.damping, trust=a.trust, ftol=0.0)  # every run to the end of its budget
         res = tune.run(train, b, x0, opt)
         h = res.history
         g = np.stack([np.stack(r.gains).reshape(-1) for r in h])
         x = np.log(np.where(g > 0, g, 1.0))  # K_t on force axes (0) is not a parameter
         uniq, inv = np.unique(x, axis=0, return_inverse=True)
         jf = np.asarray(score(tune.unflat(uniq)), float)[inv.reshape(-1)]
-        name = f"{method} ({opt.starts} start{'s' * (opt.starts > 1)})" if method == "adam" else \
+        name = f"{method} ({opt.starts} start{'s' * (opt.starts > 1)})" if method in ("adam", "lm") else \
             f"{method} (popsize {opt.popsize})" if method == "cma" else f"hybrid (popsize {opt.popsize}, {opt.starts} start)"
         row = dict(method=method, name=name, steps=int(steps), rollouts=[r.rollouts for r in h],
                    seconds=[r.seconds for r in h], train=[r.loss for r in h], fresh=jf.tolist(),

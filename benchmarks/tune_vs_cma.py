@@ -3,12 +3,13 @@ side on one machine (issue 20's CPU target): wall time from the shell (Python st
 search, report and files all count), rollouts, and the tuned gains' J on the report's fresh seeds.
 
     python benchmarks/tune_vs_cma.py [--scenario peel_off_short] [--duration 5] [--seeds 4] [--seed 0]
-        [--repeats 3] [--tag cpu] [--out-dir benchmarks/results]
+        [--repeats 3] [--runs default,pycma_4800] [--tag cpu] [--out-dir benchmarks/results]
 
 Both commands get `--eval-seeds 16 --robustness none`; pycma is `--method cma --steps 100`
 (population 12 on a CPU: 100 x 12 x 4 seeds = 4,800 rollouts). "cold" runs each once with an
 empty compilation cache; "warm" then alternates the two `--repeats` times on the filled cache
-(what a user's second run gets; `--repeats 0`: cold only). `--seed` picks the training seeds
+(what a user's second run gets; `--repeats 0`: cold only). `--runs` names the commands
+(default: `default,pycma_4800`; also `adam` and `lm`, the methods named). `--seed` picks the training seeds
 (and CMA-ES's samples) of both. Writes `tune_vs_cma_{tag}.json`, refusing one that exists.
 """
 
@@ -22,6 +23,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+
+RUNS = {"default": [], "pycma_4800": ["--method", "cma", "--steps", "100"], "adam": ["--method", "adam"],
+        "lm": ["--method", "lm"]}
 
 
 def command(a, extra):
@@ -49,13 +54,14 @@ def main():
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--runs", default="default,pycma_4800", help=f"commands to compare, of {sorted(RUNS)}")
     ap.add_argument("--tag", default="cpu")
     ap.add_argument("--out-dir", default="benchmarks/results")
     a = ap.parse_args()
     path = Path(a.out_dir) / f"tune_vs_cma_{a.tag}.json"
     if path.exists():
         sys.exit(f"{path} exists: a benchmark never overwrites; name a new --tag or --out-dir")
-    runs = {"default": [], "pycma_4800": ["--method", "cma", "--steps", "100"]}
+    runs = {name: RUNS[name] for name in a.runs.split(",")}
     rows = []
     with tempfile.TemporaryDirectory() as work:
         for phase, n in (("cold", 1), ("warm", a.repeats)):

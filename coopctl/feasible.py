@@ -63,6 +63,43 @@ def project(b: Bounds, x) -> np.ndarray:
     return x
 
 
+def faces(b: Bounds) -> tuple[np.ndarray, np.ndarray]:
+    """The set as linear inequalities rows @ x <= c: box faces, then the margins (motion axes' K)."""
+    eye = np.eye(18)
+    rows = np.concatenate([-eye, eye, eye[6:12] - eye[:6], (eye[12:] - eye[:6])[b.motion]])
+    return rows, np.concatenate([-b.lo, b.hi, np.full(6, b.log_d), np.full(int(b.motion.sum()), b.log_k)])
+
+
+def newton_step(b: Bounds, x, g, a, trust: float) -> np.ndarray:
+    """The step d (18,) from a feasible x (18,) that minimises g . d + d^T a d / 2 (g (18,), a
+    (18, 18) positive definite on the tuned entries) with x + d in the set and |d_i| <= trust:
+    a convex quadratic program on the tuned entries: the free minimiser where it is inside, else
+    SLSQP from d = 0 (a linear constraint set, so its steps stay feasible up to round-off;
+    `project` after it)."""
+    from scipy.optimize import minimize
+
+    act = b.active
+    rows, c = faces(b)
+    ga, aa = g[act], a[np.ix_(act, act)]
+    ra, slack = rows[:, act], c - rows @ x
+    with np.errstate(all="ignore"):
+        free = np.linalg.lstsq(aa, -ga, rcond=None)[0]
+    if np.all(np.isfinite(free)) and np.max(np.abs(free), initial=0.0) <= trust and np.all(ra @ free <= slack + 1e-12):
+        d = np.zeros(18)
+        d[act] = free
+        return d
+    keep = np.any(ra != 0, 1)  # faces of the untuned entries only: nothing to keep
+    ra, slack = ra[keep], slack[keep]
+    res = minimize(lambda d: ga @ d + 0.5 * d @ aa @ d, np.zeros(act.sum()), jac=lambda d: ga + aa @ d,
+                   method="SLSQP", bounds=[(-trust, trust)] * int(act.sum()),
+                   constraints=[{"type": "ineq", "fun": lambda d: slack - ra @ d, "jac": lambda d: -ra}],
+                   options={"maxiter": 200, "ftol": 1e-12})
+    d = np.zeros(18)
+    if np.all(np.isfinite(res.x)):
+        d[act] = res.x
+    return d
+
+
 def tangent(b: Bounds, x, g, eps: float = 1e-9) -> np.ndarray:
     """The projected gradient t (..., 18) of a finite g at a feasible x (the same shape): -t is
     the feasible direction nearest -g (Moreau: t = g + A^T lam, lam >= 0 the NNLS multipliers of
@@ -74,9 +111,7 @@ def tangent(b: Bounds, x, g, eps: float = 1e-9) -> np.ndarray:
     x, g = np.asarray(x, np.float64), np.asarray(g, np.float64)
     if x.shape != g.shape or not np.all(np.isfinite(g)):
         raise ValueError(f"tangent: x and g must have one shape and g be finite; got {x.shape} and {g.shape}")
-    eye = np.eye(18)
-    rows = np.concatenate([-eye, eye, eye[6:12] - eye[:6], (eye[12:] - eye[:6])[b.motion]])  # the set: rows @ x <= c
-    c = np.concatenate([-b.lo, b.hi, np.full(6, b.log_d), np.full(int(b.motion.sum()), b.log_k)])
+    rows, c = faces(b)
     flat_x, flat_g = x.reshape(-1, 18), g.reshape(-1, 18)
     active = flat_x @ rows.T - c >= -eps
     out = flat_g.copy()

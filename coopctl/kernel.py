@@ -28,8 +28,9 @@ from coopctl.errors import ConfigError
 # -- XLA ----------------------------------------------------------------------------------------
 
 def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 0, checkpoint: bool = False,
-        window: int | None = None, unroll: int = 1):
-    """`n_steps` guarded steps of one sample (tuple form) from `carry` = (state, `loss.Acc`).
+        window: int | None = None, unroll: int = 1, advance=None):
+    """`n_steps` guarded steps of one sample (tuple form) from `carry` = (state, `loss.Acc`), or
+    of `advance(held, carry) -> carry` (a step that carries more, e.g. `lsq`'s tangents).
 
     The noise is drawn once per hold from the sample's key, exactly as `noise.sample`. With
     `checkpoint`, reverse mode keeps each step's carry (a few dozen scalars a sample) and
@@ -43,8 +44,9 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
         held = rollout.hold_noise(cfg, p, key, idx, dtype)
         if window:
             cut = (idx * hold) % window < hold
-            c = (jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c[0]), c[1])
-        body = lambda c: loss.guarded_step(cfg, plant, p, gains, weights, held, c, skip)
+            c = (jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c[0]), *c[1:])
+        body = ((lambda c: loss.guarded_step(cfg, plant, p, gains, weights, held, c, skip)) if advance is None
+                else functools.partial(advance, held))
         if checkpoint:
             body = jax.checkpoint(body, prevent_cse=False)
         return jax.lax.scan(lambda c, _: (body(c), None), c, None, length=length, unroll=unroll)[0]

@@ -134,20 +134,29 @@ def schedule_split(plan):
     return plan._replace(pos=la.split(plan.pos, "v"), quat=la.split(plan.quat, "v"), selection=la.split(plan.selection, "v"))
 
 
-def add(acc: Acc, plan, weights, row, on=True) -> Acc:
-    """Add one step's `rollout.Log` row (tuple form) to the sums (unless `on` is false: a step
-    inside the settling time). `plan` and `weights` (6) in tuple form."""
+def residuals(plan, weights, row):
+    """One step's residuals (tuple form): force errors h^d - h_e (6, N, 0 on motion axes) and
+    weighted motion errors w_j e_j (6, 0 on force axes), and the depth error e_y (m)."""
     e = motion_error(plan, row.tool_pos_c, row.tool_quat_c)
-    fsq = msq = 0.0
+    force, motion = [], []
     for j in range(6):
         sel = plan.selection[j] > 0.5
-        ferr = jnp.where(sel, 0.0, la.sub(row.wrench_des_c[j], row.wrench_env_c[j]))
-        merr = jnp.where(sel, la.mul(weights[j], e[j]), 0.0)
-        fsq, msq = fsq + ferr * ferr, msq + merr * merr
+        force.append(jnp.where(sel, 0.0, la.sub(row.wrench_des_c[j], row.wrench_env_c[j])))
+        motion.append(jnp.where(sel, la.mul(weights[j], e[j]), 0.0))
+    return tuple(force), tuple(motion), e[1]
+
+
+def add(acc: Acc, plan, weights, row, on=True, res=None) -> Acc:
+    """Add one step's `rollout.Log` row (tuple form) to the sums (unless `on` is false: a step
+    inside the settling time). `plan` and `weights` (6) in tuple form; `res`: the row's
+    `residuals`, where the caller has them."""
+    force, motion, depth = residuals(plan, weights, row) if res is None else res
+    fsq = functools.reduce(lambda a, b: a + b, [f * f for f in force])
+    msq = functools.reduce(lambda a, b: a + b, [m * m for m in motion])
     won = 1.0 if on is True else jnp.where(on, 1.0, 0.0)
     internal = jnp.maximum(acc.internal_max, row.internal_force)
     return Acc(
-        acc.force_sq + la.mul(won, fsq), acc.motion_sq + la.mul(won, msq), acc.depth_sq + la.mul(won, e[1] * e[1]),
+        acc.force_sq + la.mul(won, fsq), acc.motion_sq + la.mul(won, msq), acc.depth_sq + la.mul(won, depth * depth),
         internal if on is True else jnp.where(on, internal, acc.internal_max),
         acc.steps + (1 if on is True else jnp.where(on, 1, 0)), acc.result)
 
@@ -193,16 +202,29 @@ def guarded_step(cfg, plant, p, gains, weights, held, carry, skip: int = 0):
     """One step (`rollout.step`) that adds to the sums (from step `skip` on) and freezes a
     diverged sample: its state stops where it was, its sums stop growing and its result code
     is the first fault's, so nothing downstream turns into NaN. This is the one guard: every
-    driver steps through it. Tuple form; `carry` is (state, `Acc`)."""
+    driver steps through it (`guard`). Tuple form; `carry` is (state, `Acc`)."""
     s, acc = carry
     s2, row = rollout.step(cfg, plant, p, gains, s, held)
+    acc2 = add(acc, p.plan, weights, row, True if not skip else s.step >= skip)
+    return guard(p, carry, (s2, acc2))[:2]
+
+
+def guard(p, before, after):
+    """The guard's rule on one step, (state, `Acc`) before and after it: (state, sums, stop), the
+    step taken unless the sample is or becomes diverged (then the carry before it, the first
+    fault's result code, and `stop` true). The step count advances regardless, so that it stays
+    one number for the whole batch."""
+    (s, acc), (s2, acc2) = before, after
     dead = acc.result != OK
     result = jnp.where(dead, acc.result, code(*bad(s2, p.init.pos)))
-    acc2 = add(acc, p.plan, weights, row, True if not skip else s.step >= skip)
     stop = result != OK
-    keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(stop, b, a).astype(jnp.result_type(b)), new, old)
-    # The step count advances regardless, so that it stays one number for the whole batch.
-    return keep(s2, s)._replace(step=s.step + 1), keep(acc2, acc)._replace(result=result)
+    keep = lambda new, old: hold(stop, new, old)
+    return keep(s2, s)._replace(step=s.step + 1), keep(acc2, acc)._replace(result=result), stop
+
+
+def hold(stop, new, old):
+    """`old` where `stop`, else `new` (pytrees of the same structure, `old`'s dtypes)."""
+    return jax.tree.map(lambda a, b: jnp.where(stop, b, a).astype(jnp.result_type(b)), new, old)
 
 
 def segment_length(n: int) -> int:

@@ -95,6 +95,13 @@ def plant_gradient_options() -> dict:
     return {"xla_cpu_use_fusion_emitters": False} if cpu() else {}
 
 
+def tangent_options() -> dict:
+    """XLA options for forward-mode sensitivities along the scan (`lsq`): on a CPU, the fusion
+    emitters off; the program compiles in 19-22 s against 27 s, its steps as fast or faster
+    (benchmarks/README.md, "Least squares")."""
+    return {"xla_cpu_use_fusion_emitters": False} if cpu() else {}
+
+
 def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
     """(driver, why not Pallas): the one place a command's driver is decided. `choose(asked)`,
     except that Pallas runs the analytic plant only and differentiates in reverse mode only

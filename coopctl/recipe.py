@@ -13,7 +13,7 @@ from coopctl import loss, rollout
 from coopctl.errors import ConfigError
 from coopctl.problem import OBJECTIVES
 
-METHODS = ("adam", "cma", "hybrid")
+METHODS = ("adam", "cma", "hybrid", "lm")
 
 
 class Options(NamedTuple):
@@ -34,6 +34,8 @@ class Options(NamedTuple):
     cma_steps: int = 50  # hybrid: CMA-ES generations before the gradient steps
     ftol: float = 1e-3  # gradient steps stop once the best J fell by at most this fraction in `patience` steps (0: never)
     patience: int = 10
+    damping: float = 1e-2  # lm: the first damping, relative to the Gauss-Newton matrix's diagonal
+    trust: float = 0.3  # lm: the largest change of a log-gain in one step (a factor e^trust in the gain)
 
 
 _OPT = Options._field_defaults  # the search defaults are written once, in Options
@@ -56,6 +58,8 @@ RECIPE = {  # field: (default, check)
     "ftol": (_OPT["ftol"], "nonneg"),  # gradient steps stop once the best J fell by at most this fraction in `patience` steps
     "patience": (_OPT["patience"], "count"),
     "sigma": (_OPT["sigma"], "pos"),
+    "damping": (_OPT["damping"], "pos"),  # lm: the first damping (relative to the Gauss-Newton diagonal)
+    "trust": (_OPT["trust"], "pos"),  # lm: the largest change of a log-gain in one step
     "box": (100.0, "factor"),
     "margin": (1.0, "margin"),
     "robustness": ("peel_off_robustness", "str"),  # a study (file or bundled name), or "none"

@@ -7,13 +7,16 @@ objective J is better (falsification minimises minus its violation):
 - `tell(state, x, j (P,), g (P, n) or None) -> state`: their J (and gradient);
 - `best(state) -> (x (k, n), j (k,))`: the points to keep;
 - `steps(state) -> int`: iterations told (the evaluation of Adam's starts is none);
-- `grad(state) -> bool`: whether the candidates asked need a gradient;
+- `grad(state) -> bool or "gn"`: whether the candidates asked need a gradient (or a gradient and
+  a Gauss-Newton matrix);
 - `save(state) -> {name: array}` and `restore(saved, x0, where) -> state`: the checkpoint, each
   field checked against the state that `init(x0)` builds (`ConfigError` naming it).
 
-`drive` is the one loop. Built in: `adam` (projected, step-controlled multi-start Adam), `cma`
-(the one pycma wrapper: its options and the non-finite fitness rule are written here once), and
-`sequence` (one searcher, then another from its best points: the hybrid).
+`drive` is the one loop. Built in: `adam` (projected, step-controlled multi-start Adam), `lm`
+(multi-start Levenberg-Marquardt on a Gauss-Newton matrix: `grad(state)` is "gn" and the objective
+tells `(gradient, matrix)` for g), `cma` (the one pycma wrapper: its options and the non-finite
+fitness rule are written here once), and `sequence` (one searcher, then another from its best
+points: the hybrid).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import numpy as np
 import optax
 
 from coopctl.errors import ConfigError
-from coopctl.feasible import Bounds, project, tangent
+from coopctl.feasible import Bounds, newton_step, project, tangent
 
 
 class Searcher(NamedTuple):
@@ -192,6 +195,99 @@ def adam(b: Bounds | None, lr: float, *, clip: float | None = 1.0, lr_max: float
 
     steps = lambda s: 0 if s.j is None else int(s.accepted[0] + s.rejected[0])
     return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps, lambda s: True, save, restore, "adam_")
+
+
+# -- Levenberg-Marquardt ----------------------------------------------------------------------------
+
+class LMState(NamedTuple):
+    """Multi-start Levenberg-Marquardt: K points x (K, n) with their J (K,), gradient g (K, n) and
+    Gauss-Newton matrix h (K, n, n) (None until the starts are told), damping lam (K,) and its
+    growth nu (K,), counts of accepted and rejected steps (K,), each start's best point so far,
+    best_x (K, n), best_j (K,), and the reductions of J the model predicted for the steps asked and
+    not yet told (`pending`, (K,))."""
+
+    x: np.ndarray
+    j: np.ndarray | None
+    g: np.ndarray | None
+    h: np.ndarray | None
+    lam: np.ndarray
+    nu: np.ndarray
+    accepted: np.ndarray
+    rejected: np.ndarray
+    best_x: np.ndarray
+    best_j: np.ndarray | None
+    pending: np.ndarray | None = None
+
+
+def lm_step(b: Bounds, x, g, h, lam: float, trust: float):
+    """The damped Gauss-Newton step (n,) of one start at x (n,) (`feasible.newton_step`): minimise
+    g . d + d^T (h + lam diag(h)) d / 2 (Marquardt's scaling, the diagonal floored at 1e-9 of its
+    largest entry) with x + d inside `b` and no entry moving more than `trust` (a factor e^trust
+    in a gain)."""
+    diag = np.diag(h)
+    floor = 1e-9 * max(float(np.max(np.abs(diag))), 1e-300)
+    return newton_step(b, x, g, h + lam * np.diag(np.maximum(diag, floor)), trust)
+
+
+def lm(b: Bounds, damping: float, trust: float, *, lam_min: float = 1e-9, lam_max: float = 1e9) -> Searcher:
+    """Multi-start Levenberg-Marquardt over rows x (K, n) (Nielsen's damping rule): from x, the step
+    `lm_step` on the tuned entries (`b.active`) inside `b`; a start whose J
+    there is finite and lower takes it and relaxes its damping by max(1/3, 1 - (2 rho - 1)^3), rho the
+    actual reduction of J over the model's; else it keeps x and multiplies its damping by nu,
+    which doubles each rejection in a row. A rejected start's J never enters, so a run cannot end
+    in NaN. The first ask is the starts themselves, starting at damping `damping`; each start's
+    best point is kept (`best`: all K, in start order). Its objective tells g = (gradient (P, n),
+    Gauss-Newton matrix (P, n, n))."""
+
+    def init(x0) -> LMState:
+        x = project(b, x0)
+        k = len(x)
+        return LMState(x, None, None, None, np.full(k, float(damping)), np.full(k, 2.0), np.zeros(k, int),
+                       np.zeros(k, int), x, None)
+
+    def ask(s: LMState):
+        if s.j is None:
+            return s.x, s
+        prop = project(b, s.x + np.stack([lm_step(b, s.x[k], s.g[k], s.h[k], s.lam[k], trust) for k in range(len(s.x))]))
+        d = prop - s.x
+        pred = -(np.einsum("ki,ki->k", s.g, d) + 0.5 * np.einsum("ki,kij,kj->k", d, s.h, d))
+        return prop, s._replace(pending=pred)
+
+    def tell(s: LMState, x, j, derivs) -> LMState:
+        g, h = (np.asarray(v, np.float64) for v in derivs)
+        if s.j is None:
+            return s._replace(j=j, g=g, h=h, best_x=x, best_j=np.where(np.isfinite(j), j, np.inf))
+        finite = np.isfinite(j) & np.all(np.isfinite(g), -1) & np.all(np.isfinite(h), (-2, -1))
+        ref = np.where(np.isfinite(s.j), s.j, np.inf)  # a start at a non-finite J takes any finite step
+        ok = finite & (j < ref)
+        rho = np.where(ok & np.isfinite(ref), (ref - np.where(ok, j, 0.0)) / np.maximum(s.pending, 1e-300), 1.0)
+        lam = np.where(ok, s.lam * np.maximum(1 / 3, 1 - (2 * np.minimum(rho, 1.0) - 1) ** 3), s.lam * s.nu)
+        better = ok & (j < s.best_j)
+        keep = lambda new, old: np.where(ok.reshape((-1,) + (1,) * (np.ndim(old) - 1)), new, old)
+        return LMState(keep(x, s.x), keep(j, s.j), keep(g, s.g), keep(h, s.h), np.clip(lam, lam_min, lam_max),
+                       np.where(ok, 2.0, s.nu * 2), s.accepted + ok, s.rejected + ~ok,
+                       np.where(better[:, None], x, s.best_x), np.where(better, j, s.best_j))
+
+    fields = ("x", "j", "g", "h", "lam", "nu", "accepted", "rejected", "best_x", "best_j")
+
+    def save(s: LMState) -> dict:
+        return {} if s.j is None else {f"lm_{f}": np.asarray(getattr(s, f)) for f in fields}
+
+    def restore(saved: dict, x0, where: str) -> LMState:
+        like = init(x0)
+        k, n = like.x.shape
+        like = tell(like, like.x, np.zeros(k), (np.zeros((k, n)), np.zeros((k, n, n))))
+        check_fields(saved, save(like), where)
+        steps = saved["lm_accepted"] + saved["lm_rejected"]
+        if np.any(saved["lm_accepted"] < 0) or np.any(saved["lm_rejected"] < 0) or np.any(steps != steps[0]):
+            raise refuse(where, "checkpoint fields lm_accepted/lm_rejected: expected counts >= 0, "
+                                "the same number of steps for every start")
+        if not (np.all(np.isfinite(saved["lm_x"])) and np.all(saved["lm_lam"] > 0) and np.all(saved["lm_nu"] > 0)):
+            raise refuse(where, "checkpoint fields lm_x/lm_lam/lm_nu: expected finite points and dampings > 0")
+        return LMState(*(np.asarray(saved[f"lm_{f}"]) for f in fields))
+
+    steps = lambda s: 0 if s.j is None else int(s.accepted[0] + s.rejected[0])
+    return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps, lambda s: "gn", save, restore, "lm_")
 
 
 # -- CMA-ES (pycma) ---------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """Tuning the target impedance (M_t, D_t, K_t): multi-start Adam with step control (optax),
-CMA-ES (pycma) or both (`run`), inside a box and a discrete-stability margin (`Bounds`).
+Levenberg-Marquardt on the least-squares structure of J (`coopctl.lsq`), CMA-ES (pycma) or
+CMA-ES then Adam (`run`), inside a box and a discrete-stability margin (`Bounds`).
 
 The parts live in their own modules and are re-exported here: the problem and its objective
 (`coopctl.problem`), the feasible set (`coopctl.feasible`), the searchers and their loop
@@ -15,7 +16,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from coopctl import hic, search
+from coopctl import hic, lsq, search
 from coopctl.errors import ConfigError
 from coopctl.feasible import Bounds, bounds, margins, project, starts, tangent  # noqa: F401  (re-exported)
 from coopctl.problem import (OBJECTIVES, Problem, Settings, Theta, check_start, decode, encode, flat,  # noqa: F401
@@ -84,7 +85,8 @@ def adam_step(b: Bounds, s: Adam, vg, *, clip: float = 1.0, lr_max: float = 0.1,
 
 
 def searcher(problem: Problem, b: Bounds, opt: Options) -> search.Searcher:
-    """The search `run` drives for `opt.method` (checked): Adam, CMA-ES, or CMA-ES then Adam."""
+    """The search `run` drives for `opt.method` (checked): Adam, Levenberg-Marquardt, CMA-ES, or CMA-ES
+    then Adam."""
     if opt.method not in METHODS:
         raise ConfigError([("tune", "method", f"expected one of {list(METHODS)}, got {opt.method!r}")])
     if opt.method == "hybrid" and not 1 <= opt.cma_steps < opt.steps:
@@ -93,14 +95,23 @@ def searcher(problem: Problem, b: Bounds, opt: Options) -> search.Searcher:
     if problem.draw is not None and (opt.method != "cma" or problem.plants is None):
         raise ConfigError([("tune", "draws", f"fresh draws are built for robust CMA-ES (--method cma --study); "
                                              f"got --method {opt.method}")])
+    if opt.method == "lm":
+        lsq.check(problem.settings)
+        if problem.plants is not None:
+            raise ConfigError([("tune", "--method", "lm tunes on the scenario's plant; robust tuning (--study) "
+                                                    "keeps --method adam or cma")])
+        return search.lm(b, opt.damping, opt.trust)
     adam = search.adam(b, opt.lr, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
     cma = search.cma(opt.sigma, opt.popsize, opt.seed, b=b, keep=max(opt.starts, 1), means=problem.draw is not None)
     return {"adam": adam, "cma": cma, "hybrid": search.sequence(cma, adam, opt.cma_steps)}[opt.method]
 
 
 def _first(b: Bounds, x0, opt: Options):
-    """What the search starts from: `opt.starts` Sobol starts for Adam, else x0 (18,)."""
-    return starts(b, x0, opt.starts, opt.spread, opt.seed) if opt.method == "adam" else x0
+    """What the search starts from: `opt.starts` Sobol starts for Adam and LM, else x0 (18,)."""
+    return starts(b, x0, opt.starts, opt.spread, opt.seed) if opt.method in ("adam", "lm") else x0
+
+
+STEPPED = (search.AdamState, search.LMState)  # searchers of starts taking steps (else: generations)
 
 
 def _phase(state):
@@ -142,13 +153,16 @@ def _restore(sr: search.Searcher, saved: dict, first, opt: Options, where: str):
     return state, _history_of(saved), rollouts, spent
 
 
-def _objective(problem: Problem, vg, first_generation: int):
+def _objective(problem: Problem, vg, first_generation: int, gn=None):
     """The search's objective `(x, grad) -> (J, dJ/dx or None, None)`: the strict training J, on
-    the generation's own plants for robust CMA-ES with fresh draws."""
+    the generation's own plants for robust CMA-ES with fresh draws; grad "gn": `gn(x)`, (J, (dJ/dx,
+    Gauss-Newton matrix))."""
     vf = value_function(problem, plants_arg=True) if problem.draw is not None else value_function(problem)
     generation = itertools.count(first_generation)
 
     def objective(x, grad):
+        if grad == "gn":
+            return (*gn(x), None)
         if grad:
             return (*vg(x), None)
         if problem.draw is None:
@@ -163,6 +177,8 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
     """Search the log-gains from x0 (18,) within `b` by `opt.method`, `opt.steps` iterations:
 
     - "adam": `opt.starts` starts (`starts`) each taking `adam_step`s, all in one batch;
+    - "lm": `opt.starts` starts each taking Levenberg-Marquardt steps (`search.lm`) on J's
+      Gauss-Newton matrix (`lsq`), all in one batch;
     - "cma": CMA-ES, a population of `opt.popsize` per generation, one batch each;
     - "hybrid": CMA-ES for `opt.cma_steps` iterations, then Adam from the `opt.starts` best
       distinct points it evaluated.
@@ -176,13 +192,14 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
     vg = _vg(problem)
     first = _first(b, x0, opt)
     state, history, rollouts, spent = _restore(sr, saved, first, opt, "tune") if saved else (sr.init(first), [], 0, 0.0)
-    t0, s, n_cma = time.perf_counter() - spent, problem.keys.shape[0], {"adam": 0, "hybrid": opt.cma_steps}.get(opt.method, opt.steps)
-    objective, vf = _objective(problem, vg, sr.steps(state))
+    t0, s, n_cma = time.perf_counter() - spent, problem.keys.shape[0], {"adam": 0, "lm": 0, "hybrid": opt.cma_steps}.get(opt.method, opt.steps)
+    gn = lsq.function(problem, b.active) if opt.method == "lm" else None
+    objective, vf = _objective(problem, vg, sr.steps(state), gn)
     count = {"rollouts": rollouts}
 
     def stop(st):
         step, phase = sr.steps(st), _phase(st)
-        if isinstance(phase, search.AdamState):
+        if isinstance(phase, STEPPED):
             if phase.j is None:
                 return None  # the starts are evaluated in any case
             if step >= opt.steps:
@@ -201,7 +218,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
 
     state, stopped = search.drive(sr, objective, state, stop, on_tell)
     phase = _phase(state)
-    if isinstance(phase, search.AdamState):
+    if isinstance(phase, STEPPED):
         return Result(phase.best_x, phase.best_j, history, count["rollouts"], time.perf_counter() - t0,
                       int(phase.accepted.sum()), int(phase.rejected.sum()), stopped)
     top_x, top_j = phase.top_x, phase.top_j
@@ -214,7 +231,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
 def _shown(before, after, x, j, fresh: bool):
     """(J, x (18,), gradient norm, steps rejected) that an iteration's `Record` shows: Adam's best
     start; CMA-ES's best point so far, or with fresh draws the generation's best on its plants."""
-    if isinstance(after, search.AdamState):
+    if isinstance(after, STEPPED):
         (bx,), (bj,) = search.top(after.best_x, after.best_j, 1)
         i = int(np.argmin(after.best_j))
         return bj, bx, float(np.linalg.norm(after.g[i])), int(after.rejected.sum() - before.rejected.sum())

@@ -304,9 +304,11 @@ def _fake_objective(monkeypatch):
 
     monkeypatch.setattr(tune, "_vg", vg)
     monkeypatch.setattr(tune, "value_function", lambda problem, **kw: lambda th: np.sum(tune.flat(th) ** 2, -1))
+    gn = lambda x: (np.sum(x ** 2, -1), tune.lsq.Derivatives(2 * x, np.broadcast_to(2 * np.eye(18), (len(x), 18, 18))))
+    monkeypatch.setattr(tune.lsq, "function", lambda problem, active: gn)
 
 
-@pytest.mark.parametrize("method", ["adam", "cma", "hybrid"])
+@pytest.mark.parametrize("method", ["adam", "cma", "hybrid", "lm"])
 def test_a_checkpoint_that_does_not_fit_the_run_is_refused_by_field(scenario, monkeypatch, method):
     """Defect 6: a checkpoint is checked field by field against the state this run would build:
     a wrong-shaped array, a negative step, a step its state has not taken, a field no run saves
@@ -318,7 +320,7 @@ def test_a_checkpoint_that_does_not_fit_the_run_is_refused_by_field(scenario, mo
     good = saved[-1]
     tune.check_checkpoint(good, pb, b, x0, opt)
     assert tune.run(pb, b, x0, opt, saved=saved[1]).history[-1].step == 3
-    name = "adam_x" if method != "cma" else "cma_top_x"
+    name = {"cma": "cma_top_x", "lm": "lm_x"}.get(method, "adam_x")
     bad = {"shape": (dict(good, **{name: good[name][:, :5]}), name),
            "negative step": (dict(good, step=np.asarray(-5)), "step"),
            "step not taken": (dict(good, step=np.asarray(2)), "step"),

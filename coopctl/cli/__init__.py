@@ -152,8 +152,8 @@ def sweep(**kw):
 @click.argument("scenario", required=False)
 @click.option("--recipe", type=click.Path(dir_okay=False), help="Tuning recipe TOML ([tune] table); options override it.")
 @click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Starting gains TOML (default: the scenario's).")
-@click.option("--method", type=click.Choice(["auto", "adam", "cma", "hybrid"]),
-              help="Search: gradient steps, CMA-ES, or both [auto: adam on a CPU, cma on a GPU].")
+@click.option("--method", type=click.Choice(["auto", "adam", "cma", "hybrid", "lm"]),
+              help="Search: Adam, CMA-ES, both, or Levenberg-Marquardt (lm) [auto: adam on a CPU, cma on a GPU].")
 @click.option("--starts", type=_int32(0), help="Gradient starts in one batch [0: 64 on a GPU, 1 on a CPU].")
 @click.option("--steps", type=click.IntRange(min=1), help="Iterations (Adam steps or CMA-ES generations) [100].")
 @click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam's first step on log-gains [0.2].")

@@ -96,6 +96,13 @@ def options(req: TuneRequest) -> tuple[dict, set]:
     opts["popsize"] = opts["popsize"] or policy.tune_popsize()
     if opts["method"] == "cma":
         opts["starts"] = 1
+    if opts["method"] == "lm":  # before any work: what least squares cannot tune
+        from coopctl import lsq
+
+        if robust:
+            raise ConfigError([("tune", "--study", "lm tunes on the scenario's plant; robust tuning keeps --method "
+                                                   "adam or cma")])
+        lsq.check(tn.Settings(objective=opts["objective"], alpha=opts["alpha"] or None))
     if opts["draws"] == "auto":
         opts["draws"] = "fresh" if robust and opts["method"] == "cma" else "fixed"
     if opts["draws"] == "fresh" and (not robust or opts["method"] != "cma"):
@@ -161,7 +168,7 @@ def _plants(sc, st, opts, keys, held, fresh):
 def _estimate(opts, n) -> work.Estimate:
     """The search's and the report's sample-steps, the tape's memory."""
     total, k = opts["steps"], opts["starts"]
-    per_iter = max(k, opts["popsize"] if opts["method"] != "adam" else 0)
+    per_iter = max(k, opts["popsize"] if opts["method"] not in ("adam", "lm") else 0)
     return work.Estimate(
         (3 * total + 4) * per_iter * opts["seeds"] * n + (k + 12) * opts["eval_seeds"] * n,  # the report's, twice
         per_iter * opts["seeds"] * n * work.TAPE_STEP + (k * opts["seeds"] + opts["eval_seeds"]) * work.SAMPLE_MEMORY
@@ -261,7 +268,7 @@ def _search(s: Setup, run, saved, progress, ahead):
     from coopctl import tune as tn
 
     opts, total, every = s.opts, s.opts["steps"], s.opts["checkpoint_every"]
-    what = {"adam": f"{opts['starts']} start(s)", "cma": f"population {opts['popsize']}",
+    what = {"adam": f"{opts['starts']} start(s)", "lm": f"{opts['starts']} start(s)", "cma": f"population {opts['popsize']}",
             "hybrid": f"population {opts['popsize']}, then {opts['starts']} start(s)"}[opts["method"]]
     task = progress.task(f"tune ({opts['method']}, {what})", total=total,
                          completed=saved and int(saved["step"]) or 0, info="compiling")

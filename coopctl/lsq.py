@@ -1,0 +1,193 @@
+"""The objective as least squares: J's gradient and Gauss-Newton matrix in the log-gains, from
+forward-mode sensitivities carried along the scan. Nothing of the trajectory is stored.
+
+J is a sum of two RMS terms (`loss`): f_k = sqrt(S_k / c_k), k = force axes and weighted motion
+axes, S_k the sum of the squared residuals r over steps and axes, c_k their count. Each step
+carries the tangents dr of its residuals along n directions of the log-gains (one `jax.jvp`
+per direction, `vmap`ped: the primal step is computed once), and the scan sums
+g_k = sum r dr (n) and A_k = sum dr dr^T (n, n). Then
+
+    grad f_k = g_k / (c_k f_k),        H_k = A_k / (c_k f_k) - grad f_k grad f_k^T / f_k,
+
+the exact gradient and the Gauss-Newton matrix of the RMS itself, its own curvature kept (not
+of a squared surrogate). H_k is positive semi-definite: (v^T g_k)^2 <= |A_k^1/2 v|^2 S_k.
+
+A sample steps through the one guard (`loss.guard`): once diverged its state, sums and tangents
+stop where they were, and its result code says why.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from coopctl import engine, hic, kernel, loss, policy, problem as pb, rollout
+from coopctl import linalg as la
+from coopctl.errors import ConfigError
+
+
+class Sums(NamedTuple):
+    """Per sample and RMS term (force, motion): g (2, n) = sum r dr, a (2, n, n) = sum dr dr^T."""
+
+    g: jax.Array
+    a: jax.Array
+
+
+class Derivatives(NamedTuple):
+    """J's gradient (..., 18) and Gauss-Newton matrix (..., 18, 18) in the log-gains x = (log M,
+    log D, log K) of `problem.flat` (zero outside the directions taken)."""
+
+    grad: np.ndarray
+    gn: np.ndarray
+
+
+def _residual_sums(plan, res, dres, won):
+    """This step's (g (2, n), a (2, n, n)) of the residuals `res` (force 6, motion 6) and their
+    tangents `dres` ((n,) each); an axis the plan's selection rules out while tracing is skipped."""
+    gs, as_ = [], []
+    for k, (r, dr) in enumerate(zip(res, dres)):
+        g = a = 0.0
+        for j in range(6):
+            sel = plan.selection[j]
+            if la.known(sel) and (float(sel) > 0.5) == (k == 0):  # a motion axis of the force term, or back
+                continue
+            g = g + r[j] * dr[j]
+            a = a + dr[j][:, None] * dr[j][None, :]
+        n = dres[0][0].shape[0]
+        gs.append(jnp.broadcast_to(g, (n,)))
+        as_.append(jnp.broadcast_to(a, (n, n)))
+    return la.mul(won, jnp.stack(gs)), la.mul(won, jnp.stack(as_))
+
+
+def tangent_step(cfg, plant, p, gains, dirs, weights, skip: int, held, carry):
+    """One guarded step (`loss.guard`) of one sample that also carries the tangents of its state's
+    floats along `dirs` (n, 18), directions in the log-gains, and adds to the `Sums`. Tuple form;
+    `carry` is (state, `loss.Acc`, tangents (leaves (n,)), `Sums`)."""
+    s, acc, ds, sums = carry
+    leaves, tree = jax.tree.flatten(s)
+    mask = [jnp.issubdtype(jnp.result_type(x), jnp.floating) for x in leaves]
+    fl = [x for x, m in zip(leaves, mask) if m]
+    g_flat = jnp.stack([jnp.asarray(x) for x in gains[0] + gains[1] + gains[2]])
+    dg = dirs * g_flat  # d gains / d log-gains, one row a direction
+    dgains = tuple(tuple(dg[:, 6 * i + j] for j in range(6)) for i in range(3))
+
+    def f(x, g):
+        it = iter(x)
+        st = jax.tree.unflatten(tree, [next(it) if m else y for y, m in zip(leaves, mask)])
+        s2, row = rollout.step(cfg, plant, p, g, st, held)
+        res = loss.residuals(p.plan, weights, row)
+        return ([y for y, m in zip(jax.tree.leaves(s2), mask) if m], res[:2]), (s2, row, res)
+
+    (_, res), (ds2, dres), (s2, row, full) = jax.vmap(
+        lambda dx, dgi: jax.jvp(f, (fl, gains), (dx, dgi), has_aux=True), out_axes=(None, 0, None))(ds, dgains)
+    on = True if not skip else s.step >= skip
+    acc2 = loss.add(acc, p.plan, weights, row, on, full)
+    won = 1.0 if on is True else jnp.where(on, 1.0, 0.0)
+    g, a = _residual_sums(p.plan, res, dres, won)
+    st, acc3, stop = loss.guard(p, (s, acc), (s2, acc2))
+    return st, acc3, loss.hold(stop, ds2, ds), loss.hold(stop, Sums(sums.g + g, sums.a + a), sums)
+
+
+def finish(acc: loss.Acc, sums: Sums, plan):
+    """(`loss.Metrics`, dJ/dx (n,), Gauss-Newton matrix (n, n)) of one sample's sums."""
+    m = loss.finish(acc, plan)
+    sel = jnp.asarray(plan.selection) > 0.5
+    steps = jnp.maximum(acc.steps, 1).astype(acc.force_sq.dtype)
+    c = steps * jnp.stack([jnp.maximum(jnp.sum(~sel), 1), jnp.maximum(jnp.sum(sel), 1)]).astype(steps.dtype)
+    f = jnp.sqrt(jnp.stack([acc.force_sq, acc.motion_sq]) / c)
+    pos = f > 0
+    inv = jnp.where(pos, 1.0 / jnp.where(pos, c * f, 1.0), 0.0)  # a term of zero residuals adds nothing
+    grad = sums.g * inv[:, None]
+    h = sums.a * inv[:, None, None] - grad[:, :, None] * grad[:, None, :] * jnp.where(pos, 1.0 / jnp.where(pos, f, 1.0),
+                                                                                        0.0)[:, None, None]
+    return m, jnp.sum(grad, 0), jnp.sum(h, 0)
+
+
+@functools.cache
+def _compiled():
+    """`_derivatives` jitted with `policy.tangent_options`."""
+    return jax.jit(_derivatives, static_argnames=("cfg", "const", "n_steps", "skip", "active"),
+                   compiler_options=policy.tangent_options() or None)
+
+
+def _derivatives(cfg, plant, const, gains, keys, *, n_steps, skip, active):
+    dtype = rollout.float_dtype()
+    p, w = const.scene
+    plan = rollout.cast(const.params.plan)
+    dirs = jnp.asarray(np.eye(18)[list(active)], dtype)
+
+    def one(gi, key):
+        s, acc = kernel.start(plant, p, dtype)
+        leaves = [x for x in jax.tree.leaves(s) if jnp.issubdtype(x.dtype, jnp.floating)]
+        ds = [jnp.zeros((len(active),), dtype) for _ in leaves]
+        n = len(active)
+        carry = (s, acc, ds, Sums(jnp.zeros((2, n), dtype), jnp.zeros((2, n, n), dtype)))
+        step = functools.partial(tangent_step, cfg, plant, p, gi, dirs, w, skip)
+        _, acc, _, sums = kernel.run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, advance=step)
+        return finish(acc, sums, plan)
+
+    g = tuple(la.split(x, "v") for x in gains)
+    return jax.vmap(one)(g, keys)
+
+
+def derivatives(scenario, gains, keys, active, *, duration=None, weights=None, skip: int = 0):
+    """Per-sample (`loss.Metrics` (B, S), dJ/dx (B, S, 18), Gauss-Newton matrix (B, S, 18, 18)) of gains
+    with leaves (B, 6) ({C}) over the seeds `keys` (S,), on the XLA driver with the scenario's plant
+    compiled in (`kernel.Const`); x the log-gains (`problem.flat`), `active` (18,) bool the
+    directions taken (the rest: zero). Every gain set sees the same seeds, as `engine.metrics`."""
+    active = tuple(int(i) for i in np.flatnonzero(np.asarray(active, bool)))
+    if not active:
+        raise ConfigError([("tune", "active", "expected at least one tuned gain")])
+    n = rollout.n_steps_of(scenario, duration)
+    cfg = scenario.config
+    kernel.check(cfg, scenario.plant, "xla")
+    gains = rollout.cast(hic.Gains(*gains))
+    b, s = gains.M.shape[0], keys.shape[0]
+    flat = hic.Gains(*(jnp.repeat(x, s, 0) for x in gains))
+    const = kernel.Const(scenario.params, engine.weights_of(scenario, weights))
+    m, g, h = _compiled()(cfg, scenario.plant, const, flat, jnp.tile(keys, b), n_steps=n, skip=skip, active=active)
+    idx = np.asarray(active)
+    full_g = jnp.zeros((b * s, 18), g.dtype).at[:, idx].set(g)
+    full_h = jnp.zeros((b * s, 18, 18), h.dtype).at[:, idx[:, None], idx[None, :]].set(h)
+    return (loss.Metrics(*(x.reshape(b, s) for x in m)), full_g.reshape(b, s, 18), full_h.reshape(b, s, 18, 18))
+
+
+def mean(m: loss.Metrics, grad, gn):
+    """J (B,) and its `Derivatives` as the mean over the seeds (last axis of `m`), NaN where any seed
+    diverged (the tuners' strict J: a search must not be rewarded for making seeds diverge)."""
+    ok = ~np.any(np.asarray(m.diverged), -1)
+    j = np.where(ok, np.mean(np.asarray(m.objective, np.float64), -1), np.nan)
+    return j, Derivatives(np.mean(np.asarray(grad, np.float64), 1), np.mean(np.asarray(gn, np.float64), 1))
+
+
+def check(settings) -> None:
+    """Least squares serves the mean of J (a sum of RMS terms); else `ConfigError` naming the option."""
+    if settings.objective != "mean":
+        raise ConfigError([("tune", "--objective", "lm tunes the mean of J (a sum of RMS terms), not a failure rate; "
+                                                   "use --method adam or cma")])
+    if settings.alpha:
+        raise ConfigError([("tune", "--alpha", f"lm tunes the mean of J (a sum of RMS terms), not its CVaR "
+                                               f"(--alpha {settings.alpha:g}); use --method adam or cma, or --alpha 0")])
+
+
+def function(problem, active):
+    """x (K, 18) -> (J (K,), `Derivatives`) as NumPy for a tuning `problem` (`problem.Problem`, its
+    seeds, weights, horizon and settle): the strict mean J (`mean`) and its derivatives in the
+    log-gains x, `active` (18,) the tuned entries."""
+    check(problem.settings)
+    if problem.plants is not None:
+        raise ConfigError([("tune", "--method", "lm tunes on the scenario's plant; robust tuning (--study) keeps "
+                                                "--method adam or cma")])
+    sc, st = problem.scenario, problem.settings
+    sel, template = sc.params.plan.selection, rollout.cast(sc.gains)
+
+    def f(x):
+        gains = pb.decode(pb.unflat(np.asarray(x)), sel, template)
+        return mean(*derivatives(sc, gains, problem.keys, active, duration=st.duration, weights=problem.weights,
+                                 skip=st.skip))
+
+    return f
