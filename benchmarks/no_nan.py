@@ -2,7 +2,11 @@
 start and with its own step size, up to `--lr-factor` times the default.
 
     python benchmarks/no_nan.py [--runs 20] [--steps 40] [--lr-factor 10] [--scenario peel_off_short]
-        [--duration 5] [--seeds 4] [--out FILE.json]
+        [--duration 5] [--seeds 4] [--method adam|lm] [--out FILE.json]
+
+`--method lm`: K Levenberg-Marquardt starts in one batch (`tune.run`, the default damping, trust
+times `--lr-factor`), the same starts; it prints each start's final J and whether any J it kept
+was not finite.
 
 Run k starts at a point of a scrambled Sobol design over a factor 3 about the scenario's gains
 (k = 0: the gains themselves) with step size lr_k, geometrically spaced from the default to
@@ -33,6 +37,7 @@ def main():
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--lr-factor", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--method", default="adam", choices=["adam", "lm"])
     ap.add_argument("--out")
     a = ap.parse_args()
     sc = coopctl.load_scenario(a.scenario)
@@ -42,6 +47,8 @@ def main():
     b = tune.bounds(x0, sel, sc.config.dt)
     pb = tune.Problem(sc, keys, 1e3, tune.Settings(duration=a.duration))
     opt = tune.Options()
+    if a.method == "lm":
+        return _lm(a, sc, pb, b, x0, opt)
     lr = opt.lr * np.geomspace(1.0, a.lr_factor, a.runs)
     vg = tune._vg(pb)
     t0 = time.perf_counter()
@@ -63,6 +70,19 @@ def main():
             json.dump(dict(args=vars(a), device=jax.devices()[0].device_kind, lr=lr.tolist(), j=js.tolist(),
                            accepted=st.accepted.tolist(), rejected=st.rejected.tolist(),
                            margins=[tune.margins(x, sc.config.dt) for x in st.x]), f, indent=1)
+
+
+def _lm(a, sc, pb, b, x0, opt):
+    t0 = time.perf_counter()
+    trust = opt.trust * a.lr_factor
+    res = tune.run(pb, b, x0, opt._replace(method="lm", starts=a.runs, steps=a.steps, ftol=0.0, trust=trust, spread=3.0,
+                                           seed=a.seed))  # the same Sobol starts as Adam's runs
+    print(f"{a.runs} lm starts x {a.steps} steps (trust {trust:g}) in {time.perf_counter() - t0:.0f} s, "
+          f"{jax.devices()[0].device_kind}; best J per step finite: {all(np.isfinite(r.loss) for r in res.history)}")
+    for k, j in enumerate(res.j):
+        print(f"{k:>4} J end {j:>9.3f}")
+    print(f"starts ending in NaN: {int((~np.isfinite(res.j)).sum())} of {a.runs}; rejected {res.rejected}, "
+          f"accepted {res.accepted}")
 
 
 if __name__ == "__main__":

@@ -7,14 +7,13 @@ objective J is better (falsification minimises minus its violation):
 - `tell(state, x, j (P,), g (P, n) or None) -> state`: their J (and gradient);
 - `best(state) -> (x (k, n), j (k,))`: the points to keep;
 - `steps(state) -> int`: iterations told (the evaluation of Adam's starts is none);
-- `grad(state) -> bool or "gn"`: whether the candidates asked need a gradient (or a gradient and
-  a Gauss-Newton matrix);
+- `grad(state) -> bool or "gn"`: whether the candidates asked need a gradient ("gn": g is told as
+  (gradient (P, n), Gauss-Newton matrix (P, n, n)));
 - `save(state) -> {name: array}` and `restore(saved, x0, where) -> state`: the checkpoint, each
   field checked against the state that `init(x0)` builds (`ConfigError` naming it).
 
 `drive` is the one loop. Built in: `adam` (projected, step-controlled multi-start Adam), `lm`
-(multi-start Levenberg-Marquardt on a Gauss-Newton matrix: `grad(state)` is "gn" and the objective
-tells `(gradient, matrix)` for g), `cma` (the one pycma wrapper: its options and the non-finite
+(multi-start Levenberg-Marquardt), `cma` (the one pycma wrapper: its options and the non-finite
 fitness rule are written here once), and `sequence` (one searcher, then another from its best
 points: the hybrid).
 """
@@ -203,8 +202,8 @@ class LMState(NamedTuple):
     """Multi-start Levenberg-Marquardt: K points x (K, n) with their J (K,), gradient g (K, n) and
     Gauss-Newton matrix h (K, n, n) (None until the starts are told), damping lam (K,) and its
     growth nu (K,), counts of accepted and rejected steps (K,), each start's best point so far,
-    best_x (K, n), best_j (K,), and the reductions of J the model predicted for the steps asked and
-    not yet told (`pending`, (K,))."""
+    best_x (K, n), best_j (K,), `stale` (K,): the starts whose g and h are not yet x's (a step just
+    taken), and the reductions of J predicted for the steps asked (`pending`; None: derivatives)."""
 
     x: np.ndarray
     j: np.ndarray | None
@@ -216,6 +215,7 @@ class LMState(NamedTuple):
     rejected: np.ndarray
     best_x: np.ndarray
     best_j: np.ndarray | None
+    stale: np.ndarray | None = None
     pending: np.ndarray | None = None
 
 
@@ -231,13 +231,12 @@ def lm_step(b: Bounds, x, g, h, lam: float, trust: float):
 
 def lm(b: Bounds, damping: float, trust: float, *, lam_min: float = 1e-9, lam_max: float = 1e9) -> Searcher:
     """Multi-start Levenberg-Marquardt over rows x (K, n) (Nielsen's damping rule): from x, the step
-    `lm_step` on the tuned entries (`b.active`) inside `b`; a start whose J
-    there is finite and lower takes it and relaxes its damping by max(1/3, 1 - (2 rho - 1)^3), rho the
-    actual reduction of J over the model's; else it keeps x and multiplies its damping by nu,
-    which doubles each rejection in a row. A rejected start's J never enters, so a run cannot end
-    in NaN. The first ask is the starts themselves, starting at damping `damping`; each start's
-    best point is kept (`best`: all K, in start order). Its objective tells g = (gradient (P, n),
-    Gauss-Newton matrix (P, n, n))."""
+    `lm_step` inside `b`, asked for its J alone (`grad` False); a start whose J there is finite and
+    lower takes it, relaxes its damping by max(1/3, 1 - (2 rho - 1)^3) (rho: the actual reduction
+    over the model's) and asks for the derivatives there next (`grad` "gn"); else it keeps x and
+    multiplies its damping by nu, doubled each rejection in a row. A rejected step costs a forward,
+    and its J never enters: a run cannot end in NaN. The first ask: the starts, with derivatives,
+    at damping `damping`; each start's best point is kept (`best`: all K, in start order)."""
 
     def init(x0) -> LMState:
         x = project(b, x0)
@@ -246,29 +245,33 @@ def lm(b: Bounds, damping: float, trust: float, *, lam_min: float = 1e-9, lam_ma
                        np.zeros(k, int), x, None)
 
     def ask(s: LMState):
-        if s.j is None:
-            return s.x, s
+        if s.j is None or np.any(s.stale):
+            return s.x, s._replace(pending=None)
         prop = project(b, s.x + np.stack([lm_step(b, s.x[k], s.g[k], s.h[k], s.lam[k], trust) for k in range(len(s.x))]))
         d = prop - s.x
         pred = -(np.einsum("ki,ki->k", s.g, d) + 0.5 * np.einsum("ki,kij,kj->k", d, s.h, d))
         return prop, s._replace(pending=pred)
 
     def tell(s: LMState, x, j, derivs) -> LMState:
-        g, h = (np.asarray(v, np.float64) for v in derivs)
-        if s.j is None:
-            return s._replace(j=j, g=g, h=h, best_x=x, best_j=np.where(np.isfinite(j), j, np.inf))
-        finite = np.isfinite(j) & np.all(np.isfinite(g), -1) & np.all(np.isfinite(h), (-2, -1))
+        if s.pending is None:  # derivatives: at the starts, or where a step was just taken
+            g, h = (np.asarray(v, np.float64) for v in derivs)
+            if s.j is None:
+                return s._replace(j=j, g=g, h=h, best_x=x, best_j=np.where(np.isfinite(j), j, np.inf),
+                                  stale=np.zeros(len(x), bool))
+            ok = s.stale & np.all(np.isfinite(g), -1) & np.all(np.isfinite(h), (-2, -1))  # else: the last ones
+            keep = lambda new, old: np.where(ok.reshape((-1,) + (1,) * (np.ndim(old) - 1)), new, old)
+            return s._replace(g=keep(g, s.g), h=keep(h, s.h), stale=np.zeros(len(x), bool))
         ref = np.where(np.isfinite(s.j), s.j, np.inf)  # a start at a non-finite J takes any finite step
-        ok = finite & (j < ref)
+        ok = np.isfinite(j) & (j < ref)
         rho = np.where(ok & np.isfinite(ref), (ref - np.where(ok, j, 0.0)) / np.maximum(s.pending, 1e-300), 1.0)
         lam = np.where(ok, s.lam * np.maximum(1 / 3, 1 - (2 * np.minimum(rho, 1.0) - 1) ** 3), s.lam * s.nu)
         better = ok & (j < s.best_j)
-        keep = lambda new, old: np.where(ok.reshape((-1,) + (1,) * (np.ndim(old) - 1)), new, old)
-        return LMState(keep(x, s.x), keep(j, s.j), keep(g, s.g), keep(h, s.h), np.clip(lam, lam_min, lam_max),
-                       np.where(ok, 2.0, s.nu * 2), s.accepted + ok, s.rejected + ~ok,
-                       np.where(better[:, None], x, s.best_x), np.where(better, j, s.best_j))
+        return s._replace(x=np.where(ok[:, None], x, s.x), j=np.where(ok, j, s.j), lam=np.clip(lam, lam_min, lam_max),
+                          nu=np.where(ok, 2.0, s.nu * 2), accepted=s.accepted + ok, rejected=s.rejected + ~ok,
+                          best_x=np.where(better[:, None], x, s.best_x), best_j=np.where(better, j, s.best_j),
+                          stale=ok, pending=None)
 
-    fields = ("x", "j", "g", "h", "lam", "nu", "accepted", "rejected", "best_x", "best_j")
+    fields = ("x", "j", "g", "h", "lam", "nu", "accepted", "rejected", "best_x", "best_j", "stale")
 
     def save(s: LMState) -> dict:
         return {} if s.j is None else {f"lm_{f}": np.asarray(getattr(s, f)) for f in fields}
@@ -287,7 +290,8 @@ def lm(b: Bounds, damping: float, trust: float, *, lam_min: float = 1e-9, lam_ma
         return LMState(*(np.asarray(saved[f"lm_{f}"]) for f in fields))
 
     steps = lambda s: 0 if s.j is None else int(s.accepted[0] + s.rejected[0])
-    return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps, lambda s: "gn", save, restore, "lm_")
+    return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps,
+                    lambda s: False if s.pending is not None else "gn", save, restore, "lm_")
 
 
 # -- CMA-ES (pycma) ---------------------------------------------------------------------------------

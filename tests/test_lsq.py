@@ -134,10 +134,12 @@ def test_levenberg_marquardt_descends_never_takes_nan_and_resumes():
     x0 = np.zeros((2, 18))
     x0[0, :2], x0[1, :2] = (-1.2, 1.0), (1.4, 0.5)
 
+    asked = []
+
     def objective(x, need):
-        assert need == "gn"
+        asked.append(need)
         j, d = _rosenbrock(x)
-        return j, d, None
+        return j, (d if need == "gn" else None), None
 
     saved, seen = {}, []
 
@@ -150,6 +152,9 @@ def test_levenberg_marquardt_descends_never_takes_nan_and_resumes():
     best_x, best_j = sr.best(state)
     np.testing.assert_allclose(best_x[:, :2], 1.0, atol=1e-4)
     assert np.all(best_j < 1e-8) and state.rejected.sum() > 0
+    # a step is asked for its J alone, derivatives only where one was taken: never twice in a row
+    assert asked[0] == "gn" and asked.count(False) == 60 and asked.count("gn") <= 1 + 60
+    assert all(not (a == b == "gn") for a, b in zip(asked, asked[1:]))
     assert all(np.all(np.isfinite(s)) for s in seen) and all(np.all(b_ <= a_) for a_, b_ in zip(seen, seen[1:]))
     again, _ = search.drive(sr, objective, sr.restore(saved, x0, "test"), stop)
     np.testing.assert_array_equal(again.x, state.x)
@@ -181,7 +186,8 @@ def test_tune_lm_end_to_end_and_bad_input(tmp_path):
     import json
 
     rep = json.loads((tmp_path / "t" / "report.json").read_text())
-    assert rep["train_after"] < rep["train_before"] and rep["search"]["rollouts"] == 2 * 4
+    # 2 seeds: the start's derivatives, 3 steps run forward, derivatives after each step taken but the last
+    assert rep["train_after"] < rep["train_before"] and 2 * 4 <= rep["search"]["rollouts"] <= 2 * 6
     for extra, field in ((["--alpha", "0.2"], "--alpha"), (["--study", "peel_off_robustness"], "--study")):
         r = CliRunner().invoke(main, common + extra + ["--out", str(tmp_path / "x")])
         assert r.exit_code == 2 and field in r.output, r.output
