@@ -63,17 +63,20 @@ def _residual_sums(plan, res, dres, won):
     return la.mul(won, jnp.stack(gs)), la.mul(won, jnp.stack(as_))
 
 
-def tangent_step(cfg, plant, p, gains, dirs, weights, skip: int, held, carry):
+def gain_tangents(gains, dirs):
+    """d gains / d log-gains along `dirs` (n, 18): gains (tuple form) of (n,) tangents, one a direction."""
+    dg = dirs * jnp.stack([jnp.asarray(x) for x in gains[0] + gains[1] + gains[2]])
+    return tuple(tuple(dg[:, 6 * i + j] for j in range(6)) for i in range(3))
+
+
+def tangent_step(cfg, plant, p, gains, dgains, weights, skip: int, held, carry):
     """One guarded step (`loss.guard`) of one sample that also carries the tangents of its state's
-    floats along `dirs` (n, 18), directions in the log-gains, and adds to the `Sums`. Tuple form;
+    floats along the directions of `dgains` (`gain_tangents`), and adds to the `Sums`. Tuple form;
     `carry` is (state, `loss.Acc`, tangents (leaves (n,)), `Sums`)."""
     s, acc, ds, sums = carry
     leaves, tree = jax.tree.flatten(s)
     mask = [jnp.issubdtype(jnp.result_type(x), jnp.floating) for x in leaves]
     fl = [x for x, m in zip(leaves, mask) if m]
-    g_flat = jnp.stack([jnp.asarray(x) for x in gains[0] + gains[1] + gains[2]])
-    dg = dirs * g_flat  # d gains / d log-gains, one row a direction
-    dgains = tuple(tuple(dg[:, 6 * i + j] for j in range(6)) for i in range(3))
 
     def f(x, g):
         it = iter(x)
@@ -126,7 +129,7 @@ def _derivatives(cfg, plant, const, gains, keys, *, n_steps, skip, active):
         ds = [jnp.zeros((len(active),), dtype) for _ in leaves]
         n = len(active)
         carry = (s, acc, ds, Sums(jnp.zeros((2, n), dtype), jnp.zeros((2, n, n), dtype)))
-        step = functools.partial(tangent_step, cfg, plant, p, gi, dirs, w, skip)
+        step = functools.partial(tangent_step, cfg, plant, p, gi, gain_tangents(gi, dirs), w, skip)  # once, not a step
         _, acc, _, sums = kernel.run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, advance=step)
         return finish(acc, sums, plan)
 
@@ -158,14 +161,17 @@ def derivatives(scenario, gains, keys, active, *, duration=None, weights=None, s
 
 def mean(m: loss.Metrics, grad, gn):
     """J (B,) and its `Derivatives` as the mean over the seeds (last axis of `m`), NaN where any seed
-    diverged (the tuners' strict J: a search must not be rewarded for making seeds diverge)."""
-    ok = ~np.any(np.asarray(m.diverged), -1)
-    j = np.where(ok, np.mean(np.asarray(m.objective, np.float64), -1), np.nan)
+    diverged (`problem.strict_j`: a search must not be rewarded for making seeds diverge)."""
+    j = pb.strict_j(pb.Settings(), np.mean(np.asarray(m.objective, np.float64), -1), np.asarray(m.diverged), np)
     return j, Derivatives(np.mean(np.asarray(grad, np.float64), 1), np.mean(np.asarray(gn, np.float64), 1))
 
 
-def check(settings) -> None:
-    """Least squares serves the mean of J (a sum of RMS terms); else `ConfigError` naming the option."""
+def check(settings, robust: bool = False) -> None:
+    """Least squares serves the mean of J (a sum of RMS terms) on the scenario's plant; else
+    `ConfigError` naming the option (`robust`: per-sample plants, `tune --study`)."""
+    if robust:
+        raise ConfigError([("tune", "--study", "lm tunes on the scenario's plant; robust tuning keeps --method adam "
+                                               "or cma")])
     if settings.objective != "mean":
         raise ConfigError([("tune", "--objective", "lm tunes the mean of J (a sum of RMS terms), not a failure rate; "
                                                    "use --method adam or cma")])
@@ -176,12 +182,9 @@ def check(settings) -> None:
 
 def function(problem, active):
     """x (K, 18) -> (J (K,), `Derivatives`) as NumPy for a tuning `problem` (`problem.Problem`, its
-    seeds, weights, horizon and settle): the strict mean J (`mean`) and its derivatives in the
-    log-gains x, `active` (18,) the tuned entries."""
-    check(problem.settings)
-    if problem.plants is not None:
-        raise ConfigError([("tune", "--method", "lm tunes on the scenario's plant; robust tuning (--study) keeps "
-                                                "--method adam or cma")])
+    seeds, weights, horizon and settle; `check`ed): the strict mean J (`mean`) and its derivatives in
+    the log-gains x, `active` (18,) the tuned entries."""
+    check(problem.settings, problem.plants is not None)
     sc, st = problem.scenario, problem.settings
     sel, template = sc.params.plan.selection, rollout.cast(sc.gains)
 

@@ -96,10 +96,7 @@ def searcher(problem: Problem, b: Bounds, opt: Options) -> search.Searcher:
         raise ConfigError([("tune", "draws", f"fresh draws are built for robust CMA-ES (--method cma --study); "
                                              f"got --method {opt.method}")])
     if opt.method == "lm":
-        lsq.check(problem.settings)
-        if problem.plants is not None:
-            raise ConfigError([("tune", "--method", "lm tunes on the scenario's plant; robust tuning (--study) "
-                                                    "keeps --method adam or cma")])
+        lsq.check(problem.settings, problem.plants is not None)
         return search.lm(b, opt.damping, opt.trust)
     adam = search.adam(b, opt.lr, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
     cma = search.cma(opt.sigma, opt.popsize, opt.seed, b=b, keep=max(opt.starts, 1), means=problem.draw is not None)

@@ -99,10 +99,7 @@ def options(req: TuneRequest) -> tuple[dict, set]:
     if opts["method"] == "lm":  # before any work: what least squares cannot tune
         from coopctl import lsq
 
-        if robust:
-            raise ConfigError([("tune", "--study", "lm tunes on the scenario's plant; robust tuning keeps --method "
-                                                   "adam or cma")])
-        lsq.check(tn.Settings(objective=opts["objective"], alpha=opts["alpha"] or None))
+        lsq.check(tn.Settings(objective=opts["objective"], alpha=opts["alpha"] or None), robust)
     if opts["draws"] == "auto":
         opts["draws"] = "fresh" if robust and opts["method"] == "cma" else "fixed"
     if opts["draws"] == "fresh" and (not robust or opts["method"] != "cma"):
