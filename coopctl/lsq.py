@@ -28,6 +28,8 @@ import numpy as np
 from coopctl import engine, hic, kernel, loss, policy, problem as pb, rollout
 from coopctl import linalg as la
 from coopctl.errors import ConfigError
+from coopctl.feasible import Bounds, newton_step, project
+from coopctl.search import Searcher, check_fields, refuse
 
 
 class Sums(NamedTuple):
@@ -194,3 +196,101 @@ def function(problem, active):
                                  skip=st.skip))
 
     return f
+
+
+# -- Levenberg-Marquardt ----------------------------------------------------------------------------
+
+class LMState(NamedTuple):
+    """Multi-start Levenberg-Marquardt: K points x (K, n) with their J (K,), gradient g (K, n) and
+    Gauss-Newton matrix h (K, n, n) (None until the starts are told), damping lam (K,) and its
+    growth nu (K,), counts of accepted and rejected steps (K,), each start's best point so far,
+    best_x (K, n), best_j (K,), `stale` (K,): the starts whose g and h are not yet x's (a step just
+    taken), and the reductions of J predicted for the steps asked (`pending`; None: derivatives)."""
+
+    x: np.ndarray
+    j: np.ndarray | None
+    g: np.ndarray | None
+    h: np.ndarray | None
+    lam: np.ndarray
+    nu: np.ndarray
+    accepted: np.ndarray
+    rejected: np.ndarray
+    best_x: np.ndarray
+    best_j: np.ndarray | None
+    stale: np.ndarray | None = None
+    pending: np.ndarray | None = None
+
+
+def lm_step(b: Bounds, x, g, h, lam: float, trust: float):
+    """The damped Gauss-Newton step (n,) of one start at x (n,) (`feasible.newton_step`): minimise
+    g . d + d^T (h + lam diag(h)) d / 2 (Marquardt's scaling, the diagonal floored at 1e-9 of its
+    largest entry) with x + d inside `b` and no entry moving more than `trust` (a factor e^trust
+    in a gain)."""
+    diag = np.diag(h)
+    floor = 1e-9 * max(float(np.max(np.abs(diag))), 1e-300)
+    return newton_step(b, x, g, h + lam * np.diag(np.maximum(diag, floor)), trust)
+
+
+def lm(b: Bounds, damping: float, trust: float, *, lam_min: float = 1e-9, lam_max: float = 1e9) -> Searcher:
+    """Multi-start Levenberg-Marquardt over rows x (K, n) (Nielsen's damping rule): from x, the step
+    `lm_step` inside `b`, asked for its J alone (`grad` False); a start whose J there is finite and
+    lower takes it, relaxes its damping by max(1/3, 1 - (2 rho - 1)^3) (rho: the actual reduction
+    over the model's) and asks for the derivatives there next (`grad` "gn"); else it keeps x and
+    multiplies its damping by nu, doubled each rejection in a row. A rejected step costs a forward,
+    and its J never enters: a run cannot end in NaN. The first ask: the starts, with derivatives,
+    at damping `damping`; each start's best point is kept (`best`: all K, in start order)."""
+
+    def init(x0) -> LMState:
+        x = project(b, x0)
+        k = len(x)
+        return LMState(x, None, None, None, np.full(k, float(damping)), np.full(k, 2.0), np.zeros(k, int),
+                       np.zeros(k, int), x, None)
+
+    def ask(s: LMState):
+        if s.j is None or np.any(s.stale):
+            return s.x, s._replace(pending=None)
+        prop = project(b, s.x + np.stack([lm_step(b, s.x[k], s.g[k], s.h[k], s.lam[k], trust) for k in range(len(s.x))]))
+        d = prop - s.x
+        pred = -(np.einsum("ki,ki->k", s.g, d) + 0.5 * np.einsum("ki,kij,kj->k", d, s.h, d))
+        return prop, s._replace(pending=pred)
+
+    def tell(s: LMState, x, j, derivs) -> LMState:
+        if s.pending is None:  # derivatives: at the starts, or where a step was just taken
+            g, h = (np.asarray(v, np.float64) for v in derivs)
+            if s.j is None:
+                return s._replace(j=j, g=g, h=h, best_x=x, best_j=np.where(np.isfinite(j), j, np.inf),
+                                  stale=np.zeros(len(x), bool))
+            ok = s.stale & np.all(np.isfinite(g), -1) & np.all(np.isfinite(h), (-2, -1))  # else: the last ones
+            keep = lambda new, old: np.where(ok.reshape((-1,) + (1,) * (np.ndim(old) - 1)), new, old)
+            return s._replace(g=keep(g, s.g), h=keep(h, s.h), stale=np.zeros(len(x), bool))
+        ref = np.where(np.isfinite(s.j), s.j, np.inf)  # a start at a non-finite J takes any finite step
+        ok = np.isfinite(j) & (j < ref)
+        rho = np.where(ok & np.isfinite(ref), (ref - np.where(ok, j, 0.0)) / np.maximum(s.pending, 1e-300), 1.0)
+        lam = np.where(ok, s.lam * np.maximum(1 / 3, 1 - (2 * np.minimum(rho, 1.0) - 1) ** 3), s.lam * s.nu)
+        better = ok & (j < s.best_j)
+        return s._replace(x=np.where(ok[:, None], x, s.x), j=np.where(ok, j, s.j), lam=np.clip(lam, lam_min, lam_max),
+                          nu=np.where(ok, 2.0, s.nu * 2), accepted=s.accepted + ok, rejected=s.rejected + ~ok,
+                          best_x=np.where(better[:, None], x, s.best_x), best_j=np.where(better, j, s.best_j),
+                          stale=ok, pending=None)
+
+    fields = ("x", "j", "g", "h", "lam", "nu", "accepted", "rejected", "best_x", "best_j", "stale")
+
+    def save(s: LMState) -> dict:
+        return {} if s.j is None else {f"lm_{f}": np.asarray(getattr(s, f)) for f in fields}
+
+    def restore(saved: dict, x0, where: str) -> LMState:
+        like = init(x0)
+        k, n = like.x.shape
+        like = tell(like, like.x, np.zeros(k), (np.zeros((k, n)), np.zeros((k, n, n))))
+        check_fields(saved, save(like), where)
+        steps = saved["lm_accepted"] + saved["lm_rejected"]
+        if np.any(saved["lm_accepted"] < 0) or np.any(saved["lm_rejected"] < 0) or np.any(steps != steps[0]):
+            raise refuse(where, "checkpoint fields lm_accepted/lm_rejected: expected counts >= 0, "
+                                "the same number of steps for every start")
+        if not (np.all(np.isfinite(saved["lm_x"])) and np.all(saved["lm_lam"] > 0) and np.all(saved["lm_nu"] > 0)):
+            raise refuse(where, "checkpoint fields lm_x/lm_lam/lm_nu: expected finite points and dampings > 0")
+        return LMState(*(np.asarray(saved[f"lm_{f}"]) for f in fields))
+
+    steps = lambda s: 0 if s.j is None else int(s.accepted[0] + s.rejected[0])
+    return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps,
+                    lambda s: False if s.pending is not None else "gn", save, restore, "lm_")

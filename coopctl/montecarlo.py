@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, kernel, loss, rollout, stats, streams, study
+from coopctl import hic, kernel, loss, rollout, search, stats, streams, study
 from coopctl import linalg as la
 from coopctl.uncertainty import draw_sample, perturb
 
@@ -89,7 +89,6 @@ def _depends(f, x) -> list[bool]:
 
 
 DEFENSIVE = 0.1  # the share of importance samples drawn from the study itself (bounds every weight by 10)
-MIN_ELITE = 10  # the fewest samples a cross-entropy stage's elite takes
 
 
 def shifted_sample(draws, params, seed, i, shift):
@@ -177,39 +176,23 @@ def scores(met: loss.Metrics, limits: dict, event: str = "any") -> np.ndarray:
     return loss.excess(met, limits if event == "any" else {event: limits[event]}, np)
 
 
-def cross_entropy(sample, dim: int, limits: dict, event: str = "any", n: int = 1000, rho: float = 0.1,
-                  stages: int = 10, start=None, on_stage=None) -> tuple[np.ndarray, list]:
-    """A mean shift (dim,) for importance sampling towards the failures of `event`, by the
-    multilevel cross-entropy method: from shift 0, each stage draws `n` samples of N(shift, I)
-    (`sample(shift, stage)` -> (z (n, dim), log w (n,), Metrics (n,))), takes as elite the samples
-    whose score (`scores`) is at least min(0, its 1 - rho quantile) (at least `MIN_ELITE` samples:
-    the 3-standard-error rule below needs the elite's spread, and an elite of 1 or 2 at n = 10
-    moved the shift by a whole draw, |z| = 4.4 on a 17 % event), and moves the shift to their
-    likelihood-weighted mean z, keeping only the entries more than 3 standard errors from 0 (the
-    rest are noise of a finite elite, which would only spread the weights); it stops at the stage
-    whose level reaches 0 (then the elite are the failures). Returns (shift, [{stage, level, failures, shift_norm}]).
-    Its state after each stage, (shift, log), goes to `on_stage`; `start` resumes from one (each
-    stage's draws depend on its shift and number only, so a resumed search ends where an unbroken one does)."""
-    shift, log = (np.zeros(dim), []) if start is None else (np.asarray(start[0], np.float64), list(start[1]))
-    if log and log[-1]["level"] >= 0:
-        return shift, log
-    for stage in range(len(log), stages):
-        z, lw, met = sample(shift, stage)
-        s = scores(met, limits, event)
-        level = min(0.0, float(np.quantile(s, 1 - max(rho, min(1.0, MIN_ELITE / len(s))))))
-        elite = s >= level
-        w = np.exp(np.asarray(lw, np.float64) - np.max(np.asarray(lw, np.float64)[elite]))[elite]
-        w = w / np.sum(w)
-        ze = np.asarray(z, np.float64)[elite]
-        mean = w @ ze
-        se = np.sqrt(np.maximum(w @ (ze - mean) ** 2, 0) * np.sum(w * w))  # of the weighted mean, per entry
-        shift = np.where(np.abs(mean) > 3 * se, mean, 0.0)  # entries the elite do not move are noise: keep them 0
-        log.append(dict(stage=stage, level=level, failures=int(np.sum(s >= 0)), shift_norm=float(np.linalg.norm(shift))))
-        if on_stage is not None:
-            on_stage(shift, log)
-        if level >= 0:
-            break
-    return shift, log
+def cross_entropy(sample, dim: int, limits: dict, event: str = "any", rho: float = 0.1, stages: int = 10,
+                  start: search.CEState | None = None, on_stage=None) -> tuple[np.ndarray, list]:
+    """A mean shift (dim,) for importance sampling towards the failures of `event`: the proposal
+    N(shift, I) in z, found by `search.cross_entropy` from shift 0, its objective a stage's
+    samples and their scores (`sample(shift, stage)` -> (z (n, dim), log w (n,), Metrics (n,));
+    `scores`). Returns (shift, `search.ce_log`). The searcher's state after each stage goes to
+    `on_stage`; `start` resumes from one (each stage's draws depend on its shift and number only,
+    so a resumed search ends where an unbroken one does)."""
+    sr = search.cross_entropy(dim, rho, stages)
+
+    def objective(x, grad):
+        z, lw, met = sample(*x)
+        return search.Draws(z, lw, scores(met, limits, event)), None, None
+
+    told = None if on_stage is None else (lambda before, after, x, j, aux: on_stage(after))
+    state, _ = search.drive(sr, objective, sr.init() if start is None else start, search.ce_stop(stages), told)
+    return state.shift, search.ce_log(state)
 
 
 # ----------------------------------------------------------------------------- sequential stopping

@@ -12,10 +12,12 @@ objective J is better (falsification minimises minus its violation):
 - `save(state) -> {name: array}` and `restore(saved, x0, where) -> state`: the checkpoint, each
   field checked against the state that `init(x0)` builds (`ConfigError` naming it).
 
-`drive` is the one loop. Built in: `adam` (projected, step-controlled multi-start Adam), `lm`
-(multi-start Levenberg-Marquardt), `cma` (the one pycma wrapper: its options and the non-finite
-fitness rule are written here once), and `sequence` (one searcher, then another from its best
-points: the hybrid).
+`drive` is the one loop. Built in: `adam` (projected, step-controlled multi-start Adam), `cma`
+(the one pycma wrapper: its options and the non-finite fitness rule are written here once),
+`cross_entropy` (the multilevel cross-entropy method: a proposal's mean, moved towards an event),
+and `sequence` (one searcher, then another from its best points: the hybrid). Multi-start
+Levenberg-Marquardt is `coopctl.lsq.lm`, beside the derivatives it needs. Restarts are the starts
+axis of `adam` and `lsq.lm` (K starts in one batch), not a searcher of their own.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 import optax
 
 from coopctl.errors import ConfigError
-from coopctl.feasible import Bounds, newton_step, project, tangent
+from coopctl.feasible import Bounds, project, tangent
 
 
 class Searcher(NamedTuple):
@@ -196,104 +198,6 @@ def adam(b: Bounds | None, lr: float, *, clip: float | None = 1.0, lr_max: float
     return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps, lambda s: True, save, restore, "adam_")
 
 
-# -- Levenberg-Marquardt ----------------------------------------------------------------------------
-
-class LMState(NamedTuple):
-    """Multi-start Levenberg-Marquardt: K points x (K, n) with their J (K,), gradient g (K, n) and
-    Gauss-Newton matrix h (K, n, n) (None until the starts are told), damping lam (K,) and its
-    growth nu (K,), counts of accepted and rejected steps (K,), each start's best point so far,
-    best_x (K, n), best_j (K,), `stale` (K,): the starts whose g and h are not yet x's (a step just
-    taken), and the reductions of J predicted for the steps asked (`pending`; None: derivatives)."""
-
-    x: np.ndarray
-    j: np.ndarray | None
-    g: np.ndarray | None
-    h: np.ndarray | None
-    lam: np.ndarray
-    nu: np.ndarray
-    accepted: np.ndarray
-    rejected: np.ndarray
-    best_x: np.ndarray
-    best_j: np.ndarray | None
-    stale: np.ndarray | None = None
-    pending: np.ndarray | None = None
-
-
-def lm_step(b: Bounds, x, g, h, lam: float, trust: float):
-    """The damped Gauss-Newton step (n,) of one start at x (n,) (`feasible.newton_step`): minimise
-    g . d + d^T (h + lam diag(h)) d / 2 (Marquardt's scaling, the diagonal floored at 1e-9 of its
-    largest entry) with x + d inside `b` and no entry moving more than `trust` (a factor e^trust
-    in a gain)."""
-    diag = np.diag(h)
-    floor = 1e-9 * max(float(np.max(np.abs(diag))), 1e-300)
-    return newton_step(b, x, g, h + lam * np.diag(np.maximum(diag, floor)), trust)
-
-
-def lm(b: Bounds, damping: float, trust: float, *, lam_min: float = 1e-9, lam_max: float = 1e9) -> Searcher:
-    """Multi-start Levenberg-Marquardt over rows x (K, n) (Nielsen's damping rule): from x, the step
-    `lm_step` inside `b`, asked for its J alone (`grad` False); a start whose J there is finite and
-    lower takes it, relaxes its damping by max(1/3, 1 - (2 rho - 1)^3) (rho: the actual reduction
-    over the model's) and asks for the derivatives there next (`grad` "gn"); else it keeps x and
-    multiplies its damping by nu, doubled each rejection in a row. A rejected step costs a forward,
-    and its J never enters: a run cannot end in NaN. The first ask: the starts, with derivatives,
-    at damping `damping`; each start's best point is kept (`best`: all K, in start order)."""
-
-    def init(x0) -> LMState:
-        x = project(b, x0)
-        k = len(x)
-        return LMState(x, None, None, None, np.full(k, float(damping)), np.full(k, 2.0), np.zeros(k, int),
-                       np.zeros(k, int), x, None)
-
-    def ask(s: LMState):
-        if s.j is None or np.any(s.stale):
-            return s.x, s._replace(pending=None)
-        prop = project(b, s.x + np.stack([lm_step(b, s.x[k], s.g[k], s.h[k], s.lam[k], trust) for k in range(len(s.x))]))
-        d = prop - s.x
-        pred = -(np.einsum("ki,ki->k", s.g, d) + 0.5 * np.einsum("ki,kij,kj->k", d, s.h, d))
-        return prop, s._replace(pending=pred)
-
-    def tell(s: LMState, x, j, derivs) -> LMState:
-        if s.pending is None:  # derivatives: at the starts, or where a step was just taken
-            g, h = (np.asarray(v, np.float64) for v in derivs)
-            if s.j is None:
-                return s._replace(j=j, g=g, h=h, best_x=x, best_j=np.where(np.isfinite(j), j, np.inf),
-                                  stale=np.zeros(len(x), bool))
-            ok = s.stale & np.all(np.isfinite(g), -1) & np.all(np.isfinite(h), (-2, -1))  # else: the last ones
-            keep = lambda new, old: np.where(ok.reshape((-1,) + (1,) * (np.ndim(old) - 1)), new, old)
-            return s._replace(g=keep(g, s.g), h=keep(h, s.h), stale=np.zeros(len(x), bool))
-        ref = np.where(np.isfinite(s.j), s.j, np.inf)  # a start at a non-finite J takes any finite step
-        ok = np.isfinite(j) & (j < ref)
-        rho = np.where(ok & np.isfinite(ref), (ref - np.where(ok, j, 0.0)) / np.maximum(s.pending, 1e-300), 1.0)
-        lam = np.where(ok, s.lam * np.maximum(1 / 3, 1 - (2 * np.minimum(rho, 1.0) - 1) ** 3), s.lam * s.nu)
-        better = ok & (j < s.best_j)
-        return s._replace(x=np.where(ok[:, None], x, s.x), j=np.where(ok, j, s.j), lam=np.clip(lam, lam_min, lam_max),
-                          nu=np.where(ok, 2.0, s.nu * 2), accepted=s.accepted + ok, rejected=s.rejected + ~ok,
-                          best_x=np.where(better[:, None], x, s.best_x), best_j=np.where(better, j, s.best_j),
-                          stale=ok, pending=None)
-
-    fields = ("x", "j", "g", "h", "lam", "nu", "accepted", "rejected", "best_x", "best_j", "stale")
-
-    def save(s: LMState) -> dict:
-        return {} if s.j is None else {f"lm_{f}": np.asarray(getattr(s, f)) for f in fields}
-
-    def restore(saved: dict, x0, where: str) -> LMState:
-        like = init(x0)
-        k, n = like.x.shape
-        like = tell(like, like.x, np.zeros(k), (np.zeros((k, n)), np.zeros((k, n, n))))
-        check_fields(saved, save(like), where)
-        steps = saved["lm_accepted"] + saved["lm_rejected"]
-        if np.any(saved["lm_accepted"] < 0) or np.any(saved["lm_rejected"] < 0) or np.any(steps != steps[0]):
-            raise refuse(where, "checkpoint fields lm_accepted/lm_rejected: expected counts >= 0, "
-                                "the same number of steps for every start")
-        if not (np.all(np.isfinite(saved["lm_x"])) and np.all(saved["lm_lam"] > 0) and np.all(saved["lm_nu"] > 0)):
-            raise refuse(where, "checkpoint fields lm_x/lm_lam/lm_nu: expected finite points and dampings > 0")
-        return LMState(*(np.asarray(saved[f"lm_{f}"]) for f in fields))
-
-    steps = lambda s: 0 if s.j is None else int(s.accepted[0] + s.rejected[0])
-    return Searcher(init, ask, tell, lambda s: (s.best_x, s.best_j), steps,
-                    lambda s: False if s.pending is not None else "gn", save, restore, "lm_")
-
-
 # -- CMA-ES (pycma) ---------------------------------------------------------------------------------
 
 class CMAState(NamedTuple):
@@ -406,6 +310,92 @@ def cma(sigma: float, popsize: int, seed: int, *, b: Bounds | None = None, box: 
 
     return Searcher(init, ask, tell, lambda s: (s.top_x, s.top_j), lambda s: len(s.f), lambda s: False, save, restore,
                     "cma_")
+
+
+# -- the cross-entropy method ----------------------------------------------------------------------
+
+MIN_ELITE = 10  # the fewest samples a cross-entropy stage's elite takes
+
+
+class CEState(NamedTuple):
+    """Multilevel cross-entropy: the proposal's mean shift (dim,) in standard normal space and,
+    for each stage told (k,), its level, its failures and |shift| after it."""
+
+    shift: np.ndarray
+    level: np.ndarray
+    failures: np.ndarray
+    norm: np.ndarray
+
+
+class Draws(NamedTuple):
+    """A stage's samples, as told to `cross_entropy`: z (n, dim) drawn from the proposal asked,
+    log w = log N(z; 0, I) - log q(z) (n,), and their scores (n,) (>= 0: the event happened)."""
+
+    z: np.ndarray
+    log_w: np.ndarray
+    score: np.ndarray
+
+
+def cross_entropy(dim: int, rho: float = 0.1, stages: int = 10) -> Searcher:
+    """The multilevel cross-entropy method over a mean shift (dim,). `ask` gives (shift, stage),
+    the proposal whose samples the objective draws, scores and returns as `Draws` (J's place in
+    `drive`). `tell` takes as elite the samples whose score is at least min(0, its 1 - rho
+    quantile) (at least `MIN_ELITE`: the 3-standard-error rule below needs the elite's spread,
+    and an elite of 1 or 2 at n = 10 moved the shift by a whole draw, |z| = 4.4 on a 17 % event),
+    and moves the shift to their likelihood-weighted mean z, keeping only the entries more than
+    3 standard errors from 0 (the rest are noise of a finite elite, which would only spread the
+    weights). `ce_stop` ends it at the stage whose level reaches 0 (then the elite are the
+    events) or after `stages`. `best`: (shift (1, dim), minus the last level (1,))."""
+
+    def init(x0=None) -> CEState:
+        shift = np.zeros(dim) if x0 is None else np.asarray(x0, np.float64).reshape(dim)
+        return CEState(shift, np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
+
+    def tell(s: CEState, x, d: Draws, g=None) -> CEState:
+        sc = np.asarray(d.score, np.float64)
+        level = min(0.0, float(np.quantile(sc, 1 - max(rho, min(1.0, MIN_ELITE / len(sc))))))
+        elite = sc >= level
+        lw = np.asarray(d.log_w, np.float64)
+        w = np.exp(lw - np.max(lw[elite]))[elite]
+        w = w / np.sum(w)
+        ze = np.asarray(d.z, np.float64)[elite]
+        mean = w @ ze
+        se = np.sqrt(np.maximum(w @ (ze - mean) ** 2, 0) * np.sum(w * w))  # of the weighted mean, per entry
+        shift = np.where(np.abs(mean) > 3 * se, mean, 0.0)  # entries the elite do not move are noise: keep them 0
+        return CEState(shift, np.append(s.level, level), np.append(s.failures, int(np.sum(sc >= 0))),
+                       np.append(s.norm, float(np.linalg.norm(shift))))
+
+    def save(s: CEState) -> dict:
+        return {f"ce_{f}": np.asarray(v) for f, v in s._asdict().items()}
+
+    def restore(saved: dict, x0, where: str) -> CEState:
+        like = save(init(x0))
+        for f in like:
+            if f not in saved:
+                raise refuse(where, f"the checkpoint has no field {f}")
+        s = CEState(*(np.asarray(saved[f]) for f in like))
+        k = len(s.level) if s.level.ndim == 1 else -1
+        if (s.shift.shape != (dim,) or not 0 <= k <= stages or any(np.shape(v) != (k,) for v in s[1:])
+                or not np.all(np.isfinite(s.shift)) or not np.all(s.level <= 0) or not np.all(s.failures >= 0)
+                or np.any(s.level[:-1] >= 0)):
+            raise refuse(where, f"checkpoint fields ce_*: expected a finite shift ({dim},) and at most {stages} "
+                                "stages, each with a level <= 0 (0 only at the last), failures >= 0 and |shift|")
+        return s._replace(shift=s.shift.astype(np.float64), level=s.level.astype(np.float64),
+                          failures=s.failures.astype(np.int64), norm=s.norm.astype(np.float64))
+
+    return Searcher(init, lambda s: ((s.shift, len(s.level)), s), tell, lambda s: (s.shift[None], -s.level[-1:]),
+                    lambda s: len(s.level), lambda s: False, save, restore, "ce_")
+
+
+def ce_stop(stages: int):
+    """`drive`'s stop for `cross_entropy`: "reached" once a stage's level is 0, "stages" after `stages`."""
+    return lambda s: "reached" if len(s.level) and s.level[-1] >= 0 else "stages" if len(s.level) >= stages else None
+
+
+def ce_log(s: CEState) -> list[dict]:
+    """[{stage, level, failures, shift_norm}] of the stages told (the log a study saves)."""
+    return [dict(stage=i, level=float(lv), failures=int(f), shift_norm=float(n))
+            for i, (lv, f, n) in enumerate(zip(s.level, s.failures, s.norm))]
 
 
 # -- composition ------------------------------------------------------------------------------------

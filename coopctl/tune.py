@@ -97,7 +97,7 @@ def searcher(problem: Problem, b: Bounds, opt: Options) -> search.Searcher:
                                              f"got --method {opt.method}")])
     if opt.method == "lm":
         lsq.check(problem.settings, problem.plants is not None)
-        return search.lm(b, opt.damping, opt.trust)
+        return lsq.lm(b, opt.damping, opt.trust)
     adam = search.adam(b, opt.lr, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
     cma = search.cma(opt.sigma, opt.popsize, opt.seed, b=b, keep=max(opt.starts, 1), means=problem.draw is not None)
     return {"adam": adam, "cma": cma, "hybrid": search.sequence(cma, adam, opt.cma_steps)}[opt.method]
@@ -108,7 +108,7 @@ def _first(b: Bounds, x0, opt: Options):
     return starts(b, x0, opt.starts, opt.spread, opt.seed) if opt.method in ("adam", "lm") else x0
 
 
-STEPPED = (search.AdamState, search.LMState)  # searchers of starts taking steps (else: generations)
+STEPPED = (search.AdamState, lsq.LMState)  # searchers of starts taking steps (else: generations)
 
 
 def _phase(state):
@@ -174,7 +174,7 @@ def run(problem: Problem, b: Bounds, x0, opt: Options, *, saved: dict | None = N
     """Search the log-gains from x0 (18,) within `b` by `opt.method`, `opt.steps` iterations:
 
     - "adam": `opt.starts` starts (`starts`) each taking `adam_step`s, all in one batch;
-    - "lm": `opt.starts` starts each taking Levenberg-Marquardt steps (`search.lm`) on J's
+    - "lm": `opt.starts` starts each taking Levenberg-Marquardt steps (`lsq.lm`) on J's
       Gauss-Newton matrix (`lsq`), all in one batch;
     - "cma": CMA-ES, a population of `opt.popsize` per generation, one batch each;
     - "hybrid": CMA-ES for `opt.cma_steps` iterations, then Adam from the `opt.starts` best

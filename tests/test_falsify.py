@@ -101,7 +101,7 @@ def test_importance_sampling_matches_the_closed_form_of_a_rare_linear_event():
         z, lw = draw(jnp.arange(n), 100 + stage if seed is None else seed, jnp.asarray(shift, jnp.float32))
         return np.asarray(z, np.float64), np.asarray(lw, np.float64), metrics_of(z)
 
-    shift, log = mc.cross_entropy(sample, dim, limits, n=2000)
+    shift, log = mc.cross_entropy(sample, dim, limits)
     assert log[-1]["level"] == 0 and len(log) < 10
     assert np.linalg.norm(shift[[0, 2, 3, 4, 6, 7, 8, 9, 10, 11]]) < 0.5  # the directions that do not matter stay put
     z, lw, m = sample(shift, 0, n=4000, seed=0)

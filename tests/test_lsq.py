@@ -1,5 +1,5 @@
 """Least squares: J's forward-mode gradient and Gauss-Newton matrix (`lsq`) against an independent
-reference and central differences in float64; Levenberg-Marquardt (`search.lm`): descent, no NaN,
+reference and central differences in float64; Levenberg-Marquardt (`lsq.lm`): descent, no NaN,
 the feasible set, resume; `tune --method lm` end to end and its bad input."""
 
 import jax
@@ -130,7 +130,7 @@ def test_levenberg_marquardt_descends_never_takes_nan_and_resumes():
     """From two starts, LM reaches Rosenbrock's minimum (1, 1) in tens of steps; J never rises;
     the NaN region's steps are rejected; a resumed state continues exactly."""
     b = _box()
-    sr = search.lm(b, 1.0, 2.0)
+    sr = lsq.lm(b, 1.0, 2.0)
     x0 = np.zeros((2, 18))
     x0[0, :2], x0[1, :2] = (-1.2, 1.0), (1.4, 0.5)
 
@@ -170,7 +170,7 @@ def test_levenberg_marquardt_steps_stay_in_the_margin():
     g = np.zeros(18)
     g[6] = -1.0  # J falls as D_x grows: into the face dt D/M <= margin
     g[0] = 0.5  # and as M_x falls
-    d = search.lm_step(b, x, g, np.eye(18), 1e-3, 1.0)
+    d = lsq.lm_step(b, x, g, np.eye(18), 1e-3, 1.0)
     rows, c = feasible.faces(b)
     assert np.all(rows @ (x + d) - c <= 1e-9)
     assert g @ d < -0.1  # a descent step, along the face

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy import stats as ss
 
-from coopctl import loss, montecarlo as mc, stats
+from coopctl import loss, montecarlo as mc, search, stats
+from coopctl.errors import ConfigError
 
 DIM = 11  # the size of z of a small study
 P_TRUE = 0.168  # the rate of the issue's event
@@ -140,7 +141,7 @@ def test_cross_entropy_at_ten_samples_does_not_jump_to_a_single_draw():
     sample is its own mean, with no spread to test it by); the elite now takes `MIN_ELITE`."""
     for s0 in range(5):
         sample = lambda shift, stage: _importance(shift, 10, seed=100 * s0 + stage)
-        shift, log = mc.cross_entropy(sample, DIM, LIMITS, n=10)
+        shift, log = mc.cross_entropy(sample, DIM, LIMITS)
         assert np.linalg.norm(shift) < 1.5, (s0, log)
 
 
@@ -154,22 +155,29 @@ def test_cross_entropy_resumed_after_a_stage_ends_where_an_unbroken_search_does(
         drawn.append(stage)
         return _importance(shift, 200, seed=stage)
 
-    whole = mc.cross_entropy(sample, DIM, rare, n=200)
+    states = []
+    whole = mc.cross_entropy(sample, DIM, rare, on_stage=states.append)
     assert len(whole[1]) >= 2, whole[1]
     kept, drawn[:] = [], []
+    sr = search.cross_entropy(DIM)
 
-    def stop_after_one(shift, log):
-        kept.append((shift.copy(), [dict(x) for x in log]))
+    def stop_after_one(state):
+        kept.append(sr.save(state))  # the checkpoint: the state's arrays, restored below
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        mc.cross_entropy(sample, DIM, rare, n=200, on_stage=stop_after_one)
-    again = mc.cross_entropy(sample, DIM, rare, n=200, start=kept[-1])
+        mc.cross_entropy(sample, DIM, rare, on_stage=stop_after_one)
+    again = mc.cross_entropy(sample, DIM, rare, start=sr.restore(kept[-1], None, "test"))
     np.testing.assert_array_equal(again[0], whole[0])
     assert again[1] == whole[1] and drawn == list(range(len(whole[1])))
-    done = mc.cross_entropy(sample, DIM, rare, n=200, start=whole)  # a finished search draws nothing more
+    done = mc.cross_entropy(sample, DIM, rare, start=states[-1])  # a finished search draws nothing more
     np.testing.assert_array_equal(done[0], whole[0])
     assert done[1] == whole[1] and len(drawn) == len(whole[1])
+    bad = dict(kept[-1], ce_shift=np.full(DIM, np.nan))
+    with pytest.raises(ConfigError, match="ce_"):
+        sr.restore(bad, None, "test")
+    with pytest.raises(ConfigError, match="no field ce_norm"):
+        sr.restore({k: v for k, v in kept[-1].items() if k != "ce_norm"}, None, "test")
 
 
 def test_an_importance_study_killed_in_its_cross_entropy_search_resumes_to_the_same_files(tmp_path, monkeypatch):
@@ -191,8 +199,8 @@ def test_an_importance_study_killed_in_its_cross_entropy_search_resumes_to_the_s
     real, stages = mc.cross_entropy, []
 
     def killed(sample, *a, on_stage=None, **kw):
-        def stop(shift, log):
-            on_stage(shift, log)
+        def stop(state):
+            on_stage(state)
             raise KeyboardInterrupt
 
         return real(lambda mu, k: stages.append(k) or sample(mu, k), *a, on_stage=stop, **kw)

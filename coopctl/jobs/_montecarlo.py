@@ -148,18 +148,19 @@ def _open(req, sc, st, out, sets, impl, n, c, steps):
 def shift(sc, st, gains, impl, event, ce_samples, run, progress):
     """The importance-sampling mean shift (saved in the run, so a resume reuses it) and the
     cross-entropy log; each stage draws its own stream (`streams.ce_stage`)."""
-    from coopctl import loss, montecarlo as mc, streams, study
+    from coopctl import loss, montecarlo as mc, search, streams, study
 
     z = run.load("shift", ["shift", "log"])
     if z is not None:
         return np.asarray(z["shift"], np.float64), json.loads(str(z["log"]))
     dim = study.dims(st.draws, sc.n_arms)
     task = progress.task("cross-entropy", total=work.CE_STAGES * ce_samples, info="compiling")
-    part = run.load("ce_stage", ["shift", "log"])  # the search's state after its last finished stage
-    start = None if part is None else (part["shift"], json.loads(str(part["log"])))
+    sr = search.cross_entropy(dim, stages=work.CE_STAGES)
+    part = run.load("ce_stage", list(sr.save(sr.init())))  # the searcher's state after its last finished stage
+    start = None if part is None else sr.restore(part, None, "the cross-entropy checkpoint")
     if start is not None:
-        task.update(advance=len(start[1]) * ce_samples, info=f"resumed after stage {len(start[1])}")
-    save = lambda mu, lg: run.save("ce_stage", {"shift": mu, "log": np.asarray(json.dumps(lg))})
+        task.update(advance=len(start.level) * ce_samples, info=f"resumed after stage {len(start.level)}")
+    save = lambda state: run.save("ce_stage", sr.save(state))
 
     def sample(mu, stage):  # none of the stages enter the estimate
         s = st._replace(seed=streams.ce_stage(st.seed, stage), chunk=min(st.chunk, ce_samples))
@@ -167,8 +168,7 @@ def shift(sc, st, gains, impl, event, ce_samples, run, progress):
         task.update(advance=ce_samples, info=f"stage {stage + 1}")
         return v["z"], v["log_weight"], loss.gain_set(m)
 
-    mu, log = mc.cross_entropy(sample, dim, st.limits, event, ce_samples, stages=work.CE_STAGES, start=start,
-                               on_stage=save)
+    mu, log = mc.cross_entropy(sample, dim, st.limits, event, stages=work.CE_STAGES, start=start, on_stage=save)
     task.update(completed=work.CE_STAGES * ce_samples, info=f"{len(log)} stage(s), |shift| {np.linalg.norm(mu):.3g}")
     run.save("shift", {"shift": mu, "log": np.asarray(json.dumps(log))})
     return mu, log
