@@ -127,9 +127,8 @@ def _derivatives(cfg, plant, const, gains, keys, *, n_steps, skip, active):
 
     def one(gi, key):
         s, acc = kernel.start(plant, p, dtype)
-        leaves = [x for x in jax.tree.leaves(s) if jnp.issubdtype(x.dtype, jnp.floating)]
-        ds = [jnp.zeros((len(active),), dtype) for _ in leaves]
         n = len(active)
+        ds = [jnp.zeros((n,) + x.shape, x.dtype) for x in jax.tree.leaves(s) if jnp.issubdtype(x.dtype, jnp.floating)]
         carry = (s, acc, ds, Sums(jnp.zeros((2, n), dtype), jnp.zeros((2, n, n), dtype)))
         step = functools.partial(tangent_step, cfg, plant, p, gi, gain_tangents(gi, dirs), w, skip)  # once, not a step
         _, acc, _, sums = kernel.run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, advance=step)

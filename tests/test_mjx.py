@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import coopctl
-from coopctl import scenario as scn, tune
+from coopctl import lsq, scenario as scn, tune
 from coopctl.errors import ConfigError
 from conftest import scenario_file
 
@@ -46,6 +46,7 @@ def test_scenario_can_name_the_backend(tmp_path):
 
 @pytest.mark.slow
 def test_gradient_through_mjx_matches_the_analytic_one(both):
+    """Reverse mode through MJX against the analytic plant's; forward mode through MJX against reverse."""
     sc, sm = both
     keys = jax.random.split(jax.random.key(0), 2)
     theta = tune.encode(coopctl.rollout.cast(sc.gains), sc.params.plan.selection)
@@ -54,6 +55,14 @@ def test_gradient_through_mjx_matches_the_analytic_one(both):
     gb = tune.value_and_grad(tune.Problem(sm, keys, settings=st), theta)[1]
     for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
         np.testing.assert_allclose(y, x, rtol=1e-2, atol=1e-3 * float(np.abs(x).max()))
+    # forward mode (`lsq`, `tune --method lm`) through MJX: its state has array leaves (it crashed on them)
+    x0 = tune.flat(theta)
+    active = tune.bounds(x0, sc.params.plan.selection, sc.config.dt).active
+    gains = tune.decode(tune.unflat(x0[None]), sc.params.plan.selection, coopctl.rollout.cast(sc.gains))
+    j, d = lsq.mean(*lsq.derivatives(sm, gains, keys, active, duration=0.1))
+    rev = np.asarray(tune.flat(gb))
+    np.testing.assert_allclose(d.grad[0], rev, rtol=1e-4, atol=1e-5 * float(np.abs(rev).max()))
+    assert np.all(np.linalg.eigvalsh(d.gn[0][np.ix_(active, active)]) > -1e-6 * np.abs(d.gn[0]).max())
 
 
 def test_cli_backend_option(tmp_path):
