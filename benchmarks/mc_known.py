@@ -1,13 +1,15 @@
 """The Monte Carlo program with the per-sample plant traced (as `coopctl montecarlo` runs it) against
 the same program with what no draw moves compiled in (`rollout.Known`, as falsify runs it):
 
-    python benchmarks/mc_known.py [--chunk 512] [--duration 1.0] [--which traced,known]
+    python benchmarks/mc_known.py [--chunk 512] [--duration 1.0] [--which traced,known,arrays]
 
 The robustness study (tuning/peel_off_robustness.toml) cut to `--duration` s, one chunk of
 `--chunk` samples, the persistent compile cache as configured (COOPCTL_COMPILE_CACHE=0: off).
 Prints one JSON object: per variant, the first call's seconds (compile and one chunk), a second
 chunk's seconds and its sample-steps/s, and the largest relative difference of each metric of
-the second chunk against `traced`.
+the second chunk against `traced`. `arrays`: `known`'s program with what no draw moves passed
+back as per-sample arrays of the same values (nothing folded in): does the program's shape alone
+move the bits?
 """
 
 from __future__ import annotations
@@ -56,8 +58,23 @@ def main() -> None:
         values, _, kn, bad = jax.vmap(lambda i: draw_sample(st.draws, params, st.seed, i))(idx)
         return values, mc._metrics(cfg, sc.plant, st.draws, n, skip, known, g, w, values, kn, bad, "xla")
 
+    mixed = mc._mixed
+
+    def as_arrays(p, values, draws, rep, c):  # `_mixed`'s tree, its Python floats made arrays (C * G,)
+        size = c * g.M.shape[0]
+        return jax.tree.map(lambda x: jnp.full((size,), x, rollout.float_dtype()) if isinstance(x, float) else x,
+                            mixed(p, values, draws, rep, c))
+
+    @jax.jit
+    def arrays(idx):
+        mc._mixed = as_arrays
+        try:
+            return compiled_in.__wrapped__(idx)
+        finally:
+            mc._mixed = mixed
+
     variants = {"traced": lambda i: mc._chunk(cfg, sc.plant, st.draws, n, skip, params, g, w, np.int32(st.seed), i, "xla"),
-                "known": compiled_in}
+                "known": compiled_in, "arrays": arrays}
     idx = jnp.arange(a.chunk, dtype=jnp.int32)
     out, ref = {"chunk": a.chunk, "steps": n, "device": jax.devices()[0].device_kind}, None
     for name in a.which.split(","):

@@ -74,7 +74,7 @@ def gain_tangents(gains, dirs):
 def tangent_step(cfg, plant, p, gains, dgains, weights, skip: int, held, carry):
     """One guarded step (`loss.guard`) of one sample that also carries the tangents of its state's
     floats along the directions of `dgains` (`gain_tangents`), and adds to the `Sums`. Tuple form;
-    `carry` is (state, `loss.Acc`, tangents (leaves (n,)), `Sums`)."""
+    `carry` is (state, `loss.Acc`, tangents (a leaf (n,) + the state leaf's shape, its dtype), `Sums`)."""
     s, acc, ds, sums = carry
     leaves, tree = jax.tree.flatten(s)
     mask = [jnp.issubdtype(jnp.result_type(x), jnp.floating) for x in leaves]

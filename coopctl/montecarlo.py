@@ -176,7 +176,7 @@ def scores(met: loss.Metrics, limits: dict, event: str = "any") -> np.ndarray:
     return loss.excess(met, limits if event == "any" else {event: limits[event]}, np)
 
 
-def cross_entropy(sample, dim: int, limits: dict, event: str = "any", rho: float = 0.1, stages: int = 10,
+def cross_entropy(sample, dim: int, limits: dict, event: str = "any", *, rho: float = 0.1, stages: int = 10,
                   start: search.CEState | None = None, on_stage=None) -> tuple[np.ndarray, list]:
     """A mean shift (dim,) for importance sampling towards the failures of `event`: the proposal
     N(shift, I) in z, found by `search.cross_entropy` from shift 0, its objective a stage's

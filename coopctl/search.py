@@ -345,7 +345,7 @@ def cross_entropy(dim: int, rho: float = 0.1, stages: int = 10) -> Searcher:
     and moves the shift to their likelihood-weighted mean z, keeping only the entries more than
     3 standard errors from 0 (the rest are noise of a finite elite, which would only spread the
     weights). `ce_stop` ends it at the stage whose level reaches 0 (then the elite are the
-    events) or after `stages`. `best`: (shift (1, dim), minus the last level (1,))."""
+    events) or after `stages`. `best`: (shift (1, dim), minus the last level (1,); inf before any)."""
 
     def init(x0=None) -> CEState:
         shift = np.zeros(dim) if x0 is None else np.asarray(x0, np.float64).reshape(dim)
@@ -353,6 +353,7 @@ def cross_entropy(dim: int, rho: float = 0.1, stages: int = 10) -> Searcher:
 
     def tell(s: CEState, x, d: Draws, g=None) -> CEState:
         sc = np.asarray(d.score, np.float64)
+        sc = np.where(np.isnan(sc), np.inf, sc)  # a score that could not be computed: as far past as can be
         level = min(0.0, float(np.quantile(sc, 1 - max(rho, min(1.0, MIN_ELITE / len(sc))))))
         elite = sc >= level
         lw = np.asarray(d.log_w, np.float64)
@@ -369,21 +370,28 @@ def cross_entropy(dim: int, rho: float = 0.1, stages: int = 10) -> Searcher:
         return {f"ce_{f}": np.asarray(v) for f, v in s._asdict().items()}
 
     def restore(saved: dict, x0, where: str) -> CEState:
-        like = save(init(x0))
-        for f in like:
-            if f not in saved:
-                raise refuse(where, f"the checkpoint has no field {f}")
-        s = CEState(*(np.asarray(saved[f]) for f in like))
-        k = len(s.level) if s.level.ndim == 1 else -1
-        if (s.shift.shape != (dim,) or not 0 <= k <= stages or any(np.shape(v) != (k,) for v in s[1:])
-                or not np.all(np.isfinite(s.shift)) or not np.all(s.level <= 0) or not np.all(s.failures >= 0)
-                or np.any(s.level[:-1] >= 0)):
-            raise refuse(where, f"checkpoint fields ce_*: expected a finite shift ({dim},) and at most {stages} "
-                                "stages, each with a level <= 0 (0 only at the last), failures >= 0 and |shift|")
-        return s._replace(shift=s.shift.astype(np.float64), level=s.level.astype(np.float64),
-                          failures=s.failures.astype(np.int64), norm=s.norm.astype(np.float64))
+        first = init(x0)
+        if "ce_level" not in saved:
+            raise refuse(where, "the checkpoint has no field ce_level")
+        k = np.shape(saved["ce_level"])[0] if np.ndim(saved["ce_level"]) == 1 else -1
+        if not 0 <= k <= stages:
+            raise refuse(where, f"checkpoint field ce_level: expected at most {stages} stages (k,), "
+                                f"got shape {np.shape(saved['ce_level'])}")
+        check_fields(saved, save(CEState(first.shift, np.zeros(k), np.zeros(k, np.int64), np.zeros(k))), where)
+        s = CEState(*(np.asarray(saved[f"ce_{f}"]) for f in CEState._fields))
+        one = lambda what: refuse(where, f"checkpoint field ce_{what}")
+        if not np.all(np.isfinite(s.shift)) or (k == 0 and not np.array_equal(s.shift, first.shift)):
+            raise one("shift: expected finite numbers, the start's before any stage")
+        if not (np.all(np.isfinite(s.level) & (s.level <= 0)) and not np.any(s.level[:-1] == 0)):
+            raise one("level: expected finite levels <= 0, 0 only at the last stage")
+        if np.any(s.failures < 0) or (k and s.level[-1] == 0 and s.failures[-1] < 1):
+            raise one("failures: expected counts >= 0, and a failure at a stage whose level is 0")
+        if not np.all(np.isfinite(s.norm) & (s.norm >= 0)) or (k and s.norm[-1] != np.linalg.norm(s.shift)):
+            raise one("norm: expected |shift| after each stage, the last one the shift's")
+        return s
 
-    return Searcher(init, lambda s: ((s.shift, len(s.level)), s), tell, lambda s: (s.shift[None], -s.level[-1:]),
+    best = lambda s: (s.shift[None], -s.level[-1:] if len(s.level) else np.array([np.inf]))
+    return Searcher(init, lambda s: ((s.shift, len(s.level)), s), tell, best,
                     lambda s: len(s.level), lambda s: False, save, restore, "ce_")
 
 

@@ -170,14 +170,40 @@ def test_cross_entropy_resumed_after_a_stage_ends_where_an_unbroken_search_does(
     again = mc.cross_entropy(sample, DIM, rare, start=sr.restore(kept[-1], None, "test"))
     np.testing.assert_array_equal(again[0], whole[0])
     assert again[1] == whole[1] and drawn == list(range(len(whole[1])))
-    done = mc.cross_entropy(sample, DIM, rare, start=states[-1])  # a finished search draws nothing more
-    np.testing.assert_array_equal(done[0], whole[0])
+    done = mc.cross_entropy(sample, DIM, rare, start=sr.restore(sr.save(states[-1]), None, "test"))
+    np.testing.assert_array_equal(done[0], whole[0])  # a finished search, restored, draws nothing more
     assert done[1] == whole[1] and len(drawn) == len(whole[1])
-    bad = dict(kept[-1], ce_shift=np.full(DIM, np.nan))
-    with pytest.raises(ConfigError, match="ce_"):
-        sr.restore(bad, None, "test")
+    fresh = sr.restore(sr.save(sr.init()), None, "test")
+    assert sr.steps(fresh) == 0 and np.all(fresh.shift == 0) and sr.best(fresh)[1].shape == (1,)
+
+
+def test_a_cross_entropy_checkpoint_it_could_not_have_written_is_refused_by_field():
+    """Every field of a restored state is checked: dtype, shape, and what the search can produce."""
+    sr = search.cross_entropy(DIM, stages=3)
+    s = sr.init()
+    for level in (-3.0, -2.5):  # both stages short of the event (levels < 0)
+        z = np.random.default_rng(0).normal(size=(50, DIM))
+        s = sr.tell(s, (s.shift, sr.steps(s)), search.Draws(z, np.zeros(50), z[:, 0] + level))
+    good = sr.save(s)
+    assert sr.steps(sr.restore(good, None, "test")) == 2
+    bad = {
+        "ce_shift": [good["ce_shift"].astype(np.float32), np.full(DIM, np.nan), np.array(["a"] * DIM)],
+        "ce_level": [good["ce_level"].astype(complex), good["ce_level"][None], np.array([0.0, -0.1]),
+                     np.array([-np.inf, -0.1]), np.zeros(4)],
+        "ce_failures": [np.array([-1, 2]), good["ce_failures"].astype(np.float64)],
+        "ce_norm": [np.array([0.5, np.nan]), good["ce_norm"] + 1.0],
+    }
+    for field, values in bad.items():
+        for v in values:
+            saved = dict(good, **{field: v})
+            if field == "ce_level" and np.ndim(v) == 1 and len(v) == 4:
+                saved |= {"ce_failures": np.zeros(4, np.int64), "ce_norm": np.zeros(4)}
+            with pytest.raises(ConfigError, match="ce_"):
+                sr.restore(saved, None, "test")
+    with pytest.raises(ConfigError, match="ce_shift"):  # a shift before any stage is the start's
+        sr.restore(dict(sr.save(sr.init()), ce_shift=np.ones(DIM)), None, "test")
     with pytest.raises(ConfigError, match="no field ce_norm"):
-        sr.restore({k: v for k, v in kept[-1].items() if k != "ce_norm"}, None, "test")
+        sr.restore({k: v for k, v in good.items() if k != "ce_norm"}, None, "test")
 
 
 def test_an_importance_study_killed_in_its_cross_entropy_search_resumes_to_the_same_files(tmp_path, monkeypatch):
