@@ -25,6 +25,14 @@ def weights_of(scenario, weights=None):
         return jnp.broadcast_to(jnp.asarray(weights, dt), (6,))
 
 
+def cross(gains, keys):
+    """Every gain set (leaves (..., 6)) against every seed of `keys` (S,), gain-major: (`hic.Gains`
+    with leaves (B * S, 6), keys (B * S,)), B the gain sets (common random numbers)."""
+    s = keys.shape[0]
+    flat = hic.Gains(*(jnp.repeat(jnp.reshape(x, (-1, 6)), s, 0) for x in gains))
+    return flat, jnp.tile(keys, int(np.prod(gains.M.shape[:-1], dtype=int)))
+
+
 def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, impl=None, skip: int = 0,
             checkpoint: bool = False, window: int | None = None, plants=None) -> loss.Metrics:
     """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}) over seeds `keys` (S,):
@@ -44,8 +52,7 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
     w = weights_of(scenario, weights)
     b = gains.M.shape[:-1]
     s = keys.shape[0]
-    flat = hic.Gains(*(jnp.repeat(jnp.reshape(x, (-1, 6)), s, 0) for x in gains))
-    ks = jnp.tile(keys, int(np.prod(b, dtype=int)))
+    flat, ks = cross(gains, keys)
     if plants is not None:  # one plant a seed, the same for every gain set
         nb = int(np.prod(b, dtype=int))
         params = jax.tree.map(lambda x: jnp.tile(jnp.asarray(x), (nb,) + (1,) * (jnp.ndim(x) - 1)), rollout.cast(plants))

@@ -117,12 +117,12 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     return [res[k, :b].astype(d) for k, d in enumerate(out_dtypes)]
 
 
-def _floats(xs, mask):
+def floats(xs, mask):
     """The entries of `xs` where `mask` (the float leaves of a state)."""
     return [x for x, m in zip(xs, mask) if m]
 
 
-def _with_floats(xs, fl, mask):
+def with_floats(xs, fl, mask):
     """`xs` with its float entries replaced, in order, by `fl`."""
     it = iter(fl)
     return [next(it) if m else x for x, m in zip(xs, mask)]
@@ -173,7 +173,8 @@ def _gains_of(g):
 # the k-th) and applying `jax.vjp` of that step, the cotangents of the state and gains in
 # registers. Nothing per step touches memory (what was measured and left out: benchmarks/README.md).
 
-def _float_mask(dtypes):
+def float_mask(dtypes):
+    """Which of `dtypes` are floating (the leaves a derivative flows through)."""
     return [jnp.issubdtype(d, jnp.floating) for d in dtypes]
 
 
@@ -182,7 +183,7 @@ def _pallas_adjoint(cfg, plant, scene, gains, carry, held, ct, length, skip: int
     (summed over the hold's `length` steps), from the cotangents `ct` of the carry after it."""
     leaves, tree = jax.tree.flatten(carry)
     h_leaves, h_tree = jax.tree.flatten(held)
-    mask = _float_mask([x.dtype for x in leaves])
+    mask = float_mask([x.dtype for x in leaves])
     g_in = _gain_leaves(gains)
     n_state, n_ct = len(leaves), len(ct)
     p, w = scene
@@ -196,8 +197,8 @@ def _pallas_adjoint(cfg, plant, scene, gains, carry, held, ct, length, skip: int
         def one(i, carry):
             c, cg = carry
             row = jax.lax.fori_loop(0, count - 1 - i, lambda _, x: advance(x, g), st0)  # the state before step k
-            _, vjp = jax.vjp(lambda fl, gg: _floats(advance(_with_floats(row, fl, mask), gg), mask),
-                             _floats(row, mask), g)
+            _, vjp = jax.vjp(lambda fl, gg: floats(advance(with_floats(row, fl, mask), gg), mask),
+                             floats(row, mask), g)
             dc, dg = vjp(c)
             return dc, [a + b for a, b in zip(cg, dg)]
 
@@ -250,8 +251,8 @@ def _pallas_rollout(cfg, plant, scene, n_steps: int, skip: int, block: int, inte
     def bwd(res, ct_out):
         g, keys, starts = res
         s_leaves, s_tree = jax.tree.flatten(jax.tree.map(lambda x: x[0], starts))
-        mask = _float_mask([x.dtype for x in s_leaves])
-        ct = _floats(jax.tree.leaves(ct_out), mask)
+        mask = float_mask([x.dtype for x in s_leaves])
+        ct = floats(jax.tree.leaves(ct_out), mask)
         cg = [jnp.zeros_like(x) for x in g]
 
         def hold_back(carry, xs):
@@ -268,7 +269,7 @@ def _pallas_rollout(cfg, plant, scene, n_steps: int, skip: int, block: int, inte
             return jax.lax.scan(hold_back, carry, (hold_starts, idx), reverse=True)[0], None
 
         (ct, cg), _ = jax.lax.scan(segment_back, (ct, cg), jnp.arange(n_seg), reverse=True)
-        ct_s = _with_floats([np.zeros(x.shape, jax.dtypes.float0) for x in s_leaves], ct, mask)
+        ct_s = with_floats([np.zeros(x.shape, jax.dtypes.float0) for x in s_leaves], ct, mask)
         return cg, None, jax.tree.unflatten(s_tree, ct_s)
 
     run.defvjp(fwd, bwd)

@@ -77,18 +77,15 @@ def tangent_step(cfg, plant, p, gains, dgains, weights, skip: int, held, carry):
     `carry` is (state, `loss.Acc`, tangents (a leaf (n,) + the state leaf's shape, its dtype), `Sums`)."""
     s, acc, ds, sums = carry
     leaves, tree = jax.tree.flatten(s)
-    mask = [jnp.issubdtype(jnp.result_type(x), jnp.floating) for x in leaves]
-    fl = [x for x, m in zip(leaves, mask) if m]
+    mask = kernel.float_mask([jnp.result_type(x) for x in leaves])
 
     def f(x, g):
-        it = iter(x)
-        st = jax.tree.unflatten(tree, [next(it) if m else y for y, m in zip(leaves, mask)])
-        s2, row = rollout.step(cfg, plant, p, g, st, held)
+        s2, row = rollout.step(cfg, plant, p, g, jax.tree.unflatten(tree, kernel.with_floats(leaves, x, mask)), held)
         res = loss.residuals(p.plan, weights, row)
-        return ([y for y, m in zip(jax.tree.leaves(s2), mask) if m], res[:2]), (s2, row, res)
+        return (kernel.floats(jax.tree.leaves(s2), mask), res[:2]), (s2, row, res)
 
-    (_, res), (ds2, dres), (s2, row, full) = jax.vmap(
-        lambda dx, dgi: jax.jvp(f, (fl, gains), (dx, dgi), has_aux=True), out_axes=(None, 0, None))(ds, dgains)
+    (_, res), (ds2, dres), (s2, row, full) = jax.vmap(lambda dx, dgi: jax.jvp(
+        f, (kernel.floats(leaves, mask), gains), (dx, dgi), has_aux=True), out_axes=(None, 0, None))(ds, dgains)
     on = True if not skip else s.step >= skip
     acc2 = loss.add(acc, p.plan, weights, row, on, full)
     won = 1.0 if on is True else jnp.where(on, 1.0, 0.0)
@@ -128,7 +125,8 @@ def _derivatives(cfg, plant, const, gains, keys, *, n_steps, skip, active):
     def one(gi, key):
         s, acc = kernel.start(plant, p, dtype)
         n = len(active)
-        ds = [jnp.zeros((n,) + x.shape, x.dtype) for x in jax.tree.leaves(s) if jnp.issubdtype(x.dtype, jnp.floating)]
+        leaves = jax.tree.leaves(s)
+        ds = [jnp.zeros((n,) + x.shape, x.dtype) for x in kernel.floats(leaves, kernel.float_mask([x.dtype for x in leaves]))]
         carry = (s, acc, ds, Sums(jnp.zeros((2, n), dtype), jnp.zeros((2, n, n), dtype)))
         step = functools.partial(tangent_step, cfg, plant, p, gi, gain_tangents(gi, dirs), w, skip)  # once, not a step
         _, acc, _, sums = kernel.run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, advance=step)
@@ -151,9 +149,9 @@ def derivatives(scenario, gains, keys, active, *, duration=None, weights=None, s
     kernel.check(cfg, scenario.plant, "xla")
     gains = rollout.cast(hic.Gains(*gains))
     b, s = gains.M.shape[0], keys.shape[0]
-    flat = hic.Gains(*(jnp.repeat(x, s, 0) for x in gains))
+    flat, ks = engine.cross(gains, keys)
     const = kernel.Const(scenario.params, engine.weights_of(scenario, weights))
-    m, g, h = _compiled()(cfg, scenario.plant, const, flat, jnp.tile(keys, b), n_steps=n, skip=skip, active=active)
+    m, g, h = _compiled()(cfg, scenario.plant, const, flat, ks, n_steps=n, skip=skip, active=active)
     idx = np.asarray(active)
     full_g = jnp.zeros((b * s, 18), g.dtype).at[:, idx].set(g)
     full_h = jnp.zeros((b * s, 18, 18), h.dtype).at[:, idx[:, None], idx[None, :]].set(h)
