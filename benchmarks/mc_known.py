@@ -8,8 +8,8 @@ The robustness study (tuning/peel_off_robustness.toml) cut to `--duration` s, on
 Prints one JSON object: per variant, the first call's seconds (compile and one chunk), a second
 chunk's seconds and its sample-steps/s, and the largest relative difference of each metric of
 the second chunk against `traced`. `arrays`: `known`'s program with what no draw moves passed
-back as per-sample arrays of the same values (nothing folded in): does the program's shape alone
-move the bits?
+back as per-sample arrays of the same values, so that the model's own algebra folds nothing
+(XLA still sees them as constants): is it that folding that moves the bits?
 """
 
 from __future__ import annotations

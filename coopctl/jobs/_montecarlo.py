@@ -4,7 +4,6 @@ importance sampling, with sequential stopping, over one or several processes."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -146,21 +145,18 @@ def _open(req, sc, st, out, sets, impl, n, c, steps):
 
 
 def shift(sc, st, gains, impl, event, ce_samples, run, progress):
-    """The importance-sampling mean shift (saved in the run, so a resume reuses it) and the
-    cross-entropy log; each stage draws its own stream (`streams.ce_stage`)."""
+    """The importance-sampling mean shift and the cross-entropy log. The searcher's state is saved
+    in the run after every stage (`ce_stage`), so a resume goes on from the last one, and a
+    finished search is reused whole; each stage draws its own stream (`streams.ce_stage`)."""
     from coopctl import loss, montecarlo as mc, search, streams, study
 
-    z = run.load("shift", ["shift", "log"])
-    if z is not None:
-        return np.asarray(z["shift"], np.float64), json.loads(str(z["log"]))
-    dim = study.dims(st.draws, sc.n_arms)
     task = progress.task("cross-entropy", total=work.CE_STAGES * ce_samples, info="compiling")
-    sr = search.cross_entropy(dim, stages=work.CE_STAGES)
-    part = run.load("ce_stage", list(sr.save(sr.init())))  # the searcher's state after its last finished stage
+    dim = study.dims(st.draws, sc.n_arms)
+    sr = search.cross_entropy(dim, stages=work.CE_STAGES)  # the one `mc.cross_entropy` drives: its checkpoint
+    part = run.load("ce_stage", list(sr.save(sr.init())))
     start = None if part is None else sr.restore(part, None, "the cross-entropy checkpoint")
     if start is not None:
-        task.update(advance=len(start.level) * ce_samples, info=f"resumed after stage {len(start.level)}")
-    save = lambda state: run.save("ce_stage", sr.save(state))
+        task.update(advance=sr.steps(start) * ce_samples, info=f"resumed after stage {sr.steps(start)}")
 
     def sample(mu, stage):  # none of the stages enter the estimate
         s = st._replace(seed=streams.ce_stage(st.seed, stage), chunk=min(st.chunk, ce_samples))
@@ -168,9 +164,9 @@ def shift(sc, st, gains, impl, event, ce_samples, run, progress):
         task.update(advance=ce_samples, info=f"stage {stage + 1}")
         return v["z"], v["log_weight"], loss.gain_set(m)
 
-    mu, log = mc.cross_entropy(sample, dim, st.limits, event, stages=work.CE_STAGES, start=start, on_stage=save)
+    mu, log = mc.cross_entropy(sample, dim, st.limits, event, stages=work.CE_STAGES, start=start,
+                               on_stage=lambda state: run.save("ce_stage", sr.save(state)))
     task.update(completed=work.CE_STAGES * ce_samples, info=f"{len(log)} stage(s), |shift| {np.linalg.norm(mu):.3g}")
-    run.save("shift", {"shift": mu, "log": np.asarray(json.dumps(log))})
     return mu, log
 
 
