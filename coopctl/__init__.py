@@ -8,6 +8,7 @@ from coopctl.dynamics import Arms, ArmTargets, Body, ObjectState
 from coopctl.environment import Material
 from coopctl.errors import ConfigError
 from coopctl.gainfile import load_gains, save_gains
+from coopctl.gainsched import Schedule
 from coopctl.hic import Gains
 from coopctl.engine import objective
 from coopctl.loss import RESULTS, Metrics
@@ -19,7 +20,7 @@ from coopctl.schedule import Phase, Plan
 from coopctl.tune import Theta
 
 from coopctl import (  # noqa: E402  (submodules as attributes)
-    engine, falsify, jobs, kernel, loss, lsq, montecarlo, plants, policy, search, stats, streams, study, sweep, tune, uncertainty, work,
+    engine, falsify, gainsched, jobs, kernel, loss, lsq, montecarlo, plants, policy, search, stats, streams, study, sweep, tune, uncertainty, work,
 )
 from coopctl.version import __version__  # noqa: E402
 
@@ -28,9 +29,9 @@ __all__ = [
     "Arms", "ArmTargets", "Body", "Config", "Gains", "Log", "Material", "Metrics", "ObjectState", "Params", "Phase",
     "Plan", "Plant", "Power", "RESULTS", "State", "Trajectory", "init", "objective", "run", "simulate", "step",
     # scenarios and gains files
-    "ConfigError", "Scenario", "default_gains", "load_gains", "load_scenario", "save_gains", "Theta",
+    "ConfigError", "Scenario", "Schedule", "default_gains", "load_gains", "load_scenario", "save_gains", "Theta",
     # the layers around the step: commands as jobs, searchers, statistics, uncertainty, PRNG streams
-    "engine", "falsify", "jobs", "kernel", "loss", "lsq", "montecarlo", "plants", "policy", "search", "stats", "streams", "study",
+    "engine", "falsify", "gainsched", "jobs", "kernel", "loss", "lsq", "montecarlo", "plants", "policy", "search", "stats", "streams", "study",
     "sweep", "tune", "uncertainty", "work",
     "__version__",
 ]

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, kernel, loss, policy, rollout
+from coopctl import gainsched, hic, kernel, loss, policy, rollout
 
 
 def weights_of(scenario, weights=None):
@@ -26,31 +26,43 @@ def weights_of(scenario, weights=None):
 
 
 def cross(gains, keys):
-    """Every gain set (leaves (..., 6)) against every seed of `keys` (S,), gain-major: (`hic.Gains`
-    with leaves (B * S, 6), keys (B * S,)), B the gain sets (common random numbers)."""
+    """Every gain set (constants' leaves (..., 6), a schedule's (..., P, K, 6)) against every seed of
+    `keys` (S,), gain-major: (the gain sets with one batch axis B * S, keys (B * S,)), B the gain
+    sets (common random numbers)."""
     s = keys.shape[0]
-    flat = hic.Gains(*(jnp.repeat(jnp.reshape(x, (-1, 6)), s, 0) for x in gains))
-    return flat, jnp.tile(keys, int(np.prod(gains.M.shape[:-1], dtype=int)))
+    flat = gainsched.map_batch(lambda x: jnp.repeat(x, s, 0), gains)
+    return flat, jnp.tile(keys, int(np.prod(gainsched.batch_shape(gains), dtype=int)))
+
+
+def needs(gains) -> str:
+    """What of these gains the Pallas driver cannot run (`policy.driver`'s `needs`), or ""."""
+    return "gain schedules" if gainsched.is_schedule(gains) else ""
+
+
+def gain_sets(gains):
+    """Gains as the engine takes them: a `gainsched.Schedule`, or `hic.Gains` of anything with M, D, K."""
+    return gains if gainsched.is_schedule(gains) else hic.Gains(*gains)
 
 
 def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, impl=None, skip: int = 0,
             checkpoint: bool = False, window: int | None = None, plants=None) -> loss.Metrics:
-    """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}) over seeds `keys` (S,):
-    shape (S,) or (B, S). Every gain set sees the same S seeds (common random numbers), and with
-    `plants` (`rollout.Params` with leaves (S, ...), e.g. perturbed plants of a study) seed i
-    runs on plant i.
+    """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}, or a `gainsched.Schedule`
+    with leaves (P, K, 6) or (B, P, K, 6)) over seeds `keys` (S,): shape (S,) or (B, S). Every
+    gain set sees the same S seeds (common random numbers), and with `plants` (`rollout.Params`
+    with leaves (S, ...), e.g. perturbed plants of a study) seed i runs on plant i.
 
     impl: "xla", "pallas" or None (`policy.choose`: Pallas on a GPU). The scenario's plant is
     compiled in (`kernel.Const`) where the parameters are concrete; under a trace of the
     parameters (e.g. a gradient in them) they travel as arrays. `checkpoint` and `window`:
-    reverse-mode memory and truncation (`kernel.run`). Differentiable in the gains.
+    reverse-mode memory and truncation (`kernel.run`). Differentiable in the gains. A schedule
+    runs on the XLA driver (`policy.driver`).
     """
     n = rollout.n_steps_of(scenario, duration)
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
-    impl = policy.choose(impl)
-    gains = rollout.cast(hic.Gains(*gains))
+    gains = rollout.cast(gain_sets(gains))
+    impl = policy.driver(impl, needs=needs(gains))[0]
     w = weights_of(scenario, weights)
-    b = gains.M.shape[:-1]
+    b = gainsched.batch_shape(gains)
     s = keys.shape[0]
     flat, ks = cross(gains, keys)
     if plants is not None:  # one plant a seed, the same for every gain set

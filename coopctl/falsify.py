@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, loss, montecarlo as mc, policy, rollout, search, streams, study
+from coopctl import engine, gainsched, hic, loss, montecarlo as mc, policy, rollout, search, streams, study
 from coopctl.errors import ConfigError
 
 K_SIGMA = 4.0
@@ -70,7 +70,7 @@ def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> S
                                                                   f"of the search) it gives {vals[0]} and {vals[1]} in {np.dtype(dt)}; "
                                                                   "expected finite values inside its support (a smaller spread)")])
     cfg = dataclasses.replace(scenario.config, noise=st.noise)
-    g = rollout.cast(hic.Gains(*(np.atleast_2d(np.asarray(x, np.float64)) for x in gains)))
+    g = rollout.cast(gainsched.batched(engine.gain_sets(gains)))
     return Setup(cfg, scenario.plant, st.draws, rollout.n_steps_of(scenario, st.duration),
                  round(st.settle / scenario.config.dt), rollout.Known(scenario.params), g,
                  rollout.cast(jnp.full((6,), st.w_motion)), tuple(sorted(st.limits.items())), target, dim)
@@ -258,13 +258,16 @@ def values_of(s: Setup, z, n_arms: int) -> dict:
 
 def worst_toml(scenario_path: str, st: study.Study, gains: hic.Gains, values: dict, seed: int, header: str) -> str:
     """A scenario TOML of the worst case: it extends the scenario, runs the study's duration,
-    holds the gains, the study metrics' settle and w_motion, and the perturbation values."""
+    holds the gains (a schedule cannot be a scenario's: the file says to give it with --gains), the
+    study metrics' settle and w_motion, and the perturbation values."""
     fmt = lambda x: repr(float(x)) if np.ndim(x) == 0 else "[" + ", ".join(fmt(v) for v in x) + "]"
     apply = {d.name: d.apply for d in st.draws}
+    held = (["# the gains are a schedule: run this with `coopctl simulate ... --gains` of that schedule's file"]
+            if gainsched.is_schedule(gains) else
+            ["[gains]", *(f"{f} = {fmt(np.asarray(g, np.float64))}" for f, g in zip("MDK", gains))])
     lines = [*(f"# {h}" for h in header.splitlines()), f"extends = {_q(scenario_path)}", "",
              "[sim]", f"duration = {st.duration!r}", "", "[metrics]", f"settle = {st.settle!r}",
-             f"w_motion = {st.w_motion!r}", "", "[gains]", *(f"{f} = {fmt(np.asarray(g, np.float64))}" for f, g in
-                                                           zip("MDK", gains)), "", "[perturb]"]
+             f"w_motion = {st.w_motion!r}", "", *held, "", "[perturb]"]
     for name, v in values.items():
         val = fmt(v)
         lines.append(f"{name} = {val}" if apply[name] == "plant" else f"{name} = {{ value = {val}, apply = {_q(apply[name])} }}")

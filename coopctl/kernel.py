@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import dynamics, loss, rollout
+from coopctl import dynamics, gainsched, loss, rollout
 from coopctl import linalg as la, policy
 from coopctl.errors import ConfigError
 
@@ -56,9 +56,9 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
     return steps(carry, full, rem) if rem else carry
 
 
-def start(plant, p, dtype):
-    """The initial carry (state, zero sums) of one sample (tuple form)."""
-    s = rollout.init(plant, p, dtype)
+def start(plant, p, dtype, gains=None):
+    """The initial carry (state, zero sums) of one sample (tuple form; `gains` for a schedule's filter)."""
+    s = rollout.init(plant, p, dtype, gains)
     return s, loss.zeros(dtype, jnp.shape(s.phase.z_mark))
 
 
@@ -392,9 +392,11 @@ def evaluate(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip=0, 
 
 def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, block, unroll, checkpoint, window):
     dtype = rollout.float_dtype()
-    b = gains.M.shape[0]
-    g = tuple(la.split(x, "v") for x in gains)
+    b = gainsched.batch_shape(gains)[0]
+    g = gainsched.split(gains)
     if impl == "pallas":
+        if gainsched.is_schedule(gains):
+            raise ValueError("the Pallas driver runs constant gains only; a gain schedule runs on impl='xla'")
         carry = start(plant, scene[0], dtype)  # leaves () or, from batched parameters, (B,)
         carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,)), carry)
         out = _pallas_state(cfg, plant, scene, g, keys, carry, n_steps, skip=skip, block=block)
@@ -402,7 +404,7 @@ def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, 
     else:
         def one(sc, gi, key):
             p, w = sc
-            carry = start(plant, p, dtype)
+            carry = start(plant, p, dtype, gi)
             return run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, checkpoint=checkpoint, window=window,
                        unroll=unroll)[1]
 

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import hic, kernel, loss, rollout, search, stats, streams, study
+from coopctl import engine, gainsched, hic, kernel, loss, rollout, search, stats, streams, study
 from coopctl import linalg as la
 from coopctl.uncertainty import draw_sample, perturb
 
@@ -44,7 +44,7 @@ def evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, z, keys
 
 def _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, kn, bad, impl, checkpoint=False):
     """`loss.Metrics` (C, G) of gain sets (G, 6) on the plants of per-sample `values`."""
-    c, g = kn.shape[0], gains.M.shape[0]
+    c, g = kn.shape[0], gainsched.batch_shape(gains)[0]
     rep = lambda x: jnp.repeat(x, g, 0)  # sample-major: (C * G,)
     if isinstance(params, rollout.Known) and impl == "xla":  # what no draw moves stays compiled in
         p = _mixed(params.params, values, draws, rep, c)
@@ -56,7 +56,7 @@ def _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, k
         leaves, tree = jax.tree.flatten(p)
         p = jax.tree.unflatten(tree, [x if d else b for x, d, b in zip(leaves, moved, jax.tree.leaves(rollout.split(params)))])
     scene = (p, la.split(weights, "v"))
-    flat = hic.Gains(*(jnp.tile(x, (c, 1)) for x in gains))
+    flat = gainsched.map_batch(lambda x: jnp.tile(x, (c,) + (1,) * (x.ndim - 1)), gains)
     plan = params.params.plan if isinstance(params, rollout.Known) else params.plan
     met = kernel.evaluate(cfg, plant, scene, True, plan, flat, rep(kn), n_steps=n_steps, skip=skip, impl=impl,
                           checkpoint=checkpoint)
@@ -133,7 +133,7 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
     n_steps = rollout.n_steps_of(scenario, st.duration)
     skip = round(st.settle / scenario.config.dt)
     params = rollout.cast(scenario.params)
-    g = rollout.cast(hic.Gains(*(np.atleast_2d(x) for x in gains)))
+    g = rollout.cast(gainsched.batched(engine.gain_sets(gains)))
     w = rollout.cast(jnp.full((6,), st.w_motion))
     m = mesh()
     n_dev, b = m.devices.size, st.chunk
@@ -275,9 +275,11 @@ def summarize(scenario, st: study.Study, sets, values: list, metrics: list, log_
              else (lambda m: stats.weighted_failures(m, st.limits, log_w)))
     per = {l: {"metrics": stats.metric_stats(m), "failures": rates(m)} for l, m in by.items()}
     base = labels[0]
-    stab = lambda g: hic.stable(g, scenario.params.plan.selection, scenario.config.dt)
+    stab = lambda g: gainsched.stable(g, scenario.params.plan.selection, scenario.config.dt)
     summary = {"samples": n, "gains": labels, "limits": st.limits, "seed": st.seed,
-               "gain_values": {l: np.stack(g).tolist() for l, g in sets},
+               "gain_values": {l: np.stack(gainsched.knots(g)).tolist() for l, g in sets},
+               **({"gain_schedules": {l: gainsched.record(g) for l, g in sets if gainsched.is_schedule(g)}}
+                  if any(gainsched.is_schedule(g) for _, g in sets) else {}),
                "metrics": per[base]["metrics"], "failures": per[base]["failures"],
                "gain_stability": {l: stab(g) for l, g in sets}, "faults": loss.faults(by[base]),
                "sensitivity": stats.sensitivity(table, names, by[base]), "units": dict(study.LIMIT_UNITS)}

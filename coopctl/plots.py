@@ -312,3 +312,39 @@ def falsify_figure(searches, limited: bool, outdir) -> list[Path]:
     written = []
     _emit(fig, Path(outdir) / "falsify.png", written)
     return written
+
+
+SCHEDULE_FIGURE = "gains.png"
+
+
+def schedule_figure(traj, gains, margin, selection, outpath) -> list[Path]:
+    """A scheduled run: the force along x and z, the gains applied against time (log scale; D on
+    every axis, K on motion axes), and Kronander-Billard's margin over time (> 0 stable).
+    gains (T, 18) (M, D, K) and margin (T,) from `gainsched.series` and `gainsched.kb_series`."""
+    plt = _plt()
+    t = np.asarray(traj.t)
+    hd, he = np.asarray(traj.wrench_des_c), np.asarray(traj.wrench_env_c)
+    motion = np.asarray(selection) > 0.5
+    names = ("x", "y", "z", "rx", "ry", "rz")
+    fig, axs = plt.subplots(4, 1, figsize=(9, 9.5), sharex=True)
+    for i, c in ((0, "C0"), (2, "C1")):
+        axs[0].plot(t, hd[:, i], color=c, ls="--", lw=1, label=f"desired h^d_{names[i]}")
+        axs[0].plot(t, he[:, i], color=c, lw=0.8, label=f"true h_e,{names[i]}")
+    axs[0].set(ylabel="N", title="force tracking")
+    for j in range(6):
+        axs[1].plot(t, gains[:, 6 + j] / gains[:, j], label=f"D/M {names[j]}")
+        if motion[j]:
+            axs[2].plot(t, gains[:, 12 + j] / gains[:, j], label=f"K/M {names[j]}")
+    axs[1].set(ylabel="D_t / M_t (1/s)", yscale="log", title="gains applied (the schedule through its blend)")
+    axs[2].set(ylabel="K_t / M_t (1/s^2)", yscale="log")
+    axs[3].plot(t, margin, color="k", lw=1)
+    axs[3].axhline(0, color="r", lw=0.8)
+    axs[3].set(ylabel="margin", xlabel="t (s)", title="Kronander-Billard margin over time (> 0: stable)")
+    for ax in axs:
+        ax.grid(alpha=0.3, which="both")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, ncol=3, loc="best")
+    fig.tight_layout()
+    written = []
+    _emit(fig, Path(outpath), written)
+    return written

@@ -3,7 +3,7 @@
 Each default is what won a benchmark on that device (benchmarks/README.md says which and how):
 - a batch of 65,536 sample runs on a GPU keeps it busy; 1,024 on a CPU;
 - `tune --method auto`: CMA-ES on a GPU (population 96), Adam on a CPU (population 12 where
-  CMA-ES is asked for);
+  CMA-ES is asked for); Adam for a gain schedule on either;
 - 64 gradient starts in one batch on a GPU, 1 on a CPU;
 - a robustness report of 10,000 samples on a GPU, 1,000 on a CPU.
 """
@@ -43,10 +43,14 @@ def default_driver() -> str:
     return "pallas" if gpu() else "xla"
 
 
-def tune_method(robust: bool) -> str:
-    """`tune --method auto`: CMA-ES on a GPU or with per-sample plants (a gradient through them
-    is slow), Adam on a CPU (benchmarks/compare_tuners.py)."""
-    return "cma" if gpu() or robust else "adam"
+def tune_method(robust: bool, schedule: bool = False) -> str:
+    """`tune --method auto`: for constant gains, CMA-ES on a GPU or with per-sample plants (a
+    gradient through them is slow), Adam on a CPU (benchmarks/compare_tuners.py); for a gain
+    schedule (64 or more log-gains) Adam on every device: from tuned constants at 512 log-gains
+    on a CPU its first step passed where CMA-ES ended after 20,064 rollouts, at 0.12x the time;
+    on an H100 at 30,720 rollouts from the paper's gains, fresh J 3.70 against CMA-ES's 9.81
+    (benchmarks/README.md, "Gain schedules")."""
+    return "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
 
 
 def tune_starts() -> int:

@@ -24,39 +24,48 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from coopctl import engine, hic, loss, policy, rollout, streams
+from coopctl import engine, gainsched, hic, loss, policy, rollout, streams
 from coopctl.errors import ConfigError
 
 
 class Theta(NamedTuple):
-    """Log-gains (6,) each."""
+    """Log-gains (..., 6) each; for a gain schedule (..., P K 6), knot-major (knot i, axis j at 6 i + j)."""
 
     log_M: jax.Array
     log_D: jax.Array
     log_K: jax.Array
 
 
-def encode(gains: hic.Gains, selection) -> Theta:
-    """Log-gains; K_t on force axes (unused by the HIC) is encoded as 0."""
+def encode(gains, selection) -> Theta:
+    """Log-gains of constants or a `gainsched.Schedule` (leaves (P, K, 6) laid out as (P K 6));
+    K_t on force axes (unused by the HIC) is encoded as 0."""
     sel = jnp.asarray(selection) > 0.5
-    gains = hic.Gains(*(jnp.asarray(g) for g in gains))
-    return Theta(jnp.log(gains.M), jnp.log(gains.D), jnp.log(jnp.where(sel, gains.K, 1.0)))
+    g = gainsched.knots(gains)
+    g = hic.Gains(*(jnp.asarray(x) for x in g))
+    th = Theta(jnp.log(g.M), jnp.log(g.D), jnp.log(jnp.where(sel, g.K, 1.0)))
+    return Theta(*(x.reshape(x.shape[:-3] + (-1,)) for x in th)) if gainsched.is_schedule(gains) else th
 
 
-def decode(theta: Theta, selection, template: hic.Gains) -> hic.Gains:
-    """Gains from log-gains; K_t on force axes taken from `template`."""
+def decode(theta: Theta, selection, template):
+    """Gains from log-gains, of `template`'s kind (constants or a schedule, whose times, by and
+    tau it keeps); K_t on force axes taken from `template`."""
     sel = jnp.asarray(selection) > 0.5
-    return hic.Gains(jnp.exp(theta.log_M), jnp.exp(theta.log_D), jnp.where(sel, jnp.exp(theta.log_K), template.K))
+    t = gainsched.knots(template)
+    if gainsched.is_schedule(template):
+        core = jnp.shape(t.M)[-3:]
+        theta = Theta(*(x.reshape(x.shape[:-1] + core) for x in theta))
+    g = hic.Gains(jnp.exp(theta.log_M), jnp.exp(theta.log_D), jnp.where(sel, jnp.exp(theta.log_K), t.K))
+    return gainsched.with_knots(template, g)
 
 
-def check_start(gains: hic.Gains, selection, where="--init") -> None:
-    """Tuning needs M_t, D_t > 0 everywhere and K_t > 0 on motion axes."""
-    g = [np.asarray(x, float) for x in gains]
+def check_start(gains, selection, where="--init") -> None:
+    """Tuning needs M_t, D_t > 0 everywhere and K_t > 0 on motion axes (every knot of a schedule)."""
+    g = [np.asarray(x, float) for x in gainsched.knots(gains)]
     sel = np.asarray(selection) > 0.5
     bad = []
     if not (np.all(g[0] > 0) and np.all(g[1] > 0)):
         bad.append((where, "gains.M/D", "expected every axis > 0 to take logarithms"))
-    if not np.all(g[2][sel] > 0):
+    if not np.all(g[2][..., sel] > 0):
         bad.append((where, "gains.K", "expected K_t > 0 on every motion axis (log parameterisation)"))
     if bad:
         raise ConfigError(bad)
@@ -76,10 +85,11 @@ class Settings:
     skip: int = 0  # steps left out of the metrics (a study's settle)
     temperature: float = 0.1  # "failure": a sample past a limit by a factor e^t counts sigmoid(1)
 
-    def driver(self, plants: bool = False) -> str:
+    def driver(self, plants: bool = False, schedule: bool = False) -> str:
         """The driver this gradient mode runs on (`policy.driver`: Pallas only for reverse mode in
-        the gains of one compiled-in plant)."""
-        return policy.driver(self.impl, grad=self.grad, needs="per-sample plants in a gradient" if plants else "")[0]
+        the constant gains of one compiled-in plant)."""
+        needs = "per-sample plants in a gradient" if plants else "gain schedules" if schedule else ""
+        return policy.driver(self.impl, grad=self.grad, needs=needs)[0]
 
 
 OBJECTIVES = ("mean", "failure")
@@ -120,7 +130,8 @@ def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plan
     """(J, per-seed Metrics) at log-gains theta, on the engine (`engine.metrics`)."""
     gains = decode(theta, scenario.params.plan.selection, rollout.cast(scenario.gains))
     m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights,
-                       impl=settings.driver(plants is not None), checkpoint=settings.grad != "forward",
+                       impl=settings.driver(plants is not None, gainsched.is_schedule(gains)),
+                       checkpoint=settings.grad != "forward",
                        window=settings.window if settings.grad == "truncated" else None, plants=plants, skip=settings.skip)
     if settings.objective == "failure":
         return jnp.mean(soft_failure(m, settings.limits, settings.temperature), -1), m
@@ -182,18 +193,20 @@ def value_function(problem: Problem, strict: bool = True, plants_arg: bool = Fal
     return jax.jit(f) if plants_arg else jax.jit(functools.partial(f, plants=problem.plants))
 
 
-# -- the search space: log-gains as vectors x (..., 18) = (log M, log D, log K) -------------------
+# -- the search space: log-gains as vectors x (..., n) = (log M, log D, log K), n = 18 (constants)
+# or 18 P K (a schedule: each third knot-major) ---------------------------------------------------
 
 def flat(theta: Theta) -> np.ndarray:
-    """Log-gains as a vector (..., 18): log M, log D, log K."""
+    """Log-gains as a vector (..., n): log M, log D, log K."""
     return np.concatenate([np.asarray(x, np.float64) for x in theta], -1)
 
 
 def unflat(x) -> Theta:
-    """`Theta` from vectors (..., 18) (NumPy arrays are cut in NumPy: no op to compile)."""
+    """`Theta` from vectors (..., n), its thirds (NumPy arrays are cut in NumPy: no op to compile)."""
     xp = np if isinstance(x, np.ndarray) else jnp
     x = xp.asarray(x, rollout.float_dtype())
-    return Theta(*(jnp.asarray(x[..., i:i + 6]) for i in (0, 6, 12)))
+    n = x.shape[-1] // 3
+    return Theta(*(jnp.asarray(x[..., i:i + n]) for i in (0, n, 2 * n)))
 
 
 def plants(scenario, st, seed: int, n: int):

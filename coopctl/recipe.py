@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import loss, rollout
+from coopctl import gainsched, loss, rollout
 from coopctl.errors import ConfigError
 from coopctl.problem import OBJECTIVES
 
@@ -74,6 +74,8 @@ RECIPE = {  # field: (default, check)
     "alpha": (0.0, "unit"),
     "w_motion": (loss.W_MOTION, "weights"),
     "checkpoint_every": (5, "count"),
+    "schedule": ("none", "str"),  # tune a gain schedule: "phase", "phase:K" or "time:K" (`gainsched.parse_spec`), or "none"
+    "tau": (gainsched.TAU, "pos"),  # s, a tuned schedule's blend time constant where it is tiled from constants
 }
 
 

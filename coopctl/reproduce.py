@@ -237,6 +237,9 @@ def _gain_values(r: _Run) -> tuple[list, list]:
     if not (isinstance(labels, list) and labels and all(isinstance(l, str) for l in labels)):
         raise ConfigError([(r.where, "gains", f"expected the list of gain-set labels, got {labels!r}")])
     values = r.doc.get("gain_values")
+    if r.doc.get("gain_schedules"):
+        raise ConfigError([(r.where, "gain_schedules", "this study ran gain schedules; reproduce re-runs constant "
+                                                       "gain sets only (not supported yet)")])
     try:
         sets = [np.asarray(values[l], np.float64) for l in labels]
         ok = all(g.shape == (3, 6) for g in sets) and runs.array_digest(*sets) == r.ident.get("array gains")

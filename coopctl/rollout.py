@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import allocation, dynamics, environment, grasp, hic, noise, quat, schedule
+from coopctl import allocation, dynamics, environment, gainsched, grasp, hic, noise, quat, schedule
 from coopctl import linalg as la
 from coopctl.errors import ConfigError
 
@@ -80,13 +80,15 @@ def split(params: Params) -> Params:
 
 class State(NamedTuple):
     """Loop state (tuple form): the plant object, the controller's reference object, the schedule,
-    the step count, and the plant backend's own state (`()`, an `mjx.Data`, the arms' joints)."""
+    the step count, the plant backend's own state (`()`, an `mjx.Data`, the arms' joints) and a
+    gain schedule's filter (`gainsched.State`; `()` for constant gains)."""
 
     plant: dynamics.ObjectState
     ref: dynamics.ObjectState
     phase: schedule.Phase
     step: jax.Array
     backend: object = ()
+    gains: object = ()
 
 
 class Log(NamedTuple):
@@ -144,15 +146,17 @@ def _array(x, dtype):
     return jnp.asarray(x, dtype)
 
 
-def init(plant, p: Params, dtype=None) -> State:
-    """Initial loop state: the plant at the initial state, the reference at its measurement, phase 0.
-    `p` in tuple form (`split`); components take the shape of the parameters'."""
+def init(plant, p: Params, dtype=None, gains=None) -> State:
+    """Initial loop state: the plant at the initial state, the reference at its measurement, phase 0,
+    a gain schedule's filter at its first knot (`gains` a `gainsched.Schedule`). `p` in tuple form
+    (`split`); components take the shape of the parameters'."""
     dtype = dtype or float_dtype()
     obj = jax.tree.map(lambda x: _array(x, dtype), p.init)
     ref = jax.tree.map(lambda x: _array(x, dtype), measure(p, p.init))
     pos_c = tool_in_surface(p, p.model, ref)[0]
     backend = plant.init(p, dynamics.join(obj), dtype)
-    return State(obj, ref, schedule.init(p.plan, pos_c, dtype), jnp.zeros((), jnp.int32), backend)
+    gs = gainsched.init(gains, dtype) if gainsched.is_schedule(gains) else ()
+    return State(obj, ref, schedule.init(p.plan, pos_c, dtype), jnp.zeros((), jnp.int32), backend, gs)
 
 
 def check(cfg: Config) -> None:
@@ -166,7 +170,8 @@ def check(cfg: Config) -> None:
 def step(cfg: Config, plant, p: Params, gains, s: State, held):
     """One closed-loop step (MODEL.md, "Time stepping"): returns (next `State`, this step's `Log` row).
 
-    Tuple form throughout: `p` from `split`, gains (M, D, K) tuples of 6 scalars, `held` the
+    Tuple form throughout: `p` from `split`, gains (M, D, K) tuples of 6 scalars (or a
+    `gainsched.Schedule` of them, each a (P, K) array, whose filter `s.gains` carries), `held` the
     noise over this step (`noise.draw`: n_s, h~_o, N x h~_i) or None with noise off. Every
     scalar may be one sample's (), a batch's (B,) or a known float; the plant backend (`plant`)
     was chosen when the scenario was loaded.
@@ -187,6 +192,11 @@ def step(cfg: Config, plant, p: Params, gains, s: State, held):
     # HIC on the measured (or reference) tool state, with the controller's model of the tool.
     src = meas if cfg.feedback == "measured" else s.ref
     mpos, mquat, mtwist, r_t_src = tool_in_surface(p, p.model, src)
+    sched = gainsched.is_schedule(gains)
+    if sched and not isinstance(s.gains, gainsched.State):
+        raise ValueError("a gain schedule needs its filter in the state: start from init(plant, p, dtype, gains)")
+    if sched:
+        gains = gainsched.applied(gains, s.gains, s.phase.phase, s.step, dt)
     a_tool_c = hic.accel(gains, plan.selection, mpos, mquat, mtwist, plan.pos, plan.quat, s.phase.hd, h_meas_c)
     a_obj = hic.tool_to_object(_to_world(p, a_tool_c), src.twist[3:], r_t_src)
     # Inverse dynamics (eq. 22) and allocation (eq. 23) on the measured state and the model.
@@ -205,7 +215,8 @@ def step(cfg: Config, plant, p: Params, gains, s: State, held):
     phase = schedule.advance(cfg.schedule, plan, s.phase, new_pos_c, dt)
     log = Log(tpos, tquat, ttwist, h_env_c, h_meas_c, s.phase.hd, out.arm_wrench, f_int, t_int,
               s.plant.pos, s.plant.quat, s.plant.twist, s.phase.phase, out.arm_error, out.joint_pos, out.joint_torque)
-    return State(out.obj, ref, phase, s.step + 1, out.state), log
+    gs = gainsched.advance(s.gains, gains, s.phase.phase, phase.phase, s.step) if sched else s.gains
+    return State(out.obj, ref, phase, s.step + 1, out.state, gs), log
 
 
 def holds(cfg: Config, n_steps: int, stretch: int | None = None) -> tuple[int, int, int]:
@@ -343,18 +354,20 @@ def _scene(known, params):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "known", "n_steps", "log_every"))
 def _run(cfg, plant, known, params, gains, key, state, n_steps, log_every):
-    g = tuple(la.split(x, "v") for x in gains)
+    g = gainsched.split(gains)
     return run(cfg, plant, _scene(known, params), g, key, state, n_steps, log_every)
 
 
 @functools.partial(jax.jit, static_argnames=("known",))
-def _init(plant, known, params):
-    return init(plant, _scene(known, params), float_dtype() if known is not None else params.gravity.dtype)
+def _init(plant, known, params, gains=None):
+    dtype = float_dtype() if known is not None else params.gravity.dtype
+    return init(plant, _scene(known, params), dtype, None if gains is None else gainsched.split(gains))
 
 
-def initial_state(scenario) -> State:
-    """`init` of a scenario's plant and parameters, as `simulate` starts (its dtype)."""
-    return _init(scenario.plant, Known(scenario.params), None)
+def initial_state(scenario, gains=None) -> State:
+    """`init` of a scenario's plant and parameters (and gains, a schedule's filter), as `simulate`
+    starts (its dtype)."""
+    return _init(scenario.plant, Known(scenario.params), None, None if gains is None else cast(gains))
 
 
 def n_steps_of(scenario, duration=None) -> int:
@@ -375,24 +388,8 @@ def row_bytes(scenario, log_every: int = 1) -> int:
     """Bytes of one logged row of `simulate` (every `Trajectory` field, in the run's dtype)."""
     params, gains = cast(scenario.params), cast(scenario.gains)
     log = jax.eval_shape(lambda p, g: _run(scenario.config, scenario.plant, None, p, g, jax.random.key(0),
-                                           _init(scenario.plant, None, p), log_every, log_every)[1], params, gains)
+                                           _init(scenario.plant, None, p, g), log_every, log_every)[1], params, gains)
     return int(sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(log))) + np.dtype(float_dtype()).itemsize
-
-
-def _check_gains(gains) -> None:
-    """Validate concrete gains at the API boundary (traced ones are the caller's business)."""
-    from coopctl.errors import Problems
-
-    try:
-        concrete = [np.asarray(g, np.float64) for g in gains]
-    except jax.errors.TracerArrayConversionError:
-        return
-    if any(g.shape != (6,) for g in concrete):
-        raise ConfigError([("simulate", "gains", f"expected M, D, K of shape (6,), got {[g.shape for g in concrete]}")])
-    pb = Problems("simulate")
-    hic.check_gains(pb, concrete)
-    if pb:
-        raise pb.error()
 
 
 def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_every=1, progress=None,
@@ -401,7 +398,7 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
 
     Args:
       scenario: a `Scenario` (see `load_scenario`).
-      gains: `Gains` of (6,) diagonals in {C}; default the scenario's.
+      gains: `Gains` of (6,) diagonals in {C}, or a `gainsched.Schedule`; default the scenario's.
       key: a JAX PRNG key (or an int seed) for the noise; default `jax.random.key(0)`.
       duration: seconds (default the scenario's); noise: False turns every noise source off.
       log_every: keep every k-th step; progress: optional callable(steps_done, n_steps),
@@ -416,8 +413,9 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
         raise ConfigError([("simulate", "log_every", f"expected a positive divisor of the step count {n}, got {log_every!r}")])
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
     params = cast(scenario.params)
-    gains = hic.Gains(*(scenario.gains if gains is None else gains))
-    _check_gains(gains)
+    gains = scenario.gains if gains is None else gains
+    gains = gains if gainsched.is_schedule(gains) else hic.Gains(*gains)
+    gainsched.check_set(scenario, gains, duration=duration)
     gains = cast(gains)
     key = jax.random.key(0) if key is None else jax.random.key(key) if isinstance(key, int) else key
     plant = scenario.plant
@@ -425,7 +423,7 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
         known, traced = Known(scenario.params), None
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         known, traced = None, params
-    state = _init(plant, known, traced)
+    state = _init(plant, known, traced, gains)
     _step = lambda st, m: _run(cfg, plant, known, traced, gains, key, st, m, log_every)
     if progress is None and on_chunk is None and resume is None:
         _, log = _step(state, n)

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from coopctl import linalg as la
 
 KINDS = ("raster", "constant")
+PHASES = {"raster": 4, "constant": 1}  # phases of each kind (a gain schedule by phase has one set each)
 
 
 class Plan(NamedTuple):

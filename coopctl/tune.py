@@ -16,7 +16,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from coopctl import hic, lsq, search
+from coopctl import gainsched, hic, lsq, search
 from coopctl.errors import ConfigError
 from coopctl.feasible import Bounds, bounds, margins, project, starts, tangent  # noqa: F401  (re-exported)
 from coopctl.problem import (OBJECTIVES, Problem, Settings, Theta, check_start, decode, encode, flat,  # noqa: F401
@@ -142,7 +142,7 @@ def _restore(sr: search.Searcher, saved: dict, first, opt: Options, where: str):
     if sr.steps(state) != step:
         raise search.refuse(where, f"checkpoint field step: {step}, but its search state has taken {sr.steps(state)} "
                                    "iterations")
-    dummy = [Record(0, 0.0, tuple(np.zeros((3, 6))), 0.0, 0, 0.0, 0)] * step
+    dummy = [Record(0, 0.0, tuple(np.zeros((3, np.shape(first)[-1] // 3))), 0.0, 0, 0.0, 0)] * step
     search.check_fields(saved, _history_arrays(dummy), where)
     extra = sorted(set(saved) - set(sr.save(state)) - set(scalars) - set(_history_arrays(dummy)))
     if extra:
@@ -260,9 +260,10 @@ def _converged(opt: Options, history: list, taken: int) -> bool:
 
 
 def _record(history, step, j, x, gnorm, rejected, rollouts, t0, arrays, callback, template=None):
-    g = np.exp(x).reshape(3, 6)
+    g = np.exp(x).reshape(3, -1)  # (3, 6 m): M, D, K of every knot
     if template is not None:  # K_t on force axes is not a parameter: the template's
-        g[2] = np.where(np.asarray(template[0]), g[2], np.asarray(template[1].K, np.float64))
+        k = np.asarray(gainsched.knots(template[1]).K, np.float64).reshape(-1)
+        g[2] = np.where(np.tile(np.asarray(template[0]), g.shape[1] // 6), g[2], k)
     rec = Record(step - 1, float(j), tuple(g), gnorm, rollouts, time.perf_counter() - t0, rejected)
     history.append(rec)
     if callback is not None:

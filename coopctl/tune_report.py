@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import engine, hic, loss, rollout
+from coopctl import engine, gainsched, hic, loss, rollout
 from coopctl.errors import ConfigError
 from coopctl.feasible import margins
 from coopctl.problem import decode, unflat
@@ -32,15 +32,17 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res=None) -> t
         cut = tuple(int(c) for c in np.cumsum([0] + [len(k) for k in sets]))
         return [(np.asarray(j, np.float64).tolist(), np.asarray(n).tolist()) for j, n in _per_set(m, cut, alpha)]
 
-    both = hic.Gains(*(np.stack([a, b]) for a, b in zip(start, tuned)))
+    both = jax.tree.map(lambda a, b: np.stack([a, b]), start, tuned)
     half = finer(scenario)
     ((train_before, train_after), _), ((fresh_before, fresh_after), _) = ev(scenario, keys, fresh)
     rep = {"train_before": train_before, "train_after": train_after,
            "fresh_before": fresh_before, "fresh_after": fresh_after,
            "steps": settings["steps"], "settings": dict(settings),
-           "gains_before": {k: np.asarray(v).tolist() for k, v in start._asdict().items()},
-           "gains_after": {k: np.asarray(v).tolist() for k, v in tuned._asdict().items()},
-           "stability_after": hic.stable(tuned, sel, scenario.config.dt),
+           "gains_before": gainsched.record(start), "gains_after": gainsched.record(tuned),
+           "stability_after": gainsched.stable(tuned, sel, scenario.config.dt),
+           **({"kb_margin_before": gainsched.stability(start, sel, scenario.config.dt)["kb_margin"],
+               "kb_margin_after": gainsched.stability(tuned, sel, scenario.config.dt)["kb_margin"]}
+              if gainsched.is_schedule(tuned) else {}),
            "margins_before": margins(x0, scenario.config.dt), "margins_after": margins(x, scenario.config.dt)}
     [((half_before, half_after), div)] = ev(half, fresh)
     h = rep["dt_half"] = {"dt": half.config.dt, "fresh_before": half_before, "fresh_after": half_after,
@@ -72,7 +74,9 @@ def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> 
     sc = scn.load_scenario(study.scenario_of(study_path))
     st = study.load(study_path, sc.n_arms)._replace(samples=samples, chunk=0)
     study.steps(st, sc)
-    g = hic.Gains(*(np.stack([np.asarray(getattr(x, f), np.float64) for x in (start, tuned)]) for f in hic.Gains._fields))
+    for g in (start, tuned):  # a schedule must fit the study's own scenario (phases, horizon)
+        gainsched.check_set(sc, g, str(study_path), st.duration)
+    g = gainsched.stack([start, tuned])
     _, m = mc.run_chunk(sc, st, g, np.arange(samples))
     a, b = (loss.Metrics(*(np.asarray(x)[:, i] for x in m)) for i in (0, 1))
     ra, rb = stats.failures(a, st.limits), stats.failures(b, st.limits)
@@ -123,8 +127,9 @@ def finer(scenario, n: int = 2):
 def history_table(history) -> tuple[list, np.ndarray, list[int]]:
     """CSV header, table and whole-number columns (`files.save_csv`) of a tuning history: step,
     best training J, gradient norm, rollouts, seconds, rejected steps, the 18 gains."""
+    m = len(history[0].gains[0]) // 6 if history else 1  # knots (a schedule's P K, in order)
     header = ["step", "loss", "grad_norm", "rollouts", "seconds", "rejected",
-              *[f"{g}_{a}" for g in "MDK" for a in ("x", "y", "z", "rx", "ry", "rz")]]
+              *[f"{g}{i if m > 1 else ''}_{a}" for g in "MDK" for i in range(m) for a in ("x", "y", "z", "rx", "ry", "rz")]]
     body = np.asarray([[r.step, r.loss, r.grad_norm, r.rollouts, r.seconds, r.rejected,
                         *np.stack(r.gains).reshape(-1).tolist()] for r in history], np.float64)
     return header, body.reshape(len(history), len(header)), [0, 3, 5]

@@ -151,7 +151,12 @@ def sweep(**kw):
 @_backend
 @click.argument("scenario", required=False)
 @click.option("--recipe", type=click.Path(dir_okay=False), help="Tuning recipe TOML ([tune] table); options override it.")
-@click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Starting gains TOML (default: the scenario's).")
+@click.option("--init", "init_file", type=click.Path(dir_okay=False), help="Starting gains TOML, constants or a "
+              "schedule (default: the scenario's).")
+@click.option("--schedule", help="Tune a gain schedule: phase (one set a phase), phase:K (K knots within each phase) or "
+              "time:K (K knots over the horizon), tiled from constant gains [none].")
+@click.option("--tau", type=_Finite(min=0, min_open=True), help="A tiled schedule's blend time constant, s [0.1].")
+@click.option("--force", is_flag=True, help="Start from a schedule that breaks its stability condition.")
 @click.option("--method", type=click.Choice(["auto", "adam", "cma", "hybrid", "lm"]),
               help="Search: Adam, CMA-ES, both, or Levenberg-Marquardt (lm) [auto: adam on a CPU, cma on a GPU].")
 @click.option("--starts", type=_int32(0), help="Gradient starts in one batch [0: 64 on a GPU, 1 on a CPU].")

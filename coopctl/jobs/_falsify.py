@@ -46,7 +46,7 @@ class FalsifyResult:
 
 def _setup(req):
     """(scenario, study, gains, methods, `falsify.setup`) of a request, checked."""
-    from coopctl import falsify as fz, gainfile, hic, study
+    from coopctl import falsify as fz, gainsched, study
 
     study_file = str(study.resolve(req.study_file))
     sc = common.load(req.scenario or study.scenario_of(study_file))
@@ -54,8 +54,8 @@ def _setup(req):
         raise ConfigError([(sc.source, "sim.backend", "falsify differentiates the analytic plant; expected \"analytic\"")])
     st = study.load(study_file, sc.n_arms)
     study.steps(st, sc)
-    gains = gainfile.load_gains(req.gains_file)
-    flags = hic.stable(gains, sc.params.plan.selection, sc.config.dt)
+    gains = common.gains(req.gains_file, sc, st.duration)
+    flags = gainsched.stable(gains, sc.params.plan.selection, sc.config.dt)
     if not all(flags.values()):
         raise ConfigError([(req.gains_file, "gains", f"fails the stability flags {flags}: falsifying an unstable gain "
                                                      "set finds nothing a stable one would not")])
@@ -127,7 +127,7 @@ def falsify(req: FalsifyRequest, *, limits: work.Limits | None = None,
             progress: runner.Progress = runner.SILENT) -> FalsifyResult:
     """Run the searches of `req`; writes worst.toml, summary.json and falsify.png, all three only
     once every search has ended (an interrupted run leaves the last run's files as they were)."""
-    from coopctl import falsify as fz, files, plots as figs, runs
+    from coopctl import falsify as fz, files, gainsched, plots as figs, runs
 
     study_file, sc, st, gains, chosen, s = _setup(req)
     impl = "xla"  # every search on the XLA driver with the unperturbed plant compiled in, as `simulate` re-runs it
@@ -137,9 +137,9 @@ def falsify(req: FalsifyRequest, *, limits: work.Limits | None = None,
         work.BASE_MEMORY + held * s.n_steps * work.TAPE_STEP, work.TUNE_DISK))
     out = common.out_folder(req.out, sc, "falsify")
     inputs = runs.scenario_files(sc) | {"study": study_file, "gains": req.gains_file}
-    ident = runs.identity("falsify", inputs=inputs, arrays={"gains": list(gains)},
+    ident = runs.identity("falsify", inputs=inputs, arrays={"gains": list(gainsched.knots(gains))},
                           settings={"target": req.target, "budget": req.budget, "restarts": req.restarts, "lr": req.lr,
-                                    "methods": chosen, "seed": req.seed, "impl": impl})
+                                    "methods": chosen, "seed": req.seed, "impl": impl} | common.schedule_settings(gains))
     progress.note(f"falsify {Path(req.gains_file).name} on {Path(study_file).name}: {s.dim} perturbation numbers, "
                   f"target {req.target}, {req.budget:,} rollouts a method of {s.n_steps:,} steps: {est}")
     with runs.folder_run(out, "falsify", ident, inputs, resume=False,
@@ -147,7 +147,8 @@ def falsify(req: FalsifyRequest, *, limits: work.Limits | None = None,
         found = _search(req, s, chosen, impl, progress)
         worst = max(found, key=lambda r: r.best)
         values = fz.values_of(s, worst.z, sc.n_arms)
-        cmd = f"coopctl simulate worst.toml --seed {worst.seed}{'' if st.noise else ' --no-noise'}"
+        cmd = (f"coopctl simulate worst.toml --seed {worst.seed}{'' if st.noise else ' --no-noise'}"
+               + (f" --gains {Path(req.gains_file).resolve()}" if gainsched.is_schedule(gains) else ""))
         text = fz.worst_toml(str(Path(sc.source).resolve()), st, gains, values, worst.seed,
                              f"The worst case that `coopctl falsify` found ({worst.method}, score {worst.best:.6g}).\n"
                              f"Re-run: {cmd}")

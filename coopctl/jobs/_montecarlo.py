@@ -53,16 +53,14 @@ class MonteCarloRequest:
                                                        f"leave {opt} out")])
 
 
-def gain_sets(files_) -> list:
-    """[(label, Gains)] from gains files (labels: file stems, made unique)."""
-    from coopctl import gainfile
-
+def gain_sets(files_, sc, duration=None) -> list:
+    """[(label, gains)] from gains files, constants or schedules for `sc` (labels: file stems, made unique)."""
     out = []
     for f in files_:
         label = Path(f).stem
         while label in [x for x, _ in out]:
             label += "'"
-        out.append((label, gainfile.load_gains(f)))
+        out.append((label, common.gains(f, sc, duration)))
     return out
 
 
@@ -120,13 +118,14 @@ def _estimate(n, ce, ce_samples, sets, cols, c, steps, n_chunks) -> work.Estimat
 
 def _open(req, sc, st, out, sets, impl, n, c, steps):
     """The run (the lead's; None elsewhere), refused on every process where the lead refuses it."""
-    from coopctl import plots as figs, runs
+    from coopctl import gainsched, plots as figs, runs
 
     importance = req.estimator == "importance"
     inputs = runs.scenario_files(sc) | {"study": req.study_file} | {
         f"gains {l}": f for (l, _), f in zip(sets, req.gains_files)}
-    ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(g) for _, g in sets]},
+    ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(gainsched.knots(g)) for _, g in sets]},
                           settings={"backend": sc.plant.name, "impl": impl, "samples": n, "chunk": c, "steps": steps}
+                          | common.schedule_settings(next((g for _, g in sets if gainsched.is_schedule(g)), None))
                           | ({"estimator": req.estimator, "event": req.event, "ce_samples": req.ce_samples}
                              if importance else {}))
     targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES, *worst_targets(out)]
@@ -184,7 +183,7 @@ class _Setup:
     """The study, scenario, gain sets and sizes of a request, checked before any work."""
 
     def __init__(self, req, limits, progress):
-        from coopctl import hic, loss, policy, rollout, study
+        from coopctl import engine, gainsched, loss, policy, rollout, study
 
         sc = common.load(req.scenario or study.scenario_of(req.study_file), req.backend)
         st = study.load(req.study_file, sc.n_arms)
@@ -192,11 +191,10 @@ class _Setup:
         st = st._replace(samples=req.samples or st.samples,
                          chunk=req.chunk or st.chunk or policy.batch(len(req.gains_files) or 1))
         _check(req, sc, st)
-        self.impl = common.driver(sc, req.impl, progress)
         self.steps = rollout.n_steps_of(sc, st.duration)
-        self.sets = gain_sets(req.gains_files) or [("scenario", sc.gains)]
-        self.gains = hic.Gains(*(np.stack([np.asarray(getattr(g, f), np.float64) for _, g in self.sets])
-                                 for f in hic.Gains._fields))
+        self.sets = gain_sets(req.gains_files, sc, st.duration) or [("scenario", sc.gains)]
+        self.gains = gainsched.stack([g for _, g in self.sets])
+        self.impl = common.driver(sc, req.impl, progress, needs=engine.needs(self.gains))
         self.out = common.out_folder(req.out, sc, "montecarlo")
         self.n, self.c = st.samples, min(st.chunk, st.samples)
         self.n_chunks = -(-self.n // self.c)

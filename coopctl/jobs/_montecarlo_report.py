@@ -26,13 +26,15 @@ class MonteCarloResult:
 def rerun_worst(sc, st, res, gains, k: int, out: Path) -> list[str]:
     """Re-simulate the `k` worst samples (by J) of the base gain set with full logs and figures
     (worst/sample_I.npz and worst/sample_I/); the files written, relative to `out`."""
-    from coopctl import files, hic, montecarlo as mc, plots as figs, rollout, uncertainty
+    import jax
+
+    from coopctl import files, montecarlo as mc, plots as figs, rollout, uncertainty
 
     written = []
     for i in mc.worst(res, k):
         params, key, _ = uncertainty.sample_params(sc, st, i)
         one = dataclasses.replace(sc, params=params, config=dataclasses.replace(sc.config, noise=st.noise))
-        traj = rollout.simulate(one, hic.Gains(*(np.asarray(x[0]) for x in gains)), key, duration=st.duration,
+        traj = rollout.simulate(one, jax.tree.map(lambda x: np.asarray(x[0]), gains), key, duration=st.duration,
                                 noise=st.noise)
         files.save_npz(out / "worst" / f"sample_{i}.npz", traj._asdict())
         figs.figures(traj, float(sc.params.plan.pos[1]), out / "worst" / f"sample_{i}")

@@ -64,13 +64,13 @@ def study_metrics(sc, gains, seed: int, duration: float, noise: bool) -> dict:
     return {f"study_{f}": (bool(x[0]) if x.dtype == bool else float(x[0])) for f, x in loss.columns(m).items()}
 
 
-def _resume(run, sc, progress):
+def _resume(run, sc, gains, progress):
     """(steps done, state, log parts) from the chunks a killed simulate left, or None to start afresh."""
     import jax
 
     from coopctl import rollout
 
-    treedef = jax.tree.structure(rollout.initial_state(sc))
+    treedef = jax.tree.structure(rollout.initial_state(sc, gains))
     keys = [f"log_{f}" for f in rollout.Log._fields] + [f"state_{i}" for i in range(treedef.num_leaves)] + ["done"]
     chunks = run.load_prefix(keys)
     runner.note_damaged(run, progress)
@@ -89,7 +89,7 @@ def _rollout(req, sc, gains, n, run, progress):
 
     from coopctl import rollout
 
-    start = _resume(run, sc, progress) if req.resume else None
+    start = _resume(run, sc, gains, progress) if req.resume else None
     task = progress.task(f"simulate {sc.name}", total=n, info="compiling" if start is None else "resuming")
     if start is not None:
         task.update(completed=start[0])
@@ -126,12 +126,12 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
     """Run `req` and write its files; the result holds the summary written to summary.json."""
     import numpy as np
 
-    from coopctl import files, gainfile, plots as figs, rollout, runs
+    from coopctl import files, gainsched, plots as figs, rollout, runs
 
     limits = limits or work.default_limits()
     sc = common.load(req.scenario, req.backend)
     common.driver(sc, req.impl, progress, needs="a logged run of one sample")
-    gains = gainfile.load_gains(req.gains_file) if req.gains_file else None
+    gains = common.gains(req.gains_file, sc, req.duration) if req.gains_file else None
     n = rollout.n_steps_of(sc, req.duration)
     if n % req.log_every:
         raise ConfigError([("--log-every", "--log-every", f"expected a divisor of the step count {n}, got {req.log_every}")])
@@ -141,10 +141,17 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
     est = work.check(limits, "simulate", work.Estimate(n, work.LOG_COPIES * rows * row + work.BASE_MEMORY, rows * row))
     inputs = runs.scenario_files(sc) | {"gains": req.gains_file}
     g_used = gains if gains is not None else sc.gains
-    ident = runs.identity("simulate", inputs=inputs, arrays={"gains": list(g_used)},
+    ident = runs.identity("simulate", inputs=inputs, arrays={"gains": list(gainsched.knots(g_used))},
                           settings={"backend": sc.plant.name, "seed": req.seed, "steps": n, "noise": not req.no_noise,
-                                    "log_every": req.log_every, "chunk_steps": req.chunk_steps})
-    targets = [plots / f for f in (*figs.FIGURES, "summary.json")] if plots else []
+                                    "log_every": req.log_every, "chunk_steps": req.chunk_steps}
+                          | common.schedule_settings(g_used))
+    sched = gainsched.is_schedule(g_used)
+    if sched:
+        check = gainsched.stability(g_used, sc.params.plan.selection, sc.config.dt)
+        if not check["stable"]:
+            progress.note(f"warning: the gain schedule breaks its stability condition ({gainsched.unstable_text(check)})", "warning")
+    extra = (figs.SCHEDULE_FIGURE,) if sched else ()
+    targets = [plots / f for f in (*figs.FIGURES, *extra, "summary.json")] if plots else []
     if plots is not None:  # before the run's own checks, which name --out
         runs.check_outputs(targets, inputs, "--plots")
         files.mkdir(plots, "--plots")
@@ -161,11 +168,17 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
         written = [out]
         if plots is not None:
             written += figs.figures(traj, float(sc.params.plan.pos[1]), plots)
+            if sched:
+                dt = sc.config.dt * req.log_every
+                applied = gainsched.series(g_used, traj.phase, sc.config.dt, req.log_every)
+                margin = gainsched.kb_series(g_used, applied, sc.params.plan.selection, dt)
+                written += figs.schedule_figure(traj, applied, margin, sc.params.plan.selection, plots / extra[0])
+                summ |= {f"schedule_{k}": v for k, v in (check | {"kb_margin_run": float(np.min(margin))}).items()}
             files.save_json(plots / "summary.json", {
                 "provenance": files.provenance(sc), "run": {"identity": ident, "inputs": run.inputs},
                 "scenario": str(Path(sc.source).resolve()), "seed": req.seed, "noise": not req.no_noise,
                 "trajectory": {"file": str(out.resolve()), "sha256": files.sha256(out)},
-                "gains": {f: np.asarray(v).tolist() for f, v in zip("MDK", g_used)}, "duration": n * sc.config.dt,
+                "gains": gainsched.record(g_used), "duration": n * sc.config.dt,
                 "metrics": summ})
             written.append(plots / "summary.json")
     if summ["diverged"]:

@@ -57,13 +57,16 @@ class SweepResult:
 
 def _design(req, sc):
     """(mode, ranges, gain sets) of the request."""
-    from coopctl import gainfile, sweep as sw
+    from coopctl import gainsched, sweep as sw
 
     modes = [(m, v) for m, v in (("grid", req.grid_spec), ("random", req.n_random), ("lhs", req.n_lhs)) if v is not None]
     if len(modes) != 1:
         raise ConfigError([("sweep", "--grid/--random/--lhs", "expected exactly one of them")])
     mode, arg = modes[0]
-    base = gainfile.load_gains(req.init_file) if req.init_file else sc.gains
+    base = common.gains(req.init_file, sc, req.duration) if req.init_file else sc.gains
+    if gainsched.is_schedule(base):
+        raise ConfigError([(req.init_file, "--init", "sweep varies constant gains (3 x 6 a set); a gain schedule as "
+                                                     "--init is not supported: tune it with `coopctl tune --init`")])
     if mode == "grid":
         if req.range_specs:
             raise ConfigError([("sweep", "--range", "goes with --random or --lhs; a grid carries its own ranges")])

@@ -54,6 +54,9 @@ class TuneRequest:
     resume: bool = False
     backend: str | None = None
     impl: str = "auto"
+    schedule: str | None = None
+    tau: float | None = None
+    force: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,7 +81,7 @@ def options(req: TuneRequest) -> tuple[dict, set]:
     recipe = tn.load_recipe(req.recipe) if req.recipe else {}
     opts.update(recipe)
     given = {f.name: getattr(req, f.name) for f in dataclasses.fields(req)
-             if f.name not in ("recipe", "init_file", "out", "resume", "backend", "impl", "study_file")}
+             if f.name not in ("recipe", "init_file", "out", "resume", "backend", "impl", "study_file", "force")}
     given["study"] = req.study_file
     given = {k: v for k, v in given.items() if v is not None}
     set_here = set(given) | set(recipe)
@@ -91,7 +94,7 @@ def options(req: TuneRequest) -> tuple[dict, set]:
     if opts["objective"] == "auto":
         opts["objective"] = "failure" if robust else "mean"
     if opts["method"] == "auto":
-        opts["method"] = policy.tune_method(robust)
+        opts["method"] = policy.tune_method(robust, _schedule_asked(req, opts))
     opts["starts"] = opts["starts"] or policy.tune_starts()
     opts["popsize"] = opts["popsize"] or policy.tune_popsize()
     if opts["method"] == "cma":
@@ -108,6 +111,19 @@ def options(req: TuneRequest) -> tuple[dict, set]:
                                                + ("" if robust else " and no --study"))])
     opts["robust_samples"] = opts["robust_samples"] or policy.robust_samples()
     return opts, set_here
+
+
+def _schedule_asked(req, opts) -> bool:
+    """Whether this run tunes a gain schedule (--schedule, or a schedule file as --init)."""
+    if opts["schedule"] != "none":
+        return True
+    if not req.init_file:
+        return False
+    from coopctl import tomlfile
+
+    with contextlib.suppress(ConfigError):
+        return "schedule" in tomlfile.read_toml(Path(req.init_file), "gains")
+    return False
 
 
 def _robustness_study(opts) -> None:
@@ -176,7 +192,7 @@ class Setup:
     """Everything a tuning run is made of, resolved and checked before any work."""
 
     def __init__(self, req: TuneRequest, limits, progress):
-        from coopctl import gainfile, rollout, runs, tune as tn
+        from coopctl import engine, gainsched, rollout, runs, tune as tn
 
         opts, set_here = options(req)
         _robustness_study(opts)
@@ -184,11 +200,14 @@ class Setup:
         st = _study(sc, opts, set_here) if opts["study"] != "none" else None
         if st is None and opts["objective"] == "failure":
             raise ConfigError([("tune", "--objective", "failure needs a study's [limits]: give --study")])
-        start = gainfile.load_gains(req.init_file) if req.init_file else sc.gains
+        start = common.gains(req.init_file, sc, opts["duration"]) if req.init_file else sc.gains
         sel = sc.params.plan.selection
         tn.check_start(start, sel, req.init_file or sc.source)
+        start = _scheduled(start, sc, opts, req, progress)
+        if gainsched.is_schedule(start):
+            sc = dataclasses.replace(sc, gains=start)  # the template every decode of the search keeps
         x0 = tn.flat(tn.encode(start, sel))
-        b = tn.bounds(x0, sel, sc.config.dt, opts["box"], opts["margin"])
+        b = tn.bounds(x0, sel, sc.config.dt, opts["box"], opts["margin"], start.tau if gainsched.is_schedule(start) else 0)
         if not np.allclose(tn.project(b, x0), x0):
             progress.note(f"the start is outside the margin (dt D/M, dt^2 K/M <= {opts['margin']:g}): "
                           f"{tn.margins(x0, sc.config.dt)}; it starts from its projection", "warning")
@@ -197,20 +216,57 @@ class Setup:
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
         weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
         settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
-                               window=opts["window"], impl=common.driver(sc, req.impl, progress, grad=opts["grad"]),
+                               window=opts["window"], impl=common.driver(sc, req.impl, progress, grad=opts["grad"],
+                                                                         needs=engine.needs(start)),
                                objective=opts["objective"], limits=tuple(sorted(st.limits.items())) if st else (),
                                skip=round(st.settle / sc.config.dt) if st else 0)
-        opts["impl"] = settings.driver(st is not None)
+        opts["impl"] = settings.driver(st is not None, gainsched.is_schedule(start))
         sets, draw = _plants(sc, st, opts, keys, held, fresh)
         self.problem = tn.Problem(sc, keys, weights, settings, sets.get("train"), draw)
         self.search = tn.Options(**{f: opts[f] for f in tn.Options._fields if f in opts})
         self.inputs = runs.scenario_files(sc) | {"init": req.init_file, "recipe": req.recipe} | (
             {"study": opts["study"]} if st is not None else {})
-        self.identity = runs.identity("tune", inputs=self.inputs, arrays={"start_gains": list(start)},
-                                      settings={k: v for k, v in opts.items() if k not in (*FREE, "scenario")}
-                                      | {"backend": sc.plant.name})  # the scenario's files are hashed
+        self.identity = runs.identity("tune", inputs=self.inputs, arrays={"start_gains": list(gainsched.knots(start))},
+                                      settings={k: v for k, v in opts.items() if k not in (*FREE, "scenario", "schedule", "tau")}
+                                      | {"backend": sc.plant.name} | common.schedule_settings(start))
         self.sc, self.st, self.opts, self.x0, self.bounds = sc, st, opts, x0, b
         self.keys, self.fresh, self.held, self.weights, self.settings, self.sets = keys, fresh, held, weights, settings, sets
+
+
+def _scheduled(start, sc, opts, req, progress):
+    """The gains the search starts from: `start`, or with --schedule SPEC, constants tiled into that
+    schedule (knots over each phase's even share of the horizon, or over the horizon); a start
+    schedule that breaks its stability condition is refused unless --force."""
+    from coopctl import gainsched, schedule
+
+    spec = opts["schedule"]
+    phases = schedule.PHASES[sc.config.schedule]
+    if gainsched.is_schedule(start) and req.tau is not None and req.tau != start.tau:
+        progress.note(f"--tau {req.tau:g} is not used: the --init schedule keeps its own tau = {start.tau:g} s", "warning")
+    if spec != "none":
+        try:
+            by, k = gainsched.parse_spec(spec)
+        except ValueError as e:
+            raise ConfigError([("tune", "--schedule", str(e))]) from None
+        if gainsched.is_schedule(start):
+            if (start.by, start.shape[1]) != (by, k):
+                raise ConfigError([("tune", "--schedule", f"the --init schedule is {start.by}:{start.shape[1]}, not {spec}; "
+                                                          "give the one or the other")])
+        else:
+            horizon = opts["duration"] / gainsched.n_sets(by, phases)
+            start = gainsched.tile(start, by, k, phases, horizon, opts["tau"])
+    if gainsched.is_schedule(start):
+        if opts["method"] == "lm":
+            raise ConfigError([("tune", "--method", "lm tunes constant gains only (its forward-mode directions are "
+                                                    "the 18 gains); use adam, cma or hybrid for a schedule")])
+        check = gainsched.stability(start, sc.params.plan.selection, sc.config.dt)
+        if not check["stable"] and not req.force:
+            raise ConfigError([("tune", "--init", f"the start schedule breaks its stability condition "
+                                                  f"({gainsched.unstable_text(check)}); give --force to start from it anyway")])
+        tuned = 12 + int(np.sum(np.asarray(sc.params.plan.selection) > 0.5))
+        progress.note(f"tuning a gain schedule by {start.by}: {start.shape[0]} set(s) x {start.shape[1]} knot(s) "
+                      f"x {tuned} gains, blend tau = {start.tau:g} s")
+    return start
 
 
 class Ahead:
@@ -304,12 +360,13 @@ def _choose(s: Setup, res, progress):
 def tune(req: TuneRequest, *, limits: work.Limits | None = None,
          progress: runner.Progress = runner.SILENT) -> TuneResult:
     """Tune the gains of `req`; writes gains.toml, history.csv, report.json and figures in its folder."""
-    from coopctl import plots as figs, runs
+    from coopctl import gainsched, plots as figs, runs
     from coopctl.jobs import _tune_report as tune_report
 
     s = Setup(req, limits or work.default_limits(), progress)
     out = common.out_folder(req.out, s.sc, "tune")
-    targets = ["gains.toml", "history.csv", "report.json", *figs.TUNING_FIGURES]
+    targets = ["gains.toml", "history.csv", "report.json", *figs.TUNING_FIGURES] + (
+        [figs.SCHEDULE_FIGURE] if gainsched.is_schedule(s.sc.gains) else [])
     with runs.folder_run(out, "tune", s.identity, s.inputs, resume=req.resume, targets=targets) as run:
         saved = _saved(run, s, out, progress) if req.resume else None
         ahead = []  # the report's compiles, once the search's own have ended (its first gradient step or generation)

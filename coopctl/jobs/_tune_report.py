@@ -71,7 +71,7 @@ def _evaluate(s, res, i, j_held, robust, progress):
 
 def finish(s, out: Path, res, i: int, j_held, run, robust, before, progress):
     """Write gains.toml, history.csv, the figures and report.json; (report, tuned gains)."""
-    from coopctl import files, gainfile, plots as figs, rollout, tune as tn
+    from coopctl import files, gainfile, gainsched, plots as figs, rollout, tune as tn
 
     opts = s.opts
     rep, start_g, tuned = _evaluate(s, res, i, j_held, robust, progress)
@@ -83,6 +83,11 @@ def finish(s, out: Path, res, i: int, j_held, run, robust, before, progress):
         before = rollout.simulate(s.sc, start_g, s.fresh[0], duration=opts["duration"])
     after = rollout.simulate(s.sc, tuned, s.fresh[0], duration=opts["duration"])
     figs.tuning_figures(res.history, before, after, out, float(res.j[i]) if opts["draws"] == "fresh" else None)
+    if gainsched.is_schedule(tuned):  # the schedule's gains and margin against time, on the fresh seed's run
+        sel = s.sc.params.plan.selection
+        applied = gainsched.series(tuned, after.phase, s.sc.config.dt)
+        figs.schedule_figure(after, applied, gainsched.kb_series(tuned, applied, sel, s.sc.config.dt), sel,
+                             out / figs.SCHEDULE_FIGURE)
     if opts["robustness"] != "none":
         progress.note(f"Monte Carlo of both gain sets under {opts['robustness']} ({opts['robust_samples']:,} samples)")
         rep["robustness"] = tn.robustness(opts["robustness"], start_g, tuned, opts["robust_samples"])

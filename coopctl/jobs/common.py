@@ -71,3 +71,18 @@ def bounds_text() -> str:
     from coopctl import loss
 
     return f"the documented bounds ({loss.BOUND_POS:g} m from its start, or {loss.BOUND_SPEED:g} m/s or rad/s)"
+
+
+def gains(path, sc, duration=None):
+    """A gains file (constants or a schedule) for scenario `sc`: a schedule must fit its task
+    schedule's phases and the horizon (`duration` s, default the scenario's)."""
+    from coopctl import gainfile, schedule
+
+    return gainfile.load_gains(path, schedule.PHASES[sc.config.schedule], sc.duration if duration is None else duration)
+
+
+def schedule_settings(g) -> dict:
+    """A schedule's static part for a run's identity ({} for constant gains)."""
+    from coopctl import gainsched
+
+    return {"schedule": [list(g.times), g.by, g.tau]} if gainsched.is_schedule(g) else {}
