@@ -144,7 +144,10 @@ def tune(res) -> None:
               ("failure", "start", "tuned", "only start", "only tuned"),
               [(k, cell(rb["start"][k]), cell(rb["tuned"][k]), str(rb["paired"].get(k, {}).get("only_a", "")),
                 str(rb["paired"].get(k, {}).get("only_b", ""))) for k in rb["start"]])
-    say(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png in {res.out}/")
+    extra = ", gains.png" if "kb_margin_after" in rep else ""  # a schedule's figure
+    say(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png{extra} in {res.out}/")
+    if "kb_margin_after" in rep:
+        say(f"schedule: Kronander-Billard margin {rep['kb_margin_before']:.3g} -> {rep['kb_margin_after']:.3g} (> 0 stable)")
 
 
 def montecarlo(res) -> None:
