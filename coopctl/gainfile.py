@@ -23,15 +23,15 @@ from coopctl.files import atomic
 from coopctl.tomlfile import read_toml, vector
 
 
-def load_gains(path, phases: int | None = None, duration: float | None = None):
+def load_gains(path, phases: int | None = None, duration: float | None = None, dt: float = 0.0):
     """Read and validate a gains TOML file: `hic.Gains` of (6,) leaves (the `[gains]` table of a
     scenario has the same form), or a `gainsched.Schedule` (checked against `phases` of the task
-    schedule and the horizon `duration` s where given)."""
+    schedule, the horizon `duration` s and the step `dt` s where given)."""
     path = Path(path)
     doc = read_toml(path, "gains")
     pb = Problems(str(path))
     if "schedule" in doc:
-        return _load_schedule(doc, pb, phases, duration)
+        return _load_schedule(doc, pb, phases, duration, dt)
     table = doc.get("gains")
     if not isinstance(table, dict):
         pb.add("gains", "missing [gains] table with M, D, K (or a [schedule] table)")
@@ -58,7 +58,7 @@ def load_gains(path, phases: int | None = None, duration: float | None = None):
     return gains
 
 
-def _load_schedule(doc, pb, phases, duration) -> gainsched.Schedule:
+def _load_schedule(doc, pb, phases, duration, dt) -> gainsched.Schedule:
     """The `[schedule]` table of a gains file, checked."""
     for key in doc:
         if key not in ("schedule", "meta"):
@@ -97,7 +97,7 @@ def _load_schedule(doc, pb, phases, duration) -> gainsched.Schedule:
         raise pb.error()
     sched = gainsched.Schedule(*(np.asarray(vals[n], np.float64) for n in hic.Gains._fields),
                                times=tuple(float(x) for x in times), by=t.get("by", "phase"), tau=float(tau))
-    gainsched.check(pb, sched, phases if phases is not None else len(rows), duration)
+    gainsched.check(pb, sched, phases if phases is not None else len(rows), duration, dt=dt)
     if pb:
         raise pb.error()
     return sched

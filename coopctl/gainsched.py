@@ -103,27 +103,35 @@ def n_sets(by: str, phases: int) -> int:
 SPEC = re.compile(r"^(phase|time)(?::([1-9][0-9]*))?$")
 
 
+MAX_KNOTS = 64  # knots a set: each one is a branch of every step's program
+
+
 def parse_spec(text: str) -> tuple[str, int]:
     """`--schedule` SPEC: "phase", "phase:K" or "time:K" as (by, K); ValueError on anything else."""
     m = SPEC.match(str(text).strip())
-    if not m or (m.group(1) == "time" and m.group(2) is None):
-        raise ValueError(f"expected phase, phase:K or time:K (K a positive integer), got {text!r}")
+    if not m or (m.group(1) == "time" and m.group(2) is None) or int(m.group(2) or 1) > MAX_KNOTS:
+        raise ValueError(f"expected phase, phase:K or time:K (K a whole number from 1 to {MAX_KNOTS}), got {text!r}")
     return m.group(1), int(m.group(2) or 1)
 
 
-def check(pb, sched: Schedule, phases: int, duration: float | None = None, prefix="schedule") -> None:
-    """Add to `pb` what does not fit: `by`, the phase count, knot times (increasing from 0, inside
-    the horizon for "time"), tau, and gains (M, D > 0, K >= 0, finite)."""
+def check(pb, sched: Schedule, phases: int, duration: float | None = None, prefix="schedule", dt: float = 0.0) -> None:
+    """Add to `pb` what does not fit: `by`, the phase count, knot times (increasing from 0 by at
+    least a step `dt`, at most MAX_KNOTS, inside the horizon for "time"), tau (a positive number
+    float32 holds), and gains (M, D > 0, K >= 0, finite)."""
     if sched.by not in BY:
         pb.add(f"{prefix}.by", f"expected one of {list(BY)}, got {sched.by!r}")
         return
     t = np.asarray(sched.times, np.float64)
+    f32 = tuple(float(x) for x in (np.finfo(np.float32).tiny, np.finfo(np.float32).max))
     if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)) or t[0] != 0 or np.any(np.diff(t) <= 0):
         pb.add(f"{prefix}.times", f"expected knot times in s, strictly increasing from 0, got {t.tolist()}")
+    elif t.size > MAX_KNOTS or np.any(np.diff(t) < dt) or t[-1] > f32[1]:
+        pb.add(f"{prefix}.times", f"expected at most {MAX_KNOTS} knot times at least a step ({dt:g} s) apart, "
+                                  f"got {t.size} from {t[0]:g} to {t[-1]:g} s")
     elif sched.by == "time" and duration is not None and t[-1] >= duration:
         pb.add(f"{prefix}.times", f"the last knot ({t[-1]:g} s) is at or past the horizon ({duration:g} s)")
-    if not (isinstance(sched.tau, (int, float)) and math.isfinite(sched.tau) and sched.tau > 0):
-        pb.add(f"{prefix}.tau", f"expected a positive number of seconds, got {sched.tau!r}")
+    if not (isinstance(sched.tau, (int, float)) and math.isfinite(sched.tau) and f32[0] <= sched.tau <= f32[1]):
+        pb.add(f"{prefix}.tau", f"expected a positive number of seconds that float32 holds, got {sched.tau!r}")
     want_p = n_sets(sched.by, phases)
     for name in hic.Gains._fields:
         x = np.asarray(getattr(sched, name), np.float64)
@@ -350,7 +358,8 @@ def check_set(scenario, gains, where: str = "simulate", duration=None) -> None:
         except jax.errors.TracerArrayConversionError:
             return
         pb = Problems(where)
-        check(pb, gains, schedule.PHASES[scenario.config.schedule], scenario.duration if duration is None else duration)
+        check(pb, gains, schedule.PHASES[scenario.config.schedule], scenario.duration if duration is None else duration,
+              dt=scenario.config.dt)
         if pb:
             raise pb.error()
         return

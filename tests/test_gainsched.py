@@ -172,9 +172,16 @@ def test_file_round_trip_and_bad_input(tmp_path, sc):
     assert any(f == "schedule.times" and "horizon" in m for _, f, m in pb.items)
     for spec in ("phase", "phase:3", "time:2"):
         gainsched.parse_spec(spec)
-    for spec in ("time", "phase:0", "phase:x", "knots:2", ""):
+    for spec in ("time", "phase:0", "phase:x", "knots:2", "", "phase:65", "time:99999999999"):
         with pytest.raises(ValueError, match="phase, phase:K or time:K"):
             gainsched.parse_spec(spec)
+    close = gainsched.tile(sc.gains, "time", 2, 4, times=(0.0, 1e-4))  # knots closer than a step
+    pb = Problems("x")
+    gainsched.check(pb, close, 4, 10.0, dt=1e-3)
+    assert any(f == "schedule.times" and "a step" in m for _, f, m in pb.items)
+    pb = Problems("x")
+    gainsched.check(pb, gainsched.tile(sc.gains, "phase", tau=1e308), 4, 10.0, dt=1e-3)
+    assert any(f == "schedule.tau" for _, f, m in pb.items)
 
 
 def test_pallas_refuses_a_schedule_by_name(sc):
@@ -252,7 +259,7 @@ def test_tune_schedule_refuses_bad_specs_methods_and_unstable_starts(tmp_path, s
 
     base = ["tune", "peel_off_short", "--duration", "0.2", "--seeds", "1", "--eval-seeds", "1", "--steps", "1",
             "--robustness", "none"]
-    for spec in ("phase:0", "time", "knots"):
+    for spec in ("phase:0", "time", "knots", "phase:99999999999", "phase:60"):  # phase:60: knots closer than dt
         r = CliRunner().invoke(main, base + ["--schedule", spec, "--out", str(tmp_path / "a")])
         assert r.exit_code == 2 and "--schedule" in r.output, r.output
     r = CliRunner().invoke(main, base + ["--schedule", "phase", "--method", "lm", "--out", str(tmp_path / "b")])

@@ -192,7 +192,7 @@ class Setup:
     """Everything a tuning run is made of, resolved and checked before any work."""
 
     def __init__(self, req: TuneRequest, limits, progress):
-        from coopctl import engine, gainsched, rollout, runs, tune as tn
+        from coopctl import engine, feasible, gainsched, rollout, runs, tune as tn
 
         opts, set_here = options(req)
         _robustness_study(opts)
@@ -209,8 +209,10 @@ class Setup:
         x0 = tn.flat(tn.encode(start, sel))
         b = tn.bounds(x0, sel, sc.config.dt, opts["box"], opts["margin"], start.tau if gainsched.is_schedule(start) else 0)
         if not np.allclose(tn.project(b, x0), x0):
-            progress.note(f"the start is outside the margin (dt D/M, dt^2 K/M <= {opts['margin']:g}): "
-                          f"{tn.margins(x0, sc.config.dt)}; it starts from its projection", "warning")
+            kb = (f", Kronander-Billard margin {float(feasible.kb(b, x0)):.3g} (kept >= {feasible.KB_MIN:g})"
+                  if b.tau > 0 else "")
+            progress.note(f"the start is outside the feasible set (dt D/M, dt^2 K/M <= {opts['margin']:g}): "
+                          f"{tn.margins(x0, sc.config.dt)}{kb}; it starts from its projection", "warning")
         n = rollout.n_steps_of(sc, opts["duration"])
         work.check(limits, "tune", _estimate(opts, n))
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
@@ -238,6 +240,7 @@ def _scheduled(start, sc, opts, req, progress):
     schedule (knots over each phase's even share of the horizon, or over the horizon); a start
     schedule that breaks its stability condition is refused unless --force."""
     from coopctl import gainsched, schedule
+    from coopctl.errors import Problems
 
     spec = opts["schedule"]
     phases = schedule.PHASES[sc.config.schedule]
@@ -255,6 +258,10 @@ def _scheduled(start, sc, opts, req, progress):
         else:
             horizon = opts["duration"] / gainsched.n_sets(by, phases)
             start = gainsched.tile(start, by, k, phases, horizon, opts["tau"])
+            pb = Problems("tune")
+            gainsched.check(pb, start, phases, opts["duration"], "--schedule", sc.config.dt)
+            if pb:
+                raise pb.error()
     if gainsched.is_schedule(start):
         if opts["method"] == "lm":
             raise ConfigError([("tune", "--method", "lm tunes constant gains only (its forward-mode directions are "

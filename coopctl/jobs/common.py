@@ -78,7 +78,8 @@ def gains(path, sc, duration=None):
     schedule's phases and the horizon (`duration` s, default the scenario's)."""
     from coopctl import gainfile, schedule
 
-    return gainfile.load_gains(path, schedule.PHASES[sc.config.schedule], sc.duration if duration is None else duration)
+    return gainfile.load_gains(path, schedule.PHASES[sc.config.schedule], sc.duration if duration is None else duration,
+                               sc.config.dt)
 
 
 def schedule_settings(g) -> dict:
