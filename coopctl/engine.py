@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import gainsched, hic, kernel, loss, policy, rollout
+from coopctl import gainsched, kernel, loss, policy, rollout
 
 
 def weights_of(scenario, weights=None):
@@ -39,11 +39,6 @@ def needs(gains) -> str:
     return "gain schedules" if gainsched.is_schedule(gains) else ""
 
 
-def gain_sets(gains):
-    """Gains as the engine takes them: a `gainsched.Schedule`, or `hic.Gains` of anything with M, D, K."""
-    return gains if gainsched.is_schedule(gains) else hic.Gains(*gains)
-
-
 def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, impl=None, skip: int = 0,
             checkpoint: bool = False, window: int | None = None, plants=None) -> loss.Metrics:
     """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}, or a `gainsched.Schedule`
@@ -59,7 +54,7 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
     """
     n = rollout.n_steps_of(scenario, duration)
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
-    gains = rollout.cast(gain_sets(gains))
+    gains = rollout.cast(gainsched.as_set(gains))
     impl = policy.driver(impl, needs=needs(gains))[0]
     w = weights_of(scenario, weights)
     b = gainsched.batch_shape(gains)

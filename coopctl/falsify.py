@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import engine, gainsched, hic, loss, montecarlo as mc, policy, rollout, search, streams, study
+from coopctl import gainsched, hic, loss, montecarlo as mc, policy, rollout, search, streams, study
 from coopctl.errors import ConfigError
 
 K_SIGMA = 4.0
@@ -70,7 +70,7 @@ def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> S
                                                                   f"of the search) it gives {vals[0]} and {vals[1]} in {np.dtype(dt)}; "
                                                                   "expected finite values inside its support (a smaller spread)")])
     cfg = dataclasses.replace(scenario.config, noise=st.noise)
-    g = rollout.cast(gainsched.batched(engine.gain_sets(gains)))
+    g = rollout.cast(gainsched.batched(gainsched.as_set(gains)))
     return Setup(cfg, scenario.plant, st.draws, rollout.n_steps_of(scenario, st.duration),
                  round(st.settle / scenario.config.dt), rollout.Known(scenario.params), g,
                  rollout.cast(jnp.full((6,), st.w_motion)), tuple(sorted(st.limits.items())), target, dim)

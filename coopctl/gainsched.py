@@ -64,6 +64,11 @@ def is_schedule(g) -> bool:
     return isinstance(g, Schedule)
 
 
+def as_set(g):
+    """A gain set as the engine takes it: a `Schedule` as it is, anything else with M, D, K as `hic.Gains`."""
+    return g if is_schedule(g) else hic.Gains(*g)
+
+
 def knots(g) -> hic.Gains:
     """The gains of a gain set as `hic.Gains`: constants' leaves (..., 6), a schedule's (..., P, K, 6)."""
     return g.gains() if is_schedule(g) else hic.Gains(*g)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import engine, gainsched, hic, kernel, loss, rollout, search, stats, streams, study
+from coopctl import gainsched, hic, kernel, loss, rollout, search, stats, streams, study
 from coopctl import linalg as la
 from coopctl.uncertainty import draw_sample, perturb
 
@@ -133,7 +133,7 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
     n_steps = rollout.n_steps_of(scenario, st.duration)
     skip = round(st.settle / scenario.config.dt)
     params = rollout.cast(scenario.params)
-    g = rollout.cast(gainsched.batched(engine.gain_sets(gains)))
+    g = rollout.cast(gainsched.batched(gainsched.as_set(gains)))
     w = rollout.cast(jnp.full((6,), st.w_motion))
     m = mesh()
     n_dev, b = m.devices.size, st.chunk

@@ -414,7 +414,7 @@ def simulate(scenario, gains=None, key=None, *, duration=None, noise=True, log_e
     cfg = dataclasses.replace(scenario.config, noise=bool(noise))
     params = cast(scenario.params)
     gains = scenario.gains if gains is None else gains
-    gains = gains if gainsched.is_schedule(gains) else hic.Gains(*gains)
+    gains = gainsched.as_set(gains)
     gainsched.check_set(scenario, gains, duration=duration)
     gains = cast(gains)
     key = jax.random.key(0) if key is None else jax.random.key(key) if isinstance(key, int) else key
