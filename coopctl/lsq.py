@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import engine, hic, kernel, loss, policy, problem as pb, rollout
+from coopctl import engine, gainsched, hic, kernel, loss, policy, problem as pb, rollout
 from coopctl import linalg as la
 from coopctl.errors import ConfigError
 from coopctl.feasible import Bounds, newton_step, project
@@ -40,7 +40,7 @@ class Sums(NamedTuple):
 
 
 class Derivatives(NamedTuple):
-    """J's gradient (..., 18) and Gauss-Newton matrix (..., 18, 18) in the log-gains x = (log M,
+    """J's gradient (..., n) and Gauss-Newton matrix (..., n, n) in the log-gains x = (log M,
     log D, log K) of `problem.flat` (zero outside the directions taken)."""
 
     grad: np.ndarray
@@ -66,9 +66,13 @@ def _residual_sums(plan, res, dres, won):
 
 
 def gain_tangents(gains, dirs):
-    """d gains / d log-gains along `dirs` (n, 18): gains (tuple form) of (n,) tangents, one a direction."""
-    dg = dirs * jnp.stack([jnp.asarray(x) for x in gains[0] + gains[1] + gains[2]])
-    return tuple(tuple(dg[:, 6 * i + j] for j in range(6)) for i in range(3))
+    """d gains / d log-gains along `dirs` (n, 3N), x = `problem.flat`'s order: gains (tuple form,
+    constants or a schedule's knots) of (n,)-leading tangents, one a direction."""
+    kn = [jnp.stack([jnp.asarray(v) for v in third], -1) for third in gainsched.knots(gains)]  # (..., 6) each
+    dg = dirs * jnp.concatenate([v.reshape(-1) for v in kn])
+    n, size = dirs.shape[0], kn[0].size
+    thirds = [dg[:, i * size:(i + 1) * size].reshape((n,) + kn[0].shape) for i in range(3)]
+    return gainsched.with_knots(gains, hic.Gains(*(tuple(t[..., j] for j in range(6)) for t in thirds)))
 
 
 def tangent_step(cfg, plant, p, gains, dgains, weights, skip: int, held, carry):
@@ -112,50 +116,56 @@ def finish(acc: loss.Acc, sums: Sums, plan):
 @functools.cache
 def _compiled():
     """`_derivatives` jitted with `policy.tangent_options`."""
-    return jax.jit(_derivatives, static_argnames=("cfg", "const", "n_steps", "skip", "active"),
+    return jax.jit(_derivatives, static_argnames=("cfg", "const", "n_steps", "skip", "active", "size"),
                    compiler_options=policy.tangent_options() or None)
 
 
-def _derivatives(cfg, plant, const, gains, keys, *, n_steps, skip, active):
+def _derivatives(cfg, plant, const, gains, keys, *, n_steps, skip, active, size):
     dtype = rollout.float_dtype()
     p, w = const.scene
     plan = rollout.cast(const.params.plan)
-    dirs = jnp.asarray(np.eye(18)[list(active)], dtype)
+    dirs = jnp.asarray(np.eye(size)[list(active)], dtype)
 
     def one(gi, key):
-        s, acc = kernel.start(plant, p, dtype)
-        n = len(active)
-        leaves = jax.tree.leaves(s)
-        ds = [jnp.zeros((n,) + x.shape, x.dtype) for x in kernel.floats(leaves, kernel.float_mask([x.dtype for x in leaves]))]
+        s, acc = kernel.start(plant, p, dtype, gi)
+        n, dgi = len(active), gain_tangents(gi, dirs)
+        mask = kernel.float_mask([x.dtype for x in jax.tree.leaves(s)])
+        start = lambda g: kernel.floats(jax.tree.leaves(rollout.init(plant, p, dtype, g)), mask)
+        ds = jax.vmap(lambda d: jax.jvp(start, (gi,), (d,))[1])(dgi)  # a schedule's filter starts at its knots
         carry = (s, acc, ds, Sums(jnp.zeros((2, n), dtype), jnp.zeros((2, n, n), dtype)))
-        step = functools.partial(tangent_step, cfg, plant, p, gi, gain_tangents(gi, dirs), w, skip)  # once, not a step
+        step = functools.partial(tangent_step, cfg, plant, p, gi, dgi, w, skip)  # once, not a step
         _, acc, _, sums = kernel.run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, advance=step)
         return finish(acc, sums, plan)
 
-    g = tuple(la.split(x, "v") for x in gains)
-    return jax.vmap(one)(g, keys)
+    return jax.vmap(one)(gainsched.split(gains), keys)
 
 
 def derivatives(scenario, gains, keys, active, *, duration=None, weights=None, skip: int = 0):
-    """Per-sample (`loss.Metrics` (B, S), dJ/dx (B, S, 18), Gauss-Newton matrix (B, S, 18, 18)) of gains
-    with leaves (B, 6) ({C}) over the seeds `keys` (S,), on the XLA driver with the scenario's plant
-    compiled in (`kernel.Const`); x the log-gains (`problem.flat`), `active` (18,) bool the
-    directions taken (the rest: zero). Every gain set sees the same seeds, as `engine.metrics`."""
+    """Per-sample (`loss.Metrics` (B, S), dJ/dx (B, S, n), Gauss-Newton matrix (B, S, n, n)) of gains
+    ({C}): constants with leaves (B, 6) (n = 18) or a `gainsched.Schedule` with leaves (B, P, K, 6)
+    (n = 18 P K), over the seeds `keys` (S,), on the XLA driver with the scenario's plant compiled
+    in (`kernel.Const`); x the log-gains (`problem.flat`), `active` (n,) bool the directions taken
+    (the rest: zero). Every gain set sees the same seeds, as `engine.metrics`. The cost grows with
+    the directions: each step carries a tangent a direction and an (n, n) sum a sample."""
+    size = len(np.asarray(active))
     active = tuple(int(i) for i in np.flatnonzero(np.asarray(active, bool)))
     if not active:
         raise ConfigError([("tune", "active", "expected at least one tuned gain")])
     n = rollout.n_steps_of(scenario, duration)
     cfg = scenario.config
     kernel.check(cfg, scenario.plant, "xla")
-    gains = rollout.cast(hic.Gains(*gains))
-    b, s = gains.M.shape[0], keys.shape[0]
+    gains = rollout.cast(gains if gainsched.is_schedule(gains) else hic.Gains(*gains))
+    if 3 * np.size(gainsched.knots(gains).M[0]) != size:
+        raise ConfigError([("tune", "active", f"expected {3 * np.size(gainsched.knots(gains).M[0])} entries, "
+                                              f"one a log-gain, got {size}")])
+    b, s = gainsched.batch_shape(gains)[0], keys.shape[0]
     flat, ks = engine.cross(gains, keys)
     const = kernel.Const(scenario.params, engine.weights_of(scenario, weights))
-    m, g, h = _compiled()(cfg, scenario.plant, const, flat, ks, n_steps=n, skip=skip, active=active)
+    m, g, h = _compiled()(cfg, scenario.plant, const, flat, ks, n_steps=n, skip=skip, active=active, size=size)
     idx = np.asarray(active)
-    full_g = jnp.zeros((b * s, 18), g.dtype).at[:, idx].set(g)
-    full_h = jnp.zeros((b * s, 18, 18), h.dtype).at[:, idx[:, None], idx[None, :]].set(h)
-    return (loss.Metrics(*(x.reshape(b, s) for x in m)), full_g.reshape(b, s, 18), full_h.reshape(b, s, 18, 18))
+    full_g = jnp.zeros((b * s, size), g.dtype).at[:, idx].set(g)
+    full_h = jnp.zeros((b * s, size, size), h.dtype).at[:, idx[:, None], idx[None, :]].set(h)
+    return (loss.Metrics(*(x.reshape(b, s) for x in m)), full_g.reshape(b, s, size), full_h.reshape(b, s, size, size))
 
 
 def mean(m: loss.Metrics, grad, gn):
@@ -180,9 +190,10 @@ def check(settings, robust: bool = False) -> None:
 
 
 def function(problem, active):
-    """x (K, 18) -> (J (K,), `Derivatives`) as NumPy for a tuning `problem` (`problem.Problem`, its
+    """x (K, n) -> (J (K,), `Derivatives`) as NumPy for a tuning `problem` (`problem.Problem`, its
     seeds, weights, horizon and settle; `check`ed): the strict mean J (`mean`) and its derivatives in
-    the log-gains x, `active` (18,) the tuned entries."""
+    the log-gains x of the scenario's gains (constants, or the schedule tune starts from), `active`
+    (n,) the tuned entries."""
     check(problem.settings, problem.plants is not None)
     sc, st = problem.scenario, problem.settings
     sel, template = sc.params.plan.selection, rollout.cast(sc.gains)

@@ -43,15 +43,15 @@ def default_driver() -> str:
     return "pallas" if gpu() else "xla"
 
 
-def tune_method(robust: bool, schedule: bool = False) -> str:
+def tune_method(robust: bool, schedule: bool = False, separable: bool = False) -> str:
     """`tune --method auto`: for constant gains, CMA-ES on a GPU or with per-sample plants (a
     gradient through them is slow), Adam on a CPU (benchmarks/compare_tuners.py); for a gain
     schedule (64 or more log-gains) Adam on every device: from tuned constants at 512 log-gains
     its first step passed where CMA-ES ended after about 20,000 rollouts, at 0.12x the time on a
     CPU and at about the same time on a GPU (where CMA-ES then stalls and Adam goes on falling);
     at 64 from the paper's gains, fresh J 3.70 against CMA-ES's 9.81 on the same rollouts
-    (benchmarks/README.md, "Gain schedules")."""
-    return "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
+    (benchmarks/README.md, "Gain schedules"). `separable` asks for CMA-ES."""
+    return "cma" if separable else "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
 
 
 def tune_starts() -> int:

@@ -29,6 +29,7 @@ class Options(NamedTuple):
     spread: float = 3.0
     popsize: int = 12
     sigma: float = 0.3
+    separable: bool = False  # cma: a diagonal covariance (sep-CMA-ES), its cost a generation linear in the dimension
     seed: int = 0
     seconds: float = 0.0  # stop after the iteration that passes this many seconds (0: no limit)
     cma_steps: int = 50  # hybrid: CMA-ES generations before the gradient steps
@@ -58,6 +59,7 @@ RECIPE = {  # field: (default, check)
     "ftol": (_OPT["ftol"], "nonneg"),  # gradient steps stop once the best J fell by at most this fraction in `patience` steps
     "patience": (_OPT["patience"], "count"),
     "sigma": (_OPT["sigma"], "pos"),
+    "separable": (_OPT["separable"], "bool"),  # cma, hybrid: a diagonal covariance (sep-CMA-ES)
     "damping": (_OPT["damping"], "pos"),  # lm: the first damping (relative to the Gauss-Newton diagonal)
     "trust": (_OPT["trust"], "pos"),  # lm: the largest change of a log-gain in one step
     "box": (100.0, "factor"),
@@ -77,6 +79,13 @@ RECIPE = {  # field: (default, check)
     "schedule": ("none", "str"),  # tune a gain schedule: "phase", "phase:K" or "time:K" (`gainsched.parse_spec`), or "none"
     "tau": (gainsched.TAU, "pos"),  # s, a tuned schedule's blend time constant where it is tiled from constants
 }
+
+
+def check_separable(method: str, separable: bool) -> None:
+    """A diagonal covariance is CMA-ES's: `ConfigError` for `separable` with another method."""
+    if separable and method not in ("cma", "hybrid"):
+        raise ConfigError([("tune", "--separable", f"a diagonal covariance is CMA-ES's: expected --method cma or "
+                                                   f"hybrid, got {method}")])
 
 
 def recipe_defaults() -> dict:
@@ -100,6 +109,7 @@ def check_recipe(values: dict, where: str) -> dict:
         num = isinstance(v, (int, float)) and not isinstance(v, bool)
         ok = {
             "str": isinstance(v, str) and bool(v),
+            "bool": isinstance(v, bool),
             "pos": num and math.isfinite(v) and v > 0 and not rollout.out_of_range(float(v)),
             "count": isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= rollout.INT32_MAX,
             "nonneg_int": isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= rollout.INT32_MAX,
@@ -113,7 +123,7 @@ def check_recipe(values: dict, where: str) -> dict:
         }.get(kind, v in kind if isinstance(kind, tuple) else False)
         if not ok:
             expect = {
-                "str": "a non-empty string", "pos": f"a positive number that {np.dtype(rollout.float_dtype()).name} can hold",
+                "str": "a non-empty string", "bool": "true or false", "pos": f"a positive number that {np.dtype(rollout.float_dtype()).name} can hold",
                 "count": "a whole number in [1, 2^31 - 1]", "nonneg_int": "a whole number in [0, 2^31 - 1]", "unit": "a number in [0, 1)",
                 "nonneg": "a finite number >= 0", "factor": "a finite factor >= 1",
                 "margin": "a number in (0, 4/3): at dt D/M = dt^2 K/M = 4/3 semi-implicit Euler is unstable",

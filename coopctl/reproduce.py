@@ -2,7 +2,8 @@
 
 Everything is read from the folder's `summary.json` and checked before use: the input files by
 the SHA-256 the run recorded (their paths are stored resolved, so it works from any directory),
-the gain sets by their digest, every count against bounds, the work against the limits. The
+the gain sets by their digest (gain schedules rebuilt from the records of summary.json, their
+knots checked exactly against it), every count against bounds, the work against the limits. The
 sample's whole chunk re-runs through the same function the command ran (`montecarlo.run_blocks`,
 with the run's importance-sampling proposal if it had one; `sweep.evaluate`), in the recorded
 dtype, so an untouched result reproduces bit for bit.
@@ -18,8 +19,9 @@ from typing import Callable, NamedTuple
 import jax
 import numpy as np
 
-from coopctl import files, hic, loss, montecarlo as mc, policy, rollout, runs, scenario as scn, study, sweep as sw, work
-from coopctl.errors import ConfigError
+from coopctl import (files, gainsched, hic, loss, montecarlo as mc, policy, rollout, runs, scenario as scn, schedule,
+                     study, sweep as sw, work)
+from coopctl.errors import ConfigError, Problems
 
 MAX_SEEDS = 1_000_000
 MAX_ROWS = 50_000_000
@@ -231,22 +233,49 @@ def _check(r: _Run, runs_: int, steps: int, rows: int = 0) -> str:
     return work.check(r.limits, "reproduce", est)
 
 
+def _schedule(r: _Run, rec, field: str):
+    """A gain schedule rebuilt from its record (`gainsched.record`) at `field` of summary.json,
+    checked against the scenario and the run's times, by and tau (`setting schedule`)."""
+    try:
+        s = gainsched.Schedule(*(np.asarray(rec[k], np.float64) for k in hic.Gains._fields),
+                               times=tuple(float(t) for t in rec["times"]), by=rec["by"], tau=rec["tau"])
+    except (TypeError, KeyError, ValueError):
+        raise ConfigError([(r.where, field, "expected a gain schedule's record: M, D, K, times, by and tau")]) from None
+    pb = Problems(r.where)
+    gainsched.check(pb, s, schedule.PHASES[r.sc.config.schedule], r.steps * r.sc.config.dt, field, r.sc.config.dt)
+    if pb:
+        raise pb.error()
+    if [list(s.times), s.by, s.tau] != r.ident.get("setting schedule"):
+        raise ConfigError([(r.where, field, "times, by or tau differ from the run's (run.identity.setting schedule)")])
+    return s
+
+
 def _gain_values(r: _Run) -> tuple[list, list]:
-    """The Monte Carlo run's gain-set labels and (3, 6) gain sets, checked against their digest."""
+    """The Monte Carlo run's gain-set labels and gain sets: constants (3, 6), or schedules rebuilt
+    from `gain_schedules`; their knots checked against the run's digest, exactly."""
     labels = r.doc.get("gains")
     if not (isinstance(labels, list) and labels and all(isinstance(l, str) for l in labels)):
         raise ConfigError([(r.where, "gains", f"expected the list of gain-set labels, got {labels!r}")])
-    values = r.doc.get("gain_values")
-    if r.doc.get("gain_schedules"):
-        raise ConfigError([(r.where, "gain_schedules", "this study ran gain schedules; reproduce re-runs constant "
-                                                       "gain sets only (not supported yet)")])
+    values, recs = r.doc.get("gain_values"), r.doc.get("gain_schedules", {})
     try:
-        sets = [np.asarray(values[l], np.float64) for l in labels]
-        ok = all(g.shape == (3, 6) for g in sets) and runs.array_digest(*sets) == r.ident.get("array gains")
+        knots = [np.asarray(values[l], np.float64) for l in labels]
+        ok = runs.array_digest(*knots) == r.ident.get("array gains")
     except (TypeError, KeyError, ValueError):
         ok = False
     if not ok:
         raise ConfigError([(r.where, "gain_values", "do not match the gain sets the run recorded")])
+    if not (isinstance(recs, dict) and set(recs) <= set(labels)):
+        raise ConfigError([(r.where, "gain_schedules", f"expected {{label: a schedule's record}} for labels of {labels}")])
+    sets = []
+    for label, k in zip(labels, knots):
+        if label in recs:
+            sets.append(_schedule(r, recs[label], f"gain_schedules.{label}"))
+            if not np.array_equal(np.stack(gainsched.knots(sets[-1])), k):
+                raise ConfigError([(r.where, f"gain_schedules.{label}", "its knots differ from gain_values' (the run's)")])
+        elif k.shape == (3, 6):
+            sets.append(hic.Gains(*k))
+        else:
+            raise ConfigError([(r.where, "gain_schedules", f"gain set {label!r} has knots {k.shape} but no schedule")])
     return labels, sets
 
 
@@ -283,7 +312,7 @@ def _montecarlo(r: _Run, index: int) -> Plan:
         raise ConfigError([(where, "steps", "the study's duration gives another step count than the run's")])
     shift = _proposal(r, st)
     start = index // chunk * chunk
-    gains = hic.Gains(*(np.stack([g[j] for g in sets]) for j in range(3)))
+    gains = gainsched.stack(sets, "gain_schedules")
     path = r.folder / "samples.csv"
 
     def rerun():
@@ -304,6 +333,23 @@ def _montecarlo(r: _Run, index: int) -> Plan:
         return pairs
 
     return Plan(f"sample {index} of the study {r.paths['study']}", est, rerun, r.notes)
+
+
+def _sweep_schedule(r: _Run) -> tuple:
+    """A schedule sweep's base schedule (from summary.json's `schedule`, its knots checked against
+    the run's digest) and swept gains; (None, []) for a sweep of constants."""
+    if ("setting schedule" in r.ident) != ("array schedule" in r.ident):
+        raise ConfigError([(r.where, "run.identity", "records a schedule's settings or knots without the other")])
+    if "setting schedule" not in r.ident:
+        return None, []
+    base = _schedule(r, r.doc.get("schedule"), "schedule")
+    if runs.array_digest(np.stack(gainsched.knots(base))) != r.ident.get("array schedule"):
+        raise ConfigError([(r.where, "schedule", "its knots differ from the schedule the run recorded")])
+    ranges = r.ident.get("setting ranges")
+    names = [x.get("name") for x in ranges] if isinstance(ranges, list) and all(isinstance(x, dict) for x in ranges) else []
+    if not names or not all(n in sw.NAMES for n in names):
+        raise ConfigError([(r.where, "run.identity.setting ranges", f"expected the swept gains, each one of {sw.NAMES}")])
+    return base, names
 
 
 def _sweep(r: _Run, index: int) -> Plan:
@@ -330,12 +376,13 @@ def _sweep(r: _Run, index: int) -> Plan:
     gain_sets = np.array([[_number(path, header[j], row[j]) for j in at] for row in body]).reshape(b, 3, 6)
     if runs.array_digest(gain_sets) != ident.get("array gain_sets"):
         raise ConfigError([(str(path), "gains", "the gain sets differ from the ones the run recorded")])
+    base, names = _sweep_schedule(r)
     start = index // chunk * chunk
 
     def rerun():
         keys = jax.random.split(jax.random.key(seed), seeds)
-        m = sw.evaluate(r.sc, gain_sets[start:start + chunk], keys, chunk, duration=r.steps * r.sc.config.dt,
-                        weights=w_motion, noise=noise, impl=_impl(where, ident))
+        m = sw.evaluate(r.sc, sw.sets(base, gain_sets[start:start + chunk], names), keys, chunk,
+                        duration=r.steps * r.sc.config.dt, weights=w_motion, noise=noise, impl=_impl(where, ident))
         row = sw.rows(m, alpha)[index - start]
         rec = dict(zip(header, body[index]))
         return [(f, _number(path, f, rec.get(f)), float(getattr(row, f))) for f in sw.Row._fields]

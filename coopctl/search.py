@@ -228,26 +228,28 @@ def fitness(j, nonfinite: str = "last") -> np.ndarray:
     return np.where(fin, j, -big)
 
 
-def cma_options(box: tuple, popsize: int, seed: int) -> dict:
-    """pycma's options: the box (lo, hi), samples from an explicit NumPy generator (no global
-    state), no stopping rule of its own (the caller stops), `popsize` (0: pycma's default)."""
+def cma_options(box: tuple, popsize: int, seed: int, diagonal: bool = False) -> dict:
+    """pycma's options: the box (lo, hi), samples from an explicit NumPy generator (no global state), no
+    stopping rule of its own (the caller stops), `popsize` (0: pycma's default), `diagonal`: sep-CMA-ES."""
     rng = np.random.default_rng(seed)
     opts = {"bounds": [box[0], box[1]], "verbose": -9, "randn": lambda *shape: rng.standard_normal(shape),
             "tolfun": 0, "tolx": 0, "tolfunhist": 0, "tolflatfitness": 10 ** 9, "tolstagnation": 10 ** 9}
     if popsize:
         opts["popsize"] = popsize
+    if diagonal:
+        opts["CMA_diagonal"] = True
     return opts
 
 
 def cma(sigma: float, popsize: int, seed: int, *, b: Bounds | None = None, box: tuple | None = None, keep: int = 1,
-        means: bool = False, nonfinite: str = "last") -> Searcher:
+        means: bool = False, nonfinite: str = "last", diagonal: bool = False) -> Searcher:
     """CMA-ES from x0 (n,) with step `sigma`, a generation of `popsize` per ask. With a feasible
     set `b`, it searches the tuned entries (`b.active`) in pycma's box [b.lo, b.hi], and each
     generation's candidates are projected onto `b` and ranked by J there plus the squared distance
     the projection moved them (so the search stays inside); else it searches x in `box` (lo, hi).
     Non-finite J ranks by `fitness(j, nonfinite)`. `best` gives the `keep` best distinct points
     evaluated; `means` (with `b`) keeps the distribution's means too. A generation told fewer J
-    than it asked (a budget cut it short) is not told to pycma."""
+    than it asked (a budget cut it short) is not told to pycma; `diagonal`: sep-CMA-ES."""
     def embed(x0, raw):
         if b is None:
             return raw
@@ -262,7 +264,7 @@ def cma(sigma: float, popsize: int, seed: int, *, b: Bounds | None = None, box: 
         if b is not None and np.any(b.hi[b.active] <= b.lo[b.active]):
             raise ConfigError([("tune", "box", "CMA-ES needs room: expected a box factor > 1")])
         lo_hi = (b.lo[b.active].tolist(), b.hi[b.active].tolist()) if b is not None else box
-        es = pycma.CMAEvolutionStrategy(x0[b.active] if b is not None else x0, sigma, cma_options(lo_hi, popsize, seed))
+        es = pycma.CMAEvolutionStrategy(x0[b.active] if b is not None else x0, sigma, cma_options(lo_hi, popsize, seed, diagonal))
         return CMAState(x0, es, np.zeros((0, es.popsize)), None, x0[None], np.asarray([np.inf]), x0[None] if means else None)
 
     def ask(s: CMAState):

@@ -3,6 +3,14 @@
 A range names one gain and one axis, `D.y=50:400:8:log` (grid: lo:hi:points[:log|lin]) or
 `K.rz=10:100:log` (random and LHS: lo:hi[:log|lin]). Axes are x y z rx ry rz in {C}.
 Gains not named keep the scenario's (or --init's) value.
+
+A gain schedule as the base (`gainsched.Schedule`): a swept gain takes its sampled value in
+every set and knot of the schedule, and the gains not named keep the schedule's knots, so they
+go on varying over the phases or time; each design point is then a schedule (`sets`). The
+design's rows (B, 3, 6), which results.csv holds, carry the swept values and, for the gains not
+swept, the geometric mean of their knots (`flat`; the value itself where every knot is equal).
+Default ranges sweep every acting gain, which would leave no schedule: a schedule's sweep names
+its ranges.
 """
 
 from __future__ import annotations
@@ -11,9 +19,10 @@ import itertools
 import math
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
-from coopctl import engine, hic, loss, rollout, stats
+from coopctl import engine, gainsched, hic, loss, rollout, stats
 from coopctl.errors import ConfigError
 
 AXES = ("x", "y", "z", "rx", "ry", "rz")
@@ -108,8 +117,34 @@ def _scale(r: Range, u):
     return r.lo + u * (r.hi - r.lo)
 
 
-def design(base: hic.Gains, ranges: list[Range], mode: str, n: int = 0, seed: int = 0) -> np.ndarray:
-    """Gain sets (B, 3, 6) (M, D, K rows) for `grid`, `random` or `lhs` over the ranges."""
+def flat(g) -> np.ndarray:
+    """A gain set as one (3, 6) row: constants as they are; a schedule's knots' geometric mean per
+    gain (exactly the knots' value where they are all equal; 0 where one is 0)."""
+    if not gainsched.is_schedule(g):
+        return np.stack([np.asarray(x, np.float64) for x in g])
+    k = np.stack([np.asarray(x, np.float64) for x in gainsched.knots(g)]).reshape(3, -1, 6)
+    with np.errstate(divide="ignore"):
+        mean = np.exp(np.mean(np.log(k), 1))
+    return np.where(np.ptp(k, 1) == 0, k[:, 0], mean)
+
+
+def sets(base, rows, names):
+    """The gain sets of design rows (..., 3, 6): the rows themselves for constants; for a schedule
+    `base`, schedules (leaves (..., P, K, 6)) of its knots with each gain in `names` set to the
+    row's value in every set and knot."""
+    rows = np.asarray(rows, np.float64)
+    if not gainsched.is_schedule(base):
+        return rows
+    out = [np.broadcast_to(np.asarray(x, np.float64), rows.shape[:-2] + np.shape(x)).copy() for x in gainsched.knots(base)]
+    for name in names:
+        gi, ai = index(name)
+        out[gi][..., ai] = rows[..., gi, ai][..., None, None]
+    return gainsched.with_knots(base, hic.Gains(*out))
+
+
+def design(base, ranges: list[Range], mode: str, n: int = 0, seed: int = 0) -> np.ndarray:
+    """Design rows (B, 3, 6) (M, D, K) for `grid`, `random` or `lhs` over the ranges, the rest of
+    each row `flat(base)`; `sets` makes them gain sets."""
     rng = np.random.default_rng(seed)
     if mode == "grid":
         axes = [_scale(r, np.linspace(0, 1, r.n)) for r in ranges]
@@ -125,7 +160,7 @@ def design(base: hic.Gains, ranges: list[Range], mode: str, n: int = 0, seed: in
         pts = np.stack([_scale(r, u[:, j]) for j, r in enumerate(ranges)], 1)
     else:
         raise ValueError(mode)
-    out = np.broadcast_to(np.stack([np.asarray(g, np.float64) for g in base]), (len(pts), 3, 6)).copy()
+    out = np.broadcast_to(flat(base), (len(pts), 3, 6)).copy()
     for j, r in enumerate(ranges):
         gi, ai = index(r.name)
         out[:, gi, ai] = pts[:, j]
@@ -137,16 +172,18 @@ def size(ranges: list[Range], mode: str, n: int = 0) -> int:
     return math.prod(r.n for r in ranges) if mode == "grid" else n
 
 
-def evaluate(scenario, gain_sets: np.ndarray, keys, chunk: int, *, duration=None, weights=loss.W_MOTION,
+def evaluate(scenario, gain_sets, keys, chunk: int, *, duration=None, weights=loss.W_MOTION,
              noise=True, impl=None) -> loss.Metrics:
-    """Metrics (B, S) of gain sets (B, 3, 6), B <= `chunk`, every one against the S noise `keys`.
+    """Metrics (B, S) of gain sets (B, 3, 6), or of schedules with leaves (B, P, K, 6) (`sets`),
+    B <= `chunk`, every one against the S noise `keys`.
 
     The batch is padded to `chunk` gain sets (repeating the last), so every chunk of a sweep runs
     one compiled program; `reproduce` re-runs a gain set's chunk through this same function.
     """
-    b = len(gain_sets)
-    pad = np.concatenate([gain_sets, np.repeat(gain_sets[-1:], chunk - b, 0)])
-    m = engine.metrics(scenario, hic.Gains(*np.moveaxis(pad, 1, 0)), keys, duration=duration,
+    g = gain_sets if gainsched.is_schedule(gain_sets) else hic.Gains(*np.moveaxis(np.asarray(gain_sets), 1, 0))
+    b = gainsched.batch_shape(g)[0]
+    pad = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], chunk - b, 0)]), g)
+    m = engine.metrics(scenario, pad, keys, duration=duration,
                        weights=np.broadcast_to(np.asarray(weights, float), (6,)), noise=noise, impl=impl)
     return loss.Metrics(*(np.asarray(x)[:b] for x in m))
 
@@ -179,16 +216,36 @@ def rows(m: loss.Metrics, alpha: float = 0.1) -> list[Row]:
     return [Row(*r) for r in zip(*cols)]
 
 
+class Stability(NamedTuple):
+    """Per gain set (B,): `hic.Stability`'s flags (of a schedule: of every knot), and a schedule's
+    Kronander-Billard flag (`gainsched.stable`; None for constants)."""
+
+    hurwitz: np.ndarray
+    discrete: np.ndarray
+    kb: np.ndarray | None = None
+
+
+def stability(base, rows: np.ndarray, names, selection, dt: float) -> Stability:
+    """`Stability` of the gain sets of design rows (B, 3, 6) (`sets`)."""
+    if not gainsched.is_schedule(base):
+        return Stability(*(np.asarray(x) for x in hic.stability(hic.Gains(*np.moveaxis(rows, 1, 0)), selection, dt)))
+    flags = [gainsched.stable(sets(base, r, names), selection, dt) for r in rows]
+    return Stability(*(np.array([f[k] for f in flags], bool) for k in ("hurwitz", "discrete_stable", "kb_stable")))
+
+
 def table(gain_sets: np.ndarray, stats: list[Row], stable=None) -> tuple[list[str], np.ndarray, list[int]]:
-    """CSV header, table and whole-number columns (`files.save_csv`): index, the 18 gains, the
-    statistics, and (given `hic.Stability` of the gain sets) the `hurwitz` and `discrete_stable` flags (1 or 0)."""
+    """CSV header, table and whole-number columns (`files.save_csv`): index, the 18 gains (the
+    design rows), the statistics, and (given `Stability` of the gain sets) the `hurwitz` and
+    `discrete_stable` flags (1 or 0), and `kb_stable` for schedules."""
     header = ["index", *[n.replace(".", "_") for n in NAMES], *Row._fields]
     cols = [np.arange(len(gain_sets))[:, None], np.asarray(gain_sets, np.float64).reshape(len(gain_sets), -1),
             np.asarray(stats, np.float64).reshape(len(gain_sets), len(Row._fields))]
     if stable is not None:
-        header += ["hurwitz", "discrete_stable"]
-        cols.append(np.stack([np.asarray(stable.hurwitz), np.asarray(stable.discrete)], -1))
-    ints = [0] + [header.index(f) for f in ("diverged", "nonfinite", "seeds", "hurwitz", "discrete_stable") if f in header]
+        kb = getattr(stable, "kb", None)
+        header += ["hurwitz", "discrete_stable"] + (["kb_stable"] if kb is not None else [])
+        cols.append(np.stack([np.asarray(stable.hurwitz), np.asarray(stable.discrete)] + ([kb] if kb is not None else []), -1))
+    ints = [0] + [header.index(f) for f in ("diverged", "nonfinite", "seeds", "hurwitz", "discrete_stable", "kb_stable")
+                  if f in header]
     return header, np.concatenate(cols, 1), ints
 
 
@@ -198,16 +255,19 @@ def best(gain_sets: np.ndarray, stats: list[Row]) -> int | None:
     return min(cand)[1] if cand else None
 
 
-def summarize(gain_sets: np.ndarray, m: loss.Metrics, alpha: float, selection, dt: float):
-    """(per gain-set `Row`s, `hic.Stability` of the gain sets, summary dict: counts of diverged and
-    unstable gain sets, faults, the best gain set's index and row)."""
+def summarize(gain_sets: np.ndarray, m: loss.Metrics, alpha: float, selection, dt: float, base=None, names=()):
+    """(per gain-set `Row`s, `Stability` of the gain sets, summary dict: counts of diverged and
+    unstable gain sets, faults, the best gain set's index and row). `base` a schedule: the rows
+    are its design rows, swept in `names` (`sets`)."""
     stats = rows(m, alpha)
-    stable = hic.stability(hic.Gains(*np.moveaxis(gain_sets, 1, 0)), selection, dt)
+    stable = stability(base, gain_sets, names, selection, dt)
     i_best = best(gain_sets, stats)
     summary = {"gain_sets": len(gain_sets), "diverged_gain_sets": sum(r.diverged > 0 for r in stats),
                "best_index": i_best, "faults": loss.faults(m),
-               "not_hurwitz_gain_sets": int(np.sum(~np.asarray(stable.hurwitz))),
-               "discrete_unstable_gain_sets": int(np.sum(~np.asarray(stable.discrete)))}
+               "not_hurwitz_gain_sets": int(np.sum(~stable.hurwitz)),
+               "discrete_unstable_gain_sets": int(np.sum(~stable.discrete))}
+    if stable.kb is not None:
+        summary["kb_unstable_gain_sets"] = int(np.sum(~stable.kb))
     if i_best is not None:
         summary["best"] = stats[i_best]._asdict()
     return stats, stable, summary

@@ -22,7 +22,7 @@ from coopctl.feasible import Bounds, bounds, margins, project, starts, tangent  
 from coopctl.problem import (OBJECTIVES, Problem, Settings, Theta, check_start, decode, encode, flat,  # noqa: F401
                              objective_at, plant_drawer, plants, seed_keys, soft_failure, step_function, strict_j,
                              unflat, value_and_grad, value_function)
-from coopctl.recipe import METHODS, RECIPE, Options, check_recipe, load_recipe, recipe_defaults  # noqa: F401
+from coopctl.recipe import METHODS, RECIPE, Options, check_recipe, check_separable, load_recipe, recipe_defaults  # noqa: F401
 from coopctl.search import AdamState as Adam, adam_transform  # noqa: F401
 from coopctl.tune_report import arm_torques, finer, history_table, report, robustness  # noqa: F401
 
@@ -95,11 +95,13 @@ def searcher(problem: Problem, b: Bounds, opt: Options) -> search.Searcher:
     if problem.draw is not None and (opt.method != "cma" or problem.plants is None):
         raise ConfigError([("tune", "draws", f"fresh draws are built for robust CMA-ES (--method cma --study); "
                                              f"got --method {opt.method}")])
+    check_separable(opt.method, opt.separable)
     if opt.method == "lm":
         lsq.check(problem.settings, problem.plants is not None)
         return lsq.lm(b, opt.damping, opt.trust)
     adam = search.adam(b, opt.lr, clip=opt.clip, lr_max=opt.lr_max, tol=opt.tol)
-    cma = search.cma(opt.sigma, opt.popsize, opt.seed, b=b, keep=max(opt.starts, 1), means=problem.draw is not None)
+    cma = search.cma(opt.sigma, opt.popsize, opt.seed, b=b, keep=max(opt.starts, 1), means=problem.draw is not None,
+                     diagonal=opt.separable)
     return {"adam": adam, "cma": cma, "hybrid": search.sequence(cma, adam, opt.cma_steps)}[opt.method]
 
 

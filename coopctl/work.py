@@ -16,6 +16,8 @@ GIB = 1 << 30
 BASE_MEMORY = 2e8         # bytes: JAX, XLA and the compiled programs of a command
 SAMPLE_MEMORY = 20_000    # bytes a batched sample run holds on the device (state, metrics, noise)
 TAPE_STEP = 400           # bytes a step of one sample keeps for the reverse pass (checkpointed tape)
+LM_SUMS = 40              # bytes an entry of lm's Gauss-Newton sums takes, a sample: 2 terms and a step's outer
+                          # product (float32), the scattered matrix and the host's float64 mean
 SWEEP_ROW_MEMORY = 400    # bytes a gain set's design row and statistics take in memory
 SWEEP_ROW_DISK = 500      # bytes a gain set's row takes in results.csv and its chunk
 SWEEP_ROW_REPRODUCE = 200  # bytes a gain set's row of results.csv takes when re-read

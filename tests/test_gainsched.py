@@ -252,7 +252,7 @@ def test_simulate_takes_a_schedule_and_draws_its_gains(tmp_path, sc):
     assert r.exit_code == 2 and "schedule.times" in r.output and "horizon" in r.output
 
 
-def test_tune_schedule_refuses_bad_specs_methods_and_unstable_starts(tmp_path, sc):
+def test_tune_schedule_refuses_bad_specs_and_unstable_starts(tmp_path, sc):
     from click.testing import CliRunner
 
     from coopctl.cli import main
@@ -262,16 +262,11 @@ def test_tune_schedule_refuses_bad_specs_methods_and_unstable_starts(tmp_path, s
     for spec in ("phase:0", "time", "knots", "phase:99999999999", "phase:60"):  # phase:60: knots closer than dt
         r = CliRunner().invoke(main, base + ["--schedule", spec, "--out", str(tmp_path / "a")])
         assert r.exit_code == 2 and "--schedule" in r.output, r.output
-    r = CliRunner().invoke(main, base + ["--schedule", "phase", "--method", "lm", "--out", str(tmp_path / "b")])
-    assert r.exit_code == 2 and "--method" in r.output and "lm" in r.output
     wild = _schedule_file(tmp_path, sc, by="phase", k=1, horizon=5.0, name="wild.toml", changes=[("K", (2, 0, 1), 2000.0)])
     r = CliRunner().invoke(main, base + ["--init", str(wild), "--out", str(tmp_path / "c")])
     assert r.exit_code == 2 and "Kronander-Billard" in r.output and "--force" in r.output
     r = CliRunner().invoke(main, base + ["--init", str(wild), "--schedule", "phase:2", "--out", str(tmp_path / "d")])
     assert r.exit_code == 2 and "--schedule" in r.output
-    r = CliRunner().invoke(main, ["sweep", "peel_off_short", "--init", str(wild), "--random", "2", "--duration", "0.1",
-                                  "--out", str(tmp_path / "e")])
-    assert r.exit_code == 2 and "--init" in r.output and "schedule" in r.output
 
 
 @pytest.mark.slow
@@ -292,6 +287,13 @@ def test_tune_schedule_end_to_end_keeps_the_condition(tmp_path):
     assert (tmp_path / "t" / "gains.png").is_file()
     tuned = gainfile.load_gains(tmp_path / "t" / "gains.toml", 4, 0.4)
     assert gainsched.is_schedule(tuned) and tuned.shape == (4, 1)
+    r = CliRunner().invoke(main, ["tune", "peel_off_short", "--schedule", "time:2", "--method", "lm",  # every method
+                                  "--duration", "0.2", "--seeds", "2", "--eval-seeds", "2", "--steps", "2",
+                                  "--robustness", "none", "--out", str(tmp_path / "lm")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "lm" / "report.json").read_text())
+    assert rep["search"]["method"] == "lm" and rep["train_after"] < rep["train_before"]
+    assert rep["gains_after"]["by"] == "time" and np.shape(rep["gains_after"]["M"]) == (1, 2, 6)
 
 
 STUDY = """
@@ -336,7 +338,7 @@ def test_montecarlo_and_falsify_take_a_schedule(tmp_path, sc):
     assert one["metrics"] == summ["metrics"]  # the constants, tiled, run as themselves
     assert summ["by_gains"]["sched"]["metrics"] != summ["metrics"]
     r = CliRunner().invoke(main, ["reproduce", str(tmp_path / "mc"), "--sample", "3"])
-    assert r.exit_code == 2 and "gain_schedules" in r.output
+    assert r.exit_code == 0 and "reproduced" in r.output, r.output
     r = CliRunner().invoke(main, ["falsify", "--study", str(study_path), "--gains", str(sched), "--budget", "8",
                                   "--methods", "montecarlo", "--out", str(tmp_path / "fz")])
     assert r.exit_code == 0, r.output

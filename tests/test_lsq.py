@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 import coopctl
-from coopctl import engine, feasible, loss, lsq, rollout, search, tune
+from coopctl import engine, feasible, gainsched, loss, lsq, rollout, search, tune
 from coopctl import linalg as la
 from coopctl.cli import main
 
@@ -105,6 +105,32 @@ def test_gradient_matches_central_differences(f64):
         for i, v in fd.items():  # O(h^4) differences across the contact's kink: ~1e-5 of the largest entry
             assert abs(d.grad[0, i] - v) <= 1e-4 * abs(v) + 1e-6 * scale, (i, d.grad[0, i], v)
         assert np.all(d.grad[0, ~active] == 0)
+
+
+@pytest.mark.slow
+def test_schedule_derivatives_match_reverse_mode_and_the_tiling(f64):
+    """A gain schedule's forward-mode gradient equals reverse mode through the engine's J in float64
+    at unequal knots; at equal knots (the constants' run), the constants' gradient and Gauss-Newton
+    matrix are the schedule's pulled back through the tiling, d x_knots = T d x_const."""
+    sc, x0, active, keys, m, g, h = f64
+    with jax.enable_x64(True):
+        sel, dt = sc.params.plan.selection, sc.config.dt
+        sched = gainsched.tile(sc.gains, "time", 2, 4, N * dt / 2, 0.01)
+        xs = tune.flat(tune.encode(sched, sel))
+        act = tune.bounds(xs, sel, dt).active
+        t = np.kron(np.eye(3), np.tile(np.eye(6), (2, 1)))  # (36, 18): every knot a copy of the constants
+        np.testing.assert_array_equal(xs, t @ x0)
+        tiled = rollout.cast(sched)
+        _, gs, hs = lsq.derivatives(sc, tune.decode(tune.unflat(xs[None]), sel, tiled), keys, act, duration=N * dt)
+        np.testing.assert_allclose(np.asarray(gs[0]) @ t, np.asarray(g[0]), rtol=1e-9, atol=1e-12 * np.abs(g).max())
+        np.testing.assert_allclose(t.T @ np.asarray(hs[0]) @ t, np.asarray(h[0]), rtol=1e-9, atol=1e-12 * np.abs(h).max())
+        x = xs + 0.05 * np.where(act, np.random.default_rng(0).standard_normal(xs.shape), 0.0)
+        _, gx, _ = lsq.derivatives(sc, tune.decode(tune.unflat(x[None]), sel, tiled), keys, act, duration=N * dt)
+        j = lambda y: engine.metrics(sc, tune.decode(tune.unflat(y[None]), sel, tiled), keys, duration=N * dt,
+                                     impl="xla").objective[0]
+        ref = np.asarray(jax.jit(jax.jacrev(j))(jnp.asarray(x)))
+        assert np.abs(ref[:, act]).min(1).max() > 0  # the later knot moves J too
+        np.testing.assert_allclose(np.asarray(gx[0]), ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
 
 
 def _rosenbrock(x):

@@ -6,6 +6,7 @@ import json
 import pytest
 from click.testing import CliRunner
 
+from coopctl import gainfile, gainsched, scenario as scn
 from coopctl.cli import main
 from coopctl.errors import ConfigError
 from test_montecarlo import SHORT
@@ -99,3 +100,55 @@ def test_another_commands_folder_is_named(tmp_path, command):
                                                                  "inputs": {}}}))
     r = CliRunner().invoke(main, ["reproduce", str(folder)])
     assert r.exit_code == 2 and f"coopctl {command} run" in r.output and "montecarlo or sweep" in r.output, r.output
+
+
+def _tampered(folder, edit, sample, *words):
+    """reproduce of `folder` after `edit(summary)`: refused (exit 2) naming `words`; the summary restored."""
+    path = folder / "summary.json"
+    text = path.read_text()
+    doc = json.loads(text)
+    edit(doc)
+    path.write_text(json.dumps(doc))
+    r = CliRunner().invoke(main, ["reproduce", str(folder), "--sample", str(sample)])
+    path.write_text(text)
+    assert r.exit_code == 2 and all(w in r.output for w in words), r.output
+
+
+def _schedule_file(tmp_path):
+    """A by-time schedule of peel_off's gains, two knots in 0.1 s, D_x and K_y moving."""
+    sched = gainsched.tile(scn.load_scenario("peel_off").gains, "time", 2, horizon=0.1, tau=0.05)
+    sched.D[0, 1, 0], sched.K[0, 1, 1] = 300.0, 250.0
+    gainfile.save_gains(sched, tmp_path / "sched.toml")
+    return tmp_path / "sched.toml"
+
+
+def test_montecarlo_of_a_schedule_reproduces(tmp_path):
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY)
+    mc = tmp_path / "mc"
+    r = CliRunner().invoke(main, ["montecarlo", "peel_off", "--study", str(study), "--gains", str(_schedule_file(tmp_path)),
+                                  "--out", str(mc)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["reproduce", str(mc), "--sample", "3"])
+    assert r.exit_code == 0 and "reproduced bit for bit" in r.output, r.output  # rebuilt from gain_schedules
+
+    def knot(doc, field, v):  # D_x of the second knot
+        doc[field]["sched"]["D" if field == "gain_schedules" else 1][0][1][0] = v
+
+    _tampered(mc, lambda d: knot(d, "gain_values", 301.0), 3, "gain_values")
+    _tampered(mc, lambda d: knot(d, "gain_schedules", 301.0), 3, "gain_schedules.sched", "knots differ")
+    _tampered(mc, lambda d: d["gain_schedules"]["sched"].update(tau=0.06), 3, "gain_schedules.sched", "tau")
+    _tampered(mc, lambda d: d["gain_schedules"]["sched"].update(times=[0.0, 0.2]), 3, "gain_schedules.sched.times")
+    _tampered(mc, lambda d: d.pop("gain_schedules"), 3, "gain_schedules")
+
+
+def test_sweep_of_a_schedule_reproduces(tmp_path):
+    sw = tmp_path / "sw"  # a sweep inside a schedule: its rows re-run as schedules
+    r = CliRunner().invoke(main, ["sweep", "peel_off", "--random", "3", "--range", "D.y=50:400:log", "--seeds", "2",
+                                  "--duration", "0.1", "--init", str(_schedule_file(tmp_path)), "--out", str(sw)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["reproduce", str(sw), "--sample", "2"])
+    assert r.exit_code == 0 and "reproduced bit for bit" in r.output, r.output
+    _tampered(sw, lambda d: d["schedule"]["D"][0][1].__setitem__(0, 301.0), 2, "schedule", "knots differ")
+    _tampered(sw, lambda d: d["schedule"].update(by="phase"), 2, "schedule.M", "phases")
+    _tampered(sw, lambda d: d.pop("schedule"), 2, "schedule")

@@ -6,7 +6,7 @@ import numpy as np
 import optax
 import pytest
 
-from coopctl import feasible, search
+from coopctl import feasible, search, tune
 from coopctl.errors import ConfigError
 
 SEL = np.array([0, 1, 0, 1, 1, 1], float)
@@ -72,6 +72,24 @@ def test_cma_restores_by_replaying_its_log_and_refuses_a_foreign_one():
         sr.restore(dict(saved, cma_f=saved["cma_f"][:, ::-1].copy()), X0, "t")
     with pytest.raises(ConfigError, match="cma_last"):
         sr.restore(dict(saved, cma_last=saved["cma_last"][:, :3]), X0, "t")
+
+
+def test_separable_cma_keeps_a_diagonal_covariance_and_descends():
+    """sep-CMA-ES (`diagonal`): pycma's diagonal sampler, not its full one; on a bowl it descends
+    and ends inside the set."""
+    sr = search.cma(0.3, 8, 1, b=B, diagonal=True)
+    s0 = sr.init(X0)
+    assert s0.es.opts["CMA_diagonal"] is True and type(s0.es.sm).__name__ != "GaussFullSampler"
+    assert type(search.cma(0.3, 8, 1, b=B).init(X0).es.sm).__name__ == "GaussFullSampler"
+    s = run(sr, s0, 30)
+    x, j = sr.best(s)
+    assert j[0] < 0.1 * bowl(X0, False)[0]
+    np.testing.assert_array_equal(feasible.project(B, x), x)
+    for method in ("adam", "lm"):
+        with pytest.raises(ConfigError, match="--separable"):
+            tune.check_separable(method, True)
+    with pytest.raises(ConfigError, match="tune.separable.*true or false"):
+        tune.check_recipe({"separable": 1}, "recipe.toml")
 
 
 def test_a_generation_cut_short_is_not_told():

@@ -9,13 +9,23 @@ import pytest
 from click.testing import CliRunner
 
 import coopctl
-from coopctl import gainfile, hic, quat, sweep
+from coopctl import gainfile, gainsched, hic, quat, sweep
 from coopctl.cli import main
 
 
 def read_csv(path):
     with open(path) as f:
         return list(csv.DictReader(f))
+
+
+def objective_of(scenario, tr):
+    """(J, force errors, position errors) written out from a trajectory (MODEL.md, "Tuning objective")."""
+    sel = np.asarray(scenario.params.plan.selection) > 0.5
+    ferr = (tr.wrench_des_c - tr.wrench_env_c)[:, ~sel]
+    e_pos = tr.tool_pos_c - scenario.params.plan.pos
+    e_rot = np.asarray(quat.error(jax.numpy.asarray(tr.tool_quat_c), jax.numpy.asarray(scenario.params.plan.quat)))
+    e = np.concatenate([e_pos, e_rot], 1)[:, sel]
+    return np.sqrt(np.mean(ferr ** 2)) + 1e3 * np.sqrt(np.mean(e ** 2)), ferr, e_pos
 
 
 def test_sweep_row_of_default_gains_equals_a_single_simulate(tmp_path, scenario):
@@ -28,13 +38,7 @@ def test_sweep_row_of_default_gains_equals_a_single_simulate(tmp_path, scenario)
     assert [r["hurwitz"] + r["discrete_stable"] for r in rows] == ["11", "11"]
     key = jax.random.split(jax.random.key(0), 1)[0]
     tr = jax.tree.map(np.asarray, coopctl.simulate(scenario, key=key, duration=0.3))
-    # the objective written out from the trajectory (MODEL.md, "Tuning objective")
-    sel = np.asarray(scenario.params.plan.selection) > 0.5
-    ferr = (tr.wrench_des_c - tr.wrench_env_c)[:, ~sel]
-    e_pos = tr.tool_pos_c - scenario.params.plan.pos
-    e_rot = np.asarray(quat.error(jax.numpy.asarray(tr.tool_quat_c), jax.numpy.asarray(scenario.params.plan.quat)))
-    e = np.concatenate([e_pos, e_rot], 1)[:, sel]
-    j = np.sqrt(np.mean(ferr ** 2)) + 1e3 * np.sqrt(np.mean(e ** 2))
+    j, ferr, e_pos = objective_of(scenario, tr)
     row = rows[0]
     np.testing.assert_allclose(float(row["objective_mean"]), j, rtol=1e-4)
     np.testing.assert_allclose(float(row["rms_force_error"]), np.sqrt(np.mean(ferr ** 2)), rtol=1e-4)
@@ -155,3 +159,62 @@ def test_gains_file_round_trip(tmp_path):
         gainfile.load_gains(tmp_path / "bad.toml")
     fields = {k for _, k, _ in e.value.problems}
     assert {"gains.K"} <= fields
+
+
+SCHED_SWEEP = ["sweep", "--random", "3", "--range", "D.y=50:400:log,K.rx=20:90", "--seeds", "2", "--duration", "0.1"]
+
+
+def _schedule(scenario, path, changes=()):
+    """A by-time schedule of the scenario's gains, two knots in 0.1 s, with `changes` [(leaf, index, value)]."""
+    s = gainsched.tile(scenario.gains, "time", 2, horizon=0.1, tau=0.05)
+    for leaf, idx, v in changes:
+        getattr(s, leaf)[idx] = v
+    gainfile.save_gains(s, path)
+    return s
+
+
+def test_sweep_of_an_all_equal_schedule_is_the_sweep_of_its_constants(tmp_path, scenario):
+    const = tmp_path / "c.toml"
+    gainfile.save_gains(scenario.gains, const)
+    _schedule(scenario, tmp_path / "eq.toml")
+    tables = {}
+    for name in ("c", "eq"):
+        res = CliRunner().invoke(main, SCHED_SWEEP + ["--init", str(tmp_path / f"{name}.toml"), "--out", str(tmp_path / name)])
+        assert res.exit_code == 0, res.output
+        tables[name] = read_csv(tmp_path / name / "results.csv")
+    c, eq = tables["c"], tables["eq"]
+    assert [r["kb_stable"] for r in eq] == ["1"] * 3 and "kb_stable" not in c[0]
+    for a, b in zip(c, eq):  # the same rows (every knot's value in the unswept columns), the same bits
+        assert {k: b[k] for k in a} == a
+    assert gainsched.is_schedule(gainfile.load_gains(tmp_path / "eq" / "best_gains.toml"))
+
+
+def test_sweep_of_a_varying_schedule_sweeps_inside_it(tmp_path, scenario):
+    sched = tmp_path / "var.toml"
+    base = _schedule(scenario, sched, [("D", (0, 1, 0), 300.0), ("M", (0, 1, 2), 30.0)])
+    out = tmp_path / "sw"
+    args = SCHED_SWEEP + ["--init", str(sched), "--out", str(out)]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    rows = read_csv(out / "results.csv")
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["schedule"]["times"] == [0.0, 0.05] and summ["run"]["identity"]["setting schedule"] == [[0.0, 0.05], "time", 0.05]
+    # unswept columns: the knots' geometric mean (the value itself where the knots are equal)
+    assert float(rows[0]["D_x"]) == pytest.approx(np.sqrt(100.0 * 300.0)) and float(rows[0]["D_z"]) == 100.0
+    best = gainfile.load_gains(out / "best_gains.toml", 1, 0.1)
+    i = summ["best_index"]
+    assert gainsched.is_schedule(best) and best.times == base.times and best.tau == base.tau
+    np.testing.assert_array_equal(best.D[..., 1], float(rows[i]["D_y"]))  # swept: every knot
+    np.testing.assert_array_equal(best.K[..., 3], float(rows[i]["K_rx"]))
+    np.testing.assert_array_equal(best.D[..., 0], base.D[..., 0])  # unswept: the schedule's knots
+    np.testing.assert_array_equal(best.M, base.M)
+    keys = jax.random.split(jax.random.key(0), 2)
+    j = [objective_of(scenario, jax.tree.map(np.asarray, coopctl.simulate(scenario, best, key=k, duration=0.1)))[0]
+         for k in keys]
+    np.testing.assert_allclose(np.mean(j), float(rows[i]["objective_mean"]), rtol=1e-4)
+    # a resumed sweep with another schedule (times, by, tau or a knot) is another run
+    _schedule(scenario, sched, [("D", (0, 1, 0), 300.0), ("M", (0, 1, 2), 31.0)])
+    res = CliRunner().invoke(main, args + ["--resume"])
+    assert res.exit_code == 2 and "array schedule" in res.output, res.output
+    res = CliRunner().invoke(main, SCHED_SWEEP[:3] + ["--init", str(sched), "--duration", "0.1", "--out", str(tmp_path / "d")])
+    assert res.exit_code == 2 and "--range" in res.output and "schedule" in res.output

@@ -166,6 +166,7 @@ def sweep(**kw):
               "fraction over the last `patience` steps (recipe field, 10; 0: never) [0.001].")
 @click.option("--clip", type=_Finite(min=0, min_open=True), help="Gradient global-norm clip [1.0].")
 @click.option("--popsize", type=_int32(2), help="CMA-ES population [96 on a GPU, 12 on a CPU].")
+@click.option("--separable/--full-covariance", default=None, help="CMA-ES, diagonal covariance (sep-CMA-ES) [full].")
 @click.option("--seconds", type=_Finite(min=0), help="Stop the search after this many seconds (0: no limit) [0].")
 @click.option("--box", type=_Finite(min=1), help="Each gain stays within this factor of its start [100].")
 @click.option("--margin", type=_Finite(min=0, min_open=True), help="Keep dt D/M and dt^2 K/M at most this [1].")

@@ -119,11 +119,10 @@ def sweep(res, alpha: float) -> None:
     for i, r, g in ((i, res.stats[i], res.gain_sets[i].reshape(-1)) for i in res.order):
         rows.append((str(i), *[f"{g[sw.NAMES.index(x.name)]:.4g}" for x in shown], f"{r.objective_mean:.4g}",
                      f"{r.objective_std:.3g}", f"{r.objective_cvar:.4g}", f"{r.rms_force_error:.4g}",
-                     f"{1e3 * r.rms_depth_error:.3g}", f"{r.diverged}/{r.seeds}",
-                     "yes" if st.discrete[i] and st.hurwitz[i] else "no" if not st.hurwitz[i] else "no (dt)"))
-    table(f"sweep of {res.name}: best of {s['gain_sets']} gain sets ({s['seeds']} seeds, {s['duration']:g} s)",
-          ("#", *[r.name for r in shown], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged",
-           "stable"), rows)
+                     f"{1e3 * r.rms_depth_error:.3g}", f"{r.diverged}/{r.seeds}", "no" if not st.hurwitz[i] else
+                     "no (dt)" if not st.discrete[i] else "no (KB)" if st.kb is not None and not st.kb[i] else "yes"))
+    table(f"sweep of {res.name}: best of {s['gain_sets']} gain sets ({s['seeds']} seeds, {s['duration']:g} s)", ("#", *[
+        r.name for r in shown], "J mean", "J std", f"CVaR{alpha:g}", "RMS F (N)", "RMS depth (mm)", "diverged", "stable"), rows)
     say(f"wrote {len(res.written)} files in {res.out}/")
 
 

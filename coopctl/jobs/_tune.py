@@ -33,6 +33,7 @@ class TuneRequest:
     ftol: float | None = None
     clip: float | None = None
     popsize: int | None = None
+    separable: bool | None = None
     seconds: float | None = None
     box: float | None = None
     margin: float | None = None
@@ -94,11 +95,12 @@ def options(req: TuneRequest) -> tuple[dict, set]:
     if opts["objective"] == "auto":
         opts["objective"] = "failure" if robust else "mean"
     if opts["method"] == "auto":
-        opts["method"] = policy.tune_method(robust, _schedule_asked(req, opts))
+        opts["method"] = policy.tune_method(robust, _schedule_asked(req, opts), opts["separable"])
     opts["starts"] = opts["starts"] or policy.tune_starts()
     opts["popsize"] = opts["popsize"] or policy.tune_popsize()
     if opts["method"] == "cma":
         opts["starts"] = 1
+    tn.check_separable(opts["method"], opts["separable"])
     if opts["method"] == "lm":  # before any work: what least squares cannot tune
         from coopctl import lsq
 
@@ -178,14 +180,19 @@ def _plants(sc, st, opts, keys, held, fresh):
     return sets, draw
 
 
-def _estimate(opts, n) -> work.Estimate:
-    """The search's and the report's sample-steps, the tape's memory."""
+def _estimate(opts, n, dims: int) -> work.Estimate:
+    """The search's and the report's sample-steps, the tape's memory; for lm, a tangent a tuned
+    log-gain (dims) on each step of its derivatives, and its (dims, dims) sums a sample (device,
+    and their float64 mean on the host) and a start (the checkpoint)."""
     total, k = opts["steps"], opts["starts"]
     per_iter = max(k, opts["popsize"] if opts["method"] not in ("adam", "lm") else 0)
+    lm = opts["method"] == "lm"
+    search = (total * (2 + dims) if lm else 3 * total) + 4  # lm: a forward and the derivatives an iteration
     return work.Estimate(
-        (3 * total + 4) * per_iter * opts["seeds"] * n + (k + 12) * opts["eval_seeds"] * n,  # the report's, twice
+        search * per_iter * opts["seeds"] * n + (k + 12) * opts["eval_seeds"] * n,  # the report's, twice
         per_iter * opts["seeds"] * n * work.TAPE_STEP + (k * opts["seeds"] + opts["eval_seeds"]) * work.SAMPLE_MEMORY
-        + work.BASE_MEMORY, work.TUNE_DISK)
+        + lm * k * opts["seeds"] * dims ** 2 * work.LM_SUMS + work.BASE_MEMORY,
+        work.TUNE_DISK + lm * 2 * k * dims ** 2 * 8)
 
 
 class Setup:
@@ -214,7 +221,7 @@ class Setup:
             progress.note(f"the start is outside the feasible set (dt D/M, dt^2 K/M <= {opts['margin']:g}): "
                           f"{tn.margins(x0, sc.config.dt)}{kb}; it starts from its projection", "warning")
         n = rollout.n_steps_of(sc, opts["duration"])
-        work.check(limits, "tune", _estimate(opts, n))
+        work.check(limits, "tune", _estimate(opts, n, int(b.active.sum())))
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
         weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
         settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
@@ -263,9 +270,6 @@ def _scheduled(start, sc, opts, req, progress):
             if pb:
                 raise pb.error()
     if gainsched.is_schedule(start):
-        if opts["method"] == "lm":
-            raise ConfigError([("tune", "--method", "lm tunes constant gains only (its forward-mode directions are "
-                                                    "the 18 gains); use adam, cma or hybrid for a schedule")])
         check = gainsched.stability(start, sc.params.plan.selection, sc.config.dt)
         if not check["stable"] and not req.force:
             raise ConfigError([("tune", "--init", f"the start schedule breaks its stability condition "
@@ -328,8 +332,9 @@ def _search(s: Setup, run, saved, progress, ahead):
     from coopctl import tune as tn
 
     opts, total, every = s.opts, s.opts["steps"], s.opts["checkpoint_every"]
-    what = {"adam": f"{opts['starts']} start(s)", "lm": f"{opts['starts']} start(s)", "cma": f"population {opts['popsize']}",
-            "hybrid": f"population {opts['popsize']}, then {opts['starts']} start(s)"}[opts["method"]]
+    what = {"adam": f"{opts['starts']} start(s)", "lm": f"{opts['starts']} start(s)", "cma": f"population {opts['popsize']}" + (", separable" if opts["separable"] else ""),
+            "hybrid": f"population {opts['popsize']}" + (", separable" if opts["separable"] else "")
+            + f", then {opts['starts']} start(s)"}[opts["method"]]
     task = progress.task(f"tune ({opts['method']}, {what})", total=total,
                          completed=saved and int(saved["step"]) or 0, info="compiling")
 
