@@ -86,13 +86,14 @@ def figure(rows: list[dict], target: float, path: Path) -> None:
     for m in sorted({r["method"] for r in rows}):
         rs = sorted((r for r in rows if r["method"] == m), key=lambda r: r["dims"])
         hit = [(r["dims"], r["t_target"]) for r in rs if r["t_target"] is not None]
-        miss = [(r["dims"], r["search_s"]) for r in rs if r["t_target"] is None]
+        miss = [(r["dims"], r["seconds"]) for r in rs if r["t_target"] is None]
         bx.plot(*zip(*hit), "o-", color=colors.get(m, "k"), label=f"{m}: time to J = {target:g}") if hit else None
         if miss:
             bx.plot(*zip(*miss), "^", color=colors.get(m, "k"), mfc="none", ms=9,
-                    label=f"{m}: not reached (its budget, s)")
+                    label=f"{m}: not reached in its budget")
     bx.set(xscale="log", yscale="log", xlabel="tuned log-gains", ylabel="seconds", title="time to the target J")
     bx.set_xticks(sorted({r["dims"] for r in rows}), [str(d) for d in sorted({r["dims"] for r in rows})])
+    bx.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     bx.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -108,7 +108,7 @@ def n_sets(by: str, phases: int) -> int:
 SPEC = re.compile(r"^(phase|time)(?::([1-9][0-9]*))?$")
 
 
-MAX_KNOTS = 64  # knots a set: each one is a branch of every step's program
+MAX_KNOTS = 64  # knots a set
 
 
 def parse_spec(text: str) -> tuple[str, int]:
@@ -173,27 +173,24 @@ def _geo(y, v, w):
     return jnp.where(zero, 0.0, sy * jnp.exp(w * (jnp.log(sv) - jnp.log(sy))))
 
 
-def _row(x, phase, n: int):
-    """Phase `phase`'s knots (K,) of x (P, K), by selection (exact)."""
-    row = x[0]
-    for i in range(1, n):
-        row = jnp.where(phase == i, x[i], row)
-    return row
-
-
-def _interp(row, times, s):
-    """Piecewise linear in the log at time s: g_i (g_{i+1} / g_i)^w, the last knot after it."""
-    v = row[0]
-    for i in range(len(times) - 1):
-        w = jnp.clip((s - times[i]) / (times[i + 1] - times[i]), 0.0, 1.0)
-        v = jnp.where(s >= times[i], _geo(row[i], row[i + 1], w), v)
-    return jnp.where(s >= times[-1], row[-1], v) if len(times) > 1 else v
-
-
 def target(sched: Schedule, phase, since, t):
-    """The scheduled gains (M, D, K tuples of 6) in phase `phase`, `since` s after its start, at t s."""
+    """The scheduled gains (M, D, K tuples of 6) in phase `phase`, `since` s after its start, at t s:
+    piecewise linear in the log, g_i (g_{i+1} / g_i)^w on the segment [t_i, t_{i+1}) that holds s,
+    the last knot after it. The segment is found once and its two knots gathered for all 18 gains,
+    so a step's program does not grow with the knots."""
     n, s = (jnp.shape(sched.M[0])[0], since) if sched.by == "phase" else (1, t)
-    return tuple(tuple(_interp(_row(x, phase, n), sched.times, s) for x in leaf) for leaf in (sched.M, sched.D, sched.K))
+    x = jnp.stack([v for leaf in (sched.M, sched.D, sched.K) for v in leaf], -1)  # (P, K, 18)
+    p = jnp.where((phase >= 0) & (phase < n), phase, 0) if n > 1 else 0
+    times = np.asarray(sched.times, np.float64)
+    if len(times) == 1:
+        v = x[p, 0]
+    else:
+        f = lambda a: jnp.asarray(a, jnp.result_type(s))
+        i = jnp.clip(jnp.sum(s >= f(times[1:-1])), 0, len(times) - 2)
+        w = (s - f(times[:-1])[i]) / f(np.diff(times))[i]  # the widths in float64, as Python floats were
+        v = _geo(x[p, i], x[p, i + 1], jnp.clip(w, 0.0, 1.0))
+        v = jnp.where(s >= times[-1], x[p, -1], v)
+    return tuple(tuple(v[6 * g + j] for j in range(6)) for g in range(3))
 
 
 def blend(dt: float, tau: float) -> float:
