@@ -185,11 +185,11 @@ def target(sched: Schedule, phase, since, t):
     if len(times) == 1:
         v = x[p, 0]
     else:
-        f = lambda a: jnp.asarray(a, jnp.result_type(s))
+        f = lambda a: jnp.asarray(a, jnp.result_type(s, float))
         i = jnp.clip(jnp.sum(s >= f(times[1:-1])), 0, len(times) - 2)
         w = (s - f(times[:-1])[i]) / f(np.diff(times))[i]  # the widths in float64, as Python floats were
         v = _geo(x[p, i], x[p, i + 1], jnp.clip(w, 0.0, 1.0))
-        v = jnp.where(s >= times[-1], x[p, -1], v)
+        v = jnp.where(s >= f(times[-1]), x[p, -1], v)
     return tuple(tuple(v[6 * g + j] for j in range(6)) for g in range(3))
 
 

@@ -49,7 +49,10 @@ def tune_method(robust: bool, schedule: bool = False, separable: bool = False) -
     schedule (64 or more log-gains) Adam on every device: from tuned constants at 512 log-gains
     its first step passed where CMA-ES ended after about 20,000 rollouts, at 0.12x the time on a
     CPU and at about the same time on a GPU (where CMA-ES then stalls and Adam goes on falling);
-    at 64 from the paper's gains, fresh J 3.70 against CMA-ES's 9.81 on the same rollouts
+    at 64 from the paper's gains, fresh J 3.70 against CMA-ES's 9.81 on the same rollouts. On
+    the clock from the paper's gains (benchmarks/schedule_scaling.py, 5 s) Adam on a CPU reached
+    the target first from 64 log-gains on; on an H100 CMA-ES did at 64 (measured before the knot
+    gather cut the gradient's compile; not re-run), and neither did at 256 in 75 s
     (benchmarks/README.md, "Gain schedules"). `separable` asks for CMA-ES."""
     return "cma" if separable else "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
 
