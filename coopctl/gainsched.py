@@ -131,8 +131,9 @@ def check(pb, sched: Schedule, phases: int, duration: float | None = None, prefi
     if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)) or t[0] != 0 or np.any(np.diff(t) <= 0):
         pb.add(f"{prefix}.times", f"expected knot times in s, strictly increasing from 0, got {t.tolist()}")
     elif t.size > MAX_KNOTS or np.any(np.diff(t) < dt) or t[-1] > f32[1]:
+        gap = f", the closest {np.diff(t).min():g} s apart (fewer knots or a longer horizon)" if t.size > 1 else ""
         pb.add(f"{prefix}.times", f"expected at most {MAX_KNOTS} knot times at least a step ({dt:g} s) apart, "
-                                  f"got {t.size} from {t[0]:g} to {t[-1]:g} s")
+                                  f"got {t.size} from {t[0]:g} to {t[-1]:g} s{gap}")
     elif sched.by == "time" and duration is not None and t[-1] >= duration:
         pb.add(f"{prefix}.times", f"the last knot ({t[-1]:g} s) is at or past the horizon ({duration:g} s)")
     if not (isinstance(sched.tau, (int, float)) and math.isfinite(sched.tau) and f32[0] <= sched.tau <= f32[1]):
