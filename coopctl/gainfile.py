@@ -95,8 +95,7 @@ def _load_schedule(doc, pb, phases, duration, dt) -> gainsched.Schedule:
             vals[n].append([vector(pb, f"schedule.phase[{p}].{n}[{k}]", v, 6) for k, v in enumerate(knots)])
     if pb:
         raise pb.error()
-    sched = gainsched.Schedule(*(np.asarray(vals[n], np.float64) for n in hic.Gains._fields),
-                               times=tuple(float(x) for x in times), by=t.get("by", "phase"), tau=float(tau))
+    sched = gainsched.from_record(vals | {"times": times, "by": t.get("by", "phase"), "tau": float(tau)})
     gainsched.check(pb, sched, phases if phases is not None else len(rows), duration, dt=dt)
     if pb:
         raise pb.error()

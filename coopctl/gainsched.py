@@ -312,10 +312,22 @@ def unstable_text(check: dict) -> str:
     return "; ".join(out + ([] if check["kb_stable"] else [f"Kronander-Billard margin {check['kb_margin']:.3g} <= 0"]))
 
 
+def static(sched: Schedule) -> list:
+    """A schedule's static part as JSON, [times, by, tau] (a run's identity records it)."""
+    return [list(sched.times), sched.by, sched.tau]
+
+
 def record(g) -> dict:
     """A gain set as JSON: {"M", "D", "K"} lists, and a schedule's times, by and tau."""
     rec = {k: np.asarray(v).tolist() for k, v in knots(g)._asdict().items()}
     return rec | ({"times": list(g.times), "by": g.by, "tau": g.tau} if is_schedule(g) else {})
+
+
+def from_record(rec: dict) -> Schedule:
+    """The schedule of a `record` (unchecked: `check` it); TypeError, KeyError or ValueError where
+    it is not one."""
+    return Schedule(*(np.asarray(rec[k], np.float64) for k in hic.Gains._fields),
+                    times=tuple(float(t) for t in rec["times"]), by=rec["by"], tau=rec["tau"])
 
 
 def batched(g):

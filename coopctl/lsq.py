@@ -155,9 +155,9 @@ def derivatives(scenario, gains, keys, active, *, duration=None, weights=None, s
     cfg = scenario.config
     kernel.check(cfg, scenario.plant, "xla")
     gains = rollout.cast(gains if gainsched.is_schedule(gains) else hic.Gains(*gains))
-    if 3 * np.size(gainsched.knots(gains).M[0]) != size:
-        raise ConfigError([("tune", "active", f"expected {3 * np.size(gainsched.knots(gains).M[0])} entries, "
-                                              f"one a log-gain, got {size}")])
+    want = 3 * np.size(gainsched.knots(gains).M[0])
+    if want != size:
+        raise ConfigError([("tune", "active", f"expected {want} entries, one a log-gain, got {size}")])
     b, s = gainsched.batch_shape(gains)[0], keys.shape[0]
     flat, ks = engine.cross(gains, keys)
     const = kernel.Const(scenario.params, engine.weights_of(scenario, weights))

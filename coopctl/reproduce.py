@@ -237,15 +237,14 @@ def _schedule(r: _Run, rec, field: str):
     """A gain schedule rebuilt from its record (`gainsched.record`) at `field` of summary.json,
     checked against the scenario and the run's times, by and tau (`setting schedule`)."""
     try:
-        s = gainsched.Schedule(*(np.asarray(rec[k], np.float64) for k in hic.Gains._fields),
-                               times=tuple(float(t) for t in rec["times"]), by=rec["by"], tau=rec["tau"])
+        s = gainsched.from_record(rec)
     except (TypeError, KeyError, ValueError):
         raise ConfigError([(r.where, field, "expected a gain schedule's record: M, D, K, times, by and tau")]) from None
     pb = Problems(r.where)
     gainsched.check(pb, s, schedule.PHASES[r.sc.config.schedule], r.steps * r.sc.config.dt, field, r.sc.config.dt)
     if pb:
         raise pb.error()
-    if [list(s.times), s.by, s.tau] != r.ident.get("setting schedule"):
+    if gainsched.static(s) != r.ident.get("setting schedule"):
         raise ConfigError([(r.where, field, "times, by or tau differ from the run's (run.identity.setting schedule)")])
     return s
 

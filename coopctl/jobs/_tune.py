@@ -332,9 +332,9 @@ def _search(s: Setup, run, saved, progress, ahead):
     from coopctl import tune as tn
 
     opts, total, every = s.opts, s.opts["steps"], s.opts["checkpoint_every"]
-    what = {"adam": f"{opts['starts']} start(s)", "lm": f"{opts['starts']} start(s)", "cma": f"population {opts['popsize']}" + (", separable" if opts["separable"] else ""),
-            "hybrid": f"population {opts['popsize']}" + (", separable" if opts["separable"] else "")
-            + f", then {opts['starts']} start(s)"}[opts["method"]]
+    cma = f"population {opts['popsize']}" + (", separable" if opts["separable"] else "")
+    what = {"adam": f"{opts['starts']} start(s)", "lm": f"{opts['starts']} start(s)", "cma": cma,
+            "hybrid": f"{cma}, then {opts['starts']} start(s)"}[opts["method"]]
     task = progress.task(f"tune ({opts['method']}, {what})", total=total,
                          completed=saved and int(saved["step"]) or 0, info="compiling")
 

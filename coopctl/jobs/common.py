@@ -86,4 +86,4 @@ def schedule_settings(g) -> dict:
     """A schedule's static part for a run's identity ({} for constant gains)."""
     from coopctl import gainsched
 
-    return {"schedule": [list(g.times), g.by, g.tau]} if gainsched.is_schedule(g) else {}
+    return {"schedule": gainsched.static(g)} if gainsched.is_schedule(g) else {}
