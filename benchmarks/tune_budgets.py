@@ -2,7 +2,7 @@
 against `--method cma` at several population sizes, each given `--seconds B` for its search,
 on a compilation cache warmed once per configuration (what a user's second run gets).
 
-    python benchmarks/tune_budgets.py [--budgets 10,30] [--runs default,cma:12,cma:48,cma:96]
+    python benchmarks/tune_budgets.py [--budgets 10,30] [--runs default,cma:12,cma:48,cma:96,adam+forward]
         [--scenario peel_off_short] [--duration 5] [--seeds 4] [--cache DIR] [--out FILE]
 
 Every command gets `--eval-seeds 16 --robustness none --steps 100000` (and `--max-steps 1e15`,
@@ -25,8 +25,12 @@ from pathlib import Path
 
 
 def command(a, run, seconds, steps, out):
+    """A run is `default`, a method (`adam`, `lm`, `cma:POPSIZE`) or a method with a gradient
+    mode (`adam+forward`)."""
+    run, _, grad = run.partition("+")
     method = [] if run == "default" else ["--method", run.split(":")[0]] + (
         ["--popsize", run.split(":")[1]] if run.startswith("cma:") else [])
+    method += ["--grad", grad] if grad else []
     return [sys.executable, "-m", "coopctl", "--max-steps", "1e15", "tune", a.scenario, "--duration", str(a.duration), "--seeds", str(a.seeds),
             "--eval-seeds", "16", "--robustness", "none", "--steps", str(steps), "--seconds", str(seconds), *method,
             "--out", str(out)]

@@ -40,7 +40,7 @@ def needs(gains) -> str:
 
 
 def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, impl=None, skip: int = 0,
-            checkpoint: bool = False, window: int | None = None, plants=None) -> loss.Metrics:
+            checkpoint: bool = False, window: int | None = None, plants=None, forward: bool = False) -> loss.Metrics:
     """Per-sample `loss.Metrics` of gains (leaves (6,) or (B, 6), {C}, or a `gainsched.Schedule`
     with leaves (P, K, 6) or (B, P, K, 6)) over seeds `keys` (S,): shape (S,) or (B, S). Every
     gain set sees the same S seeds (common random numbers), and with `plants` (`rollout.Params`
@@ -49,7 +49,8 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
     impl: "xla", "pallas" or None (`policy.choose`: Pallas on a GPU). The scenario's plant is
     compiled in (`kernel.Const`) where the parameters are concrete; under a trace of the
     parameters (e.g. a gradient in them) they travel as arrays. `checkpoint` and `window`:
-    reverse-mode memory and truncation (`kernel.run`). Differentiable in the gains. A schedule
+    reverse-mode memory and truncation (`kernel.run`); `forward`: the gains' derivative is taken
+    in forward mode (Pallas kernels then carry the tangents). Differentiable in the gains. A schedule
     runs on the XLA driver (`policy.driver`).
     """
     n = rollout.n_steps_of(scenario, duration)
@@ -68,7 +69,8 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
             params = kernel.Const(scenario.params, np.asarray(w))
         except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
             params = rollout.cast(scenario.params)
-    opts = dict(n_steps=n, skip=skip, impl=impl, checkpoint=checkpoint and impl == "xla", window=window)
+    opts = dict(n_steps=n, skip=skip, impl=impl, checkpoint=checkpoint and impl == "xla", window=window,
+                forward=forward and impl == "pallas")
     m = kernel.metrics(cfg, scenario.plant, params, flat, ks, w, **opts)
     return loss.Metrics(*(x.reshape(b + (s,)) for x in m))
 

@@ -88,6 +88,7 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     if p_vec is not None:
         pv = jnp.concatenate([pv, p_vec.astype(dtype)])
     pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
+    pv = pv + 0 * x[0, 0]  # a tangent for every operand: Pallas's jvp rule assumes one (JAX 0.10)
     n_pv = pv.shape[0]
     like = [v.dtype for v in ins]
 
@@ -286,10 +287,11 @@ def _draw(cfg, p, keys, idx, dtype):
                     in_axes=(0, axes))(keys, p.noise)
 
 
-def _pallas_state(cfg, plant, scene, gains, keys, carry, n_steps, *, skip, block):
-    """`n_steps` of every sample (B,) through Pallas kernels, one per noise hold."""
+def _pallas_state(cfg, plant, scene, gains, keys, carry, n_steps, *, skip, block, forward=False):
+    """`n_steps` of every sample (B,) through Pallas kernels, one per noise hold. With `forward`
+    no custom VJP: a jvp passes through each kernel (Pallas's own rule: the tangents as more rows)."""
     interpret = policy.cpu()
-    if all(la.known(x) for x in jax.tree.leaves(scene)):  # `Const`: differentiable (custom VJP)
+    if not forward and all(la.known(x) for x in jax.tree.leaves(scene)):  # `Const`: reverse mode (custom VJP)
         return _pallas_rollout(cfg, plant, scene, n_steps, skip, block, interpret)(_gain_leaves(gains), keys, carry)
     hold, full, rem = rollout.holds(cfg, n_steps)
 
@@ -335,7 +337,7 @@ class Const(rollout.Known):
 
 def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, skip: int = 0, impl: str | None = None,
             block: int = 128, unroll: int = 1, checkpoint: bool = False,
-            window: int | None = None) -> loss.Metrics:
+            window: int | None = None, forward: bool = False) -> loss.Metrics:
     """Per-sample `loss.Metrics` (B,) of one guarded rollout each.
 
     Args:
@@ -358,13 +360,14 @@ def metrics(cfg, plant, params, gains, keys, weights=None, n_steps: int = 1, *, 
         dynamics.check_diagonal(params.arms)  # concrete here; under the jit below it could not be read
     if impl == "pallas" and (window or unroll != 1):
         raise ValueError("window and unroll are options of impl='xla'")
-    opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint, window=window)
+    opts = dict(n_steps=n_steps, skip=skip, impl=impl, block=block, unroll=unroll, checkpoint=checkpoint, window=window,
+                forward=forward)
     if isinstance(params, Const):
         return _metrics_const(cfg, plant, params, gains, keys, **opts)
     return _metrics(cfg, plant, params, gains, keys, weights, **opts)
 
 
-_STATIC = ("cfg", "n_steps", "skip", "impl", "block", "unroll", "checkpoint", "window")
+_STATIC = ("cfg", "n_steps", "skip", "impl", "block", "unroll", "checkpoint", "window", "forward")
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC + ("const",))
@@ -382,15 +385,16 @@ def _metrics(cfg, plant, params, gains, keys, weights, **opts):
 
 
 def evaluate(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip=0, impl="xla", block=128, unroll=1,
-             checkpoint=False, window=None):
+             checkpoint=False, window=None, forward=False):
     """`metrics` inside a caller's trace: `scene` = (`rollout.split` params, weights (6)) in tuple
     form, with a leading batch axis on the params' leaves if `batched`; plan (arrays) for the
     averages. Returns `loss.Metrics` (B,)."""
     return _run(cfg, plant, scene, batched, plan, gains, keys, n_steps=n_steps, skip=skip, impl=impl, block=block,
-                unroll=unroll, checkpoint=checkpoint, window=window)
+                unroll=unroll, checkpoint=checkpoint, window=window, forward=forward)
 
 
-def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, block, unroll, checkpoint, window):
+def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, block, unroll, checkpoint, window,
+         forward=False):
     dtype = rollout.float_dtype()
     b = gainsched.batch_shape(gains)[0]
     g = gainsched.split(gains)
@@ -399,7 +403,7 @@ def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, 
             raise ValueError("the Pallas driver runs constant gains only; a gain schedule runs on impl='xla'")
         carry = start(plant, scene[0], dtype)  # leaves () or, from batched parameters, (B,)
         carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,)), carry)
-        out = _pallas_state(cfg, plant, scene, g, keys, carry, n_steps, skip=skip, block=block)
+        out = _pallas_state(cfg, plant, scene, g, keys, carry, n_steps, skip=skip, block=block, forward=forward)
         acc = out[1]
     else:
         def one(sc, gi, key):

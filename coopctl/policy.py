@@ -57,6 +57,15 @@ def tune_method(robust: bool, schedule: bool = False, separable: bool = False) -
     return "cma" if separable else "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
 
 
+def tune_grad(driver: str) -> str:
+    """`tune --grad auto`: forward mode on the Pallas driver (one tangent a kernel lane): on an
+    H200 the gradient of 64 starts x 4 seeds x 5,000 steps took 0.088 s against reverse mode's
+    0.334 s, and Adam converged in a 10 s search where reverse mode took 23 s
+    (benchmarks/README.md, "Tangent lanes"); reverse mode elsewhere (forward mode on the XLA
+    driver is a jvp per log-gain)."""
+    return "forward" if driver == "pallas" else "reverse"
+
+
 def tune_starts() -> int:
     """`tune --starts 0`: gradient starts in one batch."""
     return 64 if gpu() else 1
@@ -112,12 +121,12 @@ def tangent_options() -> dict:
 
 def driver(asked: str | None = None, backend: str = "analytic", grad: str = "reverse", needs: str = "") -> tuple[str, str]:
     """(driver, why not Pallas): the one place a command's driver is decided. `choose(asked)`,
-    except that Pallas runs the analytic plant only and differentiates in reverse mode only
-    (`needs`: another thing it cannot run). Where Pallas cannot, "auto" takes XLA and says why;
-    an explicit "pallas" is refused."""
+    except that Pallas runs the analytic plant only and differentiates in reverse or forward
+    mode, not truncated (`needs`: another thing it cannot run). Where Pallas cannot, "auto"
+    takes XLA and says why; an explicit "pallas" is refused."""
     impl = choose(asked)
     why = (f"the {backend} backend" if backend != "analytic" else needs
-           or (f"{grad}-mode gradients (the Pallas VJP is reverse mode)" if grad != "reverse" else ""))
+           or ("truncated gradients (the Pallas VJP runs whole)" if grad == "truncated" else ""))
     if impl == "pallas" and why:
         if asked == "pallas":
             raise ConfigError([("--impl", "--impl", f"the Pallas driver cannot run {why}; use --impl xla or auto")])

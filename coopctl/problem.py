@@ -8,7 +8,8 @@ zero), and on motion axes it must start positive.
 Gradient modes (`grad`):
 - `reverse`: reverse mode; the XLA driver keeps each step's carry and recomputes the step
   (memory ~ T carries of a few dozen scalars), the Pallas driver runs its custom VJP;
-- `forward`: forward-mode sensitivities, one `jvp` per parameter (memory flat in T);
+- `forward`: forward-mode sensitivities, one `jvp` per parameter (memory flat in T); on the
+  Pallas driver one tangent a kernel lane (`_lanes`);
 - `truncated`: reverse mode with the gradient stopped every `window` steps (biased; it keeps
   long horizons from exploding the gradient).
 """
@@ -79,7 +80,7 @@ class Settings:
     alpha: float | None = None
     grad: str = "reverse"
     window: int = 1000  # truncated mode: gradient stopped every `window` steps
-    impl: str | None = None  # driver (`policy.choose`); forward and truncated modes run "xla"
+    impl: str | None = None  # driver (`policy.choose`); truncated mode runs "xla"
     objective: str = "mean"  # "mean" (or CVaR at alpha) of J, or "failure": a smooth failure rate against `limits`
     limits: tuple = ()  # ((metric, limit), ...) of a study, for objective "failure"
     skip: int = 0  # steps left out of the metrics (a study's settle)
@@ -132,7 +133,8 @@ def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plan
     m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights,
                        impl=settings.driver(plants is not None, gainsched.is_schedule(gains)),
                        checkpoint=settings.grad != "forward",
-                       window=settings.window if settings.grad == "truncated" else None, plants=plants, skip=settings.skip)
+                       window=settings.window if settings.grad == "truncated" else None, plants=plants, skip=settings.skip,
+                       forward=settings.grad == "forward")
     if settings.objective == "failure":
         return jnp.mean(soft_failure(m, settings.limits, settings.temperature), -1), m
     return loss.reduce(m, settings.alpha), m
@@ -163,7 +165,28 @@ def step_function(problem: Problem):
     # one plant: XLA's defaults, whose steps are faster (benchmarks/tune_step.py --compare 4: 0.25 s
     # against 0.28 s a step; they compile 2.7 s slower)
     opts = policy.plant_gradient_options() if problem.plants is not None else {}
+    if st.grad == "forward" and st.driver(problem.plants is not None,
+                                          gainsched.is_schedule(problem.scenario.gains)) == "pallas":
+        sel = np.asarray(problem.scenario.params.plan.selection) > 0.5
+        lanes = functools.partial(_lanes, np.concatenate([np.ones(12, bool), sel]))  # K on force axes: no lane
+        return jax.jit(lambda th: lanes(f, th), compiler_options=opts or None)
     return jax.jit(functools.partial(_value_and_grad, st.grad, f), compiler_options=opts or None)
+
+
+def _lanes(active, f, theta: Theta):
+    """`_value_and_grad` in forward mode with one tangent a sample: each start's point is repeated
+    once per log-gain where `active` (n,), lane i carrying the unit tangent e_i, so that one jvp of
+    one batch of K a gain sets (a Pallas kernel's extra rows) gives every start's gradient (0
+    where not active)."""
+    x = jnp.concatenate(theta, -1)
+    lead, n = x.shape[:-1], x.shape[-1]
+    dirs = np.eye(n)[np.asarray(active, bool)]  # (a, n)
+    a = dirs.shape[0]
+    xs = jnp.repeat(x.reshape(-1, n), a, 0)
+    vs = jnp.tile(jnp.asarray(dirs, x.dtype), (xs.shape[0] // a, 1))
+    j, dj, m = jax.jvp(lambda z: f(unflat(z)), (xs,), (vs,), has_aux=True)
+    first = lambda v: v[::a].reshape(lead + v.shape[1:])
+    return first(j), unflat((dj.reshape(lead + (a,)) @ jnp.asarray(dirs, dj.dtype))), jax.tree.map(first, m)
 
 
 def _value_and_grad(grad: str, f, theta: Theta):

@@ -69,6 +69,60 @@ def test_gradient_modes_agree(f64):
         assert a @ b / np.linalg.norm(a) / np.linalg.norm(b) > 0.5  # ... but not its direction
 
 
+def test_tangent_lanes_give_each_start_its_own_gradient():
+    """`problem._lanes` (forward mode, one tangent a sample, as the Pallas driver runs it) against
+    reverse mode on a function with the objective's shapes: J (K,) and per-seed values (K, S)."""
+    from coopctl import problem
+
+    with jax.enable_x64(True):
+        def f(th):  # per start k, seed s: a smooth function of all 18 log-gains of start k
+            x = jnp.concatenate(th, -1)
+            per_seed = jnp.sin(x @ jnp.arange(1.0, 19.0))[..., None] * jnp.arange(1.0, 4.0) + jnp.sum(x ** 3, -1)[..., None]
+            return jnp.mean(per_seed, -1), {"objective": per_seed}
+
+        rng = np.random.default_rng(0)
+        two = tune.Theta(*(jnp.asarray(rng.normal(size=(2, 6))) for _ in range(3)))
+        active = np.arange(18) % 5 != 4  # 3 directions without a lane
+        v_l, g_l, m_l = problem._lanes(active, f, two)
+        v_r, g_r, m_r = problem._value_and_grad("reverse", f, two)
+        assert v_l.shape == (2,) and m_l["objective"].shape == (2, 3) and g_l.log_D.shape == (2, 6)
+        np.testing.assert_allclose(v_l, v_r, rtol=1e-14)
+        np.testing.assert_allclose(m_l["objective"], m_r["objective"], rtol=1e-14)
+        flat_l, flat_r = tune.flat(g_l), tune.flat(g_r)
+        np.testing.assert_allclose(flat_l[:, active], flat_r[:, active], rtol=1e-12)
+        assert np.all(flat_l[:, ~active] == 0) and np.all(flat_r[:, ~active] != 0)
+        one = tune.Theta(*(x[1] for x in two))  # unbatched leaves (6,)
+        v1, g1, _ = problem._lanes(active, f, one)
+        np.testing.assert_allclose(v1, v_r[1], rtol=1e-14)
+        np.testing.assert_allclose(tune.flat(g1), flat_l[1], rtol=1e-14)
+
+
+def test_pallas_runs_forward_mode_and_refuses_truncation():
+    from coopctl import policy
+
+    assert policy.driver("pallas", grad="forward") == ("pallas", "")
+    assert policy.driver("auto", grad="truncated")[0] == "xla"
+    with pytest.raises(ConfigError, match="truncated"):
+        policy.driver("pallas", grad="truncated")
+    assert (policy.tune_grad("pallas"), policy.tune_grad("xla")) == ("forward", "reverse")  # --grad auto
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(jax.default_backend() == "cpu", reason="the Pallas kernel runs interpreted on a CPU")
+def test_pallas_tangent_lanes_equal_its_reverse_mode(f64):
+    """Forward mode through the Pallas kernel (one tangent a lane, Pallas's jvp of the kernel)
+    against its custom VJP, float64, on a GPU (the VJP is checked against central differences in
+    test_kernel.py)."""
+    sc, keys, theta = f64
+    with jax.enable_x64(True):
+        v_f, g_f, _ = grad_of(sc, keys, theta, grad="forward", impl="pallas")
+        v_r, g_r, _ = grad_of(sc, keys, theta, grad="reverse", impl="pallas")
+        np.testing.assert_allclose(v_f, v_r, rtol=1e-12)
+        for a, b in zip(g_f, g_r):
+            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-12)
+        assert float(np.abs(np.asarray(g_f.log_D)).max()) > 0
+
+
 def test_diverged_samples_are_flagged_and_never_poison_the_mean(scenario):
     g = rollout.cast(scenario.gains)
     bad = g._replace(M=g.M.at[1].set(1e-4))  # depth axis far too light for dt

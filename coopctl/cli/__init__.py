@@ -184,7 +184,7 @@ def sweep(**kw):
               help="mean (CVaR with --alpha) of J, or a smooth 'any failure' rate of the study's limits [auto: failure "
               "with --study].")
 @click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds [20].")
-@click.option("--grad", type=click.Choice(["reverse", "forward", "truncated"]), help="Gradient mode [reverse].")
+@click.option("--grad", type=click.Choice(["auto", "reverse", "forward", "truncated"]), help="Gradient mode [auto].")
 @click.option("--window", type=click.IntRange(min=1), help="Truncated mode: steps between gradient stops [1000].")
 @click.option("--alpha", type=_Finite(min=0, max=1, max_open=True), help="CVaR level (0: the mean) [0].")
 @click.option("--w-motion", type=_Finite(min=0), help="Motion-error weight, N/m [1000].")

@@ -183,11 +183,13 @@ def _plants(sc, st, opts, keys, held, fresh):
 def _estimate(opts, n, dims: int) -> work.Estimate:
     """The search's and the report's sample-steps, the tape's memory; for lm, a tangent a tuned
     log-gain (dims) on each step of its derivatives, and its (dims, dims) sums a sample (device,
-    and their float64 mean on the host) and a start (the checkpoint)."""
+    and their float64 mean on the host) and a start (the checkpoint); forward mode, as lm, a
+    tangent a tuned log-gain."""
     total, k = opts["steps"], opts["starts"]
     per_iter = max(k, opts["popsize"] if opts["method"] not in ("adam", "lm") else 0)
     lm = opts["method"] == "lm"
-    search = (total * (2 + dims) if lm else 3 * total) + 4  # lm: a forward and the derivatives an iteration
+    tangents = lm or (opts["method"] == "adam" and opts["grad"] == "forward")
+    search = (total * (2 + dims) if tangents else 3 * total) + 4  # a forward and the tangents an iteration
     return work.Estimate(
         search * per_iter * opts["seeds"] * n + (k + 12) * opts["eval_seeds"] * n,  # the report's, twice
         per_iter * opts["seeds"] * n * work.TAPE_STEP + (k * opts["seeds"] + opts["eval_seeds"]) * work.SAMPLE_MEMORY
@@ -199,7 +201,7 @@ class Setup:
     """Everything a tuning run is made of, resolved and checked before any work."""
 
     def __init__(self, req: TuneRequest, limits, progress):
-        from coopctl import engine, feasible, gainsched, rollout, runs, tune as tn
+        from coopctl import engine, feasible, gainsched, policy, rollout, runs, tune as tn
 
         opts, set_here = options(req)
         _robustness_study(opts)
@@ -221,13 +223,14 @@ class Setup:
             progress.note(f"the start is outside the feasible set (dt D/M, dt^2 K/M <= {opts['margin']:g}): "
                           f"{tn.margins(x0, sc.config.dt)}{kb}; it starts from its projection", "warning")
         n = rollout.n_steps_of(sc, opts["duration"])
+        impl = common.driver(sc, req.impl, progress, grad=opts["grad"].replace("auto", "reverse"), needs=engine.needs(start))
+        if opts["grad"] == "auto":
+            opts["grad"] = policy.tune_grad(tn.Settings(impl=impl).driver(st is not None, gainsched.is_schedule(start)))
         work.check(limits, "tune", _estimate(opts, n, int(b.active.sum())))
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
         weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
         settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
-                               window=opts["window"], impl=common.driver(sc, req.impl, progress, grad=opts["grad"],
-                                                                         needs=engine.needs(start)),
-                               objective=opts["objective"], limits=tuple(sorted(st.limits.items())) if st else (),
+                               window=opts["window"], impl=impl, objective=opts["objective"], limits=tuple(sorted(st.limits.items())) if st else (),
                                skip=round(st.settle / sc.config.dt) if st else 0)
         opts["impl"] = settings.driver(st is not None, gainsched.is_schedule(start))
         sets, draw = _plants(sc, st, opts, keys, held, fresh)
