@@ -88,7 +88,8 @@ def _pallas(body, ins, out_dtypes, count, block: int, interpret: bool, dtype, p_
     if p_vec is not None:
         pv = jnp.concatenate([pv, p_vec.astype(dtype)])
     pv = jnp.pad(pv, (0, _pow2(pv.shape[0]) - pv.shape[0]))
-    pv = pv + 0 * x[0, 0]  # a tangent for every operand: Pallas's jvp rule assumes one (JAX 0.10)
+    pv = pv + jnp.where(jnp.isfinite(x[0, 0]), 0 * x[0, 0], 0)  # a tangent for every operand: Pallas's jvp
+    # rule assumes one (JAX 0.10); the value 0 even where the first sample's state is not finite
     n_pv = pv.shape[0]
     like = [v.dtype for v in ins]
 
