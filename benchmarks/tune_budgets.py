@@ -26,7 +26,7 @@ from pathlib import Path
 
 def command(a, run, seconds, steps, out):
     """A run is `default`, a method (`adam`, `lm`, `cma:POPSIZE`) or a method with a gradient
-    mode (`adam+forward`)."""
+    mode (`adam+forward`, `adam+reverse`; a plain `adam` takes `--grad auto`)."""
     run, _, grad = run.partition("+")
     method = [] if run == "default" else ["--method", run.split(":")[0]] + (
         ["--popsize", run.split(":")[1]] if run.startswith("cma:") else [])
@@ -47,7 +47,7 @@ def once(a, run, seconds, steps, work, env):
     s = rep["search"]
     return {"wall_s": round(wall, 2), "search_s": round(s["seconds"], 2), "rollouts": s["rollouts"],
             "method": s["method"], "popsize": rep["settings"]["popsize"], "starts": rep["settings"]["starts"],
-            "fresh_j": rep["fresh_after"], "stopped": s.get("stopped")}
+            "grad": rep["settings"].get("grad"), "fresh_j": rep["fresh_after"], "stopped": s.get("stopped")}
 
 
 def main():

@@ -6,7 +6,8 @@ compiled and launched, never a second copy of the model.
   a struct of arrays: one elementwise graph per step that XLA fuses into a few loops. Reverse
   mode recomputes each step from its kept carry (`checkpoint`).
 - `pallas` (GPU): the same step inside a Pallas kernel that keeps every sample's state in
-  registers across the steps of a noise hold; reverse mode through a custom VJP.
+  registers across the steps of a noise hold; reverse mode through a custom VJP, forward mode
+  (`forward`) through Pallas's jvp of the kernel (the tangents as more rows).
 - `Const`: one plant compiled in as constants; products with its zeros and ones fold away
   while tracing, as do the rotations of isotropic arm impedances and inertias.
 

@@ -57,13 +57,14 @@ def tune_method(robust: bool, schedule: bool = False, separable: bool = False) -
     return "cma" if separable else "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
 
 
-def tune_grad(driver: str) -> str:
-    """`tune --grad auto`: forward mode on the Pallas driver (one tangent a kernel lane): on an
-    H200 the gradient of 64 starts x 4 seeds x 5,000 steps took 0.088 s against reverse mode's
-    0.334 s, and Adam converged in a 10 s search where reverse mode took 23 s
-    (benchmarks/README.md, "Tangent lanes"); reverse mode elsewhere (forward mode on the XLA
-    driver is a jvp per log-gain)."""
-    return "forward" if driver == "pallas" else "reverse"
+def tune_grad(driver: str, method: str) -> str:
+    """`tune --grad auto`: forward mode (one tangent a kernel lane) for Adam and hybrid's Adam on
+    the Pallas driver (constant gains of the analytic plant, no study): on an H200 the gradient of
+    64 starts x 4 seeds x 5,000 steps took 0.088 s against reverse mode's 0.334 s, and Adam
+    converged in a 10 s search where reverse mode took 23 s (benchmarks/README.md, "Tangent
+    lanes"); reverse mode elsewhere: forward mode on the XLA driver runs a sample per tuned
+    log-gain, and CMA-ES and lm take no gradient of this kind."""
+    return "forward" if driver == "pallas" and method in ("adam", "hybrid") else "reverse"
 
 
 def tune_starts() -> int:

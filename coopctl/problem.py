@@ -8,8 +8,9 @@ zero), and on motion axes it must start positive.
 Gradient modes (`grad`):
 - `reverse`: reverse mode; the XLA driver keeps each step's carry and recomputes the step
   (memory ~ T carries of a few dozen scalars), the Pallas driver runs its custom VJP;
-- `forward`: forward-mode sensitivities, one `jvp` per parameter (memory flat in T); on the
-  Pallas driver one tangent a kernel lane (`_lanes`);
+- `forward`: forward-mode sensitivities, one tangent a sample (`_lanes`: each start's gains
+  repeated once per tuned log-gain; on the Pallas driver the tangents ride in the kernel's
+  lanes), memory flat in T;
 - `truncated`: reverse mode with the gradient stopped every `window` steps (biased; it keeps
   long horizons from exploding the gradient).
 """
@@ -23,7 +24,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.flatten_util import ravel_pytree
 
 from coopctl import engine, gainsched, hic, loss, policy, rollout, streams
 from coopctl.errors import ConfigError
@@ -86,11 +86,15 @@ class Settings:
     skip: int = 0  # steps left out of the metrics (a study's settle)
     temperature: float = 0.1  # "failure": a sample past a limit by a factor e^t counts sigmoid(1)
 
+    @staticmethod
+    def needs(plants: bool = False, schedule: bool = False) -> str:
+        """What of a problem the Pallas driver cannot run (`policy.driver`'s `needs`), or ""."""
+        return "per-sample plants in a gradient" if plants else "gain schedules" if schedule else ""
+
     def driver(self, plants: bool = False, schedule: bool = False) -> str:
-        """The driver this gradient mode runs on (`policy.driver`: Pallas only for reverse mode in
-        the constant gains of one compiled-in plant)."""
-        needs = "per-sample plants in a gradient" if plants else "gain schedules" if schedule else ""
-        return policy.driver(self.impl, grad=self.grad, needs=needs)[0]
+        """The driver this problem runs on (`policy.driver`: Pallas for the constant gains of one
+        compiled-in plant, in reverse or forward mode)."""
+        return policy.driver(self.impl, grad=self.grad, needs=self.needs(plants, schedule))[0]
 
 
 OBJECTIVES = ("mean", "failure")
@@ -127,14 +131,15 @@ def soft_failure(m: loss.Metrics, limits: tuple, temperature: float):
     return jnp.where(ok, jax.nn.sigmoid(jnp.where(ok, s, 0.0) / temperature), 1.0)
 
 
-def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plants=None):
-    """(J, per-seed Metrics) at log-gains theta, on the engine (`engine.metrics`)."""
+def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plants=None, forward: bool = False):
+    """(J, per-seed Metrics) at log-gains theta, on the engine (`engine.metrics`); `forward`: under
+    a forward-mode derivative (the Pallas driver then runs without its custom VJP)."""
     gains = decode(theta, scenario.params.plan.selection, rollout.cast(scenario.gains))
     m = engine.metrics(scenario, gains, keys, duration=settings.duration, weights=weights,
                        impl=settings.driver(plants is not None, gainsched.is_schedule(gains)),
                        checkpoint=settings.grad != "forward",
                        window=settings.window if settings.grad == "truncated" else None, plants=plants, skip=settings.skip,
-                       forward=settings.grad == "forward")
+                       forward=forward)
     if settings.objective == "failure":
         return jnp.mean(soft_failure(m, settings.limits, settings.temperature), -1), m
     return loss.reduce(m, settings.alpha), m
@@ -161,26 +166,26 @@ def step_function(problem: Problem):
         raise ConfigError([("tune", "objective", f"expected one of {list(OBJECTIVES)} (failure needs a study's limits), "
                                                  f"got {st.objective!r}")])
     w = engine.weights_of(problem.scenario, problem.weights)
-    f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants)
+    forward = st.grad == "forward"
+    f = functools.partial(objective_at, st, problem.scenario, problem.keys, w, plants=problem.plants, forward=forward)
     # one plant: XLA's defaults, whose steps are faster (benchmarks/tune_step.py --compare 4: 0.25 s
     # against 0.28 s a step; they compile 2.7 s slower)
     opts = policy.plant_gradient_options() if problem.plants is not None else {}
-    if st.grad == "forward" and st.driver(problem.plants is not None,
-                                          gainsched.is_schedule(problem.scenario.gains)) == "pallas":
-        sel = np.asarray(problem.scenario.params.plan.selection) > 0.5
-        lanes = functools.partial(_lanes, np.concatenate([np.ones(12, bool), sel]))  # K on force axes: no lane
-        return jax.jit(lambda th: lanes(f, th), compiler_options=opts or None)
-    return jax.jit(functools.partial(_value_and_grad, st.grad, f), compiler_options=opts or None)
+    sel = np.asarray(problem.scenario.params.plan.selection) > 0.5
+    vg = functools.partial(_lanes, sel) if forward else _value_and_grad
+    return jax.jit(functools.partial(vg, f), compiler_options=opts or None)
 
 
-def _lanes(active, f, theta: Theta):
-    """`_value_and_grad` in forward mode with one tangent a sample: each start's point is repeated
-    once per log-gain where `active` (n,), lane i carrying the unit tangent e_i, so that one jvp of
-    one batch of K a gain sets (a Pallas kernel's extra rows) gives every start's gradient (0
-    where not active)."""
+def _lanes(selection, f, theta: Theta):
+    """`_value_and_grad` in forward mode, one tangent a sample: each start's point is repeated once
+    per tuned log-gain (K on the force axes of `selection` (6,) is not one), lane i carrying the
+    unit tangent e_i, so that one jvp of one batch of gain sets gives every start's gradient (0
+    where not tuned); on the Pallas driver the tangents ride in the kernel's lanes."""
     x = jnp.concatenate(theta, -1)
     lead, n = x.shape[:-1], x.shape[-1]
-    dirs = np.eye(n)[np.asarray(active, bool)]  # (a, n)
+    third = n // 3
+    active = np.concatenate([np.ones(2 * third, bool), np.tile(np.asarray(selection, bool), third // 6)])
+    dirs = np.eye(n)[active]  # (a, n)
     a = dirs.shape[0]
     xs = jnp.repeat(x.reshape(-1, n), a, 0)
     vs = jnp.tile(jnp.asarray(dirs, x.dtype), (xs.shape[0] // a, 1))
@@ -189,16 +194,10 @@ def _lanes(active, f, theta: Theta):
     return first(j), unflat((dj.reshape(lead + (a,)) @ jnp.asarray(dirs, dj.dtype))), jax.tree.map(first, m)
 
 
-def _value_and_grad(grad: str, f, theta: Theta):
-    """(J, dJ/dtheta, m): theta's leaves may carry a leading axis of starts (K, 6), J then (K,);
-    the starts are independent, so the gradient of their sum is each one's own."""
+def _value_and_grad(f, theta: Theta):
+    """(J, dJ/dtheta, m) in reverse mode: theta's leaves may carry a leading axis of starts (K, 6),
+    J then (K,); the starts are independent, so the gradient of their sum is each one's own."""
     total = lambda th: (lambda j, m: (jnp.sum(j), (j, m)))(*f(th))
-    if grad == "forward":
-        flat, unravel = ravel_pytree(theta)
-        basis = jnp.eye(flat.size, dtype=flat.dtype)
-        jvp = lambda v: jax.jvp(lambda x: total(unravel(x)), (flat,), (v,), has_aux=True)
-        _, tangents, (val, m) = jax.vmap(jvp, out_axes=(None, 0, None))(basis)
-        return val, unravel(tangents), m
     (_, (val, m)), g = jax.value_and_grad(total, has_aux=True)(theta)
     return val, g, m
 

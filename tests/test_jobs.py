@@ -104,6 +104,24 @@ def test_policy_is_the_one_place_that_knows_the_device(monkeypatch):
     assert adam["starts"] == 64
 
 
+def test_tune_setup_resolves_the_driver_and_gradient_mode(monkeypatch):
+    """`--grad auto`: forward (tangent lanes) for Adam where the driver is Pallas; reverse on XLA
+    (asked for, a study's per-sample plants, a schedule) and for CMA-ES, whose robust runs then
+    take XLA instead of being refused."""
+    from coopctl.jobs import _tune
+
+    monkeypatch.setattr(policy, "default_driver", lambda: "pallas")
+    got = lambda **kw: (lambda p: (p.settings.grad, p.settings.driver(p.plants is not None)))(
+        _tune.Setup(jobs.TuneRequest(robustness="none", duration=0.1, seeds=1, eval_seeds=1, **kw), work.default_limits(),
+                    runner.Silent()).problem)
+    assert got(method="adam") == ("forward", "pallas")
+    assert got(method="adam", impl="xla") == ("reverse", "xla")
+    assert got(method="cma") == ("reverse", "pallas")
+    assert got(method="cma", study_file="peel_off_robustness") == ("reverse", "xla")
+    assert got(method="adam", schedule="phase") == ("reverse", "xla")
+    assert got(method="adam", grad="reverse") == ("reverse", "pallas")
+
+
 def test_a_sweep_job_returns_what_it_writes(tmp_path):
     res = jobs.sweep(jobs.SweepRequest("peel_off_short", n_random=3, seeds=2, duration=0.05, out=str(tmp_path / "sw")))
     on_disk = json.loads((tmp_path / "sw" / "summary.json").read_text())

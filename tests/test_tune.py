@@ -82,9 +82,10 @@ def test_tangent_lanes_give_each_start_its_own_gradient():
 
         rng = np.random.default_rng(0)
         two = tune.Theta(*(jnp.asarray(rng.normal(size=(2, 6))) for _ in range(3)))
-        active = np.arange(18) % 5 != 4  # 3 directions without a lane
-        v_l, g_l, m_l = problem._lanes(active, f, two)
-        v_r, g_r, m_r = problem._value_and_grad("reverse", f, two)
+        sel = np.array([1, 0, 1, 1, 0, 1], bool)  # K on axes 1 and 4 (force axes) gets no lane
+        active = np.concatenate([np.ones(12, bool), sel])
+        v_l, g_l, m_l = problem._lanes(sel, f, two)
+        v_r, g_r, m_r = problem._value_and_grad(f, two)
         assert v_l.shape == (2,) and m_l["objective"].shape == (2, 3) and g_l.log_D.shape == (2, 6)
         np.testing.assert_allclose(v_l, v_r, rtol=1e-14)
         np.testing.assert_allclose(m_l["objective"], m_r["objective"], rtol=1e-14)
@@ -92,7 +93,7 @@ def test_tangent_lanes_give_each_start_its_own_gradient():
         np.testing.assert_allclose(flat_l[:, active], flat_r[:, active], rtol=1e-12)
         assert np.all(flat_l[:, ~active] == 0) and np.all(flat_r[:, ~active] != 0)
         one = tune.Theta(*(x[1] for x in two))  # unbatched leaves (6,)
-        v1, g1, _ = problem._lanes(active, f, one)
+        v1, g1, _ = problem._lanes(sel, f, one)
         np.testing.assert_allclose(v1, v_r[1], rtol=1e-14)
         np.testing.assert_allclose(tune.flat(g1), flat_l[1], rtol=1e-14)
 
@@ -104,7 +105,8 @@ def test_pallas_runs_forward_mode_and_refuses_truncation():
     assert policy.driver("auto", grad="truncated")[0] == "xla"
     with pytest.raises(ConfigError, match="truncated"):
         policy.driver("pallas", grad="truncated")
-    assert (policy.tune_grad("pallas"), policy.tune_grad("xla")) == ("forward", "reverse")  # --grad auto
+    assert [policy.tune_grad(d, m) for d, m in (("pallas", "adam"), ("pallas", "hybrid"), ("pallas", "cma"), ("xla", "adam"))] \
+        == ["forward", "forward", "reverse", "reverse"]  # --grad auto
 
 
 @pytest.mark.slow

@@ -188,7 +188,7 @@ def _estimate(opts, n, dims: int) -> work.Estimate:
     total, k = opts["steps"], opts["starts"]
     per_iter = max(k, opts["popsize"] if opts["method"] not in ("adam", "lm") else 0)
     lm = opts["method"] == "lm"
-    tangents = lm or (opts["method"] == "adam" and opts["grad"] == "forward")
+    tangents = lm or (opts["method"] in ("adam", "hybrid") and opts["grad"] == "forward")
     search = (total * (2 + dims) if tangents else 3 * total) + 4  # a forward and the tangents an iteration
     return work.Estimate(
         search * per_iter * opts["seeds"] * n + (k + 12) * opts["eval_seeds"] * n,  # the report's, twice
@@ -201,7 +201,7 @@ class Setup:
     """Everything a tuning run is made of, resolved and checked before any work."""
 
     def __init__(self, req: TuneRequest, limits, progress):
-        from coopctl import engine, feasible, gainsched, policy, rollout, runs, tune as tn
+        from coopctl import feasible, gainsched, policy, rollout, runs, tune as tn
 
         opts, set_here = options(req)
         _robustness_study(opts)
@@ -223,9 +223,10 @@ class Setup:
             progress.note(f"the start is outside the feasible set (dt D/M, dt^2 K/M <= {opts['margin']:g}): "
                           f"{tn.margins(x0, sc.config.dt)}{kb}; it starts from its projection", "warning")
         n = rollout.n_steps_of(sc, opts["duration"])
-        impl = common.driver(sc, req.impl, progress, grad=opts["grad"].replace("auto", "reverse"), needs=engine.needs(start))
+        impl = common.driver(sc, req.impl, progress, grad=opts["grad"].replace("auto", "reverse"),
+                             needs=tn.Settings.needs(st is not None, gainsched.is_schedule(start)))
         if opts["grad"] == "auto":
-            opts["grad"] = policy.tune_grad(tn.Settings(impl=impl).driver(st is not None, gainsched.is_schedule(start)))
+            opts["grad"] = policy.tune_grad(impl, opts["method"])
         work.check(limits, "tune", _estimate(opts, n, int(b.active.sum())))
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
         weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
