@@ -231,7 +231,8 @@ class Setup:
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
         weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
         settings = tn.Settings(duration=opts["duration"], alpha=opts["alpha"] or None, grad=opts["grad"],
-                               window=opts["window"], impl=impl, objective=opts["objective"], limits=tuple(sorted(st.limits.items())) if st else (),
+                               window=opts["window"], impl=impl, objective=opts["objective"],
+                               limits=tuple(sorted(st.limits.items())) if st else (),
                                skip=round(st.settle / sc.config.dt) if st else 0)
         opts["impl"] = settings.driver(st is not None, gainsched.is_schedule(start))
         sets, draw = _plants(sc, st, opts, keys, held, fresh)
