@@ -108,8 +108,8 @@ def main():
     gfile.write_text("[gains]\n" + "".join(f"{f} = {np.asarray(g, float).tolist()}\n" for f, g in zip("MDK", gains)))
     runs = {}
     for seed in seeds:
-        for kind, args in (("all", ["--budget", a.budget, "--restarts", a.restarts]),
-                           ("cma", ["--budget", a.cma_budget, "--methods", "cma"])):
+        for kind, args in (("all", ["--mode", "worst", "--budget", a.budget, "--restarts", a.restarts]),
+                           ("cma", ["--mode", "worst", "--budget", a.cma_budget, "--methods", "cma"])):
             name = f"{kind}_seed{seed}"
             wall = coopctl("falsify", "--study", work / "study.toml", "--gains", gfile, *args, "--seed", seed,
                            "--out", work / name)

@@ -20,7 +20,8 @@ from coopctl.schedule import Phase, Plan
 from coopctl.tune import Theta
 
 from coopctl import (  # noqa: E402  (submodules as attributes)
-    engine, falsify, gainsched, jobs, kernel, loss, lsq, montecarlo, plants, policy, search, stats, streams, study, sweep, tune, uncertainty, work,
+    engine, falsify, gainsched, jobs, kernel, loss, lsq, montecarlo, plants, policy, reliability, search, stats, streams, study, sweep,
+    tune, uncertainty, work,
 )
 from coopctl.version import __version__  # noqa: E402
 
@@ -31,7 +32,7 @@ __all__ = [
     # scenarios and gains files
     "ConfigError", "Scenario", "Schedule", "default_gains", "load_gains", "load_scenario", "save_gains", "Theta",
     # the layers around the step: commands as jobs, searchers, statistics, uncertainty, PRNG streams
-    "engine", "falsify", "gainsched", "jobs", "kernel", "loss", "lsq", "montecarlo", "plants", "policy", "search", "stats", "streams", "study",
-    "sweep", "tune", "uncertainty", "work",
+    "engine", "falsify", "gainsched", "jobs", "kernel", "loss", "lsq", "montecarlo", "plants", "policy", "reliability", "search", "stats",
+    "streams", "study", "sweep", "tune", "uncertainty", "work",
     "__version__",
 ]

@@ -1,14 +1,18 @@
-"""Falsification: the plant (and noise seed) within a study's support that does a gain set the
-most harm, by gradient ascent from R batched restarts, beside plain Monte Carlo and CMA-ES on
-the same budget of rollouts.
+"""Falsification of a gain set on a study's support, in the study's standard-normal coordinates
+u (`study.from_normal`: u ~ N(0, I) is the study's distribution; uniform and truncated normal
+through the normal CDF). The score of a sample is `violation`: >= 0 where a limit is broken
+(the limit state; a divergence scores +inf and always fails).
 
-The search space is the study's standard-normal vector z (`study.from_normal`: z ~ N(0, I) is
-the study's distribution), held within `K_SIGMA` of the centre by the smooth map
-z = K_SIGMA tanh(y), y free: a normal draw stays within 4 standard deviations of its mean, a
-lognormal within exp(+-4 sigma) of its median, a uniform or truncated normal inside its bounds
-(through the normal CDF). The score of a sample is `violation`: >= 0 where a limit is broken.
+Two questions, two modes:
+- `design` (`--mode probable`): the most probable failure, FORM's design point: the failing u
+  nearest the origin, by the Hasofer-Lind-Rackwitz-Fiessler iteration on the exact gradient with
+  a merit-function line search (iHL-RF), from batched restarts. Its distance beta is the
+  reliability index, Phi(-beta) the first-order failure probability, and Breitung's SORM
+  corrects it with the failure surface's curvatures there (`reliability`).
+- `gradient`, `montecarlo`, `cma` (`--mode worst`): the plant that does the most harm, held within
+  `K_SIGMA` of the centre by the smooth map u = K_SIGMA tanh(y), y free: a normal draw stays
+  within 4 standard deviations of its mean, a lognormal within exp(+-4 sigma) of its median.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -21,11 +25,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import gainsched, hic, loss, montecarlo as mc, policy, rollout, search, streams, study
+from coopctl import gainsched, hic, loss, montecarlo as mc, policy, reliability, rollout, search, streams, study
 from coopctl.errors import ConfigError
 
 K_SIGMA = 4.0
 METHODS = ("gradient", "montecarlo", "cma")
+MODES = ("probable", "worst")
+BUDGET = {"probable": 200, "worst": 2000}  # rollouts of a search (`--budget` unset)
+RESTARTS = 8  # restarts of a design search in one batch (`--restarts`)
+LR = 0.3  # the worst-case gradient search's Adam step on y (`--lr`)
+REACH = (8.0, 7.0, 6.0, 5.0, K_SIGMA)  # the design search's farthest |u_i|: the first its draw's support allows
 
 
 def violation(met: loss.Metrics, limits: tuple, target: str):
@@ -50,6 +59,7 @@ class Setup(NamedTuple):
     limits: tuple
     target: str
     dim: int
+    reach: tuple  # (dim,) the design search's bound on each |u_i|
 
 
 def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> Setup:
@@ -73,7 +83,20 @@ def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> S
     g = rollout.cast(gainsched.batched(gainsched.as_set(gains)))
     return Setup(cfg, scenario.plant, st.draws, rollout.n_steps_of(scenario, st.duration),
                  round(st.settle / scenario.config.dt), rollout.Known(scenario.params), g,
-                 rollout.cast(jnp.full((6,), st.w_motion)), tuple(sorted(st.limits.items())), target, dim)
+                 rollout.cast(jnp.full((6,), st.w_motion)), tuple(sorted(st.limits.items())), target, dim,
+                 _reach(st.draws, scenario.n_arms, dt))
+
+
+def _reach(draws, n_arms: int, dt) -> tuple:
+    """Each coordinate's bound in the design search: the first of `REACH` at which its draw's
+    values stay in their support at both signs (K_SIGMA, which `setup` checked, at least)."""
+    out = []
+    for d in (d for d in draws if d.dist != "constant"):
+        n = study.dims([d], n_arms)
+        ok = lambda k: not any(bool(study.invalid([d], study.from_normal([d], jnp.full((n,), sgn * k, dt), n_arms)))
+                               for sgn in (-1, 1))
+        out += [next(k for k in REACH if ok(k))] * n
+    return tuple(out)
 
 
 _STATIC = ("cfg", "draws", "n_steps", "skip", "params", "limits", "target", "impl")
@@ -87,28 +110,30 @@ def _score(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, tar
     return violation(m, limits, target), m
 
 
-def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
-    """(scores (R,), d score / dy (R, dim), z (R, dim)) of restarts y, jitted with the XLA options
-    of a gradient through per-sample plants (`policy.plant_gradient_options`)."""
+def _ascent(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds, squash=True):
+    """(scores (R,), d score / dy (R, dim), z (R, dim)) of restarts y (z = K_SIGMA tanh y; `squash`
+    False: z = y), jitted with the XLA options of a gradient through per-sample plants
+    (`policy.plant_gradient_options`)."""
     return _ascent_jit(tuple(policy.plant_gradient_options().items()))(
-        cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds)
+        cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds, squash)
 
 
 @functools.cache
 def _ascent_jit(options: tuple):
-    return jax.jit(_ascent_step, static_argnames=_STATIC[:-1], compiler_options=dict(options) or None)
+    return jax.jit(_ascent_step, static_argnames=_STATIC[:-1] + ("squash",), compiler_options=dict(options) or None)
 
 
-def _ascent_step(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds):
+def _ascent_step(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, target, y, seeds, squash):
+    z_of = (lambda y: K_SIGMA * jnp.tanh(y)) if squash else (lambda y: y)
+
     def total(y):
         keys = jax.vmap(jax.random.key)(seeds)
-        _, m = mc.evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, K_SIGMA * jnp.tanh(y), keys,
-                             "xla", checkpoint=True)
+        _, m = mc.evaluate_z(cfg, plant, draws, n_steps, skip, params, gains, weights, z_of(y), keys, "xla", checkpoint=True)
         v = violation(loss.gain_set(m), limits, target)
         return jnp.sum(jnp.where(jnp.isfinite(v), v, 0.0)), v
 
     g, v = jax.grad(total, has_aux=True)(y)
-    return v, jnp.where(jnp.isfinite(g), g, 0.0), K_SIGMA * jnp.tanh(y)
+    return v, jnp.where(jnp.isfinite(g), g, 0.0), z_of(y)
 
 
 def score(s: Setup, z, seeds, impl: str = "xla", size: int = 0) -> tuple[np.ndarray, loss.Metrics]:
@@ -127,7 +152,8 @@ class Search(NamedTuple):
     """One method's search: the best score and its z (dim,) and noise seed, the best-so-far
     curve against rollouts, the rollouts to the first violation (None: none found), what it spent,
     and what ended it: "budget", or "diverged" (a rollout diverged: its score is +inf, the most
-    any can score, so the search stops there)."""
+    any can score, so a worst-case search stops there), or for the design search "converged" or
+    "stalled" (`reliability.Form.stopped`)."""
 
     method: str
     best: float
@@ -182,7 +208,7 @@ def _limited(s: Setup) -> bool:
     return s.target == "any" or s.target in dict(s.limits)
 
 
-def gradient(s: Setup, budget: int, restarts: int = 8, lr: float = 0.3, seed: int = 0, progress=None) -> Search:
+def gradient(s: Setup, budget: int, restarts: int = RESTARTS, lr: float = LR, seed: int = 0, progress=None) -> Search:
     """Gradient ascent (Adam on y, z = K_SIGMA tanh y: `search.adam` without a set or step control,
     on minus the score) from `restarts` random starts in one batch, each with its own noise seed
     (seed + r), until `budget` rollouts (one per restart per step) or a rollout diverges."""
@@ -248,6 +274,39 @@ def cma(s: Setup, budget: int, seed: int = 0, popsize: int = 0, impl: str = "xla
 
     search.drive(es, objective, state, lambda st: None if b.n < budget and not b.done else "done", on_tell)
     return b.result("cma", t0)
+
+
+class Design(NamedTuple):
+    """A design-point search of a study (`design`): `search`, its `Search` (method "design"; best:
+    the design point's score, z: the point u (dim,), curve: the nearest failure's |u| so far
+    against rollouts, stopped: converged, stalled or budget), and `form`, the `reliability.Form`
+    (beta, the distinct points, Phi(-beta), SORM; its evaluations are rollouts)."""
+
+    search: Search
+    form: reliability.Form
+
+
+def design(s: Setup, budget: int = BUDGET["probable"], restarts: int = RESTARTS, seed: int = 0, sorm: bool = True,
+           progress=None) -> Design:
+    """FORM's design point of study setup `s` (`reliability.form` on its limit state, the score,
+    and its exact gradient): `restarts` in one batch (the origin, then N(0, I) draws from key(seed) folded with
+    FALSIFY_DESIGN_Z), each u_i within its reach, one noise seed for all (seed + FALSIFY_DESIGN:
+    one limit state), on `budget` rollouts (one per restart per iteration)."""
+    r = max(1, min(restarts, budget))
+    lim = np.asarray(s.reach, np.float64)
+    key = jax.random.fold_in(jax.random.key(seed), streams.FALSIFY_DESIGN_Z)
+    u0 = np.clip(np.asarray(jax.random.normal(key, (r, s.dim)), np.float64), -lim, lim)
+    u0[0] = 0.0
+    noise = streams.wrap(seed + streams.FALSIFY_DESIGN)
+    seeds = jnp.full((r,), noise, jnp.int32)
+
+    def limit_state(x):
+        v, g, _ = _ascent(s.cfg, s.plant, s.draws, s.n_steps, s.skip, s.params, s.gains, s.weights, s.limits, s.target,
+                          jnp.asarray(x, rollout.float_dtype()), seeds, squash=False)
+        return np.asarray(v, np.float64), np.asarray(g, np.float64)
+
+    f = reliability.form(limit_state, u0, lim, budget, sorm, progress)
+    return Design(Search("design", f.score, f.u, noise, f.evaluations, f.curve, f.first, f.spent, f.seconds, f.stopped), f)
 
 
 def values_of(s: Setup, z, n_arms: int) -> dict:

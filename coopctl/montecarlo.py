@@ -94,12 +94,21 @@ DEFENSIVE = 0.1  # the share of importance samples drawn from the study itself (
 def shifted_sample(draws, params, seed, i, shift):
     """Sample `i` of the importance-sampling stream (keys fold 2 and 3 of the sample's): z from
     the defensive mixture (1 - DEFENSIVE) N(shift, I) + DEFENSIVE N(0, I), its noise key (as
-    plain sampling's), and log w = log N(z; 0, I) - log(mixture density at z), w <= 1 / DEFENSIVE."""
+    plain sampling's), and log w = log N(z; 0, I) - log(mixture density at z), w <= 1 / DEFENSIVE.
+    `shift` a pair (centres (K, dim), log pi (K,), pi summing to 1; design points):
+    (1 - DEFENSIVE) sum_k pi_k N(centre_k, I) + DEFENSIVE N(0, I), the centre drawn by pi (fold 4)."""
     k = jax.random.fold_in(jax.random.key(seed), i)
-    e = jax.random.normal(jax.random.fold_in(k, streams.SAMPLE_SHIFTED), shift.shape, shift.dtype)
-    near = jax.random.uniform(jax.random.fold_in(k, streams.SAMPLE_DEFENSIVE), (), shift.dtype) < DEFENSIVE
-    z = jnp.where(near, e, shift + e)
-    lr = jnp.dot(shift, z) - 0.5 * jnp.dot(shift, shift)  # log N(z; shift, I) / N(z; 0, I)
+    mus = shift[0] if isinstance(shift, tuple) else shift
+    e = jax.random.normal(jax.random.fold_in(k, streams.SAMPLE_SHIFTED), mus.shape[-1:], mus.dtype)
+    near = jax.random.uniform(jax.random.fold_in(k, streams.SAMPLE_DEFENSIVE), (), mus.dtype) < DEFENSIVE
+    if isinstance(shift, tuple):
+        log_pi = shift[1]
+        pick = jax.random.categorical(jax.random.fold_in(k, streams.SAMPLE_CENTRE), log_pi)
+        z = jnp.where(near, e, mus[pick] + e)
+        lr = jax.nn.logsumexp(log_pi + mus @ z - 0.5 * jnp.sum(mus * mus, 1))  # log sum_k pi_k N(z; mu_k, I) / N(z; 0, I)
+    else:
+        z = jnp.where(near, e, shift + e)
+        lr = jnp.dot(shift, z) - 0.5 * jnp.dot(shift, shift)  # log N(z; shift, I) / N(z; 0, I)
     return z, jax.random.fold_in(k, streams.SAMPLE_NOISE), -jnp.logaddexp(jnp.log1p(-DEFENSIVE) + lr, jnp.log(DEFENSIVE))
 
 
@@ -120,7 +129,8 @@ def mesh():
 def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndarray], impl: str = "xla", shift=None):
     """Evaluate blocks of sample indices (each at most `st.chunk` long) for gain sets `gains` (leaves (G, 6)).
 
-    `shift` (`study.dims`,): draw from the importance-sampling proposal N(shift, I) in z instead
+    `shift` (`study.dims`,), or (centres (K, `study.dims`), log weights (K,)): draw from the
+    importance-sampling proposal N(shift, I) in z instead, or its mixture over K centres
     (`shifted_sample`); the values then carry each sample's `log_weight`.
 
     Every device evaluates one block of exactly `st.chunk` samples per call (short blocks and a
@@ -146,7 +156,7 @@ def run_blocks(scenario, st: study.Study, gains: hic.Gains, blocks: list[np.ndar
         group += [group[-1]] * (n_dev - len(group))
         pad = np.concatenate([np.concatenate([x, np.repeat(x[-1:], b - len(x))]) for x in group]).astype(np.int32)
         arr = jax.make_array_from_callback(pad.shape, sharding, lambda s: pad[s])
-        mu = None if shift is None else jnp.asarray(shift, rollout.float_dtype())
+        mu = None if shift is None else jax.tree.map(lambda x: jnp.asarray(x, rollout.float_dtype()), shift)
         out = _chunk(cfg, scenario.plant, st.draws, n_steps, skip, params, g, w, np.int32(st.seed), arr, impl, mu)
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils

@@ -314,6 +314,32 @@ def falsify_figure(searches, limited: bool, outdir) -> list[Path]:
     return written
 
 
+def design_figure(design, summary: dict, outdir, top: int = 12) -> list[Path]:
+    """A design-point search (`falsify.Design`, and its summary.json "design"): the nearest
+    failure's |u| so far against rollouts, and the design point's direction cosines alpha_i (the
+    `top` largest |alpha_i|; sum alpha_i^2 = 1: each axis's share of beta^2)."""
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1, 1.3]})
+    y = np.asarray(design.search.curve, float)
+    a.step(design.search.rollouts, np.where(np.isfinite(y), y, np.nan), where="post", marker="o", ms=3)
+    a.set(xlabel="rollouts", ylabel="nearest failure |u| so far", title="design-point search")
+    a.grid(alpha=0.3)
+    imp = summary["direction_cosines"][:top]
+    if imp:
+        names, al = [r["axis"] for r in imp][::-1], np.asarray([r["alpha"] for r in imp][::-1])
+        b.barh(names, al, color=np.where(al >= 0, "C3", "C0"))
+        b.axvline(0.0, c="k", lw=0.6)
+        b.tick_params(axis="y", labelsize=7)
+    sorm = summary["pf_sorm"]
+    b.set(xlabel="direction cosine alpha_i (u* / beta)", title=(
+        f"beta = {summary['beta']:.4g}, Phi(-beta) = {summary['pf_form']:.3g}"
+        + ("" if sorm is None else f", SORM {sorm:.3g}") if summary["failed"] else "no failure found"))
+    fig.tight_layout()
+    written = []
+    _emit(fig, Path(outdir) / "falsify.png", written)
+    return written
+
+
 SCHEDULE_FIGURE = "gains.png"
 
 

@@ -278,9 +278,10 @@ def _gain_values(r: _Run) -> tuple[list, list]:
     return labels, sets
 
 
-def _proposal(r: _Run, st: study.Study) -> np.ndarray | None:
-    """The importance-sampling mean shift (`study.dims`,) the run drew its samples from, or None
-    for a plain run."""
+def _proposal(r: _Run, st: study.Study):
+    """The importance-sampling mean shift (`study.dims`,), or the design points' mixture
+    (centres (K, `study.dims`), log weights (K,)), the run drew its samples from; None for a
+    plain run."""
     estimator = r.ident.get("setting estimator", "plain")
     if estimator == "plain":
         return None
@@ -288,11 +289,19 @@ def _proposal(r: _Run, st: study.Study) -> np.ndarray | None:
         raise ConfigError([(r.where, "run.identity.setting estimator", f"expected plain or importance, got {estimator!r}")])
     dim = study.dims(st.draws, r.sc.n_arms)
     imp = r.doc.get("importance")
-    shift = imp.get("shift") if isinstance(imp, dict) else None
-    if not (isinstance(shift, list) and len(shift) == dim and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in shift)):
-        raise ConfigError([(r.where, "importance.shift", f"expected the proposal's mean shift: {dim} finite numbers")])
-    return np.asarray(shift, np.float64)
+    imp = imp if isinstance(imp, dict) else {}
+    shift, log_w = imp.get("shift"), imp.get("log_weights")
+    number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    row = lambda v, n: isinstance(v, list) and len(v) == n and all(map(number, v))
+    if r.ident.get("setting center") != "design":
+        if not row(shift, dim):
+            raise ConfigError([(r.where, "importance.shift", f"expected the proposal's mean shift: {dim} finite numbers")])
+        return np.asarray(shift, np.float64)
+    if not (isinstance(shift, list) and shift and all(row(v, dim) for v in shift)):
+        raise ConfigError([(r.where, "importance.shift", f"expected the design points: lists of {dim} finite numbers")])
+    if not row(log_w, len(shift)):
+        raise ConfigError([(r.where, "importance.log_weights", f"expected {len(shift)} finite numbers, one a design point")])
+    return np.asarray(shift, np.float64), np.asarray(log_w, np.float64)
 
 
 def _montecarlo(r: _Run, index: int) -> Plan:

@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 from scipy import stats
 
-from coopctl import falsify as fz, loss, montecarlo as mc, rollout, scenario as scn, search, study, uncertainty
+from coopctl import falsify as fz, loss, montecarlo as mc, reliability, rollout, scenario as scn, search, study, uncertainty
 from coopctl import stats as cstats
 from coopctl.cli import main
 
@@ -232,7 +232,7 @@ def falsified(tmp_path_factory):
     limit = 1e6 * float(np.exp(np.quantile(j0, 0.97)))  # a limit about 3 % of plain samples break
     p = _study(tmp, limit=limit)
     out = tmp / "out"
-    r = CliRunner().invoke(main, ["falsify", "--study", str(p), "--gains", str(_gains(tmp)), "--budget", "48",
+    r = CliRunner().invoke(main, ["falsify", "--mode", "worst", "--study", str(p), "--gains", str(_gains(tmp)), "--budget", "48",
                                   "--restarts", "4", "--lr", "0.3", "--out", str(out)])
     assert r.exit_code == 0, r.output
     return out, limit, json.loads((out / "summary.json").read_text())
@@ -302,6 +302,184 @@ def test_falsify_gradient_matches_finite_differences(tmp_path):
         e = jnp.zeros_like(y).at[0, i].set(1e-2)
         fd = (f(y + e) - f(y - e)) / 2e-2
         assert float(g[0, i]) == pytest.approx(fd, rel=0.05, abs=1e-3), i
+
+
+# ------------------------------------------------------------------------------- the design point (FORM)
+
+
+def _state(v, g):
+    """A batched limit state `u (R, n) -> (score (R,), gradient (R, n))` from per-point callables."""
+    return lambda u: (np.array([v(x) for x in u]), np.array([g(x) for x in u]))
+
+
+def _form(state, n, restarts=4, budget=200, seed=0):
+    u0 = np.asarray(jax.random.normal(jax.random.key(seed), (restarts, n)), np.float64)
+    u0[0] = 0.0
+    return reliability.form(state, u0, np.full(n, 8.0), budget)
+
+
+def test_form_finds_a_paraboloids_design_point_its_curvature_and_breitungs_probability():
+    """Failure where u0 + 0.1 u1^2 >= 3 (u2 idle): beta = 3 at (3, 0, 0); the surface bends toward
+    the origin along u1 with curvature -0.2 (failure grows past the half-space), none along u2."""
+    d = _form(_state(lambda x: x[0] + 0.1 * x[1] ** 2 - 3.0, lambda x: np.array([1.0, 0.2 * x[1], 0.0])), 3)
+    assert d.beta == pytest.approx(3.0, abs=2 * reliability.EPS) and d.score >= 0 and d.stopped == "converged"
+    assert np.allclose(d.u, [d.beta, 0, 0], atol=1e-6) and d.alignment == pytest.approx(0.0, abs=1e-9)
+    assert np.allclose(np.sort(d.curvatures), [-0.2, 0.0], atol=1e-9) and d.sorm_evaluations == 4  # 2 (n - 1), one batch of 4
+    assert d.sorm_asymmetry < 1e-9
+    assert d.pf_form == pytest.approx(stats.norm.sf(d.beta), rel=1e-12)
+    assert d.pf_sorm == pytest.approx(stats.norm.sf(d.beta) / math.sqrt(1 - 0.2 * d.beta), rel=1e-9)
+
+
+def test_form_reports_each_region_of_a_two_sided_failure_nearest_first():
+    """Failure where |u0 - 0.5| >= 3.5 (u0 <= -3 or u0 >= 4): the restarts that start on either side
+    of 0.5 find either design point."""
+    d = _form(_state(lambda x: (x[0] - 0.5) ** 2 - 12.25, lambda x: np.array([2 * (x[0] - 0.5), 0.0])), 2, restarts=8)
+    (b1, p1), (b2, p2) = d.points[:2]
+    assert b1 == pytest.approx(3.0, abs=0.01) and b2 == pytest.approx(4.0, abs=0.01) and p1[0] < 0 < p2[0]
+    assert d.beta == b1 and d.pf_form == pytest.approx(stats.norm.sf(b1))
+
+
+def test_form_closes_in_on_a_failure_that_has_no_gradient():
+    """A divergence (score +inf, no gradient) past u0 = 2 before the smooth score reaches the limit
+    at 5: the nearest failure is the divergence's edge, found by halving the step, from the
+    origin and from starts inside the divergence (which step back toward the origin)."""
+    state = _state(lambda x: np.inf if x[0] >= 2.0 else x[0] - 5.0, lambda x: np.array([1.0, 0.0]))
+    u0 = np.array([[0.0, 0.0], [6.0, 0.5], [7.0, -0.3]])
+    d = reliability.form(state, u0, np.full(2, 8.0), 200)
+    assert 2.0 <= d.beta <= 2.0 * (1 + 10 * reliability.TOL) and d.score == np.inf
+    assert d.curvatures is None and d.pf_sorm is None and d.alignment is None  # no gradient at a divergence: no SORM
+    for start in u0[1:]:  # each restart alone gets there too
+        one = reliability.form(state, start[None], np.full(2, 8.0), 200)
+        assert 2.0 <= one.beta <= 2.1, (start, one.beta)
+
+
+def test_form_without_a_failure_says_so():
+    d = _form(_state(lambda x: -1.0 - x @ x, lambda x: -2.0 * x), 2, budget=40)
+    assert d.beta == np.inf and not d.points and d.pf_form is None and d.pf_sorm is None and d.first is None
+    assert d.spent <= 40
+
+
+def test_design_reach_stops_where_a_draws_support_ends():
+    """The design search's bound on each |u_i|: 8 where the draw stays in its support there, else
+    the first of REACH that does: a lognormal of sigma 12 overflows float32 at u = 8 (e^96), not at 7."""
+    st = study.parse({"perturb": {"mass_scale": {"dist": "lognormal", "median": 1.0, "sigma": 12.0},
+                                  "inertia_scale": {"dist": "lognormal", "median": 1.0, "sigma": 0.15},
+                                  "A_f_scale": {"dist": "constant", "value": 0.7}}}, 3)
+    assert fz._reach(st.draws, 3, jnp.float32) == (7.0, 8.0)
+
+
+ONE_AXIS = """
+[study]
+scenario = "{scenario}"
+duration = 0.3
+settle = 0.1
+noise = false
+[limits]
+objective = {limit!r}
+[perturb]
+mass_scale = {{ dist = "lognormal", median = 1.0, sigma = 0.1 }}
+"""
+
+
+@pytest.fixture(scope="module")
+def designed(tmp_path_factory):
+    """`coopctl falsify` (--mode probable, the default) on one axis with a closed form: the mass
+    lognormal (sigma 0.1), no noise, the limit J at the mass exp(0.1 x 2.5), so that beta = 2.5
+    where no nearer mass breaks it (checked on a grid)."""
+    tmp = tmp_path_factory.mktemp("design")
+    base = scn.load_scenario("peel_off_short")
+    p = tmp / "one.toml"
+    p.write_text(ONE_AXIS.format(scenario=ROOT / "scenes" / "peel_off_short.toml", limit=1.0))
+    s = fz.setup(base, study.load(p, base.n_arms), base.gains, "objective")
+    grid = np.linspace(-2.5, 2.5, 11)[1:-1, None]
+    v, _ = fz.score(s, np.concatenate([[[2.5]], grid]), np.zeros(len(grid) + 1, int))
+    assert np.all(v[1:] < v[0])  # J(u) < J(2.5) for |u| < 2.5: no nearer failure
+    limit = float(np.exp(v[0]))
+    p.write_text(ONE_AXIS.format(scenario=ROOT / "scenes" / "peel_off_short.toml", limit=limit))
+    out = tmp / "out"
+    r = CliRunner().invoke(main, ["falsify", "--study", str(p), "--gains", str(_gains(tmp)), "--restarts", "4",
+                                  "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    return out, limit, json.loads((out / "summary.json").read_text()), r.output, p
+
+
+def test_design_point_matches_the_closed_form_of_one_axis(designed):
+    out, limit, s, output, _ = designed
+    d = s["design"]
+    assert s["mode"] == "probable" and set(s["methods"]) == {"design"} and (out / "falsify.png").is_file()
+    assert d["failed"] and d["beta"] == pytest.approx(2.5, rel=0.01)  # the issue's tolerance; EPS biases it by ~0.2 %
+    assert d["pf_form"] == pytest.approx(stats.norm.sf(d["beta"])) and d["pf_sorm"] == d["pf_form"]  # one axis: no curvature
+    assert d["direction_cosines"] == [{"axis": "mass_scale", "alpha": 1.0, "alpha2": 1.0}] and d["noise"] == "off"
+    (near, far) = d["points"]
+    assert far["u"][0] < 0 < near["u"][0] and far["beta"] > near["beta"]  # the light side fails too, further out
+    assert d["pf_form_sum"] == pytest.approx(stats.norm.sf(near["beta"]) + stats.norm.sf(far["beta"]))
+    assert s["methods"]["design"]["rollouts"] <= 200 and d["stopped"] == "converged" and "k_sigma" not in s
+    assert f"{d['beta']:.4g}" in output
+
+
+def test_design_point_reruns_with_simulate_and_still_fails(designed, tmp_path):
+    out, limit, s, _, _ = designed
+    w = s["worst"]
+    assert w["method"] == "design" and w["reproduced"]["score"] >= 0 and w["score"] >= 0
+    r = CliRunner().invoke(main, ["simulate", str(out / "worst.toml"), "--seed", str(w["noise_seed"]), "--no-noise",
+                                  "--out", str(tmp_path / "run.npz")])
+    assert r.exit_code in (0, 1), r.output
+    got = json.loads((tmp_path / "summary.json").read_text())["metrics"]
+    assert got["study_objective"] == w["reproduced"]["study_objective"] and got["study_objective"] >= limit
+
+
+def test_importance_sampling_at_the_design_points_matches_the_one_axis_probability(designed, tmp_path):
+    """montecarlo --center design on the one-axis study: a mixture at both design points (the heavy
+    and the light side); its estimate against the failure probability integrated on a grid of u."""
+    _, _, s, _, p = designed
+    base = scn.load_scenario("peel_off_short")
+    setup = fz.setup(base, study.load(p, base.n_arms), base.gains, "any")
+    u = np.linspace(-7.0, 7.0, 1401)
+    v, _ = fz.score(setup, u[:, None], np.zeros(len(u), int))
+    exact = float(np.sum(stats.norm.pdf(u) * (v >= 0)) * (u[1] - u[0]))  # P(fail), both sides
+    out = tmp_path / "is"
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--estimator", "importance", "--center", "design",
+                                  "--samples", "400", "--chunk", "200", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    summ = json.loads((out / "summary.json").read_text())
+    imp, rate = summ["importance"], summ["failures"]["any"]
+    assert imp["center"] == "design" and len(imp["shift"]) == 2 and imp["design"]["beta"][0] == pytest.approx(s["design"]["beta"], rel=1e-3)
+    pf = [stats.norm.sf(b) for b in imp["design"]["beta"]]
+    assert imp["weights"] == pytest.approx([p / sum(pf) for p in pf])  # each centre's share: its Phi(-beta)
+    assert rate["ci95"][0] <= exact <= rate["ci95"][1] and rate["p"] == pytest.approx(exact, rel=0.2), (rate, exact)
+    assert rate["ess"] > 10 * 400 * exact  # plain sampling would see about 3 failures in 400
+    r = CliRunner().invoke(main, ["reproduce", str(out), "--sample", "7"])
+    assert r.exit_code == 0 and "reproduced" in r.output, r.output
+
+
+@pytest.mark.parametrize("args, field", [(["--center", "design", "--ce-samples", "20"], "--ce-samples"),
+                                         (["--center", "elsewhere"], "--center"), (["--center", "design"], "--estimator")])
+def test_center_bad_input_exits_2_naming_the_field(tmp_path, args, field):
+    extra = [] if field == "--estimator" else ["--estimator", "importance"]
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(_study(tmp_path)), *extra, *args])
+    assert r.exit_code == 2 and field in r.output, r.output
+
+
+def test_a_limit_that_holds_within_reach_is_reported_and_gives_importance_sampling_no_centre(tmp_path):
+    """Nothing within the design search's reach breaks the limit: falsify reports it (a warning and
+    a summary, not an error); montecarlo --center design has no centre and exits 2 naming it."""
+    p, out = _study(tmp_path, limit=1e30), tmp_path / "o"
+    r = CliRunner().invoke(main, ["falsify", "--study", str(p), "--gains", str(_gains(tmp_path)), "--budget", "24",
+                                  "--out", str(out)])  # 8 restarts: montecarlo's search below runs the same program
+    assert r.exit_code == 0 and "no failure within |u_i| <= 8" in r.output, r.output
+    d = json.loads((out / "summary.json").read_text())["design"]
+    assert not d["failed"] and d["beta"] is None and d["pf_form"] is None and d["direction_cosines"] == [] and not d["points"]
+    assert d["stopped"] in ("stalled", "budget") and (out / "worst.toml").is_file() and (out / "falsify.png").is_file()
+    r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--estimator", "importance", "--center", "design",
+                                  "--samples", "20", "--out", str(tmp_path / "mc")])
+    assert r.exit_code == 2 and "--center" in r.output and "no design point" in r.output, r.output
+
+
+@pytest.mark.parametrize("args, field", [(["--mode", "nope"], "--mode"), (["--methods", "cma"], "--methods"),
+                                         (["--lr", "0.1"], "--lr")])
+def test_falsify_mode_bad_input_exits_2_naming_the_field(tmp_path, args, field):
+    r = CliRunner().invoke(main, ["falsify", "--study", str(_study(tmp_path)), "--gains", str(_gains(tmp_path)), *args])
+    assert r.exit_code == 2 and field in r.output, r.output
 
 
 # ------------------------------------------------------------------------------- robust tuning
@@ -476,7 +654,7 @@ def test_falsify_command_reports_a_search_that_a_divergence_ended(tmp_path, monk
     ascent.n = 0
     monkeypatch.setattr(fz, "_ascent", ascent)
     out = tmp_path / "out"
-    r = CliRunner().invoke(main, ["falsify", "--study", str(_study(tmp_path)), "--gains", str(_gains(tmp_path)),
+    r = CliRunner().invoke(main, ["falsify", "--mode", "worst", "--study", str(_study(tmp_path)), "--gains", str(_gains(tmp_path)),
                                   "--methods", "gradient", "--budget", "40", "--restarts", "4", "--out", str(out)])
     assert r.exit_code == 0, r.output
     g = json.loads((out / "summary.json").read_text())["methods"]["gradient"]

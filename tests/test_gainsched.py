@@ -339,7 +339,7 @@ def test_montecarlo_and_falsify_take_a_schedule(tmp_path, sc):
     assert summ["by_gains"]["sched"]["metrics"] != summ["metrics"]
     r = CliRunner().invoke(main, ["reproduce", str(tmp_path / "mc"), "--sample", "3"])
     assert r.exit_code == 0 and "reproduced" in r.output, r.output
-    r = CliRunner().invoke(main, ["falsify", "--study", str(study_path), "--gains", str(sched), "--budget", "8",
+    r = CliRunner().invoke(main, ["falsify", "--mode", "worst", "--study", str(study_path), "--gains", str(sched), "--budget", "8",
                                   "--methods", "montecarlo", "--out", str(tmp_path / "fz")])
     assert r.exit_code == 0, r.output
     fz = json.loads((tmp_path / "fz" / "summary.json").read_text())

@@ -136,7 +136,7 @@ def _falsify_args(tmp_path, out):
     from coopctl import load_scenario, save_gains
 
     save_gains(load_scenario("peel_off_short").gains, gains)
-    return ["falsify", "--study", str(study), "--gains", str(gains), "--methods", "montecarlo", "--budget", "4",
+    return ["falsify", "--mode", "worst", "--study", str(study), "--gains", str(gains), "--methods", "montecarlo", "--budget", "4",
             "--out", str(out)]
 
 

@@ -46,8 +46,12 @@ def _guard(fn):
     return wrapper
 
 
-def _call(job, request, show=lambda res: None):
-    """Run a job with this command line's limits and progress, `show` its result, then its warnings."""
+def _call(make, show=lambda res: None):
+    """Run the job `make(coopctl.jobs)` -> (job, request) (imported here, so that --help loads no
+    JAX) with this command line's limits and progress, `show` its result, then its warnings."""
+    from coopctl import jobs
+
+    job, request = make(jobs)
     shown = present.Shown()
     try:
         res = job(request, limits=click.get_current_context().find_root().obj["limits"], progress=shown)
@@ -113,9 +117,7 @@ def main(ctx, x64, debug, max_steps, max_memory, max_disk, no_compile_cache):
 @_guard
 def simulate(**kw):
     """Run SCENARIO (a TOML path or a bundled name; default: the paper's peel_off, 200 s)."""
-    from coopctl import jobs
-
-    res = _call(jobs.simulate, jobs.SimulateRequest(**kw), lambda r: present.simulate(r, kw["seed"], not kw["no_noise"]))
+    res = _call(lambda j: (j.simulate, j.SimulateRequest(**kw)), lambda r: present.simulate(r, kw["seed"], not kw["no_noise"]))
     if res.summary["diverged"]:
         sys.exit(1)
 
@@ -142,9 +144,7 @@ def simulate(**kw):
 @_guard
 def sweep(**kw):
     """Run many target-impedance gain sets at once and rank them by the tuning objective."""
-    from coopctl import jobs
-
-    _call(jobs.sweep, jobs.SweepRequest(**kw), lambda r: present.sweep(r, kw["alpha"]))
+    _call(lambda j: (j.sweep, j.SweepRequest(**kw)), lambda r: present.sweep(r, kw["alpha"]))
 
 
 @main.command()
@@ -196,9 +196,7 @@ def sweep(**kw):
 def tune(**kw):
     """Tune M_t, D_t, K_t on the force-tracking objective: multi-start Adam with step control
     (optax), CMA-ES (pycma), or a hybrid, inside a box and a discrete-stability margin."""
-    from coopctl import jobs
-
-    _call(jobs.tune, jobs.TuneRequest(**kw), present.tune)
+    _call(lambda j: (j.tune, j.TuneRequest(**kw)), present.tune)
 
 
 @main.command()
@@ -218,17 +216,16 @@ def tune(**kw):
 @click.option("--estimator", type=click.Choice(["plain", "importance"]), default="plain", show_default=True,
               help="importance: sample a mean-shifted proposal found by the cross-entropy method, weight the samples.")
 @click.option("--event", help="Importance sampling: the failure the proposal aims at ('any' or a limited metric) [any].")
-@click.option("--ce-samples", type=_int32(10), help="Importance sampling: samples per cross-entropy stage (at most 10 "
-              "stages) [1000].")
+@click.option("--center", type=click.Choice(["ce", "design"]), help="Importance sampling: the proposal's centre, by "
+              "cross-entropy or at falsify's design points (a mixture of the nearest 4) [ce].")
+@click.option("--ce-samples", type=_int32(10), help="Importance sampling: samples a cross-entropy stage (10 at most) [1000].")
 @click.option("--coordinator", help="jax.distributed: host:port of process 0 (with --num-processes, --process-id).")
 @click.option("--num-processes", type=click.IntRange(min=1), help="jax.distributed: number of processes.")
 @click.option("--process-id", type=click.IntRange(min=0), help="jax.distributed: this process's rank.")
 @_guard
 def montecarlo(**kw):
     """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
-    from coopctl import jobs
-
-    _call(jobs.montecarlo, jobs.MonteCarloRequest(**kw), lambda r: r is None or present.montecarlo(r))  # None: not the lead
+    _call(lambda j: (j.montecarlo, j.MonteCarloRequest(**kw)), lambda r: r is None or present.montecarlo(r))  # None: not the lead
 
 
 @main.command()
@@ -236,22 +233,21 @@ def montecarlo(**kw):
 @click.option("--study", "study_file", required=True, type=click.Path(dir_okay=False),
               help="Study TOML whose [perturb] support is searched and whose [limits] are the target.")
 @click.option("--gains", "gains_file", required=True, type=click.Path(dir_okay=False), help="Gains TOML under test.")
+@click.option("--mode", type=click.Choice(["probable", "worst"]), default="probable", show_default=True, help="The most "
+              "probable failure (FORM's design point, beta, SORM), or the worst case (gradient, Monte Carlo, CMA-ES).")
 @click.option("--target", default="any", show_default=True,
               help="'any' (the worst limit), or a metric (objective, rms_force, rms_depth, internal_max).")
-@click.option("--budget", type=_int32(1), default=2000, show_default=True, help="Rollouts each method may spend.")
-@click.option("--restarts", type=_int32(1), default=8, show_default=True, help="Gradient restarts in one batch.")
-@click.option("--lr", type=_Finite(min=0, min_open=True), default=0.3, show_default=True,
-              help="Adam's step on y (z = 4 tanh y).")
-@click.option("--methods", default="gradient,montecarlo,cma", show_default=True, help="Searches to run, comma-separated.")
+@click.option("--budget", type=_int32(1), help="Rollouts each search may spend [probable 200, worst 2000].")
+@click.option("--restarts", type=_int32(1), default=8, show_default=True, help="Restarts in one batch (design or gradient).")
+@click.option("--lr", type=_Finite(min=0, min_open=True), help="Worst mode: Adam's step [0.3].")
+@click.option("--methods", help="Worst mode: searches to run, comma-separated [gradient,montecarlo,cma].")
 @click.option("--seed", type=_int32(0), default=0, show_default=True, help="Seed of the starts, draws and noise seeds.")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/falsify].")
 @_guard
 def falsify(**kw):
-    """Search the study's support for the plant and noise seed that break a limit worst: gradient
-    ascent from batched restarts, beside plain Monte Carlo and CMA-ES on the same budget."""
-    from coopctl import jobs
-
-    _call(jobs.falsify, jobs.FalsifyRequest(**kw), lambda r: present.falsify(r, kw["target"]))
+    """Search the study's support for the most probable failure (the design point nearest the
+    nominal plant in standard-normal space) or for the plant and noise seed that break a limit worst."""
+    _call(lambda j: (j.falsify, j.FalsifyRequest(**kw)), lambda r: present.falsify(r, kw["target"]))
 
 
 @main.command()
@@ -265,9 +261,7 @@ def falsify(**kw):
 @_guard
 def reproduce(**kw):
     """Re-run one recorded sample of a montecarlo or sweep folder and check it matches (exit 1 if not)."""
-    from coopctl import jobs
-
-    if not present.reproduce(_call(jobs.reproduce, jobs.ReproduceRequest(**kw)), kw["rtol"], kw["atol"]):
+    if not present.reproduce(_call(lambda j: (j.reproduce, j.ReproduceRequest(**kw))), kw["rtol"], kw["atol"]):
         raise SystemExit(1)
 
 
@@ -285,9 +279,7 @@ def reproduce(**kw):
 def render(**kw):
     """Draw a logged run offscreen with MuJoCo (object, arms where logged, block, the tool's path so far): PNG frames,
     a still of the final state (final.png), and a video where ffmpeg is on PATH."""
-    from coopctl import jobs
-
-    res = _call(jobs.render, jobs.RenderRequest(**kw))
+    res = _call(lambda j: (j.render, j.RenderRequest(**kw)))
     present.say(f"wrote {res.video} and {res.video.with_suffix('.png')} (with {res.gl})" if res.video else
         f"wrote {len(res.written) - 1} frames and final.png in {res.folder}/ (with {res.gl})")
 

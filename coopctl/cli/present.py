@@ -186,6 +186,14 @@ def study(per, label, limits, weighted) -> None:
 
 
 def falsify(res, target) -> None:
+    if d := res.summary.get("design"):  # --mode probable
+        sorm = "-" if d["pf_sorm"] is None else f"{d['pf_sorm']:.3g}"
+        axes = ", ".join(f"{r['axis']} {r['alpha']:+.2f}" for r in d["direction_cosines"][:4])
+        table(f"most probable failure (beta = |u|; SORM {sorm}; {res.worst.spent:,} + {d['sorm_rollouts']} rollouts, {d['stopped']})",
+              ("beta", "Phi(-beta)", "largest direction cosines alpha = u / beta"),
+              [(f"{p['beta']:.4g}", f"{p['pf_form']:.3g}", axes if i == 0 else "") for i, p in enumerate(d["points"])])
+        return say(f"design point in {res.out}/worst.toml; re-run it with: {res.command}" if d["failed"] else
+                   f"no failure within |u_i| <= {d['reach_max']:g} on {res.worst.spent:,} rollouts", "info" if d["failed"] else "warning")
     table(f"falsification: best score log(metric / limit) ({target}); >= 0 breaks a limit",
           ("method", "best", "first violation at", "rollouts", "ended by", "seconds"),
           [(r.method, f"{r.best:.4g}", "-" if r.first is None else f"{r.first:,}", f"{r.spent:,}", r.stopped,

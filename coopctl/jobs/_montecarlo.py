@@ -33,6 +33,7 @@ class MonteCarloRequest:
     estimator: str = "plain"
     event: str | None = None  # importance sampling's: "any" where not given
     ce_samples: int | None = None  # importance sampling's: 1000 where not given
+    center: str | None = None  # importance sampling's proposal: "ce" (cross-entropy) where not given, or "design"
     coordinator: str | None = None
     num_processes: int | None = None
     process_id: int | None = None
@@ -44,7 +45,13 @@ class MonteCarloRequest:
                       ce_samples=(10, None))
         if self.estimator not in ("plain", "importance"):
             raise ConfigError([("MonteCarloRequest", "--estimator", f"expected plain or importance, got {self.estimator!r}")])
-        for f, default in (("event", "any"), ("ce_samples", 1000)):
+        if self.center not in (None, "ce", "design"):
+            raise ConfigError([("montecarlo", "--center", f"expected ce or design, got {self.center!r}")])
+        if self.center == "design" and self.ce_samples is not None:
+            raise ConfigError([("montecarlo", "--ce-samples", "--ce-samples sizes the cross-entropy stages of --center ce; "
+                                                              "--center design finds its centres by falsify's design search")])
+        defaults = {"event": "any", "center": "ce", "ce_samples": None if self.center == "design" else 1000}
+        for f, default in defaults.items():
             opt = "--" + f.replace("_", "-")
             if self.estimator == "importance":
                 object.__setattr__(self, f, default if getattr(self, f) is None else getattr(self, f))
@@ -85,6 +92,9 @@ def _check(req, sc, st) -> None:
                 raise ConfigError([("montecarlo", field, f"--estimator importance {why}")])
         if not st.draws or all(d.dist == "constant" for d in st.draws):
             raise ConfigError([(st.source, "perturb", "--estimator importance needs at least one random perturbation")])
+        if req.center == "design" and sc.plant.name != "analytic":
+            raise ConfigError([("montecarlo", "--center", "design differentiates the analytic plant (falsify's design "
+                                                          "search); use --backend analytic or --center ce")])
     if req.until_ci is not None and req.coordinator:
         raise ConfigError([("montecarlo", "--until-ci", "stops one process's loop; run it without --coordinator")])
 
@@ -107,12 +117,13 @@ def worst_targets(out: Path) -> list[str]:
     return [str(p.relative_to(out)) for p in found if files.owned(p)]
 
 
-def _estimate(n, ce, ce_samples, sets, cols, c, steps, n_chunks) -> work.Estimate:
-    """Sample-steps of the samples and the cross-entropy stages; their memory and disk."""
+def _estimate(n, ce, ce_samples, sets, cols, c, steps, n_chunks, tape=0) -> work.Estimate:
+    """Sample-steps of the samples and of the cross-entropy stages or the design search (`tape`:
+    the memory of its gradient); their memory and disk."""
     return work.Estimate(
         (n + ce) * sets * steps,
-        (n + min(ce, ce_samples)) * (sets * work.MC_SET_MEMORY + work.MC_COLUMN_MEMORY * cols)
-        + c * sets * work.SAMPLE_MEMORY + work.BASE_MEMORY,
+        max((n + min(ce, ce_samples)) * (sets * work.MC_SET_MEMORY + work.MC_COLUMN_MEMORY * cols)
+            + c * sets * work.SAMPLE_MEMORY, tape) + work.BASE_MEMORY,
         n * (sets * work.MC_SET_DISK + work.MC_COLUMN_DISK * cols) + n_chunks * work.CHUNK_FILE)
 
 
@@ -127,7 +138,9 @@ def _open(req, sc, st, out, sets, impl, n, c, steps):
                           settings={"backend": sc.plant.name, "impl": impl, "samples": n, "chunk": c, "steps": steps}
                           | common.schedule_settings(next((g for _, g in sets if gainsched.is_schedule(g)), None))
                           | ({"estimator": req.estimator, "event": req.event, "ce_samples": req.ce_samples}
-                             if importance else {}))
+                             if importance and req.center == "ce" else {})
+                          | ({"estimator": req.estimator, "event": req.event, "center": "design"}
+                             if importance and req.center == "design" else {}))
     targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES, *worst_targets(out)]
     run, refused = None, None
     if runner.lead():
@@ -169,6 +182,72 @@ def shift(sc, st, gains, impl, event, ce_samples, run, progress):
     return mu, log
 
 
+MAX_CENTRES = 4  # design points a proposal mixes at most (the nearest), weighted by their Phi(-beta_k)
+CENTRE_SHARE = 0.01  # ... each with Phi(-beta_k) at least this share of the nearest's
+
+
+def falsify_budget() -> int:
+    """Rollouts of the design search behind --center design."""
+    from coopctl import falsify
+
+    return falsify.BUDGET["probable"]
+
+
+def _design_restarts() -> int:
+    """Its restarts a batch."""
+    from coopctl import falsify
+
+    return falsify.RESTARTS
+
+
+def centres(sc, st, gains, event, run, progress):
+    """((centres (K, dim), log weights (K,)), their record) of --center design: the design points of
+    `event` (falsify's `design` on the study, the first gain set), nearest first, at most
+    MAX_CENTRES, each with Phi(-beta_k) >= CENTRE_SHARE Phi(-beta_1), weighted in proportion to
+    Phi(-beta_k). Saved in the run (`design`), so that a resume reuses them; none found within
+    reach (or beta = 0, the nominal plant failing) exits 2."""
+    from coopctl import falsify as fz, reliability
+
+    saved = run.load("design")
+    if saved is not None:
+        return _mixture(saved), _design_record(saved)
+    s = fz.setup(sc, st, gains, event)
+    task = progress.task("design point", total=falsify_budget(), info="compiling")
+    d = fz.design(s, falsify_budget(), progress=lambda k, beta: task.update(completed=k, info=f"nearest failure |u| {beta:.4g}"))
+    f = d.form
+    task.update(total=f.spent, completed=f.spent, info=f"beta {f.beta:.4g}")
+    if not f.points or f.beta == 0:
+        raise ConfigError([("montecarlo", "--center", (f"no design point: nothing broke the {event} limit within |u_i| <= "
+                                                       f"{max(s.reach):g} on {f.spent} rollouts" if not f.points else
+                                                       "the nominal plant breaks the limit already (beta = 0)")
+                                                      + "; use --center ce")])
+    lead = reliability.phi_minus(f.beta)
+    pts = [(b, p) for b, p in f.points if reliability.phi_minus(b) >= CENTRE_SHARE * lead][:MAX_CENTRES]
+    saved = {"centres": np.stack([p for _, p in pts]), "beta": np.asarray([b for b, _ in pts]),
+             "pf_sorm": np.asarray(np.nan if f.pf_sorm is None else f.pf_sorm),
+             "rollouts": np.asarray(f.spent + f.sorm_evaluations), "noise_seed": np.asarray(d.search.seed)}
+    run.save("design", saved)
+    return _mixture(saved), _design_record(saved)
+
+
+def _mixture(saved) -> tuple:
+    """(centres (K, dim), log weights (K,)) of the design points, weights in proportion to Phi(-beta_k)."""
+    from coopctl import reliability
+
+    w = np.asarray([reliability.phi_minus(b) for b in saved["beta"].tolist()])
+    return np.asarray(saved["centres"], np.float64), np.log(w / w.sum())
+
+
+def _design_record(saved) -> dict:
+    """summary.json's importance.design of --center design, from what `centres` saved."""
+    from coopctl import reliability
+
+    sorm = float(saved["pf_sorm"])
+    return {"beta": saved["beta"].tolist(), "pf_form": [reliability.phi_minus(b) for b in saved["beta"].tolist()],
+            "pf_sorm": None if np.isnan(sorm) else sorm, "rollouts": int(saved["rollouts"]),
+            "noise_seed": int(saved["noise_seed"])}
+
+
 def _split(part, draws, extra):
     """A chunk's arrays as (drawn values {name: (C, ...)} with `extra`, `loss.Metrics` (C, G))."""
     from coopctl import loss
@@ -198,10 +277,13 @@ class _Setup:
         self.out = common.out_folder(req.out, sc, "montecarlo")
         self.n, self.c = st.samples, min(st.chunk, st.samples)
         self.n_chunks = -(-self.n // self.c)
-        ce = work.CE_STAGES * req.ce_samples if req.estimator == "importance" else 0
+        design = req.estimator == "importance" and req.center == "design"  # its search: budget + SORM, as gradients
+        ce = (0 if req.estimator != "importance" else work.FALSIFY_STEP_COST * (
+            falsify_budget() + 2 * study.dims(st.draws, sc.n_arms) + _design_restarts()) if design else
+              work.CE_STAGES * req.ce_samples)
         self.estimate = work.check(limits, "montecarlo", _estimate(
             self.n, ce, req.ce_samples or 0, len(self.sets), len(study.columns(st.draws, sc.n_arms)), self.c, self.steps,
-            self.n_chunks))
+            self.n_chunks, _design_restarts() * self.steps * work.TAPE_STEP if design else 0))
         self.sc, self.st = sc, st
         self.extra = ["log_weight"] if req.estimator == "importance" else []
         self.keys = ["index", *(f"v_{d.name}" for d in st.draws), *self.extra,
@@ -284,15 +366,17 @@ def montecarlo(req: MonteCarloRequest, *, limits: work.Limits | None = None,
     t0 = time.perf_counter()
     with run or contextlib.nullcontext():
         importance = req.estimator == "importance"
-        mu, ce_log = (shift(s.sc, s.st, s.gains, s.impl, req.event, req.ce_samples, run, progress)
-                      if importance else (None, None))
+        mu, ce_log = ((None, None) if not importance else
+                      centres(s.sc, s.st, s.sets[0][1], req.event, run, progress) if req.center == "design" else
+                      shift(s.sc, s.st, s.gains, s.impl, req.event, req.ce_samples, run, progress))
         done = _loop(req, s, run, mu, progress)
         if not lead:
             return None
         vals, mets = map(list, zip(*(_split(p, s.st.draws, s.extra) for p in done.parts)))
         stopping = _stopping(req, s, vals, mets, done.kept, done.stop)
-        imp = None if not importance else {"event": req.event, "shift": mu.tolist(), "cross_entropy": ce_log,
-                                           "ce_samples": req.ce_samples}
+        imp = None if not importance else {"event": req.event, "center": req.center} | (
+            {"shift": mu.tolist(), "cross_entropy": ce_log, "ce_samples": req.ce_samples} if req.center == "ce" else
+            {"shift": mu[0].tolist(), "log_weights": mu[1].tolist(), "weights": np.exp(mu[1]).tolist(), "design": ce_log})
         st = s.st._replace(samples=stopping["samples"] if stopping else s.n)
         res = finish(req, s, st, vals[:done.kept], mets[:done.kept], run, t0, stopping, imp, progress)
         run.finish()  # the last run's results that this one did not write anew go, then their emptied folders
