@@ -3,10 +3,12 @@ engine `coopctl montecarlo` runs (`montecarlo.run_blocks`): the check of an impo
 estimate of a rare event (benchmarks/README.md, "Robust tuning, falsification, rare failures").
 
     python benchmarks/plain_rare.py [--study tuning/peel_off_short_rare.toml] [--samples 4194304]
-        [--limit 296.0] [--skip 100000] [--chunk 262144] [--impl auto] [--out FILE.json]
+        [--limit 296.0 | --choose K] [--skip 100000] [--chunk 262144] [--impl auto] [--out FILE.json]
 
 Samples 0..`--skip` - 1 chose the limit, so the estimate (Wilson 95 %) is over the rest; the
-count among the first `--skip` is printed too. The scenario's gains; a diverged sample fails.
+count among the first `--skip` is printed too. `--choose K` sets the limit itself from those
+samples: halfway between their K-th and (K+1)-th largest J, rounded to 1e-3 (the 2.7e-6 event of
+benchmarks/README.md: `--samples 33554432 --skip 2097152 --choose 8`, limit 346.043). The scenario's gains; a diverged sample fails.
 Writes FILE.json and, beside it, the per-sample J (float32, +inf where diverged) as FILE_j.npz;
 refuses to start if either exists.
 """
@@ -30,11 +32,14 @@ def main():
     ap.add_argument("--study", default="tuning/peel_off_short_rare.toml")
     ap.add_argument("--samples", type=int, default=4_194_304)
     ap.add_argument("--limit", type=float, default=296.0)
+    ap.add_argument("--choose", type=int, default=0, metavar="K", help="the limit between the K-th and (K+1)-th largest J of the first --skip")
     ap.add_argument("--skip", type=int, default=100_000)
     ap.add_argument("--chunk", type=int, default=262_144)
     ap.add_argument("--impl", default="auto")
     ap.add_argument("--out", default="plain_rare.json")
     a = ap.parse_args()
+    if a.choose and not 0 < a.choose < a.skip:
+        ap.error("--choose K: expected 0 < K < --skip")
     npz = a.out.removesuffix(".json") + "_j.npz"
     if any(os.path.exists(f) for f in (a.out, npz)):
         sys.exit(f"{a.out} or {npz} exists; choose another --out (this script never overwrites)")
@@ -53,6 +58,9 @@ def main():
         blocks.append([s, round(time.time() - t1, 3)])
         print(f"samples {s:,}..: {blocks[-1][1]} s", flush=True)
     j = np.concatenate(js)
+    if a.choose:
+        top = np.sort(j[:a.skip])[::-1]
+        a.limit = float(np.round((top[a.choose] + top[a.choose - 1]) / 2, 3))
     held = j[a.skip:]
     k = int((held > a.limit).sum())
     dev = jax.devices()[0]

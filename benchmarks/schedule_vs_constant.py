@@ -10,7 +10,7 @@ command gets `--robustness none --seed 0` and as many iterations as make `--roll
 population x seeds a generation; Adam: starts x seeds a step, `--ftol 0`), so every run spends
 the same rollouts; the report's fresh seeds are the same for every run (same --seed). `--init`
 starts the schedule runs from those gains (e.g. a constant run's tuned gains.toml, tiled);
-`--starts` sets Adam's starts (default: the device's). Each row:
+`--starts` sets Adam's starts (default: `policy.tune_starts` of the run's tuned log-gains). Each row:
 the run, wall time from the shell (start, compile, search, report), the search's seconds and
 rollouts, training and fresh J, fresh J at dt/2, and a schedule's Kronander-Billard margin.
 Rows are appended to `--out` (JSON lines) as they finish; an `--out` that exists is refused.
@@ -29,10 +29,19 @@ import time
 from pathlib import Path
 
 
+def default_starts(sched: str, method: str) -> int:
+    """`tune --starts 0` for SCHEDULE (`policy.tune_starts` of its tuned log-gains: 16 a gain set)."""
+    from coopctl import policy
+
+    k = sched.split(":")
+    tuned = 16 * ({"const": 1, "phase": 4}.get(k[0], 1) if len(k) == 1 else (4 if k[0] == "phase" else 1) * int(k[1]))
+    return policy.tune_starts(tuned, policy.tune_grad("xla", method))
+
+
 def command(a, run, out, gpu: bool):
     parts = run.split(":")
     sched, method = (parts[0], parts[1]) if parts[0] in ("const", "phase") and len(parts) == 2 else (":".join(parts[:2]), parts[2])
-    per = (96 if gpu else 12) if method == "cma" else (a.starts or (64 if gpu else 1))
+    per = (96 if gpu else 12) if method == "cma" else (a.starts or default_starts(sched, method))
     steps = max(1, math.ceil(a.rollouts / (per * a.seeds)))
     extra = [] if sched == "const" else ["--schedule", sched] + (["--init", a.init] if a.init else [])
     extra += ["--starts", str(a.starts)] if a.starts and method == "adam" else []

@@ -22,7 +22,7 @@ import time
 
 
 OPTIONS = {  # the variants `--compare` and `--same-process` run against the tuner's program ("tune")
-    "fusion emitters off": lambda: importlib.import_module("coopctl.kernel").plant_gradient_options(),
+    "fusion emitters off": lambda: importlib.import_module("coopctl.policy").plant_gradient_options(),
     "small batch": lambda: {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1},
     "llvm opt 1": lambda: {"xla_backend_optimization_level": 1},
     "llvm opt 0": lambda: {"xla_backend_optimization_level": 0},

@@ -4,7 +4,7 @@ Each default is what won a benchmark on that device (benchmarks/README.md says w
 - a batch of 65,536 sample runs on a GPU keeps it busy; 1,024 on a CPU;
 - `tune --method auto`: CMA-ES on a GPU (population 96), Adam on a CPU (population 12 where
   CMA-ES is asked for); Adam for a gain schedule on either;
-- 64 gradient starts in one batch on a GPU, 1 on a CPU;
+- 64 gradient starts in one batch on a GPU (fewer where forward mode's tangents fill it), 1 on a CPU;
 - a robustness report of 10,000 samples on a GPU, 1,000 on a CPU.
 """
 
@@ -48,28 +48,34 @@ def tune_method(robust: bool, schedule: bool = False, separable: bool = False) -
     gradient through them is slow), Adam on a CPU (benchmarks/compare_tuners.py); for a gain
     schedule (64 or more log-gains) Adam on every device: from tuned constants at 512 log-gains
     its first step passed where CMA-ES ended after about 20,000 rollouts, at 0.12x the time on a
-    CPU and at about the same time on a GPU (where CMA-ES then stalls and Adam goes on falling);
-    at 64 from the paper's gains, fresh J 3.70 against CMA-ES's 9.81 on the same rollouts. On
-    the clock from the paper's gains (benchmarks/schedule_scaling.py, 5 s) Adam on a CPU reached
-    the target first from 64 log-gains on; on an H100 CMA-ES did at 64 (measured before the knot
-    gather cut the gradient's compile; not re-run), and neither did at 256 in 75 s
+    CPU and, in forward mode, at 0.40x (warm) on an H100, where CMA-ES then stalls and Adam goes
+    on falling; at 64 from the paper's gains, fresh J 3.70 against CMA-ES's 9.81 on the same
+    rollouts. On the clock from the paper's gains (benchmarks/schedule_scaling.py, 5 s) Adam on a
+    CPU reached the target first from 64 log-gains on; on an H100 CMA-ES did at 64 (measured in
+    reverse mode, before the knot gather; not re-run), and neither did at 256 in 75 s
     (benchmarks/README.md, "Gain schedules"). `separable` asks for CMA-ES."""
     return "cma" if separable else "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
 
 
 def tune_grad(driver: str, method: str) -> str:
-    """`tune --grad auto`: forward mode (one tangent a kernel lane) for Adam and hybrid's Adam on
-    the Pallas driver (constant gains of the analytic plant, no study): on an H200 the gradient of
-    64 starts x 4 seeds x 5,000 steps took 0.088 s against reverse mode's 0.334 s, and Adam
-    converged in a 10 s search where reverse mode took 23 s (benchmarks/README.md, "Tangent
-    lanes"); reverse mode elsewhere: forward mode on the XLA driver runs a sample per tuned
-    log-gain, and CMA-ES and lm take no gradient of this kind."""
-    return "forward" if driver == "pallas" and method in ("adam", "hybrid") else "reverse"
+    """`tune --grad auto`: forward mode (tangent lanes: each start repeated once per tuned log-gain)
+    for Adam and hybrid's Adam on a GPU (or on the Pallas driver), reverse mode on a CPU. On an
+    H200 the Pallas gradient of 64 starts x 4 seeds x 5,000 steps took 0.088 s against reverse
+    mode's 0.334 s; on an H100 a `phase:8` schedule (512 log-gains, XLA driver, 8 seeds x 20,000
+    steps) took 1.5 s a step against 10.7 s, and its first step came 25 s into the search against
+    120 s (benchmarks/README.md, "Tangent lanes" and "Gain schedules"). A CPU is bound by
+    arithmetic, where lanes cost a forward each. CMA-ES and lm take no gradient of this kind."""
+    return "forward" if (driver == "pallas" or gpu()) and method in ("adam", "hybrid") else "reverse"
 
 
-def tune_starts() -> int:
-    """`tune --starts 0`: gradient starts in one batch."""
-    return 64 if gpu() else 1
+LANES = 1024  # tangent lanes a batch of gradient starts fills on a GPU: 64 starts x 16 log-gains
+
+
+def tune_starts(tuned: int = 16, grad: str = "reverse") -> int:
+    """`tune --starts 0`: gradient starts in one batch: 1 on a CPU; 64 on a GPU, or in forward
+    mode as many as fill `LANES` with `tuned` tangents each (64 for constant gains, 2 for a
+    `phase:8` schedule's 512 log-gains), at least 1."""
+    return (max(1, LANES // max(1, tuned)) if grad == "forward" else 64) if gpu() else 1
 
 
 def tune_popsize() -> int:

@@ -95,19 +95,20 @@ def test_chunks_stop_is_checked_where_an_unbroken_run_checks_it(tmp_path):
 
 def test_policy_is_the_one_place_that_knows_the_device(monkeypatch):
     cpu, _ = jobs.tune_options(jobs.TuneRequest(robustness="none"))
-    assert (cpu["method"], cpu["starts"], cpu["popsize"], cpu["robust_samples"]) == ("adam", 1, 12, 1000)
+    assert (cpu["method"], cpu["popsize"], cpu["robust_samples"]) == ("adam", 12, 1000)
+    assert [policy.tune_starts(n, g) for n, g in ((16, "reverse"), (512, "forward"))] == [1, 1]
     monkeypatch.setattr(policy, "gpu", lambda: True)
     gpu, _ = jobs.tune_options(jobs.TuneRequest(robustness="none"))
     assert (gpu["method"], gpu["starts"], gpu["popsize"], gpu["robust_samples"]) == ("cma", 1, 96, 10_000)
     assert policy.default_batch() == 65536 and policy.batch(4) == 16384
-    adam, _ = jobs.tune_options(jobs.TuneRequest(robustness="none", method="adam"))
-    assert adam["starts"] == 64
+    # starts wait for the tuned dimension: forward mode's tangents fill LANES lanes
+    assert [policy.tune_starts(n, g) for n, g in ((16, "reverse"), (16, "forward"), (64, "forward"), (512, "forward"),
+                                                   (4096, "forward"))] == [64, 64, 16, 2, 1]
 
 
 def test_tune_setup_resolves_the_driver_and_gradient_mode(monkeypatch):
-    """`--grad auto`: forward (tangent lanes) for Adam where the driver is Pallas; reverse on XLA
-    (asked for, a study's per-sample plants, a schedule) and for CMA-ES, whose robust runs then
-    take XLA instead of being refused."""
+    """`--grad auto`: forward (tangent lanes) for Adam on a GPU, on either driver; reverse for
+    CMA-ES, whose robust runs take XLA instead of being refused, and on a CPU."""
     from coopctl.jobs import _tune
 
     monkeypatch.setattr(policy, "default_driver", lambda: "pallas")
@@ -115,11 +116,14 @@ def test_tune_setup_resolves_the_driver_and_gradient_mode(monkeypatch):
         _tune.Setup(jobs.TuneRequest(robustness="none", duration=0.1, seeds=1, eval_seeds=1, **kw), work.default_limits(),
                     runner.Silent()).problem)
     assert got(method="adam") == ("forward", "pallas")
-    assert got(method="adam", impl="xla") == ("reverse", "xla")
+    assert got(method="adam", impl="xla") == ("reverse", "xla")  # on a CPU
     assert got(method="cma") == ("reverse", "pallas")
     assert got(method="cma", study_file="peel_off_robustness") == ("reverse", "xla")
     assert got(method="adam", schedule="phase") == ("reverse", "xla")
     assert got(method="adam", grad="reverse") == ("reverse", "pallas")
+    monkeypatch.setattr(policy, "gpu", lambda: True)
+    assert got(method="adam", impl="xla") == ("forward", "xla")
+    assert got(method="adam", schedule="phase") == ("forward", "xla")
 
 
 def test_a_sweep_job_returns_what_it_writes(tmp_path):

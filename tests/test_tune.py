@@ -106,7 +106,7 @@ def test_pallas_runs_forward_mode_and_refuses_truncation():
     with pytest.raises(ConfigError, match="truncated"):
         policy.driver("pallas", grad="truncated")
     assert [policy.tune_grad(d, m) for d, m in (("pallas", "adam"), ("pallas", "hybrid"), ("pallas", "cma"), ("xla", "adam"))] \
-        == ["forward", "forward", "reverse", "reverse"]  # --grad auto
+        == ["forward", "forward", "reverse", "reverse"]  # --grad auto, on a CPU
 
 
 @pytest.mark.slow

@@ -96,7 +96,6 @@ def options(req: TuneRequest) -> tuple[dict, set]:
         opts["objective"] = "failure" if robust else "mean"
     if opts["method"] == "auto":
         opts["method"] = policy.tune_method(robust, _schedule_asked(req, opts), opts["separable"])
-    opts["starts"] = opts["starts"] or policy.tune_starts()
     opts["popsize"] = opts["popsize"] or policy.tune_popsize()
     if opts["method"] == "cma":
         opts["starts"] = 1
@@ -227,6 +226,7 @@ class Setup:
                              needs=tn.Settings.needs(st is not None, gainsched.is_schedule(start)))
         if opts["grad"] == "auto":
             opts["grad"] = policy.tune_grad(impl, opts["method"])
+        opts["starts"] = opts["starts"] or policy.tune_starts(int(b.active.sum()), opts["grad"])
         work.check(limits, "tune", _estimate(opts, n, int(b.active.sum())))
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
         weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
