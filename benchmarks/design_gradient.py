@@ -5,7 +5,8 @@ to 2 s (49 perturbation numbers, 8 restarts): trace, compile and two calls, in t
     python benchmarks/design_gradient.py {reverse,forward} [--options '{"xla_...": ...}'] [--save G.npy]
 
 Run each mode in a fresh interpreter on a fresh cache (`XDG_CACHE_HOME=$(mktemp -d)`); `--save`
-writes the gradient, and a second run given `--against G.npy` prints the largest difference.
+writes the gradient, and a second run given `--against G.npy` prints the largest difference over
+the largest |component| of G.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ def lanes(cfg, plant, draws, n_steps, skip, params, gains, weights, limits, targ
         return falsify.violation(loss.gain_set(m), limits, target)
 
     v, dv = jax.jvp(v_of, (jnp.repeat(y, d, axis=0),), (jnp.tile(jnp.eye(d, dtype=y.dtype), (r, 1)),))
-    return v.reshape(r, d)[:, 0], dv.reshape(r, d)
+    return v.reshape(r, d)[:, 0], jnp.where(jnp.isfinite(dv), dv, 0.0).reshape(r, d)  # as `_ascent_step`
 
 
 def main():
@@ -89,7 +90,7 @@ def main():
         np.save(a.save, np.asarray(g))
     if a.against:
         ref = np.load(a.against)
-        row["max_rel_diff"] = float(np.max(np.abs(np.asarray(g) - ref)) / np.max(np.abs(ref)))
+        row["max_diff_over_max_abs"] = float(np.max(np.abs(np.asarray(g) - ref)) / np.max(np.abs(ref)))
     print(json.dumps(row))
 
 

@@ -38,8 +38,8 @@ def main():
     ap.add_argument("--impl", default="auto")
     ap.add_argument("--out", default="plain_rare.json")
     a = ap.parse_args()
-    if a.choose and not 0 < a.choose < a.skip:
-        ap.error("--choose K: expected 0 < K < --skip")
+    if a.skip > a.samples or (a.choose and not 0 < a.choose < a.skip):
+        ap.error("expected --skip <= --samples and, with --choose K, 0 < K < --skip")
     npz = a.out.removesuffix(".json") + "_j.npz"
     if any(os.path.exists(f) for f in (a.out, npz)):
         sys.exit(f"{a.out} or {npz} exists; choose another --out (this script never overwrites)")
@@ -60,11 +60,14 @@ def main():
     j = np.concatenate(js)
     if a.choose:
         top = np.sort(j[:a.skip])[::-1]
-        a.limit = float(np.round((top[a.choose] + top[a.choose - 1]) / 2, 3))
+        if not np.isfinite(top[a.choose]):
+            sys.exit(f"--choose {a.choose}: {a.choose + 1} or more of the first {a.skip:,} samples diverged; no finite limit")
+        mid = (top[a.choose] + top[a.choose - 1]) / 2
+        a.limit = float(np.round(mid, 3) if top[a.choose] < np.round(mid, 3) < top[a.choose - 1] else mid)
     held = j[a.skip:]
     k = int((held > a.limit).sum())
     dev = jax.devices()[0]
-    out = {"device": getattr(dev, "device_kind", dev.platform), "impl": impl, "study": str(path), "limit": a.limit,
+    out = {"device": getattr(dev, "device_kind", dev.platform), "impl": impl, "study": str(path), "limit": a.limit, "choose": a.choose or None,
            "samples": n, "skip": a.skip, "count_first": int((j[:a.skip] > a.limit).sum()), "n": int(held.size),
            "count": k, "p": k / held.size, "ci95": list(stats.wilson(k, int(held.size))), "diverged": int(np.isinf(j).sum()),
            "blocks_s": blocks, "seconds": round(time.time() - t0, 2)}

@@ -29,19 +29,25 @@ import time
 from pathlib import Path
 
 
-def default_starts(sched: str, method: str) -> int:
-    """`tune --starts 0` for SCHEDULE (`policy.tune_starts` of its tuned log-gains: 16 a gain set)."""
-    from coopctl import policy
+def default_starts(a, sched: str, method: str) -> int:
+    """`tune --starts 0` for SCHEDULE on `a.scenario` (`policy.tune_starts` of its tuned log-gains:
+    12 + the motion axes a gain set, K on the force axes being fixed), in the mode `tune` takes."""
+    import numpy as np
 
-    k = sched.split(":")
-    tuned = 16 * ({"const": 1, "phase": 4}.get(k[0], 1) if len(k) == 1 else (4 if k[0] == "phase" else 1) * int(k[1]))
-    return policy.tune_starts(tuned, policy.tune_grad("xla", method))
+    from coopctl import gainsched, policy, scenario as scn, schedule
+
+    sc = scn.load_scenario(a.scenario)
+    k = (sched.split(":") + ["1"])[:2]
+    sets = 1 if sched == "const" else gainsched.n_sets(k[0], schedule.PHASES[sc.config.schedule]) * int(k[1])
+    tuned = sets * (12 + int(np.sum(np.asarray(sc.params.plan.selection) > 0.5)))
+    grad = next((w.split("=")[-1] for w in a.tune_args.replace("--grad ", "--grad=").split() if w.startswith("--grad=")), "auto")
+    return policy.tune_starts(tuned, "forward" if method == "lm" else policy.tune_grad("xla", method) if grad == "auto" else grad)
 
 
 def command(a, run, out, gpu: bool):
     parts = run.split(":")
     sched, method = (parts[0], parts[1]) if parts[0] in ("const", "phase") and len(parts) == 2 else (":".join(parts[:2]), parts[2])
-    per = (96 if gpu else 12) if method == "cma" else (a.starts or default_starts(sched, method))
+    per = (96 if gpu else 12) if method == "cma" else (a.starts or default_starts(a, sched, method))
     steps = max(1, math.ceil(a.rollouts / (per * a.seeds)))
     extra = [] if sched == "const" else ["--schedule", sched] + (["--init", a.init] if a.init else [])
     extra += ["--starts", str(a.starts)] if a.starts and method == "adam" else []

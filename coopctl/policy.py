@@ -4,7 +4,7 @@ Each default is what won a benchmark on that device (benchmarks/README.md says w
 - a batch of 65,536 sample runs on a GPU keeps it busy; 1,024 on a CPU;
 - `tune --method auto`: CMA-ES on a GPU (population 96), Adam on a CPU (population 12 where
   CMA-ES is asked for); Adam for a gain schedule on either;
-- 64 gradient starts in one batch on a GPU (fewer where forward mode's tangents fill it), 1 on a CPU;
+- 1 gradient start on a CPU; on a GPU 64, or LANES // (tuned log-gains) where each start carries a tangent per log-gain;
 - a robustness report of 10,000 samples on a GPU, 1,000 on a CPU.
 """
 
@@ -73,8 +73,8 @@ LANES = 1024  # tangent lanes a batch of gradient starts fills on a GPU: 64 star
 
 def tune_starts(tuned: int = 16, grad: str = "reverse") -> int:
     """`tune --starts 0`: gradient starts in one batch: 1 on a CPU; 64 on a GPU, or in forward
-    mode as many as fill `LANES` with `tuned` tangents each (64 for constant gains, 2 for a
-    `phase:8` schedule's 512 log-gains), at least 1."""
+    mode (a tangent per tuned log-gain, as lm carries) LANES // tuned, at least 1 (64 for the
+    16 log-gains of constant gains, 2 for a `phase:8` schedule's 512)."""
     return (max(1, LANES // max(1, tuned)) if grad == "forward" else 64) if gpu() else 1
 
 

@@ -70,7 +70,7 @@ RECIPE = {  # field: (default, check)
     "draws": ("auto", ("auto", "fixed", "fresh")),  # robust tuning's plants: one training set, or fresh ones each CMA-ES
     # generation; auto: fresh for CMA-ES (benchmarks/robust_tuning.py), fixed for the gradient methods
     "objective": ("auto", ("auto",) + OBJECTIVES),  # auto: failure with a study (its [limits]), else mean
-    "grad": ("auto", ("auto",) + loss.GRAD_MODES),  # auto: `policy.tune_grad` (forward on the Pallas driver)
+    "grad": ("auto", ("auto",) + loss.GRAD_MODES),  # auto: `policy.tune_grad` (forward for Adam and hybrid on a GPU)
     "window": (1000, "count"),
     "seed": (0, "nonneg_int"),
     "alpha": (0.0, "unit"),

@@ -94,6 +94,7 @@ def test_chunks_stop_is_checked_where_an_unbroken_run_checks_it(tmp_path):
 
 
 def test_policy_is_the_one_place_that_knows_the_device(monkeypatch):
+    monkeypatch.setattr(policy, "gpu", lambda: False)
     cpu, _ = jobs.tune_options(jobs.TuneRequest(robustness="none"))
     assert (cpu["method"], cpu["popsize"], cpu["robust_samples"]) == ("adam", 12, 1000)
     assert [policy.tune_starts(n, g) for n, g in ((16, "reverse"), (512, "forward"))] == [1, 1]
@@ -112,9 +113,10 @@ def test_tune_setup_resolves_the_driver_and_gradient_mode(monkeypatch):
     from coopctl.jobs import _tune
 
     monkeypatch.setattr(policy, "default_driver", lambda: "pallas")
-    got = lambda **kw: (lambda p: (p.settings.grad, p.settings.driver(p.plants is not None)))(
-        _tune.Setup(jobs.TuneRequest(robustness="none", duration=0.1, seeds=1, eval_seeds=1, **kw), work.default_limits(),
-                    runner.Silent()).problem)
+    monkeypatch.setattr(policy, "gpu", lambda: False)
+    setup = lambda **kw: _tune.Setup(jobs.TuneRequest(robustness="none", duration=0.1, seeds=1, eval_seeds=1, **kw),
+                                     work.default_limits(), runner.Silent())
+    got = lambda **kw: (lambda p: (p.settings.grad, p.settings.driver(p.plants is not None)))(setup(**kw).problem)
     assert got(method="adam") == ("forward", "pallas")
     assert got(method="adam", impl="xla") == ("reverse", "xla")  # on a CPU
     assert got(method="cma") == ("reverse", "pallas")
@@ -124,6 +126,9 @@ def test_tune_setup_resolves_the_driver_and_gradient_mode(monkeypatch):
     monkeypatch.setattr(policy, "gpu", lambda: True)
     assert got(method="adam", impl="xla") == ("forward", "xla")
     assert got(method="adam", schedule="phase") == ("forward", "xla")
+    # the default starts, once the tuned dimension is known (peel_off: 16 log-gains a set, 4 phases)
+    assert [setup(method="adam", **kw).opts["starts"] for kw in ({}, {"schedule": "phase"}, {"grad": "reverse"})] \
+        == [64, 16, 64]
 
 
 def test_a_sweep_job_returns_what_it_writes(tmp_path):

@@ -98,9 +98,10 @@ def test_tangent_lanes_give_each_start_its_own_gradient():
         np.testing.assert_allclose(tune.flat(g1), flat_l[1], rtol=1e-14)
 
 
-def test_pallas_runs_forward_mode_and_refuses_truncation():
+def test_pallas_runs_forward_mode_and_refuses_truncation(monkeypatch):
     from coopctl import policy
 
+    monkeypatch.setattr(policy, "gpu", lambda: False)
     assert policy.driver("pallas", grad="forward") == ("pallas", "")
     assert policy.driver("auto", grad="truncated")[0] == "xla"
     with pytest.raises(ConfigError, match="truncated"):

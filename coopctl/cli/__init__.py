@@ -159,7 +159,7 @@ def sweep(**kw):
 @click.option("--force", is_flag=True, help="Start from a schedule that breaks its stability condition.")
 @click.option("--method", type=click.Choice(["auto", "adam", "cma", "hybrid", "lm"]),
               help="Search: Adam, CMA-ES, both, or Levenberg-Marquardt (lm) [auto: adam on a CPU, cma on a GPU].")
-@click.option("--starts", type=_int32(0), help="Gradient starts in one batch [0: 64 on a GPU, 1 on a CPU].")
+@click.option("--starts", type=_int32(0), help="Gradient starts in one batch [0: 1 on a CPU; on a GPU 64, or in forward mode and lm as many as fill 1,024 tangent lanes: 64 for constant gains, 2 at phase:8].")
 @click.option("--steps", type=click.IntRange(min=1), help="Iterations (Adam steps or CMA-ES generations) [100].")
 @click.option("--lr", type=_Finite(min=0, min_open=True), help="Adam's first step on log-gains [0.2].")
 @click.option("--ftol", type=_Finite(min=0), help="Gradient steps stop once the best training J fell by at most this "

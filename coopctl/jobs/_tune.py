@@ -75,7 +75,8 @@ class TuneResult:
 
 def options(req: TuneRequest) -> tuple[dict, set]:
     """(settings, the names set by the recipe or the request): defaults < recipe < request, then the
-    device's defaults (`policy`) and the robust-tuning rules."""
+    device's defaults (`policy`) and the robust-tuning rules; `starts` stays 0 (the default) until
+    `Setup` knows the tuned dimension and the gradient mode (`policy.tune_starts`)."""
     from coopctl import policy, study, tune as tn
 
     opts = tn.recipe_defaults()
@@ -226,7 +227,8 @@ class Setup:
                              needs=tn.Settings.needs(st is not None, gainsched.is_schedule(start)))
         if opts["grad"] == "auto":
             opts["grad"] = policy.tune_grad(impl, opts["method"])
-        opts["starts"] = opts["starts"] or policy.tune_starts(int(b.active.sum()), opts["grad"])
+        lanes = "forward" if opts["method"] == "lm" else opts["grad"]  # lm carries a tangent per log-gain too
+        opts["starts"] = opts["starts"] or policy.tune_starts(int(b.active.sum()), lanes)
         work.check(limits, "tune", _estimate(opts, n, int(b.active.sum())))
         keys, fresh, held = tn.seed_keys(opts["seed"], opts["seeds"], opts["eval_seeds"])
         weights = np.broadcast_to(np.asarray(opts["w_motion"], float), (6,))
