@@ -87,15 +87,23 @@ def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> S
                  _reach(st.draws, scenario.n_arms, dt))
 
 
+def reach_text(low: float, high: float) -> str:
+    """The design search's reach in words: |u_i| <= high, or down to `low` on some axes."""
+    return f"|u_i| <= {high:g}" + (f" ({low:g} on the axes whose support ends sooner)" if low < high else "")
+
+
 def _reach(draws, n_arms: int, dt) -> tuple:
     """Each coordinate's bound in the design search: the first of `REACH` at which its draw's
-    values stay in their support at both signs (K_SIGMA, which `setup` checked, at least)."""
+    values stay in their support at both signs and still move there (from k - 0.5 to k: in float32
+    a uniform's or a truncated normal's CDF saturates near 5.3, where the latter jumps to its
+    bound); K_SIGMA, which `setup` checked, at least."""
     out = []
     for d in (d for d in draws if d.dist != "constant"):
         n = study.dims([d], n_arms)
-        ok = lambda k: not any(bool(study.invalid([d], study.from_normal([d], jnp.full((n,), sgn * k, dt), n_arms)))
-                               for sgn in (-1, 1))
-        out += [next(k for k in REACH if ok(k))] * n
+        at = lambda u: study.from_normal([d], jnp.full((n,), u, dt), n_arms)
+        moves = lambda a, b: all(bool(jnp.all(x != y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+        ok = lambda k: all(not bool(study.invalid([d], at(s * k))) and moves(at(s * k), at(s * (k - 0.5))) for s in (-1, 1))
+        out += [next((k for k in REACH if ok(k)), REACH[-1])] * n
     return tuple(out)
 
 

@@ -19,6 +19,7 @@ TOL = 1e-3  # a restart has converged when its full step is shorter than TOL max
 PATIENCE = 4  # ... it has stalled when its nearest failure came no nearer by TOL max(1, |u|) in this many iterations
 H_SORM = 0.1  # central-difference step of the gradient along the failure surface (SORM's curvatures)
 COS_SAME = 0.95  # two restarts' failures whose directions are closer than this are one design point
+SORM_FLOOR = 0.1  # Breitung's value is not given where some 1 + beta kappa_i < this (it blows up at -1), nor where it is >= 1
 RUNNING, CONVERGED, STALLED = 0, 1, 2
 
 
@@ -62,6 +63,14 @@ def phi_minus(beta: float) -> float:
     return 0.5 * math.erfc(beta / math.sqrt(2.0))
 
 
+def log_phi_minus(beta: float) -> float:
+    """log Phi(-beta), finite where Phi(-beta) underflows (beta > 37): Mills' ratio there."""
+    if beta < 30.0:
+        return math.log(phi_minus(beta))
+    b2 = beta * beta
+    return -0.5 * b2 - math.log(beta * math.sqrt(2.0 * math.pi)) + math.log1p(-1.0 / b2 + 3.0 / b2 ** 2)
+
+
 def form(limit_state, u0, reach, budget: int, sorm: bool = True, progress=None) -> Form:
     """FORM's design point: the failing u nearest the origin of a standard-normal space, where
     `limit_state(u (R, n)) -> (score (R,), d score / du (R, n))` is >= 0 on failure (+inf: a
@@ -91,7 +100,7 @@ def form(limit_state, u0, reach, budget: int, sorm: bool = True, progress=None) 
         fin = np.isfinite(v) & (gn > 0)
         gs = np.where(fin, gn, 1.0)
         t = (np.where(fin, np.sum(g * u, 1) - v + EPS, 0.0) / gs ** 2)[:, None] * g  # HL-RF: the linearisation's nearest point
-        d = np.where(fin[:, None], t - u, -0.5 * u)
+        d = np.where(fin[:, None], np.clip(t, -lim, lim) - u, -0.5 * u)  # within reach, so that halving the step moves it
         scale = TOL * np.maximum(1.0, np.linalg.norm(u, axis=1))
         run = state == RUNNING
         state[run & fin & (v >= 0) & (v <= 3 * EPS) & (np.linalg.norm(d, axis=1) <= scale)] = CONVERGED
@@ -125,7 +134,8 @@ def form(limit_state, u0, reach, budget: int, sorm: bool = True, progress=None) 
     f = None if kappa is None else 1.0 + beta * kappa
     pf = phi_minus(beta) if failed else None
     sorm_pf = (pf if sorm and failed and dim == 1 else
-               None if f is None or np.any(f <= 0) else pf / math.sqrt(float(np.prod(f))))
+               None if f is None or np.min(f) < SORM_FLOOR else pf / math.sqrt(float(np.prod(f))))
+    sorm_pf = None if sorm_pf is not None and sorm_pf >= 1.0 else sorm_pf
     return Form(np.asarray(z, np.float64), best, beta, points, pf, sum(phi_minus(b) for b, _ in points) if failed else None,
                 kappa, sorm_pf, asym, spent, alignment, np.asarray(seen.evaluations), np.asarray(seen.curve), seen.first,
                 seen.n, time.perf_counter() - t0, stopped)

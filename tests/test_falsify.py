@@ -353,6 +353,35 @@ def test_form_closes_in_on_a_failure_that_has_no_gradient():
         assert 2.0 <= one.beta <= 2.1, (start, one.beta)
 
 
+def test_form_steps_inside_the_reach_toward_a_linearisation_far_past_it():
+    """Failure where exp(u0 - 5) >= 1 (beta = 5): at the origin the gradient is e^-5, so the
+    linearisation's point lies near u0 = 148, far past the reach (8). The step aims at its clip, so
+    that halving it moves the candidate (aimed past the reach, every halving gave the same
+    clipped point and the restart stalled at 8)."""
+    state = _state(lambda x: math.expm1(x[0] - 5.0), lambda x: np.array([math.exp(x[0] - 5.0), 0.0]))
+    d = reliability.form(state, np.zeros((1, 2)), np.full(2, 8.0), 200)
+    assert d.beta == pytest.approx(5.0, abs=2 * reliability.EPS) and d.stopped == "converged"
+
+
+def test_breitung_is_not_given_where_it_blows_up():
+    """Failure where u0 + 0.15 (u1^2 + ... + u9^2) >= 3: beta = 3 with kappa_i = -0.3 on 9 axes, so
+    1 + beta kappa_i = 0.1 and Breitung's product gives 43, not a probability: SORM is not given,
+    the curvatures are."""
+    state = _state(lambda x: x[0] + 0.15 * np.sum(x[1:] ** 2) - 3.0, lambda x: np.concatenate([[1.0], 0.3 * x[1:]]))
+    d = _form(state, 10)
+    assert d.beta == pytest.approx(3.0, abs=2 * reliability.EPS) and np.allclose(d.curvatures, -0.3, atol=1e-6)
+    assert d.pf_sorm is None and d.pf_form == pytest.approx(stats.norm.sf(d.beta), rel=1e-12)
+
+
+def test_mixture_weights_of_far_design_points_stay_finite():
+    """Phi(-40) underflows float64; the weights in proportion to Phi(-beta_k) are taken in logs."""
+    from coopctl.jobs import _montecarlo
+
+    _, lw = _montecarlo._mixture({"centres": np.zeros((2, 3)), "beta": np.array([40.0, 40.5])})
+    assert np.all(np.isfinite(lw)) and np.logaddexp.reduce(lw) == pytest.approx(0.0, abs=1e-12)
+    assert lw[0] - lw[1] == pytest.approx(stats.norm.logsf(40.0) - stats.norm.logsf(40.5), rel=1e-9)
+
+
 def test_form_without_a_failure_says_so():
     d = _form(_state(lambda x: -1.0 - x @ x, lambda x: -2.0 * x), 2, budget=40)
     assert d.beta == np.inf and not d.points and d.pf_form is None and d.pf_sorm is None and d.first is None
@@ -360,12 +389,16 @@ def test_form_without_a_failure_says_so():
 
 
 def test_design_reach_stops_where_a_draws_support_ends():
-    """The design search's bound on each |u_i|: 8 where the draw stays in its support there, else
-    the first of REACH that does: a lognormal of sigma 12 overflows float32 at u = 8 (e^96), not at 7."""
+    """The design search's bound on each |u_i|: 8 where the draw stays in its support there and
+    still moves, else the first of REACH that does: a lognormal of sigma 12 overflows float32 at
+    u = 8 (e^96), not at 7; a uniform's float32 CDF is flat from about 5.3, and there a truncated
+    normal whose upper bound is 90 sigma out jumps from 1.53 to that bound (10)."""
     st = study.parse({"perturb": {"mass_scale": {"dist": "lognormal", "median": 1.0, "sigma": 12.0},
                                   "inertia_scale": {"dist": "lognormal", "median": 1.0, "sigma": 0.15},
-                                  "A_f_scale": {"dist": "constant", "value": 0.7}}}, 3)
-    assert fz._reach(st.draws, 3, jnp.float32) == (7.0, 8.0)
+                                  "arm_M_scale": {"dist": "uniform", "low": 0.8, "high": 1.2},
+                                  "A_f_scale": {"dist": "truncnormal", "mean": 1.0, "std": 0.1, "low": 0.5, "high": 10.0},
+                                  "A_tau_scale": {"dist": "constant", "value": 0.7}}}, 3)
+    assert fz._reach(st.draws, 3, jnp.float32) == (7.0, 8.0, 5.0, 5.0, 5.0, 5.0)
 
 
 ONE_AXIS = """
@@ -476,7 +509,8 @@ def test_a_limit_that_holds_within_reach_is_reported_and_gives_importance_sampli
 
 
 @pytest.mark.parametrize("args, field", [(["--mode", "nope"], "--mode"), (["--methods", "cma"], "--methods"),
-                                         (["--lr", "0.1"], "--lr")])
+                                         (["--lr", "0.1"], "--lr"), (["--mode", "worst", "--methods", "design"], "--methods"),
+                                         (["--target", "rms_force"], "--target")])
 def test_falsify_mode_bad_input_exits_2_naming_the_field(tmp_path, args, field):
     r = CliRunner().invoke(main, ["falsify", "--study", str(_study(tmp_path)), "--gains", str(_gains(tmp_path)), *args])
     assert r.exit_code == 2 and field in r.output, r.output

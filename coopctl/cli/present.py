@@ -193,7 +193,7 @@ def falsify(res, target) -> None:
               ("beta", "Phi(-beta)", "largest direction cosines alpha = u / beta"),
               [(f"{p['beta']:.4g}", f"{p['pf_form']:.3g}", axes if i == 0 else "") for i, p in enumerate(d["points"])])
         return say(f"design point in {res.out}/worst.toml; re-run it with: {res.command}" if d["failed"] else
-                   f"no failure within |u_i| <= {d['reach_max']:g} on {res.worst.spent:,} rollouts", "info" if d["failed"] else "warning")
+                   f"no failure within {d['reach']} on {res.worst.spent:,} rollouts", "info" if d["failed"] else "warning")
     table(f"falsification: best score log(metric / limit) ({target}); >= 0 breaks a limit",
           ("method", "best", "first violation at", "rollouts", "ended by", "seconds"),
           [(r.method, f"{r.best:.4g}", "-" if r.first is None else f"{r.first:,}", f"{r.spent:,}", r.stopped,

@@ -87,10 +87,14 @@ def _setup(req):
                                                      "set finds nothing a stable one would not")])
     chosen = ["design"] if req.mode == "probable" else list(
         dict.fromkeys(m.strip() for m in (req.methods or ",".join(fz.METHODS)).split(",") if m.strip()))
-    if not chosen or any(m not in fz.METHODS + ("design",) for m in chosen):
+    if req.mode == "worst" and (not chosen or any(m not in fz.METHODS for m in chosen)):
         raise ConfigError([("falsify", "--methods", f"expected a comma-separated subset of {list(fz.METHODS)}, "
                                                     f"got {req.methods!r}")])
-    return study_file, sc, st, gains, chosen, fz.setup(sc, st, gains, req.target)
+    s = fz.setup(sc, st, gains, req.target)
+    if req.mode == "probable" and req.target != "any" and req.target not in st.limits:
+        raise ConfigError([("falsify", "--target", f"--mode probable needs a limit on {req.target!r} (the failure "
+                                                   f"event); the study's [limits] has {sorted(st.limits)}")])
+    return study_file, sc, st, gains, chosen, s
 
 
 def _search(req, s, chosen, impl, progress) -> tuple:
@@ -152,7 +156,8 @@ def _design(d, s, names, sc, st) -> dict:
             "sorm_rollouts": f.sorm_evaluations, "alignment": f.alignment, "stopped": f.stopped,
             "noise": (f"held at noise seed {d.search.seed}: beta and Phi(-beta) are that realisation's" if st.noise
                       else "off"),
-            "reach_max": float(max(s.reach)), "at_reach": [names[i] for i in np.flatnonzero(np.abs(u) >= np.asarray(s.reach) - 1e-9)],
+            "reach_max": float(max(s.reach)), "reach_min": float(min(s.reach)),
+            "reach": fz.reach_text(min(s.reach), max(s.reach)), "at_reach": [names[i] for i in np.flatnonzero(np.abs(u) >= np.asarray(s.reach) - 1e-9)],
             "direction_cosines": [{"axis": names[i], "alpha": float(alpha[i]), "alpha2": float(alpha[i] ** 2)} for i in order],
             "points": [{"beta": b, "pf_form": reliability.phi_minus(b), "u": p.tolist(),
                         "values": {k: v.tolist() for k, v in fz.values_of(s, p, sc.n_arms).items()}} for b, p in f.points]}

@@ -4,6 +4,7 @@ importance sampling, with sequential stopping, over one or several processes."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -208,7 +209,7 @@ def centres(sc, st, gains, event, run, progress):
     reach (or beta = 0, the nominal plant failing) exits 2."""
     from coopctl import falsify as fz, reliability
 
-    saved = run.load("design")
+    saved = run.load("design", keys=("centres", "beta", "pf_sorm", "rollouts", "noise_seed"))
     if saved is not None:
         return _mixture(saved), _design_record(saved)
     s = fz.setup(sc, st, gains, event)
@@ -217,12 +218,12 @@ def centres(sc, st, gains, event, run, progress):
     f = d.form
     task.update(total=f.spent, completed=f.spent, info=f"beta {f.beta:.4g}")
     if not f.points or f.beta == 0:
-        raise ConfigError([("montecarlo", "--center", (f"no design point: nothing broke the {event} limit within |u_i| <= "
-                                                       f"{max(s.reach):g} on {f.spent} rollouts" if not f.points else
+        raise ConfigError([("montecarlo", "--center", (f"no design point: nothing broke the {event} limit within "
+                                                       f"{fz.reach_text(min(s.reach), max(s.reach))} on {f.spent} rollouts" if not f.points else
                                                        "the nominal plant breaks the limit already (beta = 0)")
                                                       + "; use --center ce")])
-    lead = reliability.phi_minus(f.beta)
-    pts = [(b, p) for b, p in f.points if reliability.phi_minus(b) >= CENTRE_SHARE * lead][:MAX_CENTRES]
+    lead = reliability.log_phi_minus(f.beta)
+    pts = [(b, p) for b, p in f.points if reliability.log_phi_minus(b) >= math.log(CENTRE_SHARE) + lead][:MAX_CENTRES]
     saved = {"centres": np.stack([p for _, p in pts]), "beta": np.asarray([b for b, _ in pts]),
              "pf_sorm": np.asarray(np.nan if f.pf_sorm is None else f.pf_sorm),
              "rollouts": np.asarray(f.spent + f.sorm_evaluations), "noise_seed": np.asarray(d.search.seed)}
@@ -234,8 +235,8 @@ def _mixture(saved) -> tuple:
     """(centres (K, dim), log weights (K,)) of the design points, weights in proportion to Phi(-beta_k)."""
     from coopctl import reliability
 
-    w = np.asarray([reliability.phi_minus(b) for b in saved["beta"].tolist()])
-    return np.asarray(saved["centres"], np.float64), np.log(w / w.sum())
+    lw = np.asarray([reliability.log_phi_minus(b) for b in saved["beta"].tolist()])  # in logs: Phi(-38.5) is 0
+    return np.asarray(saved["centres"], np.float64), lw - np.logaddexp.reduce(lw)
 
 
 def _design_record(saved) -> dict:
