@@ -35,6 +35,7 @@ BUDGET = {"probable": 200, "worst": 2000}  # rollouts of a search (`--budget` un
 RESTARTS = 8  # restarts of a design search in one batch (`--restarts`)
 LR = 0.3  # the worst-case gradient search's Adam step on y (`--lr`)
 REACH = (8.0, 7.0, 6.0, 5.0, K_SIGMA)  # the design search's farthest |u_i|: the first its draw's support allows
+REACH_GRID, REACH_JUMP = 0.1, 10.0  # `_reach`'s grid of u and the largest ratio of a step of a draw's value to the one before
 
 
 def violation(met: loss.Metrics, limits: tuple, target: str):
@@ -87,23 +88,33 @@ def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> S
                  _reach(st.draws, scenario.n_arms, dt))
 
 
-def reach_text(low: float, high: float) -> str:
-    """The design search's reach in words: |u_i| <= high, or down to `low` on some axes."""
-    return f"|u_i| <= {high:g}" + (f" ({low:g} on the axes whose support ends sooner)" if low < high else "")
+def reach_text(reach) -> str:
+    """The design search's reach (n,) in words: |u_i| <= its largest, and how many axes have less."""
+    r = np.asarray(reach, float)
+    less = ", ".join(f"{k:g} on {int(np.sum(r == k))}" for k in np.unique(r)[::-1][1:])
+    return f"|u_i| <= {r.max():g}" + (f" ({less} axes, whose support or float32 transform ends sooner)" if less else "")
 
 
 def _reach(draws, n_arms: int, dt) -> tuple:
-    """Each coordinate's bound in the design search: the first of `REACH` at which its draw's
-    values stay in their support at both signs and still move there (from k - 0.5 to k: in float32
-    a uniform's or a truncated normal's CDF saturates near 5.3, where the latter jumps to its
-    bound); K_SIGMA, which `setup` checked, at least."""
+    """Each coordinate's bound in the design search: the first of `REACH` up to which its draw's
+    values, on a grid of REACH_GRID at both signs, stay in their support and move smoothly: each
+    step nonzero and at most REACH_JUMP times the one before (in float32 a uniform's CDF goes flat
+    near u = 5.3, and there a truncated normal with a far bound jumps to it)."""
+    grid = jnp.arange(0.0, REACH[0] + REACH_GRID / 2, REACH_GRID, dtype=dt)
     out = []
     for d in (d for d in draws if d.dist != "constant"):
         n = study.dims([d], n_arms)
-        at = lambda u: study.from_normal([d], jnp.full((n,), u, dt), n_arms)
-        moves = lambda a, b: all(bool(jnp.all(x != y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
-        ok = lambda k: all(not bool(study.invalid([d], at(s * k))) and moves(at(s * k), at(s * (k - 0.5))) for s in (-1, 1))
-        out += [next((k for k in REACH if ok(k)), REACH[-1])] * n
+        good = np.ones(grid.shape[0], bool)  # good[j]: the draw behaves on [0, grid[j]] at both signs
+        for s in (-1.0, 1.0):
+            vals = jax.vmap(lambda u: study.from_normal([d], jnp.full((n,), s * u, dt), n_arms))(grid)
+            bad = np.asarray(jax.vmap(lambda v: study.invalid([d], v))(vals))
+            x = np.concatenate([np.asarray(v, np.float64).reshape(grid.shape[0], -1) for v in jax.tree.leaves(vals)], 1)
+            with np.errstate(invalid="ignore", over="ignore"):  # past an overflow: inf - inf, not smooth
+                step = np.abs(np.diff(x, axis=0))
+                smooth = np.all((step > 0) & (step[np.r_[0, :len(step) - 1]] * REACH_JUMP >= step), 1)
+            good &= np.cumprod(~bad & np.r_[True, smooth]).astype(bool)
+        top = float(np.asarray(grid)[good].max())
+        out += [next((k for k in REACH if k <= top + 1e-6), max(top, REACH_GRID))] * n
     return tuple(out)
 
 

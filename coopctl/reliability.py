@@ -19,7 +19,7 @@ TOL = 1e-3  # a restart has converged when its full step is shorter than TOL max
 PATIENCE = 4  # ... it has stalled when its nearest failure came no nearer by TOL max(1, |u|) in this many iterations
 H_SORM = 0.1  # central-difference step of the gradient along the failure surface (SORM's curvatures)
 COS_SAME = 0.95  # two restarts' failures whose directions are closer than this are one design point
-SORM_FLOOR = 0.1  # Breitung's value is not given where some 1 + beta kappa_i < this (it blows up at -1), nor where it is >= 1
+SORM_FLOOR = 0.1  # Breitung's value is not given where some 1 + beta kappa_i < this (it blows up at 0), nor where it is >= 1
 RUNNING, CONVERGED, STALLED = 0, 1, 2
 
 
@@ -31,7 +31,8 @@ class Form(NamedTuple):
     probability where their regions do not overlap. curvatures (n - 1,): the failure surface's
     principal curvatures at u, positive where it bends away from the origin; pf_sorm: Breitung's
     Phi(-beta) prod (1 + beta kappa)^(-1/2); both None where not defined (no gradient at u, u or
-    a difference point at the reach, a neighbour without a score, some 1 + beta kappa <= 0; on
+    a difference point at the reach, a neighbour without a score; pf_sorm also where some
+    1 + beta kappa < SORM_FLOOR or it is >= 1; on
     one axis there is no curvature and pf_sorm is pf_form); sorm_asymmetry: |A - A^T| / |A| of the
     differenced Hessian (its noise); sorm_evaluations: what SORM cost. alignment: 1 - cos(u,
     gradient) at u (0 at an exact design point). evaluations and curve: the nearest failure's |u|
@@ -64,11 +65,10 @@ def phi_minus(beta: float) -> float:
 
 
 def log_phi_minus(beta: float) -> float:
-    """log Phi(-beta), finite where Phi(-beta) underflows (beta > 37): Mills' ratio there."""
-    if beta < 30.0:
-        return math.log(phi_minus(beta))
-    b2 = beta * beta
-    return -0.5 * b2 - math.log(beta * math.sqrt(2.0 * math.pi)) + math.log1p(-1.0 / b2 + 3.0 / b2 ** 2)
+    """log Phi(-beta), finite where Phi(-beta) underflows float64 (beta > 38.5)."""
+    from scipy.special import log_ndtr
+
+    return float(log_ndtr(-beta))
 
 
 def form(limit_state, u0, reach, budget: int, sorm: bool = True, progress=None) -> Form:

@@ -363,13 +363,14 @@ def test_form_steps_inside_the_reach_toward_a_linearisation_far_past_it():
     assert d.beta == pytest.approx(5.0, abs=2 * reliability.EPS) and d.stopped == "converged"
 
 
-def test_breitung_is_not_given_where_it_blows_up():
-    """Failure where u0 + 0.15 (u1^2 + ... + u9^2) >= 3: beta = 3 with kappa_i = -0.3 on 9 axes, so
-    1 + beta kappa_i = 0.1 and Breitung's product gives 43, not a probability: SORM is not given,
-    the curvatures are."""
-    state = _state(lambda x: x[0] + 0.15 * np.sum(x[1:] ** 2) - 3.0, lambda x: np.concatenate([[1.0], 0.3 * x[1:]]))
-    d = _form(state, 10)
-    assert d.beta == pytest.approx(3.0, abs=2 * reliability.EPS) and np.allclose(d.curvatures, -0.3, atol=1e-6)
+@pytest.mark.parametrize("n, a", [(3, 0.16), (10, 0.145)])
+def test_breitung_is_not_given_where_it_blows_up(n, a):
+    """Failure where u0 + a (u1^2 + ... + u_{n-1}^2) >= 3: beta = 3 with kappa_i = -2a. At a = 0.16
+    on 2 axes 1 + beta kappa_i = 0.04 < SORM_FLOOR (Breitung would give 0.034); at a = 0.145 on 9
+    it is 0.13, but the product gives 13, not a probability. SORM is not given; the curvatures are."""
+    state = _state(lambda x: x[0] + a * np.sum(x[1:] ** 2) - 3.0, lambda x: np.concatenate([[1.0], 2 * a * x[1:]]))
+    d = _form(state, n)
+    assert d.beta == pytest.approx(3.0, abs=2 * reliability.EPS) and np.allclose(d.curvatures, -2 * a, atol=1e-6)
     assert d.pf_sorm is None and d.pf_form == pytest.approx(stats.norm.sf(d.beta), rel=1e-12)
 
 
@@ -390,15 +391,17 @@ def test_form_without_a_failure_says_so():
 
 def test_design_reach_stops_where_a_draws_support_ends():
     """The design search's bound on each |u_i|: 8 where the draw stays in its support there and
-    still moves, else the first of REACH that does: a lognormal of sigma 12 overflows float32 at
-    u = 8 (e^96), not at 7; a uniform's float32 CDF is flat from about 5.3, and there a truncated
-    normal whose upper bound is 90 sigma out jumps from 1.53 to that bound (10)."""
+    moves smoothly up to there, else the first of REACH that does: a lognormal of sigma 12
+    overflows float32 at u = 8 (e^96), not at 7; a uniform's float32 steps stop before 5; a
+    truncated normal whose upper bound is 90 sigma out jumps to it (10) near u = 5.5, and one
+    whose lower bound is 1.7 sigma up near 4.85."""
     st = study.parse({"perturb": {"mass_scale": {"dist": "lognormal", "median": 1.0, "sigma": 12.0},
                                   "inertia_scale": {"dist": "lognormal", "median": 1.0, "sigma": 0.15},
                                   "arm_M_scale": {"dist": "uniform", "low": 0.8, "high": 1.2},
                                   "A_f_scale": {"dist": "truncnormal", "mean": 1.0, "std": 0.1, "low": 0.5, "high": 10.0},
-                                  "A_tau_scale": {"dist": "constant", "value": 0.7}}}, 3)
-    assert fz._reach(st.draws, 3, jnp.float32) == (7.0, 8.0, 5.0, 5.0, 5.0, 5.0)
+                                  "A_tau_scale": {"dist": "truncnormal", "mean": 1.0, "std": 0.1, "low": 1.17, "high": 10.0},
+                                  "sensor_noise_power": {"dist": "constant", "value": 0.2}}}, 3)
+    assert fz._reach(st.draws, 3, jnp.float32) == (7.0, 8.0, 4.0, 4.0, 4.0, 5.0, 4.0)
 
 
 ONE_AXIS = """
@@ -499,8 +502,9 @@ def test_a_limit_that_holds_within_reach_is_reported_and_gives_importance_sampli
     p, out = _study(tmp_path, limit=1e30), tmp_path / "o"
     r = CliRunner().invoke(main, ["falsify", "--study", str(p), "--gains", str(_gains(tmp_path)), "--budget", "24",
                                   "--out", str(out)])  # 8 restarts: montecarlo's search below runs the same program
-    assert r.exit_code == 0 and "no failure within |u_i| <= 8" in r.output, r.output
+    assert r.exit_code == 0 and "no failure within |u_i| <= 8 (5 on 1, 4 on 3 axes" in r.output, r.output
     d = json.loads((out / "summary.json").read_text())["design"]
+    assert d["reach_max"] == 8.0 and d["reach_min"] == 4.0  # the uniform arm_K_scale (3 axes), the truncated A_f_scale
     assert not d["failed"] and d["beta"] is None and d["pf_form"] is None and d["direction_cosines"] == [] and not d["points"]
     assert d["stopped"] in ("stalled", "budget") and (out / "worst.toml").is_file() and (out / "falsify.png").is_file()
     r = CliRunner().invoke(main, ["montecarlo", "--study", str(p), "--estimator", "importance", "--center", "design",

@@ -157,7 +157,7 @@ def _design(d, s, names, sc, st) -> dict:
             "noise": (f"held at noise seed {d.search.seed}: beta and Phi(-beta) are that realisation's" if st.noise
                       else "off"),
             "reach_max": float(max(s.reach)), "reach_min": float(min(s.reach)),
-            "reach": fz.reach_text(min(s.reach), max(s.reach)), "at_reach": [names[i] for i in np.flatnonzero(np.abs(u) >= np.asarray(s.reach) - 1e-9)],
+            "reach": fz.reach_text(s.reach), "at_reach": [names[i] for i in np.flatnonzero(np.abs(u) >= np.asarray(s.reach) - 1e-9)],
             "direction_cosines": [{"axis": names[i], "alpha": float(alpha[i]), "alpha2": float(alpha[i] ** 2)} for i in order],
             "points": [{"beta": b, "pf_form": reliability.phi_minus(b), "u": p.tolist(),
                         "values": {k: v.tolist() for k, v in fz.values_of(s, p, sc.n_arms).items()}} for b, p in f.points]}

@@ -219,7 +219,7 @@ def centres(sc, st, gains, event, run, progress):
     task.update(total=f.spent, completed=f.spent, info=f"beta {f.beta:.4g}")
     if not f.points or f.beta == 0:
         raise ConfigError([("montecarlo", "--center", (f"no design point: nothing broke the {event} limit within "
-                                                       f"{fz.reach_text(min(s.reach), max(s.reach))} on {f.spent} rollouts" if not f.points else
+                                                       f"{fz.reach_text(s.reach)} on {f.spent} rollouts" if not f.points else
                                                        "the nominal plant breaks the limit already (beta = 0)")
                                                       + "; use --center ce")])
     lead = reliability.log_phi_minus(f.beta)
