@@ -1,6 +1,8 @@
 """The design search's gradient (`falsify._ascent`, reverse mode through checkpoints) against forward
 mode (one tangent a lane: 49 lanes a restart, `jax.jvp` of the batch), on the robustness study cut
-to 2 s (49 perturbation numbers, 8 restarts): trace, compile and two calls, in this interpreter.
+to 2 s (49 perturbation numbers, 8 restarts): trace, compile and two calls, in this interpreter, and
+the program's multiplies as lowered and as compiled (after XLA's fusion, which duplicates cheap
+producers into their consumers).
 
     python benchmarks/design_gradient.py {reverse,forward} [--options '{"xla_...": ...}'] [--save G.npy]
 
@@ -77,7 +79,7 @@ def main():
     t0 = time.perf_counter()
     low = lower()
     t1 = time.perf_counter()
-    low.compile()
+    hlo = low.compile().as_text()
     t2 = time.perf_counter()
     calls = []
     for _ in range(2):
@@ -85,7 +87,8 @@ def main():
         v, g = jax.block_until_ready(call())
         calls.append(round(time.perf_counter() - t, 2))
     row = {"mode": a.mode, "options": opts, "dim": s.dim, "steps": s.n_steps, "restarts": a.restarts,
-           "trace_s": round(t1 - t0, 1), "compile_s": round(t2 - t1, 1), "calls_s": calls}
+           "trace_s": round(t1 - t0, 1), "compile_s": round(t2 - t1, 1), "calls_s": calls,
+           "multiplies": {"in": low.as_text().count("stablehlo.multiply"), "compiled": hlo.count(" multiply(")}}
     if a.save:
         np.save(a.save, np.asarray(g))
     if a.against:

@@ -414,15 +414,18 @@ def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, 
             return run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, checkpoint=checkpoint, window=window,
                        unroll=unroll)[1]
 
-        if batched:  # per-sample plants; entries known while tracing (Python floats) stay compiled in
+        if batched:  # per-sample plants; entries known while tracing (Python floats) stay compiled in,
+            # and an array in several entries (`la.share`) enters once, so that it stays one value
             leaves, tree = jax.tree.flatten(scene[0])
-            mapped = [not la.known(x) for x in leaves]
+            slot = {}
+            index = [None if la.known(x) else slot.setdefault(id(x), len(slot)) for x in leaves]
+            unique = list({id(x): x for x, i in zip(leaves, index) if i is not None}.values())
 
             def one_of(arrays, gi, key):
-                it = iter(arrays)
-                return one((jax.tree.unflatten(tree, [next(it) if m else x for x, m in zip(leaves, mapped)]), scene[1]), gi, key)
+                p = jax.tree.unflatten(tree, [x if i is None else arrays[i] for x, i in zip(leaves, index)])
+                return one((p, scene[1]), gi, key)
 
-            acc = jax.vmap(one_of)([x for x, m in zip(leaves, mapped) if m], g, keys)
+            acc = jax.vmap(one_of)(unique, g, keys)
         else:  # one plant, closed over (a `Const` stays known)
             acc = jax.vmap(functools.partial(one, scene))(g, keys)
     return jax.vmap(loss.finish, in_axes=(0, None))(acc, plan)

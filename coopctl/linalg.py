@@ -124,8 +124,23 @@ def diag(d):
 
 
 def iso(d):
-    """The common value of a vector `d` known to be constant (c, c, c), else None."""
+    """The common value of a vector `d` known to be constant (c, c, c): known equal numbers, or
+    one traced value in every entry (`share`); else None."""
+    if all(x is d[0] for x in d):
+        return d[0]
     return d[0] if all(known(x) for x in d) and all(x == d[0] for x in d) else None
+
+
+def share(d, nominal):
+    """A vector or matrix `d` that is `nominal` (concrete, the same shape) times one finite factor,
+    with what that keeps known: 0.0 where `nominal` is 0, and entries equal in `nominal` one value
+    (the first one's), as they are to the bit; so `iso` and the known zeros fold as in the scene."""
+    nominal = np.asarray(nominal, np.float64)
+    if nominal.ndim == 2:
+        flat = share(tuple(x for row in d for x in row), nominal.ravel())
+        return tuple(flat[i * len(row):(i + 1) * len(row)] for i, row in enumerate(d))
+    first = {}
+    return tuple(0.0 if v == 0 else d[first.setdefault(float(v), i)] for i, v in enumerate(nominal))
 
 
 def iso_m(a):

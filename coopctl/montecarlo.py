@@ -73,6 +73,12 @@ def _mixed(params, values, draws, rep, c: int):
     it = iter(jax.vmap(pick, axis_size=c)(values))
     leaves, tree = jax.tree.flatten(params)
     p = rollout.split(jax.tree.unflatten(tree, [rep(next(it)) if d else x for x, d in zip(leaves, moved)]))
+    # The draws on the arms and on the inertia are factors of a whole matrix (`uncertainty.perturb`):
+    # what is zero or equal in the scene stays so, and folds as it does there (`la.share`).
+    nominal = [np.diagonal(np.asarray(m), axis1=-2, axis2=-1) for m in params.arms]
+    p = p._replace(arms=type(p.arms)(*([la.share(d, n) for d, n in zip(ds, nom)] for ds, nom in zip(p.arms, nominal))),
+                   **{side: getattr(p, side)._replace(inertia=la.share(getattr(p, side).inertia, getattr(params, side).inertia))
+                      for side in ("plant", "model")})
     return jax.tree.map(lambda x: float(x) if isinstance(x, (np.ndarray, np.generic)) and np.ndim(x) == 0 else x, p)
 
 

@@ -160,6 +160,9 @@ def invalid(draws, values: dict):
     return bad
 
 
+ARM_SCALES = (("arm_M_scale", "M"), ("arm_D_scale", "D"), ("arm_K_scale", "K"))  # each a factor of an arm's whole matrix
+
+
 def perturb(params: rollout.Params, values: dict, draws: tuple[Draw, ...]) -> rollout.Params:
     """Params with one sample's drawn `values` ({name: array}, see `PARAMS`) applied."""
     where = {d.name: d.apply for d in draws}
@@ -189,7 +192,7 @@ def perturb(params: rollout.Params, values: dict, draws: tuple[Draw, ...]) -> ro
     if "init_rot_error" in values:
         init = init._replace(quat=quat.mul(quat.exp(values["init_rot_error"]), init.quat))
     arms = params.arms
-    for name, field in (("arm_M_scale", "M"), ("arm_D_scale", "D"), ("arm_K_scale", "K")):
+    for name, field in ARM_SCALES:
         if name in values:
             arms = arms._replace(**{field: getattr(arms, field) * values[name][:, None, None]})
     mat = params.material

@@ -154,6 +154,84 @@ def test_heavier_plant_tracks_force_worse(scenario):
     assert np.all(f_heavy > 1.3 * f_nom)
 
 
+EVERY_FACTOR = {"mass_scale": {"dist": "lognormal", "median": 1.0, "sigma": 0.2},
+                "inertia_scale": {"dist": "lognormal", "median": 1.0, "sigma": 0.3},
+                "arm_M_scale": {"dist": "uniform", "low": 0.5, "high": 1.5},
+                "arm_D_scale": {"dist": "uniform", "low": 0.5, "high": 1.5},
+                "arm_K_scale": {"dist": "uniform", "low": 0.5, "high": 1.5},
+                "grasp_pos_error": {"dist": "normal", "mean": 0.0, "std": 0.01}}
+
+
+def test_a_factor_keeps_the_zeros_and_equal_entries_of_the_inertia_and_the_arms(scenario):
+    """`_mixed` folds what is zero or equal in the scene's inertia and arm diagonals (`la.share`):
+    exact only while every draw on them is one factor of the whole matrix, which this checks for
+    every draw that exists, at random values."""
+    from coopctl import linalg as la
+
+    p = rollout.cast(scenario.params)
+    spec = lambda par: ({"dist": "normal", "mean": 0.0, "std": 0.01} if par.support == "real" else
+                        {"dist": "uniform", "low": 0.7, "high": 1.3}) | ({"apply": "both"} if par.model_too else {})
+    draws = study.parse({"perturb": {name: spec(par) for name, par in uncertainty.PARAMS.items()}}, 3).draws
+    vals = uncertainty.draw(draws, jax.random.key(3), 3, p.gravity.dtype)
+    q = rollout.split(uncertainty.perturb(p, vals, draws))
+    nominal = rollout.split(p)
+    for got, nom in [(q.plant.inertia, nominal.plant.inertia), (q.model.inertia, nominal.model.inertia),
+                     *((d, n) for ds, ns in zip(q.arms, nominal.arms) for d, n in zip(ds, ns))]:
+        got = np.asarray(got)  # (the shared zeros are Python floats: exact in any dtype)
+        assert got.tobytes() == np.asarray(la.share(got, np.asarray(nom)), got.dtype).tobytes()  # to the bit, -0.0 too
+    # and the compiled-in plants share them: one value for an isotropic block, known zeros
+    st = study.parse({"perturb": EVERY_FACTOR}, 3)
+    vals = jax.vmap(lambda k: uncertainty.draw(st.draws, k, 3, p.gravity.dtype))(jax.random.split(jax.random.key(0), 2))
+    m = mc._mixed(rollout.Known(p).params, vals, st.draws, lambda x: x, 2)
+    (d0, d1, d2, *_), inertia = m.arms.D[1], m.plant.inertia
+    assert d0 is d1 is d2 and not la.known(d0) and la.iso(m.arms.M[0][3:]) is not None
+    assert all(inertia[i][j] == 0.0 and la.known(inertia[i][j]) for i in range(3) for j in range(3) if i != j)
+
+
+def test_compiled_in_plants_fold_their_isotropic_arms_through_the_kernel(scenario, monkeypatch):
+    """What `_mixed` shares stays one value through the kernel's vmap (`kernel._run`), so the scene's
+    isotropic arm blocks and object inertia build no rotation matrix: none with the scene compiled
+    in, some with every number traced (traced only, nothing compiled)."""
+    from coopctl import quat
+
+    calls = []
+    monkeypatch.setattr(quat, "to_matrix", lambda q, f=quat.to_matrix: calls.append(1) or f(q))
+    st = study.parse({"perturb": EVERY_FACTOR}, 3)
+    p = rollout.cast(scenario.params)
+    z = np.zeros((2, study.dims(st.draws, 3)), np.float32)
+    keys = jax.vmap(jax.random.key)(np.arange(2))
+    w, g = rollout.cast(np.full(6, st.w_motion)), rollout.cast(hic_gains(scenario))
+    count = {}
+    for name, params in (("known", rollout.Known(p)), ("traced", p)):
+        calls.clear()
+        jax.eval_shape(lambda z: mc.evaluate_z(scenario.config, scenario.plant, st.draws, 5, 0, params, g, w, z, keys)[1], z)
+        count[name] = len(calls)
+    assert count["known"] == 0 < count["traced"], count
+
+
+def test_compiled_in_plants_give_the_traced_plants_numbers(scenario):
+    """The same plants (every factor, and grasp errors) through `evaluate_z` with the scene compiled
+    in (`rollout.Known`, entries folded and shared) and traced (nothing folded): the same metrics
+    to float32 rounding."""
+    st = study.parse({"study": {"duration": 0.05, "settle": 0.01}, "perturb": EVERY_FACTOR}, 3)
+    p = rollout.cast(scenario.params)
+    z = np.random.default_rng(1).normal(size=(3, study.dims(st.draws, 3)))
+    keys = jax.vmap(jax.random.key)(np.arange(3))
+    args = (scenario.config, scenario.plant, st.draws, 50, 10)
+    w, g = rollout.cast(np.full(6, st.w_motion)), rollout.cast(hic_gains(scenario))
+    _, known = mc.evaluate_z(*args, rollout.Known(p), g, w, z, keys)
+    _, traced = mc.evaluate_z(*args, p, g, w, z, keys)
+    for a, b in zip(known, traced):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=2e-4, atol=1e-6)
+    assert np.ptp(np.asarray(known.objective)) > 0  # the plants differ
+
+
+def hic_gains(scenario):
+    from coopctl import gainsched
+
+    return gainsched.batched(gainsched.as_set(scenario.gains))
+
+
 def test_no_perturbation_is_the_batched_objective(scenario):
     st = study.parse({"study": {"duration": 0.3}}, 3)
     m = mc.run_chunk(scenario, st, scenario.gains, np.arange(3))[1]
