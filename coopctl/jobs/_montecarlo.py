@@ -138,10 +138,9 @@ def _open(req, sc, st, out, sets, impl, n, c, steps):
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(gainsched.knots(g)) for _, g in sets]},
                           settings={"backend": sc.plant.name, "impl": impl, "samples": n, "chunk": c, "steps": steps}
                           | common.schedule_settings(next((g for _, g in sets if gainsched.is_schedule(g)), None))
-                          | ({"estimator": req.estimator, "event": req.event, "ce_samples": req.ce_samples}
-                             if importance and req.center == "ce" else {})
-                          | ({"estimator": req.estimator, "event": req.event, "center": "design"}
-                             if importance and req.center == "design" else {}))
+                          | ({"estimator": req.estimator, "event": req.event}
+                             | ({"center": "design"} if req.center == "design" else {"ce_samples": req.ce_samples})
+                             if importance else {}))
     targets = ["samples.csv", "summary.json", *figs.MONTECARLO_FIGURES, *worst_targets(out)]
     run, refused = None, None
     if runner.lead():
@@ -187,20 +186,6 @@ MAX_CENTRES = 4  # design points a proposal mixes at most (the nearest), weighte
 CENTRE_SHARE = 0.01  # ... each with Phi(-beta_k) at least this share of the nearest's
 
 
-def falsify_budget() -> int:
-    """Rollouts of the design search behind --center design."""
-    from coopctl import falsify
-
-    return falsify.BUDGET["probable"]
-
-
-def _design_restarts() -> int:
-    """Its restarts a batch."""
-    from coopctl import falsify
-
-    return falsify.RESTARTS
-
-
 def centres(sc, st, gains, event, run, progress):
     """((centres (K, dim), log weights (K,)), their record) of --center design: the design points of
     `event` (falsify's `design` on the study, the first gain set), nearest first, at most
@@ -213,8 +198,8 @@ def centres(sc, st, gains, event, run, progress):
     if saved is not None:
         return _mixture(saved), _design_record(saved)
     s = fz.setup(sc, st, gains, event)
-    task = progress.task("design point", total=falsify_budget(), info="compiling")
-    d = fz.design(s, falsify_budget(), progress=lambda k, beta: task.update(completed=k, info=f"nearest failure |u| {beta:.4g}"))
+    task = progress.task("design point", total=fz.BUDGET["probable"], info="compiling")
+    d = fz.design(s, fz.BUDGET["probable"], progress=lambda k, beta: task.update(completed=k, info=f"nearest failure |u| {beta:.4g}"))
     f = d.form
     task.update(total=f.spent, completed=f.spent, info=f"beta {f.beta:.4g}")
     if not f.points or f.beta == 0:
@@ -263,7 +248,7 @@ class _Setup:
     """The study, scenario, gain sets and sizes of a request, checked before any work."""
 
     def __init__(self, req, limits, progress):
-        from coopctl import engine, gainsched, loss, policy, rollout, study
+        from coopctl import engine, falsify as fz, gainsched, loss, policy, rollout, study
 
         sc = common.load(req.scenario or study.scenario_of(req.study_file), req.backend)
         st = study.load(req.study_file, sc.n_arms)
@@ -280,11 +265,11 @@ class _Setup:
         self.n_chunks = -(-self.n // self.c)
         design = req.estimator == "importance" and req.center == "design"  # its search: budget + SORM, as gradients
         ce = (0 if req.estimator != "importance" else work.FALSIFY_STEP_COST * (
-            falsify_budget() + 2 * study.dims(st.draws, sc.n_arms) + _design_restarts()) if design else
+            fz.BUDGET["probable"] + 2 * study.dims(st.draws, sc.n_arms) + fz.RESTARTS) if design else
               work.CE_STAGES * req.ce_samples)
         self.estimate = work.check(limits, "montecarlo", _estimate(
             self.n, ce, req.ce_samples or 0, len(self.sets), len(study.columns(st.draws, sc.n_arms)), self.c, self.steps,
-            self.n_chunks, _design_restarts() * self.steps * work.TAPE_STEP if design else 0))
+            self.n_chunks, fz.RESTARTS * self.steps * work.TAPE_STEP if design else 0))
         self.sc, self.st = sc, st
         self.extra = ["log_weight"] if req.estimator == "importance" else []
         self.keys = ["index", *(f"v_{d.name}" for d in st.draws), *self.extra,
