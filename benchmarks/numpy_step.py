@@ -75,7 +75,7 @@ class Loop:
         p = scenario.params
         cfg = scenario.config
         self.env, self.schedule, self.feedback = cfg.environment, cfg.schedule, cfg.feedback
-        self.k_w, self.c_w, self.mu = float(p.material.k_w), float(p.material.c_w), float(p.material.mu)
+        self.k_w, self.c_w, self.mu, self.v_s = (float(getattr(p.material, k)) for k in ("k_w", "c_w", "mu", "v_s"))
         self.wrench = g_w = np.asarray(p.plan.wrench, np.float64)
         assert g_w.shape == (6,)
         g = lambda x: np.asarray(x, np.float64)
@@ -118,9 +118,12 @@ class Loop:
         if self.env == "cutting":
             he_c = np.concatenate([self.A_f * depth[:, None] * v_tau + (self.A_n * depth * speed)[:, None] * n,
                                    (self.A_tau * depth * speed)[:, None] * n], 1)
+        elif self.env == "none":
+            he_c = np.zeros((len(depth), 6))
         else:  # wall
             fn = np.where(depth > 0, np.maximum(self.k_w * depth + self.c_w * tw_c[:, 1], 0.0), 0.0)
-            he_c = np.concatenate([fn[:, None] * n + (self.mu * fn / speed)[:, None] * v_tau, np.zeros_like(v_tau)], 1)
+            slip = np.sqrt(np.sum(v_tau ** 2, 1) + self.v_s ** 2)
+            he_c = np.concatenate([fn[:, None] * n + (self.mu * fn / slip)[:, None] * v_tau, np.zeros_like(v_tau)], 1)
         self.last_he_c = he_c
         if self.feedback == "reference":  # the HIC sees the controller's reference object
             pos_c, q_c, tw_c, r_t = self.tool_c(self.ref)

@@ -49,6 +49,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "k_w": (1e5, "nonneg"),
         "c_w": (1e3, "nonneg"),
         "mu": (0.0, "nonneg"),
+        "v_s": (0.01, "pos"),  # m/s
     },
     "schedule": {
         "kind": ("raster", schedule.KINDS),

@@ -47,6 +47,9 @@ PARAMS: dict[str, Param] = {
     "arm_K_scale": Param("1", ("N",), "nonneg", "each arm's K_i, as a factor"),
     "A_f_scale": Param("1", (), "nonneg", "cutting force coefficient A_f, as a factor"),
     "A_tau_scale": Param("1", (), "nonneg", "cutting torque coefficient A_tau, as a factor"),
+    "k_w_scale": Param("1", (), "nonneg", "wall contact stiffness k_w, as a factor"),
+    "c_w_scale": Param("1", (), "nonneg", "wall contact damping c_w, as a factor"),
+    "mu_scale": Param("1", (), "nonneg", "wall friction coefficient mu, as a factor"),
     "sensor_bias": Param("N, N m", (6,), "real", "constant bias added to the wrench sensor's reading, {C}"),
     "sensor_noise_power": Param("N^2 s", (), "nonneg", "wrench sensor noise power P (replaces the scenario's)"),
     "model_noise_power": Param("N^2 s", (), "nonneg", "object model noise power P of h~_o (replaces the scenario's)"),
@@ -161,6 +164,7 @@ def invalid(draws, values: dict):
 
 
 ARM_SCALES = (("arm_M_scale", "M"), ("arm_D_scale", "D"), ("arm_K_scale", "K"))  # each a factor of an arm's whole matrix
+MATERIAL_SCALES = tuple((f"{f}_scale", f) for f in ("A_f", "A_tau", "k_w", "c_w", "mu"))  # each a factor of a `Material` field
 
 
 def perturb(params: rollout.Params, values: dict, draws: tuple[Draw, ...]) -> rollout.Params:
@@ -196,10 +200,9 @@ def perturb(params: rollout.Params, values: dict, draws: tuple[Draw, ...]) -> ro
         if name in values:
             arms = arms._replace(**{field: getattr(arms, field) * values[name][:, None, None]})
     mat = params.material
-    if "A_f_scale" in values:
-        mat = mat._replace(A_f=mat.A_f * values["A_f_scale"])
-    if "A_tau_scale" in values:
-        mat = mat._replace(A_tau=mat.A_tau * values["A_tau_scale"])
+    for name, field in MATERIAL_SCALES:
+        if name in values:
+            mat = mat._replace(**{field: getattr(mat, field) * values[name]})
     power = params.noise
     for name, field in (("sensor_noise_power", "sensor"), ("model_noise_power", "model"), ("arm_noise_power", "arm")):
         if name in values:

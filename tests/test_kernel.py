@@ -63,15 +63,18 @@ def test_per_sample_plants_match_one_plant_at_a_time(scenario):
     assert len(set(np.round(np.asarray(batched.rms_force), 3))) == b  # the samples really differ
 
 
-def test_pallas_kernel_and_constants_match_xla_path(scenario):
+@pytest.mark.parametrize("env", ["cutting", "wall"])
+def test_pallas_kernel_and_constants_match_xla_path(scenario, env):
     """The Pallas kernel (interpreted on the CPU) with the scene compiled in (`Const`, zeros folded
     while tracing) against the XLA path with traced parameters: a batch that is not a multiple of
-    the block, a horizon that ends inside a noise hold."""
+    the block, a horizon that ends inside a noise hold; the wall with friction. (`none` is the
+    cutting model's path with h_e = 0, checked against the NumPy loop in test_reference.)"""
     gains, keys = _batch(scenario, 5, seed=2)
-    params = rollout.cast(scenario.params)
+    cfg = dataclasses.replace(scenario.config, environment=env)
+    params = rollout.cast(scenario.params._replace(material=scenario.params.material._replace(mu=np.float64(0.3))))
     w = loss.default_weights(scenario)
-    xla = kernel.metrics(scenario.config, PLANT, params, gains, keys, w, 23, impl="xla")
-    pal = kernel.metrics(scenario.config, PLANT, kernel.Const(params, w), gains, keys, n_steps=23, impl="pallas", block=4)
+    xla = kernel.metrics(cfg, PLANT, params, gains, keys, w, 23, impl="xla")
+    pal = kernel.metrics(cfg, PLANT, kernel.Const(params, w), gains, keys, n_steps=23, impl="pallas", block=4)
     _close(pal, xla, 1e-4)
     assert kernel.Const(params, w) == kernel.Const(params, w) and hash(kernel.Const(params, w))
     assert kernel.Const(params, w) != kernel.Const(params, w * 2)

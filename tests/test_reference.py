@@ -17,7 +17,7 @@ numpy_step = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(numpy_step)
 
 CONFIGS = [("cutting", "raster", "measured"), ("wall", "constant", "reference"), ("cutting", "constant", "reference"),
-           ("wall", "raster", "measured")]
+           ("wall", "raster", "measured"), ("none", "constant", "measured")]
 
 
 @pytest.mark.parametrize("env,schedule,feedback", CONFIGS)
@@ -44,4 +44,4 @@ def test_closed_loop_matches_the_numpy_reference(scenario, env, schedule, feedba
             np.testing.assert_allclose(np.asarray(tr.obj_quat[n]), loop.plant[1][b], rtol=0, atol=1e-9)
             np.testing.assert_allclose(np.asarray(tr.obj_twist[n]), loop.plant[2][b], rtol=0, atol=1e-8)
             np.testing.assert_allclose(np.asarray(tr.wrench_env_c[:n]), np.stack(he)[:, b], rtol=1e-9, atol=1e-7)
-    assert np.abs(np.stack(he)).max() > 1.0  # the tool pushes on the material: the environment is exercised
+    assert (np.abs(np.stack(he)).max() > 1.0) == (env != "none")  # the tool pushes on any material: exercised
