@@ -31,9 +31,11 @@ def run(tilt: float, slide: bool, duration: float) -> dict:
     turn = np.array([np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0])
     sel = np.array([0.0 if slide else 1.0, 0, 1, 1, 1, 1])
     p = sc.params
+    back = quat.conj(turn)  # the desired pose, the initial tool's, in the tilted {C}
     params = p._replace(
         surface_quat=np.asarray(quat.mul(p.surface_quat, turn)),
-        plan=p.plan._replace(wrench=np.array([F_T if slide else 0.0, F, 0, 0, 0, 0]), selection=sel),
+        plan=p.plan._replace(pos=np.asarray(quat.rotate(back, p.plan.pos)), quat=np.asarray(quat.mul(back, p.plan.quat)),
+                             wrench=np.array([F_T if slide else 0.0, F, 0, 0, 0, 0]), selection=sel),
         material=p.material._replace(k_w=np.float64(K_W), c_w=np.float64(C_W), mu=np.float64(MU)))
     s = dataclasses.replace(sc, config=dataclasses.replace(sc.config, environment="wall", schedule="constant"),
                             params=params)

@@ -68,7 +68,7 @@ def blk(a, b):
 class Loop:
     """The loop of docs/model.md for B gain sets at once; parameters from a coopctl Scenario
     (no sensor bias, no COM offset: the measurement is the plant's state). The environment
-    (cutting or wall), schedule (raster or constant) and feedback (measured or reference) are
+    (cutting, wall or none), schedule (raster or constant) and feedback (measured or reference) are
     the scenario's."""
 
     def __init__(self, scenario, gains):

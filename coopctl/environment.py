@@ -22,6 +22,7 @@ from coopctl import linalg as la
 from coopctl import quat
 
 MODELS = ("cutting", "wall", "none")
+MIN_SLIP = 1e-6  # m/s, the least v_s: below it the friction at rest chatters at any usual dt (docs/model.md)
 
 
 class Material(NamedTuple):

@@ -223,6 +223,9 @@ def _values(pb, doc, v, geo) -> dict:
         if key in ("m", "J") and arm[key] is not None and mjcf.physical(arm[key], key == "J"):
             pb.add(f"arms.{key}", mjcf.physical(arm[key], key == "J"))
     _timing(pb, v["sim"], v["noise"], v["metrics"]["settle"] if "metrics" in doc else None)
+    if v["environment"]["v_s"] < environment.MIN_SLIP:
+        pb.add("environment.v_s", f"expected a friction smoothing speed >= {environment.MIN_SLIP:g} m/s, got "
+                                  f"{v['environment']['v_s']:g}")
     hic.check_gains(pb, hic.Gains(*(v["gains"][k] for k in ("M", "D", "K"))))
     mdl = v["model"]
     if mdl["grasp_pos"] is not None and mdl["grasp_pos"].shape != (n, 3):

@@ -47,15 +47,15 @@ PARAMS: dict[str, Param] = {
     "arm_K_scale": Param("1", ("N",), "nonneg", "each arm's K_i, as a factor"),
     "A_f_scale": Param("1", (), "nonneg", "cutting force coefficient A_f, as a factor"),
     "A_tau_scale": Param("1", (), "nonneg", "cutting torque coefficient A_tau, as a factor"),
-    "k_w_scale": Param("1", (), "nonneg", "wall contact stiffness k_w, as a factor"),
-    "c_w_scale": Param("1", (), "nonneg", "wall contact damping c_w, as a factor"),
-    "mu_scale": Param("1", (), "nonneg", "wall friction coefficient mu, as a factor"),
     "sensor_bias": Param("N, N m", (6,), "real", "constant bias added to the wrench sensor's reading, {C}"),
     "sensor_noise_power": Param("N^2 s", (), "nonneg", "wrench sensor noise power P (replaces the scenario's)"),
     "model_noise_power": Param("N^2 s", (), "nonneg", "object model noise power P of h~_o (replaces the scenario's)"),
     "arm_noise_power": Param("N^2 s", (), "nonneg", "arm linearisation noise power P of h~_i (replaces the scenario's)"),
     "init_pos_error": Param("m", (3,), "real", "initial object position error, world"),
     "init_rot_error": Param("rad", (3,), "real", "initial object orientation error, rotation vector, world"),
+    "k_w_scale": Param("1", (), "nonneg", "wall contact stiffness k_w, as a factor"),
+    "c_w_scale": Param("1", (), "nonneg", "wall contact damping c_w, as a factor"),
+    "mu_scale": Param("1", (), "nonneg", "wall friction coefficient mu, as a factor"),
 }
 APPLY = ("plant", "model", "both")
 # The physics backends other than "analytic" build these from the scene: they cannot be perturbed there.

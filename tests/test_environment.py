@@ -8,10 +8,6 @@ import pytest
 
 from coopctl import environment
 
-_spec = importlib.util.spec_from_file_location("contact", Path(__file__).parents[1] / "benchmarks" / "contact.py")
-contact = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(contact)
-
 MAT = environment.Material(*(jnp.asarray(x) for x in (1e5, 1e4, 0.0, 1e5, 1e3, 0.3, 0.01)))
 
 
@@ -67,6 +63,9 @@ def test_compliant_contact_closed_forms_on_a_tilted_plane():
     """The closed loop at rest on the `wall` (benchmarks/contact.py): the normal force equals its
     setpoint, the penetration F / k_w, and the sliding speed solves the friction's balance (the
     targets are 0.5 %, 1 % and 1 %; met here to 1e-4). Sliding, which also presses."""
+    spec = importlib.util.spec_from_file_location("contact", Path(__file__).parents[1] / "benchmarks" / "contact.py")
+    contact = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(contact)
     out = contact.run(0.4, True, 6.0)
     assert len(out) == 3
     for name, (sim, exact) in out.items():

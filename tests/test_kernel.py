@@ -67,8 +67,8 @@ def test_per_sample_plants_match_one_plant_at_a_time(scenario):
 def test_pallas_kernel_and_constants_match_xla_path(scenario, env):
     """The Pallas kernel (interpreted on the CPU) with the scene compiled in (`Const`, zeros folded
     while tracing) against the XLA path with traced parameters: a batch that is not a multiple of
-    the block, a horizon that ends inside a noise hold; the wall with friction. (`none` is the
-    cutting model's path with h_e = 0, checked against the NumPy loop in test_reference.)"""
+    the block, a horizon that ends inside a noise hold; the wall with friction. (`none`, checked
+    against the NumPy loop on XLA in test_reference, is left out here: 30 s a model.)"""
     gains, keys = _batch(scenario, 5, seed=2)
     cfg = dataclasses.replace(scenario.config, environment=env)
     params = rollout.cast(scenario.params._replace(material=scenario.params.material._replace(mu=np.float64(0.3))))

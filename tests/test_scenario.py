@@ -64,6 +64,7 @@ def problems(path):
         ({"environment": {"model": "glue"}}, "environment.model", "one of"),
         ({"environment": {"model": "wall", "k_w": -1.0}}, "environment.k_w", ">= 0"),
         ({"environment": {"model": "wall", "v_s": 0.0}}, "environment.v_s", "positive"),
+        ({"environment": {"model": "wall", "v_s": 1e-20}}, "environment.v_s", ">= 1e-06"),
         ({"noise": {"sample_time": 0.0015}}, "noise.sample_time", "multiple of sim.dt"),
         ({"bogus": {"x": 1}}, "bogus", "unknown section"),
         ({"scene": {"grasps": ["grasp1"]}}, "scene.grasps", "at least 2"),

@@ -135,3 +135,12 @@ def test_the_model_reads_no_files_and_closes_no_circle():
     mine = {f"coopctl.{m}" for m in ("scenario", "study", "montecarlo", "uncertainty", "tomlfile", "mjcf", "gainfile")}
     for comp in layout.sccs(graph):
         assert len(comp) == 1 or not set(comp) & mine, comp
+
+
+def test_each_names_stream_stays_where_it_was():
+    """A name's random stream is its position in PARAMS (append, never reorder): the positions
+    the recorded studies were drawn at."""
+    old = ["mass_scale", "inertia_scale", "com_offset", "grasp_pos_error", "grasp_rot_error", "arm_M_scale",
+           "arm_D_scale", "arm_K_scale", "A_f_scale", "A_tau_scale", "sensor_bias", "sensor_noise_power",
+           "model_noise_power", "arm_noise_power", "init_pos_error", "init_rot_error"]
+    assert list(unc.PARAMS)[:len(old)] == old
