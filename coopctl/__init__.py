@@ -16,23 +16,23 @@ from coopctl.plants import Plant
 from coopctl.noise import Power
 from coopctl.rollout import Config, Log, Params, State, Trajectory, init, run, simulate, step
 from coopctl.scenario import Scenario, default_gains, load_scenario
-from coopctl.schedule import Phase, Plan
+from coopctl.schedule import Phase, Plan, Segments
 from coopctl.tune import Theta
 
 from coopctl import (  # noqa: E402  (submodules as attributes)
     engine, falsify, gainsched, jobs, kernel, loss, lsq, montecarlo, plants, policy, reliability, search, stats, streams, study, sweep,
-    tune, uncertainty, work,
+    task, tune, uncertainty, work,
 )
 from coopctl.version import __version__  # noqa: E402
 
 __all__ = [
     # the model: parameters, state, one step, rollouts (array form)
     "Arms", "ArmTargets", "Body", "Config", "Gains", "Log", "Material", "Metrics", "ObjectState", "Params", "Phase",
-    "Plan", "Plant", "Power", "RESULTS", "State", "Trajectory", "init", "objective", "run", "simulate", "step",
+    "Plan", "Plant", "Power", "RESULTS", "Segments", "State", "Trajectory", "init", "objective", "run", "simulate", "step",
     # scenarios and gains files
     "ConfigError", "Scenario", "Schedule", "default_gains", "load_gains", "load_scenario", "save_gains", "Theta",
     # the layers around the step: commands as jobs, searchers, statistics, uncertainty, PRNG streams
     "engine", "falsify", "gainsched", "jobs", "kernel", "loss", "lsq", "montecarlo", "plants", "policy", "reliability", "search", "stats",
-    "streams", "study", "sweep", "tune", "uncertainty", "work",
+    "streams", "study", "sweep", "task", "tune", "uncertainty", "work",
     "__version__",
 ]

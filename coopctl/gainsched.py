@@ -373,7 +373,7 @@ def check_set(scenario, gains, where: str = "simulate", duration=None) -> None:
         except jax.errors.TracerArrayConversionError:
             return
         pb = Problems(where)
-        check(pb, gains, schedule.PHASES[scenario.config.schedule], scenario.duration if duration is None else duration,
+        check(pb, gains, schedule.phases(scenario.config.schedule, scenario.params.plan), scenario.duration if duration is None else duration,
               dt=scenario.config.dt)
         if pb:
             raise pb.error()

@@ -29,20 +29,26 @@ class Gains(NamedTuple):
     K: jax.Array
 
 
-def accel(gains, selection, pos, q, twist, plan_pos, plan_quat, h_des, h_meas):
-    """Target tool acceleration (6) in {C}, for a regulation task (nu^d = a^d = 0).
+def accel(gains, selection, pos, q, twist, plan_pos, plan_quat, h_des, h_meas, plan_twist=None, plan_accel=None):
+    """Target tool acceleration (6) in {C}.
 
-    pos (3) m, q (4), twist (6) are the tool's pose and twist in {C}; h_des (6) the filtered
-    desired wrench, h_meas (6) the measured tool wrench on the environment, both {C}; gains
-    (M, D, K) and selection (6) per axis. Tuples (`coopctl.linalg`), or arrays (..., k).
+    pos (3) m, q (4), twist (6) are the tool's pose and twist in {C}; plan_pos (3), plan_quat (4),
+    plan_twist (6) and plan_accel (6) the desired ones (None: zero, a regulation task); h_des (6)
+    the filtered desired wrench, h_meas (6) the measured tool wrench on the environment, both {C};
+    gains (M, D, K) and selection (6) per axis. Tuples (`coopctl.linalg`), or arrays (..., k).
     """
+    zero = (0.0,) * 6
     if not la.is_tuple_form(pos):
         g = tuple(la.split(x, "v") for x in gains)
-        args = (la.split(x, "v") for x in (selection, pos, q, twist, plan_pos, plan_quat, h_des, h_meas))
-        return la.join(accel(g, *args), "v")
+        args = [la.split(x, "v") for x in (selection, pos, q, twist, plan_pos, plan_quat, h_des, h_meas)]
+        ff = [zero if x is None else la.split(x, "v") for x in (plan_twist, plan_accel)]
+        return la.join(accel(g, *args, *ff), "v")
     gm, gd, gk = gains
+    dnu = la.vsub(twist, plan_twist or zero)
+    a_d = plan_accel or zero
     e = la.vsub(pos, plan_pos) + quat.error(q, plan_quat)
-    motion = lambda j: -(la.add(la.add(la.mul(gd[j], twist[j]), la.mul(gk[j], e[j])), h_meas[j])) / gm[j]
+    fb = lambda j: -(la.add(la.add(la.mul(gd[j], dnu[j]), la.mul(gk[j], e[j])), h_meas[j])) / gm[j]
+    motion = lambda j: la.add(a_d[j], fb(j))
     force = lambda j: la.sub(la.sub(h_des[j], h_meas[j]), la.mul(gd[j], twist[j])) / gm[j]
     return tuple(jnp.where(selection[j] > 0.5, motion(j), force(j)) for j in range(6))
 

@@ -31,24 +31,37 @@ def depth_response(t, y, target, band=0.02):
 def summary(traj, selection, depth) -> dict:
     """Summary of a `Trajectory` (arrays, time first): a flat dict of floats, SI units.
 
-    selection (6,): 1 motion axis, 0 force axis; depth: desired tool y in {C} (m).
+    selection (6,): 1 motion axis, 0 force axis; depth: desired tool y in {C} (m), or None for
+    a task whose desired pose and selection move (waypoints): then each axis's RMS force error
+    is over the steps where it is a force axis, and the position error on the motion axes
+    against the logged desired position replaces the depth response.
     """
     tr = {k: np.asarray(v, np.float64) for k, v in traj._asdict().items()}
     t = tr["t"]
-    sel = np.asarray(selection) > 0.5
     ferr = tr["wrench_des_c"] - tr["wrench_env_c"]
     out = {}
-    force_axes = [i for i in range(6) if not sel[i]]
-    for i in force_axes:
-        out[f"rms_force_error_{AXES[i]}"] = float(np.sqrt(np.mean(ferr[:, i] ** 2)))
-    if force_axes:
-        out["rms_force_error"] = float(np.sqrt(np.mean(ferr[:, force_axes] ** 2)))
-    y = tr["tool_pos_c"][:, 1]
-    settle, over, at15 = depth_response(t, y, depth)
-    out["rms_depth_error"] = float(np.sqrt(np.mean((y - depth) ** 2)))
-    out["depth_at_1.5s"] = at15
-    out["depth_settling_time"] = settle
-    out["depth_overshoot"] = over
+    if depth is None:
+        force = tr["selection"] < 0.5
+        for i in np.nonzero(force.any(0))[0]:
+            out[f"rms_force_error_{AXES[i]}"] = float(np.sqrt(np.mean(ferr[force[:, i], i] ** 2)))
+        if force.any():
+            out["rms_force_error"] = float(np.sqrt(np.mean(ferr[force] ** 2)))
+        perr = np.linalg.norm(np.where(force[:, :3], 0.0, tr["tool_pos_c"] - tr["tool_pos_des_c"]), axis=1)  # motion axes
+        out["rms_position_error"] = float(np.sqrt(np.mean(perr ** 2)))
+        out["max_position_error"] = float(np.max(perr))
+    else:
+        sel = np.asarray(selection) > 0.5
+        force_axes = [i for i in range(6) if not sel[i]]
+        for i in force_axes:
+            out[f"rms_force_error_{AXES[i]}"] = float(np.sqrt(np.mean(ferr[:, i] ** 2)))
+        if force_axes:
+            out["rms_force_error"] = float(np.sqrt(np.mean(ferr[:, force_axes] ** 2)))
+        y = tr["tool_pos_c"][:, 1]
+        settle, over, at15 = depth_response(t, y, depth)
+        out["rms_depth_error"] = float(np.sqrt(np.mean((y - depth) ** 2)))
+        out["depth_at_1.5s"] = at15
+        out["depth_settling_time"] = settle
+        out["depth_overshoot"] = over
     out["max_internal_force"] = float(np.max(tr["internal_force"]))
     out["max_internal_torque"] = float(np.max(tr["internal_torque"]))
     xz = tr["tool_pos_c"][:, [0, 2]]
@@ -80,6 +93,7 @@ def divergence(traj, init_pos) -> dict:
 UNITS = {
     "rms_force_error": ("N", 1.0), "rms_depth_error": ("mm", 1e3), "depth_at_1.5s": ("mm", 1e3),
     "depth_settling_time": ("s", 1.0), "depth_overshoot": ("mm", 1e3),
+    "rms_position_error": ("mm", 1e3), "max_position_error": ("mm", 1e3),
     "max_internal_force": ("N", 1.0), "max_internal_torque": ("N m", 1.0),
     "path_length_xz": ("m", 1.0), "phase_switches": ("", 1.0), "finite": ("", 1.0),
     "study_rms_force": ("N", 1.0), "study_rms_depth": ("mm", 1e3), "study_internal_max": ("N", 1.0),

@@ -121,36 +121,41 @@ def zeros(dtype, shape=()) -> Acc:
     return Acc(z, z, z, z, i, i)
 
 
-def motion_error(plan, pos_c, quat_c):
+def motion_error(pos_c, quat_c, pos_des, quat_des):
     """Tool pose error (6) in {C}: (position - desired, e_R(q, q_d)); tuples or arrays (..., k)."""
     if not la.is_tuple_form(pos_c):
-        p = schedule_split(plan)
-        return la.join(motion_error(p, la.split(pos_c, "v"), la.split(quat_c, "v")), "v")
-    return la.vsub(pos_c, plan.pos) + quat.error(quat_c, plan.quat)
+        return la.join(motion_error(*(la.split(x, "v") for x in (pos_c, quat_c, pos_des, quat_des))), "v")
+    return la.vsub(pos_c, pos_des) + quat.error(quat_c, quat_des)
 
 
-def schedule_split(plan):
-    """A plan's pose and selection in tuple form."""
-    return plan._replace(pos=la.split(plan.pos, "v"), quat=la.split(plan.quat, "v"), selection=la.split(plan.selection, "v"))
-
-
-def residuals(plan, weights, row):
+def residuals(weights, row):
     """One step's residuals (tuple form): force errors h^d - h_e (6, N, 0 on motion axes) and
-    weighted motion errors w_j e_j (6, 0 on force axes), and the depth error e_y (m)."""
-    e = motion_error(plan, row.tool_pos_c, row.tool_quat_c)
+    weighted motion errors w_j e_j (6, 0 on force axes), and the depth error e_y (m), against
+    the desired pose and the selection of the row's step."""
+    e = motion_error(row.tool_pos_c, row.tool_quat_c, row.tool_pos_des_c, row.tool_quat_des_c)
     force, motion = [], []
     for j in range(6):
-        sel = plan.selection[j] > 0.5
+        sel = row.selection[j] > 0.5
         force.append(jnp.where(sel, 0.0, la.sub(row.wrench_des_c[j], row.wrench_env_c[j])))
         motion.append(jnp.where(sel, la.mul(weights[j], e[j]), 0.0))
     return tuple(force), tuple(motion), e[1]
 
 
-def add(acc: Acc, plan, weights, row, on=True, res=None) -> Acc:
+def axes(plan):
+    """(force, motion): (6,) booleans, the axes that are force (motion) axes at some step of a
+    plan (arrays; a waypoints plan's over its segments)."""
+    seg = jnp.asarray(plan.segments.selection) > 0.5
+    if seg.shape[-2]:
+        return jnp.any(~seg, -2), jnp.any(seg, -2)
+    sel = jnp.asarray(plan.selection) > 0.5
+    return ~sel, sel
+
+
+def add(acc: Acc, weights, row, on=True, res=None) -> Acc:
     """Add one step's `rollout.Log` row (tuple form) to the sums (unless `on` is false: a step
-    inside the settling time). `plan` and `weights` (6) in tuple form; `res`: the row's
-    `residuals`, where the caller has them."""
-    force, motion, depth = residuals(plan, weights, row) if res is None else res
+    inside the settling time). `weights` (6) in tuple form; `res`: the row's `residuals`, where
+    the caller has them."""
+    force, motion, depth = residuals(weights, row) if res is None else res
     fsq = functools.reduce(lambda a, b: a + b, [f * f for f in force])
     msq = functools.reduce(lambda a, b: a + b, [m * m for m in motion])
     won = 1.0 if on is True else jnp.where(on, 1.0, 0.0)
@@ -167,12 +172,15 @@ def _sqrt(x):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 
+def counts(plan):
+    """(force, motion) axes of a plan (`axes`), counted (at least 1 each): what the RMS terms divide by."""
+    return tuple(jnp.maximum(jnp.sum(a, -1), 1) for a in axes(plan))
+
+
 def finish(acc: Acc, plan) -> Metrics:
     """Metrics from the sums (plan arrays; sums of any shape)."""
-    sel = jnp.asarray(plan.selection) > 0.5
     n = jnp.maximum(acc.steps, 1).astype(acc.force_sq.dtype)
-    n_force = jnp.maximum(jnp.sum(~sel, -1), 1)
-    n_motion = jnp.maximum(jnp.sum(sel, -1), 1)
+    n_force, n_motion = counts(plan)
     rms_force = _sqrt(acc.force_sq / (n * n_force))
     j = rms_force + _sqrt(acc.motion_sq / (n * n_motion))
     return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.result)
@@ -205,7 +213,7 @@ def guarded_step(cfg, plant, p, gains, weights, held, carry, skip: int = 0):
     driver steps through it (`guard`). Tuple form; `carry` is (state, `Acc`)."""
     s, acc = carry
     s2, row = rollout.step(cfg, plant, p, gains, s, held)
-    acc2 = add(acc, p.plan, weights, row, True if not skip else s.step >= skip)
+    acc2 = add(acc, weights, row, True if not skip else s.step >= skip)
     return guard(p, carry, (s2, acc2))[:2]
 
 

@@ -47,14 +47,14 @@ class Derivatives(NamedTuple):
     gn: np.ndarray
 
 
-def _residual_sums(plan, res, dres, won):
+def _residual_sums(selection, res, dres, won):
     """This step's (g (2, n), a (2, n, n)) of the residuals `res` (force 6, motion 6) and their
-    tangents `dres` ((n,) each); an axis the plan's selection rules out while tracing is skipped."""
+    tangents `dres` ((n,) each); an axis the step's selection (6) rules out while tracing is skipped."""
     gs, as_ = [], []
     for k, (r, dr) in enumerate(zip(res, dres)):
         g = a = 0.0
         for j in range(6):
-            sel = plan.selection[j]
+            sel = selection[j]
             if la.known(sel) and (float(sel) > 0.5) == (k == 0):  # a motion axis of the force term, or back
                 continue
             g = g + r[j] * dr[j]
@@ -85,15 +85,15 @@ def tangent_step(cfg, plant, p, gains, dgains, weights, skip: int, held, carry):
 
     def f(x, g):
         s2, row = rollout.step(cfg, plant, p, g, jax.tree.unflatten(tree, kernel.with_floats(leaves, x, mask)), held)
-        res = loss.residuals(p.plan, weights, row)
+        res = loss.residuals(weights, row)
         return (kernel.floats(jax.tree.leaves(s2), mask), res[:2]), (s2, row, res)
 
     (_, res), (ds2, dres), (s2, row, full) = jax.vmap(lambda dx, dgi: jax.jvp(
         f, (kernel.floats(leaves, mask), gains), (dx, dgi), has_aux=True), out_axes=(None, 0, None))(ds, dgains)
     on = True if not skip else s.step >= skip
-    acc2 = loss.add(acc, p.plan, weights, row, on, full)
+    acc2 = loss.add(acc, weights, row, on, full)
     won = 1.0 if on is True else jnp.where(on, 1.0, 0.0)
-    g, a = _residual_sums(p.plan, res, dres, won)
+    g, a = _residual_sums(row.selection, res, dres, won)
     st, acc3, stop = loss.guard(p, (s, acc), (s2, acc2))
     return st, acc3, loss.hold(stop, ds2, ds), loss.hold(stop, Sums(sums.g + g, sums.a + a), sums)
 
@@ -101,9 +101,8 @@ def tangent_step(cfg, plant, p, gains, dgains, weights, skip: int, held, carry):
 def finish(acc: loss.Acc, sums: Sums, plan):
     """(`loss.Metrics`, dJ/dx (n,), Gauss-Newton matrix (n, n)) of one sample's sums."""
     m = loss.finish(acc, plan)
-    sel = jnp.asarray(plan.selection) > 0.5
     steps = jnp.maximum(acc.steps, 1).astype(acc.force_sq.dtype)
-    c = steps * jnp.stack([jnp.maximum(jnp.sum(~sel), 1), jnp.maximum(jnp.sum(sel), 1)]).astype(steps.dtype)
+    c = steps * jnp.stack(loss.counts(plan)).astype(steps.dtype)
     f = jnp.sqrt(jnp.stack([acc.force_sq, acc.motion_sq]) / c)
     pos = f > 0
     inv = jnp.where(pos, 1.0 / jnp.where(pos, c * f, 1.0), 0.0)  # a term of zero residuals adds nothing

@@ -35,13 +35,49 @@ def _emit(fig, path: Path, written: list) -> None:
 # The files each command's figures are written to (so a command can check them before it starts).
 FIGURES = ("fig07_depth.png", "fig08_depth_error.png", "fig09_force_x.png", "fig10_force_error_x.png",
            "fig11_force_z.png", "fig12_force_error_z.png", "fig13_motion_xz.png", "fig14_path_xz.png", "overview.png")
+TASK_FIGURES = ("task_pose.png", "task_force.png")  # a waypoints task's (`figures` with depth None)
 SWEEP_FIGURES = ("objective_vs_gains.png", "heatmap.png")
 TUNING_FIGURES = ("loss.png", "force_before_after.png")
 MONTECARLO_FIGURES = ("metrics.png", "sensitivity.png")
 
 
-def figures(traj, depth: float, outdir, zoom: float = 5.0) -> list[Path]:
-    """Write fig07..fig14 and overview.png for a `Trajectory`; returns the paths."""
+def names(depth) -> tuple:
+    """The files `figures` writes for a desired depth (None: a waypoints task)."""
+    return TASK_FIGURES if depth is None else FIGURES
+
+
+def task_figures(traj, outdir) -> list[Path]:
+    """A waypoints task's figures: each position and wrench axis, desired against true, the
+    steps where the axis is a force axis shaded; returns the paths."""
+    plt = _plt()
+    tr = {k: np.asarray(v) for k, v in traj._asdict().items()}
+    t, force = tr["t"], tr["selection"] < 0.5
+    written = []
+    for name, title, actual, wanted, scale, unit, rows in (
+            ("task_pose.png", "tool position in {C}: desired (dashed, motion axes) and true", tr["tool_pos_c"], tr["tool_pos_des_c"],
+             1e3, "mm", range(3)),
+            ("task_force.png", "tool wrench in {C}: desired (filtered) and true", tr["wrench_env_c"], tr["wrench_des_c"],
+             1.0, "N, N m", range(6))):
+        fig, axs = plt.subplots(len(rows), 1, figsize=(8, 1.6 * len(rows) + 0.8), sharex=True, squeeze=False)
+        for ax, i in zip(axs[:, 0], rows):
+            ax.fill_between(t, 0, 1, where=force[:, i], color="0.9", transform=ax.get_xaxis_transform(), lw=0)
+            ax.plot(t, scale * actual[:, i], lw=0.8, label="true")
+            want = np.where(force[:, i], np.nan, wanted[:, i]) if name == "task_pose.png" else wanted[:, i]
+            ax.plot(t, scale * want, "k--", lw=0.8, label="desired")
+            ax.set_ylabel(f"{('x', 'y', 'z', 'rx', 'ry', 'rz')[i]} ({unit})", fontsize=8)
+            ax.grid(alpha=0.3)
+        axs[0, 0].set_title(title + "; shaded: a force axis", fontsize=9)
+        axs[0, 0].legend(fontsize=7, loc="best")
+        axs[-1, 0].set_xlabel("t (s)")
+        fig.tight_layout()
+        _emit(fig, Path(outdir) / name, written)
+    return written
+
+
+def figures(traj, depth, outdir, zoom: float = 5.0) -> list[Path]:
+    """Write fig07..fig14 and overview.png for a `Trajectory` (depth None: `task_figures`); returns the paths."""
+    if depth is None:
+        return task_figures(traj, outdir)
     plt = _plt()
     tr = {k: np.asarray(v) for k, v in traj._asdict().items()}
     t, p = tr["t"], tr["tool_pos_c"]

@@ -241,7 +241,7 @@ def _schedule(r: _Run, rec, field: str):
     except (TypeError, KeyError, ValueError):
         raise ConfigError([(r.where, field, "expected a gain schedule's record: M, D, K, times, by and tau")]) from None
     pb = Problems(r.where)
-    gainsched.check(pb, s, schedule.PHASES[r.sc.config.schedule], r.steps * r.sc.config.dt, field, r.sc.config.dt)
+    gainsched.check(pb, s, schedule.phases(r.sc.config.schedule, r.sc.params.plan), r.steps * r.sc.config.dt, field, r.sc.config.dt)
     if pb:
         raise pb.error()
     if gainsched.static(s) != r.ident.get("setting schedule"):

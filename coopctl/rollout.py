@@ -63,7 +63,6 @@ class Params(NamedTuple):
     meas_offset: jax.Array  # (3,) measured point from the plant COM, {O}, m (a COM error)
 
 
-_PLAN = schedule.Plan("v", "v", "v", "s", "s", "s", "s", "v", "s")
 
 
 def split(params: Params) -> Params:
@@ -74,7 +73,7 @@ def split(params: Params) -> Params:
     return Params(
         dynamics.split(params.plant), dynamics.split(params.model), dynamics.split(params.arms), v(params.gravity),
         v(params.surface_pos), v(params.surface_quat), params.material, params.noise,
-        schedule.Plan(*(la.split(x, k) for x, k in zip(params.plan, _PLAN))), dynamics.split(params.init),
+        schedule.split(params.plan), dynamics.split(params.init),
         v(params.sensor_bias), v(params.meas_offset))
 
 
@@ -110,9 +109,12 @@ class Log(NamedTuple):
     arm_error: jax.Array
     joint_pos: jax.Array
     joint_torque: jax.Array
+    tool_pos_des_c: jax.Array
+    tool_quat_des_c: jax.Array
+    selection: jax.Array
 
 
-_LOG = Log("v", "v", "v", "v", "v", "v", "V", "s", "s", "v", "v", "v", "s", "V", ".", ".")
+_LOG = Log("v", "v", "v", "v", "v", "v", "V", "s", "s", "v", "v", "v", "s", "V", ".", ".", "v", "v", "v")
 
 
 def join_log(row: Log) -> Log:
@@ -197,7 +199,9 @@ def step(cfg: Config, plant, p: Params, gains, s: State, held):
         raise ValueError("a gain schedule needs its filter in the state: start from init(plant, p, dtype, gains)")
     if sched:
         gains = gainsched.applied(gains, s.gains, s.phase.phase, s.step, dt)
-    a_tool_c = hic.accel(gains, plan.selection, mpos, mquat, mtwist, plan.pos, plan.quat, s.phase.hd, h_meas_c)
+    ref_c = schedule.reference(cfg.schedule, plan, s.phase, s.step, dt)
+    a_tool_c = hic.accel(gains, ref_c.selection, mpos, mquat, mtwist, ref_c.pos, ref_c.quat, s.phase.hd, h_meas_c,
+                         ref_c.twist, ref_c.accel)
     a_obj = hic.tool_to_object(_to_world(p, a_tool_c), src.twist[3:], r_t_src)
     # Inverse dynamics (eq. 22) and allocation (eq. 23) on the measured state and the model.
     model = p.model
@@ -212,9 +216,10 @@ def step(cfg: Config, plant, p: Params, gains, s: State, held):
     f_int, t_int = allocation.internal_norms([quat.rotate(s.plant.quat, g) for g in p.plant.grasp_pos], out.arm_wrench)
     ref = dynamics.integrate(s.ref, a_obj, dt)
     new_pos_c = tool_in_surface(p, model, measure(p, out.obj))[0]
-    phase = schedule.advance(cfg.schedule, plan, s.phase, new_pos_c, dt)
+    phase = schedule.advance(cfg.schedule, plan, s.phase, new_pos_c, s.step, dt)
     log = Log(tpos, tquat, ttwist, h_env_c, h_meas_c, s.phase.hd, out.arm_wrench, f_int, t_int,
-              s.plant.pos, s.plant.quat, s.plant.twist, s.phase.phase, out.arm_error, out.joint_pos, out.joint_torque)
+              s.plant.pos, s.plant.quat, s.plant.twist, s.phase.phase, out.arm_error, out.joint_pos, out.joint_torque,
+              ref_c.pos, ref_c.quat, ref_c.selection)
     gs = gainsched.advance(s.gains, gains, s.phase.phase, phase.phase, s.step) if sched else s.gains
     return State(out.obj, ref, phase, s.step + 1, out.state, gs), log
 
@@ -263,8 +268,8 @@ def _like(new, old):
                         jnp.broadcast_to(jnp.asarray(a, jnp.result_type(b)), jnp.shape(b)), new, old)
 
 
-class Trajectory(NamedTuple):
-    """A logged run; time on the leading axis (T rows), row k the state at t_k and the
+Trajectory = NamedTuple("Trajectory", [("t", jax.Array)] + [(f, jax.Array) for f in Log._fields])  # t, then a Log's
+Trajectory.__doc__ = """A logged run; time on the leading axis (T rows), row k the state at t_k and the
     wrenches applied over [t_k, t_k + dt).
 
     t (T,) s; tool_pos_c (T, 3) m, tool_quat_c (T, 4), tool_twist_c (T, 6): the true tool in {C};
@@ -277,26 +282,9 @@ class Trajectory(NamedTuple):
     the analytic and mjx backends; what the arm achieves on the arms backend); joint_pos
     (T, N, 6) rad: the arms' joint angles, base to flange, and joint_torque (T, N, 6) N m: the
     torques their law asks for, before the motors clip them at their limits (arms backend;
-    (T, 0) otherwise).
+    (T, 0) otherwise); tool_pos_des_c (T, 3) m, tool_quat_des_c (T, 4), selection (T, 6): the
+    desired tool pose in {C} and the axes' selection (1 motion) the HIC used at that step.
     """
-
-    t: jax.Array
-    tool_pos_c: jax.Array
-    tool_quat_c: jax.Array
-    tool_twist_c: jax.Array
-    wrench_env_c: jax.Array
-    wrench_env_meas_c: jax.Array
-    wrench_des_c: jax.Array
-    arm_wrench: jax.Array
-    internal_force: jax.Array
-    internal_torque: jax.Array
-    obj_pos: jax.Array
-    obj_quat: jax.Array
-    obj_twist: jax.Array
-    phase: jax.Array
-    arm_error: jax.Array
-    joint_pos: jax.Array
-    joint_torque: jax.Array
 
 
 INT32_MAX = 2**31 - 1  # step counts, sample indices and seeds are int32 on the device

@@ -17,7 +17,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from coopctl import dynamics, environment, files, grasp, hic, mjcf, noise, plants, quat, rollout, schedule, uncertainty
+from coopctl import dynamics, environment, files, grasp, hic, mjcf, noise, plants, quat, rollout, schedule, task, uncertainty
 from coopctl.errors import ConfigError, Problems
 from coopctl.tomlfile import REQUIRED, check_fields, number, read_toml, vector  # noqa: F401  (read_toml: callers)
 
@@ -60,6 +60,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
         "tau_h": (0.5, "pos"),
         "selection": ([0, 1, 0, 1, 1, 1], "sel"),
         "wrench": ([0.0] * 6, "vec6"),
+        "segments": (None, "arm"),  # kind "waypoints": a CSV file or [[schedule.segments]] tables (`coopctl.task`)
     },
     "noise": {
         "sample_time": (0.01, "pos"),
@@ -172,8 +173,9 @@ def _merged(path: Path, seen=()) -> tuple[dict, tuple]:
     if base_path.resolve() in seen or base_path.resolve() == path.resolve():
         raise ConfigError([(str(path), "extends", f"{base_name!r} extends itself")])
     base, read = _merged(base_path, seen + (path.resolve(),))
-    if isinstance(base.get("scene"), dict) and "mjcf" in base["scene"]:
-        base["scene"]["mjcf"] = str((base_path.parent / base["scene"]["mjcf"]).resolve())
+    for sec, key in (("scene", "mjcf"), ("schedule", "segments")):  # files named relative to the base
+        if isinstance(base.get(sec), dict) and isinstance(base[sec].get(key), str):
+            base[sec][key] = str((base_path.parent / base[sec][key]).resolve())
     for sec, table in doc.items():
         if isinstance(table, dict) and isinstance(base.get(sec), dict):
             base[sec] = {**base[sec], **table}
@@ -240,8 +242,20 @@ def _values(pb, doc, v, geo) -> dict:
     return arm
 
 
-def _params(v, geo, arm) -> rollout.Params:
-    """The scenario's `rollout.Params` (float64 NumPy) from checked values."""
+def _segments(pb, sch, base: Path, quat_c):
+    """A waypoints task's `schedule.Segments` from the initial tool pose in {C}; none for the other kinds."""
+    if sch["kind"] != "waypoints":
+        if sch["segments"] is not None:
+            pb.add("schedule.segments", f"segments are read for kind = \"waypoints\" only, got kind = {sch['kind']!r}")
+        return task.empty()
+    if sch["segments"] is None:
+        pb.add("schedule.segments", "missing: kind \"waypoints\" needs a CSV file name or [[schedule.segments]] tables")
+        return None
+    return task.load(pb, sch["segments"], base, quat_c)
+
+
+def _params(pb, v, geo, arm, base: Path) -> rollout.Params | None:
+    """The scenario's `rollout.Params` (float64 NumPy) from checked values (None where its task is bad)."""
     mdl, nz, sch = v["model"], v["noise"], v["schedule"]
     plant = dynamics.Body(
         np.float64(geo["mass"]), geo["inertia"], geo["grasp_pos"], geo["grasp_quat"],
@@ -261,11 +275,16 @@ def _params(v, geo, arm) -> rollout.Params:
     # Desired tool pose in {C}: the initial one, at the desired depth.
     init = dynamics.ObjectState(geo["pos0"], geo["quat0"], np.zeros(6))
     pos_c, quat_c = _tool_pose(geo, model)
+    segments = _segments(pb, sch, base, quat_c)
+    if segments is None:
+        return None
+    waypoints = sch["kind"] == "waypoints"
     plan = schedule.Plan(
-        pos=np.array([pos_c[0], sch["depth"], pos_c[2]]), quat=quat_c, selection=sch["selection"],
+        pos=pos_c if waypoints else np.array([pos_c[0], sch["depth"], pos_c[2]]), quat=quat_c,
+        selection=np.any(segments.selection > 0.5, 0).astype(float) if waypoints else sch["selection"],
         force=np.float64(sch["force"]), pass_length=np.float64(sch["pass_length"]),
         step=np.float64(sch["step"]), x_start=np.float64(pos_c[0]), wrench=sch["wrench"],
-        tau_h=np.float64(sch["tau_h"]),
+        tau_h=np.float64(sch["tau_h"]), segments=segments,
     )
     return rollout.Params(
         plant, model, arms, geo["gravity"], geo["surface_pos"], geo["surface_quat"],
@@ -297,7 +316,9 @@ def load_scenario(name_or_path) -> Scenario:
     arm = _values(pb, doc, v, geo)
     if pb:
         raise pb.error()
-    params = _params(v, geo, arm)
+    params = _params(pb, v, geo, arm, path.parent)
+    if pb:
+        raise pb.error()
     if perturb is not None:
         params = _perturbed(pb, params, perturb, len(geo["grasps"]), sim["backend"])
     nz, env, sch = v["noise"], v["environment"], v["schedule"]

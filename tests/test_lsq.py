@@ -28,7 +28,7 @@ def _residual_series(sc, x, key, n):
 
     def body(s, i):
         s2, row = rollout.step(cfg, sc.plant, p, g, s, rollout.hold_noise(cfg, p, key, i // hold, dtype))
-        f, m, _ = loss.residuals(p.plan, w, row)
+        f, m, _ = loss.residuals(w, row)
         return s2, jnp.stack([jnp.asarray(v, dtype) for v in f + m])
 
     return jax.lax.scan(body, rollout.init(sc.plant, p, dtype), jnp.arange(n))[1]

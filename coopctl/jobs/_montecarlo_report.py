@@ -28,7 +28,7 @@ def rerun_worst(sc, st, res, gains, k: int, out: Path) -> list[str]:
     (worst/sample_I.npz and worst/sample_I/); the files written, relative to `out`."""
     import jax
 
-    from coopctl import files, montecarlo as mc, plots as figs, rollout, uncertainty
+    from coopctl import files, montecarlo as mc, plots as figs, rollout, schedule, uncertainty
 
     written = []
     for i in mc.worst(res, k):
@@ -37,7 +37,7 @@ def rerun_worst(sc, st, res, gains, k: int, out: Path) -> list[str]:
         traj = rollout.simulate(one, jax.tree.map(lambda x: np.asarray(x[0]), gains), key, duration=st.duration,
                                 noise=st.noise)
         files.save_npz(out / "worst" / f"sample_{i}.npz", traj._asdict())
-        figs.figures(traj, float(sc.params.plan.pos[1]), out / "worst" / f"sample_{i}")
+        figs.figures(traj, schedule.depth(sc.config.schedule, sc.params.plan), out / "worst" / f"sample_{i}")
         written.append(f"worst/sample_{i}.npz")
     return written
 

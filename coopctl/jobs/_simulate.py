@@ -112,9 +112,9 @@ def _rollout(req, sc, gains, n, run, progress):
 
 def _summary(req, sc, traj, g_used, n) -> dict:
     """The run's metrics, divergence and (where the scenario asks) study metrics."""
-    from coopctl import logsummary
+    from coopctl import logsummary, schedule
 
-    summ = logsummary.summary(traj, sc.params.plan.selection, float(sc.params.plan.pos[1]))
+    summ = logsummary.summary(traj, sc.params.plan.selection, schedule.depth(sc.config.schedule, sc.params.plan))
     summ |= logsummary.divergence(traj, sc.params.init.pos)
     if sc.metrics:  # the scenario asks for the study metrics of this run (e.g. a falsification's worst case)
         summ |= study_metrics(sc, g_used, req.seed, n * sc.config.dt, not req.no_noise)
@@ -126,7 +126,7 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
     """Run `req` and write its files; the result holds the summary written to summary.json."""
     import numpy as np
 
-    from coopctl import files, gainsched, plots as figs, rollout, runs
+    from coopctl import files, gainsched, plots as figs, rollout, runs, schedule
 
     limits = limits or work.default_limits()
     sc = common.load(req.scenario, req.backend)
@@ -151,7 +151,8 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
         if not check["stable"]:
             progress.note(f"warning: the gain schedule breaks its stability condition ({gainsched.unstable_text(check)})", "warning")
     extra = (figs.SCHEDULE_FIGURE,) if sched else ()
-    targets = [plots / f for f in (*figs.FIGURES, *extra, "summary.json")] if plots else []
+    depth = schedule.depth(sc.config.schedule, sc.params.plan)
+    targets = [plots / f for f in (*figs.names(depth), *extra, "summary.json")] if plots else []
     if plots is not None:  # before the run's own checks, which name --out
         runs.check_outputs(targets, inputs, "--plots")
         files.mkdir(plots, "--plots")
@@ -167,7 +168,7 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
         summ = _summary(req, sc, traj, g_used, n)
         written = [out]
         if plots is not None:
-            written += figs.figures(traj, float(sc.params.plan.pos[1]), plots)
+            written += figs.figures(traj, depth, plots)
             if sched:
                 dt = sc.config.dt * req.log_every
                 applied = gainsched.series(g_used, traj.phase, sc.config.dt, req.log_every)

@@ -257,7 +257,7 @@ def _scheduled(start, sc, opts, req, progress):
     from coopctl.errors import Problems
 
     spec = opts["schedule"]
-    phases = schedule.PHASES[sc.config.schedule]
+    phases = schedule.phases(sc.config.schedule, sc.params.plan)
     if gainsched.is_schedule(start) and req.tau is not None and req.tau != start.tau:
         progress.note(f"--tau {req.tau:g} is not used: the --init schedule keeps its own tau = {start.tau:g} s", "warning")
     if spec != "none":

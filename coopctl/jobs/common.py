@@ -78,7 +78,7 @@ def gains(path, sc, duration=None):
     schedule's phases and the horizon (`duration` s, default the scenario's)."""
     from coopctl import gainfile, schedule
 
-    return gainfile.load_gains(path, schedule.PHASES[sc.config.schedule], sc.duration if duration is None else duration,
+    return gainfile.load_gains(path, schedule.phases(sc.config.schedule, sc.params.plan), sc.duration if duration is None else duration,
                                sc.config.dt)
 
 
