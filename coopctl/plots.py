@@ -47,8 +47,9 @@ def names(depth) -> tuple:
 
 
 def task_figures(traj, outdir) -> list[Path]:
-    """A waypoints task's figures: each position and wrench axis, desired against true, the
-    steps where the axis is a force axis shaded; returns the paths."""
+    """A waypoints task's figures: each position axis and each force axis (and each torque axis
+    that is not zero throughout), desired against true, the steps where the axis is a force
+    axis shaded; returns the paths."""
     plt = _plt()
     tr = {k: np.asarray(v) for k, v in traj._asdict().items()}
     t, force = tr["t"], tr["selection"] < 0.5
@@ -57,7 +58,7 @@ def task_figures(traj, outdir) -> list[Path]:
             ("task_pose.png", "tool position in {C}: desired (dashed, motion axes) and true", tr["tool_pos_c"], tr["tool_pos_des_c"],
              1e3, "mm", range(3)),
             ("task_force.png", "tool wrench in {C}: desired (filtered) and true", tr["wrench_env_c"], tr["wrench_des_c"],
-             1.0, "N, N m", range(6))):
+             1.0, "N, N m", [i for i in range(6) if i < 3 or tr["wrench_env_c"][:, i].any() or tr["wrench_des_c"][:, i].any()])):
         fig, axs = plt.subplots(len(rows), 1, figsize=(8, 1.6 * len(rows) + 0.8), sharex=True, squeeze=False)
         for ax, i in zip(axs[:, 0], rows):
             ax.fill_between(t, 0, 1, where=force[:, i], color="0.9", transform=ax.get_xaxis_transform(), lw=0)

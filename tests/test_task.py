@@ -72,27 +72,31 @@ def test_tables_and_csv_give_the_same_task(tmp_path):
     np.testing.assert_allclose(np.linalg.norm(a.rot, axis=1), [0.0, 0.2, 0.2], atol=1e-12)  # turn there, turn back
 
 
-def test_free_space_path_tracked_within_the_impedance_bound(tmp_path):
-    """Noise off, free space, the model the plant: with the profile's velocity and acceleration fed
-    forward the error obeys M e'' + D e' + K e = f, where f comes from holding a^d over a step,
-    |f| <= M dt max|da^d/dt|; so |e_j| <= ||h_j||_1 M_j dt max|jerk_j| with h_j the impulse response
-    of 1 / (M_j s^2 + D_j s + K_j). Minimum jerk over T: max|jerk| = 60 |delta| / T^3."""
+def test_transport_tracks_its_path_within_the_impedance_bound():
+    """The bundled `transport` scene, noise off, the model the plant, every axis a motion axis:
+    with the profile's velocity and acceleration fed forward, a motion axis's error obeys
+    M e'' + D e' + K e = f, f from holding the reference over a step, to first order in dt
+    |f| <= dt (M max|jerk| + D max|a^d| + K max|v^d|); so |e_j| <= ||h_j||_1 |f_j|, h_j the impulse
+    response of 1 / (M_j s^2 + D_j s + K_j). A minimum-jerk step of delta over T has max|v| =
+    1.875 |delta| / T, max|a| = 5.7735 |delta| / T^2, max|jerk| = 60 |delta| / T^3."""
     import jax
 
-    sc = _scenario(tmp_path, TABLES)
+    sc = coopctl.load_scenario("transport")
     with jax.enable_x64(True):
-        tr = coopctl.simulate(sc, sc.gains, duration=6.5, noise=False)
+        tr = coopctl.simulate(sc, sc.gains, duration=sc.duration, noise=False)
     err = np.abs(np.asarray(tr.tool_pos_c) - np.asarray(tr.tool_pos_des_c)).max(0)
-    steps = np.array([[0.3, -0.05, 0.0], [0.0, 0.0, 0.2], [-0.3, 0.05, -0.2]])
-    jerk = 60 * np.abs(steps).max(0) / 2.0 ** 3
+    seg = sc.params.plan.segments
+    start = np.vstack([np.asarray(tr.tool_pos_c)[0], seg.target[:-1]])
+    step, t = np.abs(seg.target - start), seg.duration[:, None]
+    jerk, acc, vel = ((c * step / t ** n).max(0) for c, n in ((60.0, 3), (5.7735, 2), (1.875, 1)))
     m, d, k = (np.asarray(g)[:3] for g in sc.gains)
-    bound = np.array([_l1(m[j], d[j], k[j]) * m[j] * sc.config.dt * jerk[j] for j in range(3)])
+    bound = np.array([_l1(m[j], d[j], k[j]) for j in range(3)]) * sc.config.dt * (m * jerk + d * acc + k * vel)
     assert np.all(err <= bound), (err, bound)
     assert np.all(err > 0.05 * bound)  # the bound is the error's scale, not a loose ceiling
-    np.testing.assert_allclose(np.asarray(tr.tool_pos_des_c)[[2000, 4000, 6000]], [[0.3, -0.05, 0.0], [0.3, -0.05, 0.2],
-                                                                                  [0.0, 0.0, 0.0]], atol=1e-12)
-    q = np.asarray(tr.tool_quat_des_c)[4000]
-    np.testing.assert_allclose(2 * np.arccos(min(1.0, abs(q[0]))), 0.2, atol=1e-9)
+    ends = np.round(np.cumsum(seg.duration) / sc.config.dt).astype(int)
+    np.testing.assert_allclose(np.asarray(tr.tool_pos_des_c)[ends[:3]], seg.target[:3], atol=1e-12)
+    q = np.asarray(tr.tool_quat_des_c)[ends[1]]
+    np.testing.assert_allclose(2 * np.arccos(min(1.0, abs(q[0]))), 0.5236, atol=1e-9)  # the 30 degree turn
 
 
 def test_segments_end_on_time_and_on_their_plane(tmp_path):
@@ -221,3 +225,22 @@ def test_gradient_through_a_task_matches_central_differences(tmp_path):
         fd = np.array([(j(h * e) - j(-h * e)) / (2 * h) for e in np.eye(2)])
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9)
     assert np.all(np.abs(grad) > 1e-6)
+
+
+@pytest.mark.parametrize("name, force_axes", [("transport", []), ("wipe", [1])])
+def test_bundled_scenes_their_recipes_and_studies(name, force_axes):
+    """Each bundled task scene loads with its recipe and study, and runs (noise off, 0.3 s)."""
+    from pathlib import Path
+
+    from coopctl import recipe, study
+
+    sc = coopctl.load_scenario(name)
+    assert sc.config.schedule == "waypoints"
+    used = np.nonzero((sc.params.plan.segments.selection < 0.5).any(0))[0].tolist()
+    assert used == force_axes
+    tuning = Path(__file__).parents[1] / "tuning"
+    assert recipe.load_recipe(tuning / f"{name}.toml")["scenario"] == name
+    st = study.load(tuning / f"{name}_robustness.toml", sc.n_arms)
+    assert st.draws and st.limits
+    tr = coopctl.simulate(sc, sc.gains, duration=0.3, noise=False)
+    assert np.all(np.isfinite(np.asarray(tr.obj_pos)))
