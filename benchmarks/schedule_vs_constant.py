@@ -38,7 +38,7 @@ def default_starts(a, sched: str, method: str) -> int:
 
     sc = scn.load_scenario(a.scenario)
     k = (sched.split(":") + ["1"])[:2]
-    sets = 1 if sched == "const" else gainsched.n_sets(k[0], schedule.PHASES[sc.config.schedule]) * int(k[1])
+    sets = 1 if sched == "const" else gainsched.n_sets(k[0], schedule.phases(sc.config.schedule, sc.params.plan)) * int(k[1])
     tuned = sets * (12 + int(np.sum(np.asarray(sc.params.plan.selection) > 0.5)))
     grad = next((w.split("=")[-1] for w in a.tune_args.replace("--grad ", "--grad=").split() if w.startswith("--grad=")), "auto")
     return policy.tune_starts(tuned, "forward" if method == "lm" else policy.tune_grad("xla", method) if grad == "auto" else grad)

@@ -370,7 +370,8 @@ def provenance(scenario=None) -> dict:
         out["scenario"] = str(Path(scenario.source).resolve())
         out["backend"] = scenario.plant.name
         out["scene"] = str(Path(scenario.scene).resolve()) if scenario.scene else ""
-        for key, path in (("scenario_sha256", out["scenario"]), ("scene_sha256", out["scene"])):
+        out["task"] = scenario.task  # a waypoints task's CSV file, or ""
+        for key, path in (("scenario_sha256", out["scenario"]), ("scene_sha256", out["scene"]), ("task_sha256", out["task"])):
             try:
                 out[key] = sha256(path) if path else None
             except OSError:

@@ -130,15 +130,17 @@ def motion_error(pos_c, quat_c, pos_des, quat_des):
 
 def residuals(weights, row):
     """One step's residuals (tuple form): force errors h^d - h_e (6, N, 0 on motion axes) and
-    weighted motion errors w_j e_j (6, 0 on force axes), and the depth error e_y (m), against
-    the desired pose and the selection of the row's step."""
+    weighted motion errors w_j e_j (6, 0 on force axes), and the depth error e_y (m, 0 where y
+    is a force axis), against the desired pose and the selection of the row's step."""
     e = motion_error(row.tool_pos_c, row.tool_quat_c, row.tool_pos_des_c, row.tool_quat_des_c)
     force, motion = [], []
     for j in range(6):
         sel = row.selection[j] > 0.5
         force.append(jnp.where(sel, 0.0, la.sub(row.wrench_des_c[j], row.wrench_env_c[j])))
         motion.append(jnp.where(sel, la.mul(weights[j], e[j]), 0.0))
-    return tuple(force), tuple(motion), e[1]
+    y = row.selection[1]  # the depth error counts where y is a motion axis (always, for the raster)
+    depth = e[1] if la.known(y) and y > 0.5 else jnp.where(y > 0.5, e[1], 0.0)
+    return tuple(force), tuple(motion), depth
 
 
 def axes(plan):

@@ -86,7 +86,7 @@ def scenario_files(sc) -> dict:
     """{role: path} of every file a loaded scenario was built from."""
     out = {f"scenario[{i}]" if i else "scenario": p for i, p in enumerate(sc.files or (sc.source,))}
     out |= {f"mjcf[{i}]" if i else "mjcf": p for i, p in enumerate(mjcf_files(sc.scene) if sc.scene else [])}
-    return out
+    return out | ({"task": sc.task} if sc.task else {})
 
 
 def _plain(v):

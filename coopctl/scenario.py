@@ -100,6 +100,7 @@ class Scenario:
     body: str = dataclasses.field(default="", metadata=dict(static=True))  # the object's body in it
     plant: plants.Plant = dynamics.Plant()  # the physics backend (`coopctl.plants`)
     metrics: tuple = dataclasses.field(default=(), metadata=dict(static=True))  # ([metrics] settle s, w_motion) or ()
+    task: str = dataclasses.field(default="", metadata=dict(static=True))  # a waypoints task's CSV file, or ""
 
     @property
     def n_arms(self) -> int:
@@ -242,7 +243,7 @@ def _values(pb, doc, v, geo) -> dict:
     return arm
 
 
-def _segments(pb, sch, base: Path, quat_c):
+def _segments(pb, sch, base: Path, quat_c, dt: float):
     """A waypoints task's `schedule.Segments` from the initial tool pose in {C}; none for the other kinds."""
     if sch["kind"] != "waypoints":
         if sch["segments"] is not None:
@@ -251,7 +252,7 @@ def _segments(pb, sch, base: Path, quat_c):
     if sch["segments"] is None:
         pb.add("schedule.segments", "missing: kind \"waypoints\" needs a CSV file name or [[schedule.segments]] tables")
         return None
-    return task.load(pb, sch["segments"], base, quat_c)
+    return task.load(pb, sch["segments"], base, quat_c, dt)
 
 
 def _params(pb, v, geo, arm, base: Path) -> rollout.Params | None:
@@ -275,7 +276,7 @@ def _params(pb, v, geo, arm, base: Path) -> rollout.Params | None:
     # Desired tool pose in {C}: the initial one, at the desired depth.
     init = dynamics.ObjectState(geo["pos0"], geo["quat0"], np.zeros(6))
     pos_c, quat_c = _tool_pose(geo, model)
-    segments = _segments(pb, sch, base, quat_c)
+    segments = _segments(pb, sch, base, quat_c, v["sim"]["dt"])
     if segments is None:
         return None
     waypoints = sch["kind"] == "waypoints"
@@ -332,6 +333,7 @@ def load_scenario(name_or_path) -> Scenario:
         jax.tree.map(to_np, params), hic.Gains(*map(to_np, gains)), cfg, float(sim["duration"]),
         name=path.stem, source=str(path), grasps=geo["grasps"], scene=str(xml), body=sc["object"], files=read,
         metrics=(float(v["metrics"]["settle"]), float(v["metrics"]["w_motion"])) if "metrics" in doc else (),
+        task=task.csv_path(sch["segments"], path.parent) if sch["kind"] == "waypoints" else "",
     )
     return with_backend(sc, sim["backend"]) if sim["backend"] != "analytic" else sc
 

@@ -6,10 +6,12 @@ phase 1 `h^d_z = -F` until the tool has gone `step` down in z; phase 2 `h^d_x = 
 `x_t >= x_start`; phase 3 as phase 1; then phase 0 again. Phases switch on the measured tool
 position. `constant` holds a fixed desired wrench. Both regulate one pose (`nu^d = a^d = 0`).
 `waypoints`: S segments (`Segments`), one phase each. Segment k moves the desired pose to its
-target by a minimum-jerk profile over its duration `T_k`, from where segment k-1 aimed on that
-segment's motion axes and from where the tool was on its force axes (the orientation from the
-target before), with its own desired wrench and selection; it ends after `T_k` or, where it has
-a plane, when the measured tool crosses it (`(p - c) . n >= 0`); the last one holds its pose.
+target by a minimum-jerk profile over its duration `T_k`, starting on segment k-1's motion axes
+from where its profile ended (its target, unless it ended early on its plane) and on its force
+axes from where the tool was (the orientation from the target before: a segment that ends on a
+plane keeps the orientation), with its own desired wrench and selection; it ends after `T_k` or,
+where it has a plane, when the measured tool crosses it (`(p - c) . n >= 0`); the last one holds
+its pose.
 The desired wrench passes a first-order filter, `hd <- hd + (1 - exp(-dt / tau_h)) (target - hd)`,
 starting from zero. Written on tuples (`coopctl.linalg`): `pos_c` and `hd` are tuples of scalars.
 """
@@ -185,12 +187,16 @@ def advance(kind: str, plan, ph: Phase, pos_c, step, dt: float) -> Phase:
     p = ph.phase
     if kind == "waypoints":
         seg = plan.segments
-        normal = _pick(p, list(seg.normal))
+        normal, aim, length = _pick(p, list(seg.normal)), _pick(p, list(seg.target)), _pick(p, list(seg.duration))
+        plane = la.dot(normal, normal) > 0.5
         crossed = la.dot(la.vsub(pos_c, _pick(p, list(seg.point))), normal) >= 0
-        timed = (step + 1 - ph.start).astype(hd[0].dtype) * dt >= _pick(p, list(seg.duration)) - 0.5 * dt
-        done = jnp.where(la.dot(normal, normal) > 0.5, crossed, timed) & (p < len(seg.duration) - 1)
-        # the next profile starts from this one's target on its motion axes, from the tool on its force axes
-        here = tuple(jnp.where(m > 0.5, g, x) for m, g, x in zip(_pick(p, list(seg.selection)), _pick(p, list(seg.target)), pos_c))
+        elapsed = (step + 1 - ph.start).astype(hd[0].dtype) * dt
+        done = jnp.where(plane, crossed, elapsed >= length - 0.5 * dt) & (p < len(seg.duration) - 1)
+        # the next profile starts, on this one's motion axes, from its target (ended on time) or from
+        # where its profile had got to (ended on its plane), and on its force axes from the tool
+        reached = la.vadd(ph.origin, la.scale(minimum_jerk(elapsed / length)[0], la.vsub(aim, ph.origin)))
+        here = tuple(jnp.where(m > 0.5, jnp.where(plane, r, g), x)
+                     for m, r, g, x in zip(_pick(p, list(seg.selection)), reached, aim, pos_c))
         origin = tuple(jnp.where(done, h, o).astype(o.dtype) for h, o in zip(here, ph.origin))
         return Phase(jnp.where(done, p + 1, p).astype(p.dtype), ph.z_mark, hd,
                      jnp.where(done, step + 1, ph.start).astype(ph.start.dtype), origin)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coopctl import schedule
+from coopctl import rollout, schedule
 
 MAX_SEGMENTS = 64  # each segment adds a select per desired quantity to every step
 GROUPS = {  # TOML key: (CSV columns, default)
@@ -46,22 +46,26 @@ def empty() -> schedule.Segments:
     return schedule.Segments(z(0), z(3), z(4), z(3), z(6), z(6), z(3), z(3))
 
 
-def _cell(pb, field, text):
+def _cell(pb, field, v, text: bool = False):
+    """A CSV cell's text (`text`) or a TOML number as a float, or None (and a problem)."""
     try:
-        x = float(text)
-    except (TypeError, ValueError):
-        pb.add(field, f"expected a number, got {text!r}")
+        x = float(v) if (text and isinstance(v, str)) or (isinstance(v, (int, float)) and not isinstance(v, bool)) else None
+    except ValueError:
+        x = None
+    if x is None:
+        pb.add(field, f"expected a number, got {v!r}")
         return None
-    if not math.isfinite(x):
-        pb.add(field, f"expected a finite number, got {text!r}")
+    why = "not finite" if not math.isfinite(x) else rollout.out_of_range(x)
+    if why:
+        pb.add(field, f"expected a finite number in the run's range, got {v!r} ({why})")
         return None
     return x
 
 
-def _from_csv(pb, path: Path) -> list[dict] | None:
-    """Rows of {group: list of numbers} from a CSV file with a header row."""
+def _from_csv(pb, path: Path) -> list[tuple] | None:
+    """(label, {group: list of numbers}) rows from a CSV file with a header row (row 1 the first after it)."""
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # a spreadsheet's byte-order mark is read away
             table = list(csv.reader(f))
     except (OSError, UnicodeDecodeError) as e:
         pb.add("schedule.segments", f"cannot read {path}: {e}")
@@ -70,6 +74,10 @@ def _from_csv(pb, path: Path) -> list[dict] | None:
         pb.add("schedule.segments", f"{path} is empty: expected a header row and one row a segment")
         return None
     head = [h.strip() for h in table[0]]
+    twice = sorted({h for h in head if head.count(h) > 1})
+    if twice:
+        pb.add(f"schedule.segments ({path.name})", f"columns {twice} appear more than once")
+        return None
     known = {c for cols, _ in GROUPS.values() for c in cols}
     for h in head:
         if h not in known:
@@ -94,13 +102,13 @@ def _from_csv(pb, path: Path) -> list[dict] | None:
         for g, cols in groups.items():
             if not any(cells[c] for c in cols) and (GROUPS[g][1] is not None or g.startswith("plane")):
                 continue  # the group's cells left empty in this row: its default
-            row[g] = [_cell(pb, f"schedule.segments ({path.name}) row {r} column {c}", cells[c]) for c in cols]
-        rows.append(row)
+            row[g] = [_cell(pb, f"schedule.segments ({path.name}) row {r} column {c}", cells[c], text=True) for c in cols]
+        rows.append((f"schedule.segments ({path.name}) row {r}", row))
     return rows
 
 
-def _from_toml(pb, tables) -> list[dict] | None:
-    """Rows of {group: list of numbers} from `[[schedule.segments]]` tables."""
+def _from_toml(pb, tables) -> list[tuple] | None:
+    """(label, {group: list of numbers}) rows from `[[schedule.segments]]` tables."""
     rows = []
     for k, tab in enumerate(tables):
         if not isinstance(tab, dict):
@@ -116,67 +124,79 @@ def _from_toml(pb, tables) -> list[dict] | None:
             if not isinstance(vals, list) or len(vals) != n:
                 pb.add(f"schedule.segments[{k}].{key}", f"expected {'a number' if n == 1 else f'a list of {n} numbers'}, got {v!r}")
                 continue
-            row[key] = [_cell(pb, f"schedule.segments[{k}].{key}", repr(x) if isinstance(x, bool) else x) for x in vals]
-        rows.append(row)
+            row[key] = [_cell(pb, f"schedule.segments[{k}].{key}", x) for x in vals]
+        rows.append((f"schedule.segments[{k}]", row))
     return rows
 
 
-def _checked(pb, rows, where) -> list[dict]:
-    """Every row complete and consistent; `where(k)` names row k."""
-    out, t_prev = [], 0.0
-    for k, row in enumerate(rows):
+def _checked(pb, rows, dt: float) -> list[dict]:
+    """Every (label, row) complete and consistent; the rows."""
+    out, t_prev, rot_prev = [], 0.0, [0.0] * 3
+    for label, row in rows:
         if any(x is None for v in row.values() for x in v):
             continue
         for g in ("t", "pos"):
             if g not in row:
-                pb.add(where(k), f"missing {g}")
+                pb.add(label, f"missing {g}")
         if "t" not in row or "pos" not in row:
             continue
         t = row["t"][0]
         if t <= t_prev:
-            pb.add(f"{where(k)}.t", f"expected a time after {t_prev:g} s (the row before's, or the start), got {t:g}: "
-                                    "waypoints out of order")
+            pb.add(f"{label}.t", f"expected a time after {t_prev:g} s (the row before's, or the start), got {t:g}: "
+                                 "waypoints out of order")
+        elif t - t_prev < dt * (1 - 1e-9):
+            pb.add(f"{label}.t", f"expected at least one step of sim.dt ({dt:g} s) after {t_prev:g} s, got {t:g}")
         t_prev = max(t, t_prev)
+        rot = row.get("rot", [0.0] * 3)
+        if "plane_normal" in row and rot != rot_prev:
+            pb.add(f"{label}.rot", f"a segment that ends on its plane keeps the orientation: expected the row before's "
+                                   f"{rot_prev}, got {rot}")
+        rot_prev = rot
         sel = np.asarray(row.get("selection", [1.0] * 6))
         if not np.all((sel == 0) | (sel == 1)):
-            pb.add(f"{where(k)}.selection", f"expected six 0/1 (1 motion axis, 0 force axis), got {sel.tolist()}")
+            pb.add(f"{label}.selection", f"expected six 0/1 (1 motion axis, 0 force axis), got {sel.tolist()}")
         wrench = np.asarray(row.get("wrench", [0.0] * 6))
         on_motion = [a for a, s, w in zip(AXES, sel, wrench) if s == 1 and w != 0]
         if on_motion:
-            pb.add(f"{where(k)}.wrench", f"nonzero on motion axes {on_motion} (selection 1): a wrench acts on force axes")
+            pb.add(f"{label}.wrench", f"nonzero on motion axes {on_motion} (selection 1): a wrench acts on force axes")
         has_point, has_normal = "plane_point" in row, "plane_normal" in row
         if has_point != has_normal:
-            pb.add(where(k), "an end plane needs both plane_point and plane_normal")
+            pb.add(label, "an end plane needs both plane_point and plane_normal")
         elif has_normal and np.linalg.norm(row["plane_normal"]) < 1e-12:
-            pb.add(f"{where(k)}.plane_normal", f"expected a nonzero normal, got {row['plane_normal']}")
+            pb.add(f"{label}.plane_normal", f"expected a nonzero normal, got {row['plane_normal']}")
         out.append(row)
     return out
 
 
-def load(pb, spec, base: Path, quat0) -> schedule.Segments | None:
+def csv_path(spec, base: Path) -> str:
+    """The resolved CSV file a `segments` setting names ("" for tables)."""
+    return str((base / spec).resolve()) if isinstance(spec, str) else ""
+
+
+def load(pb, spec, base: Path, quat0, dt: float) -> schedule.Segments | None:
     """`schedule.Segments` from `segments` (a CSV path relative to `base`, or a list of tables),
-    starting from the initial tool orientation quat0 (4,) in {C}; None (and problems) if bad."""
+    starting from the initial tool orientation quat0 (4,) in {C}, each at least a step of dt
+    long; None (and problems) if bad."""
     if isinstance(spec, str):
-        path = (base / spec) if not Path(spec).is_absolute() else Path(spec)
-        rows, where = _from_csv(pb, path), (lambda k: f"schedule.segments ({path.name}) row {k + 1}")
+        path = Path(csv_path(spec, base))
+        rows, field = _from_csv(pb, path), f"schedule.segments ({path.name})"
     elif isinstance(spec, list):
-        rows, where = _from_toml(pb, spec), (lambda k: f"schedule.segments[{k}]")
+        rows, field = _from_toml(pb, spec), "schedule.segments"
     else:
         pb.add("schedule.segments", f"expected a CSV file name or [[schedule.segments]] tables, got {spec!r}")
         return None
     if rows is None:
         return None
     if not rows:
-        pb.add("schedule.segments", "expected at least one segment")
+        pb.add(field, "expected at least one segment")
         return None
     if len(rows) > MAX_SEGMENTS:
-        pb.add("schedule.segments", f"expected at most {MAX_SEGMENTS} segments, got {len(rows)}")
+        pb.add(field, f"expected at most {MAX_SEGMENTS} segments, got {len(rows)}")
         return None
-    n_rows = len(rows)
-    rows = _checked(pb, rows, where)
-    if pb or len(rows) != n_rows:
+    checked = _checked(pb, rows, dt)
+    if pb or len(checked) != len(rows):
         return None
-    return _segments(rows, np.asarray(quat0, float))
+    return _segments(checked, np.asarray(quat0, float))
 
 
 def _mul(a, b) -> np.ndarray:

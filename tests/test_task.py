@@ -124,6 +124,12 @@ def test_segments_end_on_time_and_on_their_plane(tmp_path):
     ("t,x,y,z,px,py,pz,nx,ny,nz\n2.0,0,0,0,0,0,0,0,0,0\n", "row 1.plane_normal"),
     ("t,x,y,z,q\n2.0,0,0,0,1\n", "column 'q'"),
     ("t,x,y,z,sx,sy,sz,srx,sry,srz\n2.0,0,0,0,1,2,1,1,1,1\n", "row 1.selection"),
+    ("t,x,y,z,x\n2.0,0,0,0,0\n", "appear more than once"),
+    ("t,x,y,z\n2.0,0,0\n3.0,0,0,0\n2.5,0,0,0\n", "row 3.t"),  # rows keep their own numbers past a bad one
+    ("t,x,y,z\n2.0,0,0,0\n2.0004,0,0,0\n", "at least one step"),
+    ("t,x,y,z,rx,ry,rz,px,py,pz,nx,ny,nz\n2.0,0,0,0,0,0.1,0,0,0,0,1,0,0\n", "row 1.rot"),
+    ("t,x,y,z\n2.0,0,1e300,0\n", "row 1 column y"),
+    ("t,x,y,z\n", "at least one segment"),
 ])
 def test_bad_task_files_name_the_field_and_row(tmp_path, csv, words):
     with pytest.raises(ConfigError) as e:
@@ -134,11 +140,42 @@ def test_bad_task_files_name_the_field_and_row(tmp_path, csv, words):
 def test_bad_task_tables_and_kinds(tmp_path):
     with pytest.raises(ConfigError, match=r"segments\[1\]\.t"):
         _scenario(tmp_path, TABLES.replace("t = 4.0", "t = 1.0"))
+    with pytest.raises(ConfigError, match=r"segments\[0\]\.t: expected a number, got '2.0'"):
+        _scenario(tmp_path, TABLES.replace("t = 2.0", 't = "2.0"'))
     with pytest.raises(ConfigError, match="needs a CSV file name"):
         _scenario(tmp_path, "")
     (tmp_path / "r.toml").write_text('extends = "peel_off"\n[schedule]\nsegments = "task.csv"\n')
-    with pytest.raises(ConfigError, match="waypoints"):
+    with pytest.raises(ConfigError, match='segments are read for kind = "waypoints" only'):
         coopctl.load_scenario(tmp_path / "r.toml")
+
+
+def test_the_task_file_is_an_input_of_the_run(tmp_path):
+    """A CSV task is in the run's inputs and provenance: editing it changes the identity."""
+    from coopctl import files, runs
+
+    sc = _scenario(tmp_path, 'segments = "task.csv"', CSV)
+    assert runs.scenario_files(sc)["task"] == str((tmp_path / "task.csv").resolve())
+    assert files.provenance(sc)["task_sha256"] == files.sha256(tmp_path / "task.csv")
+    ident = lambda s: runs.identity("simulate", inputs=runs.scenario_files(s), arrays={}, settings={})
+    before = ident(sc)
+    sc2 = _scenario(tmp_path, 'segments = "task.csv"', CSV.replace("2.0,0.3", "2.0,0.9"))
+    assert ident(sc2) != before and ident(_scenario(tmp_path, 'segments = "task.csv"', CSV)) == before
+
+
+def test_a_segment_ending_early_on_its_plane_hands_over_without_a_jump(tmp_path):
+    """A segment whose motion axis z is still moving when its force axis x crosses the plane: the
+    next segment's desired z starts where the profile had got to (no step at the switch)."""
+    task = ("t,x,y,z,fx,fy,fz,mx,my,mz,sx,sy,sz,srx,sry,srz,px,py,pz,nx,ny,nz\n"
+            "2.0,0.0,0.0,0.1,-20,0,0,0,0,0,0,1,1,1,1,1,-0.02,0,0,-1,0,0\n"
+            "3.0,0.0,0.0,0.0,0,0,0,0,0,0,1,1,1,1,1,1,,,,,,\n")
+    sc = _scenario(tmp_path, 'segments = "task.csv"', task)
+    tr = coopctl.simulate(sc, sc.gains, duration=2.5, noise=False)
+    phase, des = np.asarray(tr.phase), np.asarray(tr.tool_pos_des_c)
+    k = int(np.argmax(phase == 1))
+    assert 0 < k < 1900  # it ended on the plane, before its 2 s
+    assert 0.005 < des[k - 1, 2] < 0.095  # mid-profile
+    assert abs(des[k, 2] - des[k - 1, 2]) < 1e-3  # one step of the profile, not a jump to 0.1
+    assert abs(des[k, 0] - np.asarray(tr.tool_pos_c)[k - 1, 0]) < 1e-3  # x starts from where the tool went
 
 
 def test_cli_refuses_a_bad_task_with_exit_2(tmp_path):
