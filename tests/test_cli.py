@@ -12,7 +12,8 @@ from coopctl.cli import main
 FIELDS = {
     "t", "tool_pos_c", "tool_quat_c", "tool_twist_c", "wrench_env_c", "wrench_env_meas_c",
     "wrench_des_c", "arm_wrench", "internal_force", "internal_torque", "obj_pos", "obj_quat",
-    "obj_twist", "phase", "arm_error", "joint_pos", "joint_torque",
+    "obj_twist", "phase", "arm_error", "joint_pos", "joint_torque", "tool_pos_des_c", "tool_quat_des_c",
+    "selection",
 }
 
 

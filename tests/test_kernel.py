@@ -63,14 +63,14 @@ def test_per_sample_plants_match_one_plant_at_a_time(scenario):
     assert len(set(np.round(np.asarray(batched.rms_force), 3))) == b  # the samples really differ
 
 
-@pytest.mark.parametrize("env", ["cutting", "wall"])
-def test_pallas_kernel_and_constants_match_xla_path(scenario, env):
+def test_pallas_kernel_and_constants_match_xla_path(scenario):
     """The Pallas kernel (interpreted on the CPU) with the scene compiled in (`Const`, zeros folded
     while tracing) against the XLA path with traced parameters: a batch that is not a multiple of
-    the block, a horizon that ends inside a noise hold; the wall with friction. (`none`, checked
-    against the NumPy loop on XLA in test_reference, is left out here: 30 s a model.)"""
+    the block, a horizon that ends inside a noise hold; the wall with friction. (The cutting model
+    runs through Pallas against XLA in test_montecarlo's Pallas test; `none` is checked against
+    the NumPy loop on XLA in test_reference: 30 s a model here.)"""
     gains, keys = _batch(scenario, 5, seed=2)
-    cfg = dataclasses.replace(scenario.config, environment=env)
+    cfg = dataclasses.replace(scenario.config, environment="wall")
     params = rollout.cast(scenario.params._replace(material=scenario.params.material._replace(mu=np.float64(0.3))))
     w = loss.default_weights(scenario)
     xla = kernel.metrics(cfg, PLANT, params, gains, keys, w, 23, impl="xla")
