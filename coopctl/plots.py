@@ -210,7 +210,8 @@ def sweep_figures(gain_sets, objective, ranges, outdir, grid: bool) -> list[Path
 
 
 def tuning_figures(history, before, after, outdir, chosen: float | None = None) -> list[Path]:
-    """Loss curve, and force tracking in x and z before and after tuning (one fresh seed).
+    """Loss curve, and force tracking on the run's force axes (x and z for the raster) before and
+    after tuning (one fresh seed).
     `chosen` (robust CMA-ES with fresh draws): the history is each generation's best on its own
     plants, and `chosen` the returned point's J on the training plants, drawn as a line."""
     plt = _plt()
@@ -234,18 +235,20 @@ def tuning_figures(history, before, after, outdir, chosen: float | None = None) 
     fig.tight_layout()
     written = []
     _emit(fig, outdir / "loss.png", written)
-    fig, axs = plt.subplots(2, 2, figsize=(12, 6), sharex=True)
+    force = np.nonzero((np.asarray(before.selection) < 0.5).any(0))[0][:2]  # the run's force axes (a task's own)
+    rows = [(int(i), ("x", "y", "z", "rx", "ry", "rz")[i]) for i in force] or [(0, "x"), (2, "z")]
+    fig, axs = plt.subplots(len(rows), 2, figsize=(12, 3 * len(rows)), sharex=True, squeeze=False)
     for col, (name, tr) in enumerate((("before", before), ("after", after))):
         t = np.asarray(tr.t)
         hd, he = np.asarray(tr.wrench_des_c), np.asarray(tr.wrench_env_c)
-        for row, (i, axis) in enumerate(((0, "x"), (2, "z"))):
+        for row, (i, axis) in enumerate(rows):
             ax = axs[row, col]
             ax.plot(t, hd[:, i], label=f"desired h^d_{axis}")
             ax.plot(t, he[:, i], label=f"true h_e,{axis}", lw=0.8)
             ax.set(title=f"{name} tuning: force {axis}", ylabel="N")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
-    for ax in axs[1]:
+    for ax in axs[-1]:
         ax.set_xlabel("t (s)")
     fig.tight_layout()
     _emit(fig, outdir / "force_before_after.png", written)
