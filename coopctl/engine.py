@@ -72,7 +72,7 @@ def metrics(scenario, gains, keys, *, duration=None, weights=None, noise=True, i
     opts = dict(n_steps=n, skip=skip, impl=impl, checkpoint=checkpoint and impl == "xla", window=window,
                 forward=forward and impl == "pallas")
     m = kernel.metrics(cfg, scenario.plant, params, flat, ks, w, **opts)
-    return loss.Metrics(*(x.reshape(b + (s,)) for x in m))
+    return loss.shaped(m, b + (s,))
 
 
 def objective(scenario, gains, keys, *, duration=None, weights=None, alpha=None, noise=True, impl=None):

@@ -65,8 +65,9 @@ class Setup(NamedTuple):
 
 def setup(scenario, st: study.Study, gains: hic.Gains, target: str = "any") -> Setup:
     """A search of study `st` against one gain set (leaves (6,)) for `target` ("any" or a metric)."""
-    if target != "any" and target not in study.METRICS:
-        raise ConfigError([("falsify", "--target", f"expected 'any' or one of {list(study.METRICS)}, got {target!r}")])
+    if target != "any" and target not in (*study.METRICS, *st.limits):
+        raise ConfigError([("falsify", "--target", f"expected 'any' or one of {list(study.METRICS)} (or requirements, "
+                                                   f"where the run has some), got {target!r}")])
     if target == "any" and not st.limits:
         raise ConfigError([(st.source, "limits", "--target any needs at least one limit; give one or name a metric")])
     dim = study.dims(st.draws, scenario.n_arms)

@@ -57,10 +57,11 @@ def run(cfg, plant, p, gains, weights, key, carry, n_steps: int, *, skip: int = 
     return steps(carry, full, rem) if rem else carry
 
 
-def start(plant, p, dtype, gains=None):
-    """The initial carry (state, zero sums) of one sample (tuple form; `gains` for a schedule's filter)."""
+def start(plant, p, dtype, gains=None, requirements: int = 0):
+    """The initial carry (state, zero sums) of one sample (tuple form; `gains` for a schedule's
+    filter; `requirements`: how many worst margins the sums carry)."""
     s = rollout.init(plant, p, dtype, gains)
-    return s, loss.zeros(dtype, jnp.shape(s.phase.z_mark))
+    return s, loss.zeros(dtype, jnp.shape(s.phase.z_mark), requirements)
 
 
 # -- Pallas -------------------------------------------------------------------------------------
@@ -403,14 +404,14 @@ def _run(cfg, plant, scene, batched, plan, gains, keys, *, n_steps, skip, impl, 
     if impl == "pallas":
         if gainsched.is_schedule(gains):
             raise ValueError("the Pallas driver runs constant gains only; a gain schedule runs on impl='xla'")
-        carry = start(plant, scene[0], dtype)  # leaves () or, from batched parameters, (B,)
+        carry = start(plant, scene[0], dtype, requirements=len(cfg.requirements))  # leaves () or (B,) (batched parameters)
         carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,)), carry)
         out = _pallas_state(cfg, plant, scene, g, keys, carry, n_steps, skip=skip, block=block, forward=forward)
         acc = out[1]
     else:
         def one(sc, gi, key):
             p, w = sc
-            carry = start(plant, p, dtype, gi)
+            carry = start(plant, p, dtype, gi, len(cfg.requirements))
             return run(cfg, plant, p, gi, w, key, carry, n_steps, skip=skip, checkpoint=checkpoint, window=window,
                        unroll=unroll)[1]
 

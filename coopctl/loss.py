@@ -23,11 +23,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from coopctl import linalg as la
-from coopctl import quat, rollout
+from coopctl import quat, requirements, rollout
 
 BOUND_POS = 100.0
 BOUND_SPEED = 100.0
 W_MOTION = 1e3
+REQUIREMENTS = "requirements"  # the failure event "a requirement broken" (a limit of a study, `excess`)
 GRAD_MODES = ("reverse", "forward", "truncated")
 
 
@@ -38,7 +39,10 @@ RESULTS = ("ok", "nonfinite", "out_of_bounds", "invalid_plant")  # a sample's re
 class Acc(NamedTuple):
     """Running sums over a rollout: squared force errors (force axes), squared weighted
     motion errors (motion axes), squared depth error (y of {C}), max internal force, the number
-    of steps summed, and the sample's result code (int32, `RESULTS`: set once, by the guard)."""
+    of steps summed, the sample's result code (int32, `RESULTS`: set once, by the guard), and
+    each requirement's worst margin so far (a tuple, `coopctl.requirements.margin`; +inf at first)
+    its summed squared shortfall from `requirements.ROOM` (`requirements.shortfall`) and the
+    steps where one of its bounds held."""
 
     force_sq: jax.Array
     motion_sq: jax.Array
@@ -46,6 +50,9 @@ class Acc(NamedTuple):
     internal_max: jax.Array
     steps: jax.Array
     result: jax.Array
+    margin: tuple = ()
+    short: tuple = ()
+    held: tuple = ()
 
 
 class Metrics(NamedTuple):
@@ -53,13 +60,23 @@ class Metrics(NamedTuple):
     force (N), and the result code (`RESULTS`): ok, non-finite, out of the documented bounds
     (the guard's, `guarded_step`), or not a valid plant (a drawn plant outside its support, set
     by `montecarlo` over whatever its rollout gave). Every sample that is not ok is *diverged*:
-    left out of the statistics and counted as a failure."""
+    left out of the statistics and counted as a failure. `margins` (..., R): each requirement's
+    worst margin over the run in units of its scale (`coopctl.requirements`; >= 0: met);
+    `shortfalls` (..., R): the RMS, over the steps where one of its bounds holds, of how far its
+    margin falls short of `requirements.ROOM` (0 where it never does), what tuning drives to 0."""
 
     objective: jax.Array
     rms_force: jax.Array
     rms_depth: jax.Array
     internal_max: jax.Array
     result: jax.Array
+    margins: jax.Array
+    shortfalls: jax.Array
+
+    @property
+    def requirements(self):
+        """The worst requirement violation (-margin, >0: one is broken; -inf without requirements)."""
+        return -self.margins.min(-1, initial=np.inf)
 
     @property
     def diverged(self):
@@ -90,7 +107,9 @@ def from_columns(cols: dict) -> Metrics:
     """`Metrics` from `columns`' dict (a diverged sample that is not non-finite is out of bounds)."""
     div, nonfin = np.asarray(cols["diverged"], bool), np.asarray(cols["nonfinite"], bool)
     code = np.where(div, np.where(nonfin, NONFINITE, OUT_OF_BOUNDS), OK).astype(np.int32)
-    return Metrics(*(np.asarray(cols[c]) for c in COLUMNS[:4]), code)
+    none = np.zeros(code.shape + (0,))
+    return Metrics(*(np.asarray(cols[c]) for c in COLUMNS[:4]), code, *(np.asarray(cols.get(k, none))
+                                                                        for k in ("margins", "shortfalls")))
 
 
 def faults(m: Metrics) -> dict:
@@ -102,12 +121,20 @@ def faults(m: Metrics) -> dict:
 
 def excess(m: Metrics, limits: dict, xp=jnp):
     """How far each sample is past `limits` ({metric: limit}): the largest log(metric / limit)
-    over them, so >= 0 where one is broken; +inf where the sample diverged. `xp`: jnp (traced,
-    differentiable) or np (host side, float64)."""
+    over them (for "requirements" the worst violation, `Metrics.requirements`), so >= 0 where one
+    is broken; +inf where the sample diverged. `xp`: jnp (traced, differentiable) or np (host
+    side, float64)."""
     dt = xp.float64 if xp is np else None
     tiny = 1e-300 if xp is np else 1e-30
-    s = xp.max(xp.stack([xp.log(xp.maximum(xp.asarray(getattr(m, n), dt), tiny) / v) for n, v in limits.items()]), 0)
-    return xp.where(xp.asarray(m.diverged, bool) | ~xp.isfinite(s), xp.inf, s)
+    term = lambda n, v: (xp.asarray(m.requirements, dt) if n == REQUIREMENTS
+                         else xp.log(xp.maximum(xp.asarray(getattr(m, n), dt), tiny) / v))
+    s = xp.max(xp.stack([term(n, v) for n, v in limits.items()]), 0)
+    return xp.where(xp.asarray(m.diverged, bool) | xp.isnan(s) | (s == xp.inf), xp.inf, s)  # -inf: no bound held
+
+
+def shaped(m: Metrics, shape: tuple) -> Metrics:
+    """Metrics of one batch axis (N, ...) with it reshaped to `shape` (prod(shape) = N)."""
+    return Metrics(*(x.reshape(tuple(shape) + x.shape[1:]) for x in m))
 
 
 def gain_set(m: Metrics, i: int = 0) -> Metrics:
@@ -115,10 +142,11 @@ def gain_set(m: Metrics, i: int = 0) -> Metrics:
     return Metrics(*(x[:, i] for x in m))
 
 
-def zeros(dtype, shape=()) -> Acc:
+def zeros(dtype, shape=(), requirements: int = 0) -> Acc:
     z = jnp.zeros(shape, dtype)
     i = jnp.zeros(shape, jnp.int32)
-    return Acc(z, z, z, z, i, i)
+    return Acc(z, z, z, z, i, i, tuple(jnp.full(shape, jnp.inf, dtype) for _ in range(requirements)), (z,) * requirements,
+               (i,) * requirements)
 
 
 def motion_error(pos_c, quat_c, pos_des, quat_des):
@@ -153,10 +181,11 @@ def axes(plan):
     return ~sel, sel
 
 
-def add(acc: Acc, weights, row, on=True, res=None) -> Acc:
+def add(acc: Acc, weights, row, on=True, res=None, reqs=(), t=None) -> Acc:
     """Add one step's `rollout.Log` row (tuple form) to the sums (unless `on` is false: a step
     inside the settling time). `weights` (6) in tuple form; `res`: the row's `residuals`, where
-    the caller has them."""
+    the caller has them; `reqs`: requirements whose worst margins take the row at time `t` (s)
+    (every step counts: their envelopes give their own times)."""
     force, motion, depth = residuals(weights, row) if res is None else res
     fsq = functools.reduce(lambda a, b: a + b, [f * f for f in force])
     msq = functools.reduce(lambda a, b: a + b, [m * m for m in motion])
@@ -165,7 +194,16 @@ def add(acc: Acc, weights, row, on=True, res=None) -> Acc:
     return Acc(
         acc.force_sq + la.mul(won, fsq), acc.motion_sq + la.mul(won, msq), acc.depth_sq + la.mul(won, depth * depth),
         internal if on is True else jnp.where(on, internal, acc.internal_max),
-        acc.steps + (1 if on is True else jnp.where(on, 1, 0)), acc.result)
+        acc.steps + (1 if on is True else jnp.where(on, 1, 0)), acc.result, *_margins(acc, row, reqs, t))
+
+
+def _margins(acc: Acc, row, reqs, t) -> tuple:
+    """(worst margins, summed squared shortfalls, steps held) of the requirements after a row at t."""
+    assert len(acc.margin) == len(reqs), "the sums carry a margin for each requirement (`zeros`)"
+    m = [requirements.margin(r, row, t) for r in reqs]
+    return (tuple(jnp.minimum(a, x) for a, x in zip(acc.margin, m)),
+            tuple(a + requirements.shortfall(x) for a, x in zip(acc.short, m)),
+            tuple(a + jnp.where(x < jnp.inf, 1, 0) for a, x in zip(acc.held, m)))
 
 
 def _sqrt(x):
@@ -185,7 +223,9 @@ def finish(acc: Acc, plan) -> Metrics:
     n_force, n_motion = counts(plan)
     rms_force = _sqrt(acc.force_sq / (n * n_force))
     j = rms_force + _sqrt(acc.motion_sq / (n * n_motion))
-    return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.result)
+    stack = lambda xs: jnp.stack(xs, -1) if xs else jnp.zeros(acc.result.shape + (0,), acc.force_sq.dtype)
+    short = _sqrt(stack(acc.short) / jnp.maximum(stack(acc.held), 1).astype(acc.force_sq.dtype))
+    return Metrics(j, rms_force, _sqrt(acc.depth_sq / n), acc.internal_max, acc.result, stack(acc.margin), short)
 
 
 def beyond(offset, speed):
@@ -215,7 +255,7 @@ def guarded_step(cfg, plant, p, gains, weights, held, carry, skip: int = 0):
     driver steps through it (`guard`). Tuple form; `carry` is (state, `Acc`)."""
     s, acc = carry
     s2, row = rollout.step(cfg, plant, p, gains, s, held)
-    acc2 = add(acc, weights, row, True if not skip else s.step >= skip)
+    acc2 = add(acc, weights, row, True if not skip else s.step >= skip, reqs=cfg.requirements, t=s.step * cfg.dt)
     return guard(p, carry, (s2, acc2))[:2]
 
 

@@ -164,7 +164,7 @@ def derivatives(scenario, gains, keys, active, *, duration=None, weights=None, s
     idx = np.asarray(active)
     full_g = jnp.zeros((b * s, size), g.dtype).at[:, idx].set(g)
     full_h = jnp.zeros((b * s, size, size), h.dtype).at[:, idx[:, None], idx[None, :]].set(h)
-    return (loss.Metrics(*(x.reshape(b, s) for x in m)), full_g.reshape(b, s, size), full_h.reshape(b, s, size, size))
+    return (loss.shaped(m, (b, s)), full_g.reshape(b, s, size), full_h.reshape(b, s, size, size))
 
 
 def mean(m: loss.Metrics, grad, gn):

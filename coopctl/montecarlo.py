@@ -60,7 +60,7 @@ def _metrics(cfg, plant, draws, n_steps, skip, params, gains, weights, values, k
     plan = params.params.plan if isinstance(params, rollout.Known) else params.plan
     met = kernel.evaluate(cfg, plant, scene, True, plan, flat, rep(kn), n_steps=n_steps, skip=skip, impl=impl,
                           checkpoint=checkpoint)
-    met = loss.Metrics(*(x.reshape(c, g) for x in met))
+    met = loss.shaped(met, (c, g))
     return met._replace(result=jnp.where(bad[:, None], loss.INVALID_PLANT, met.result))  # never a valid plant
 
 

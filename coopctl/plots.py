@@ -75,6 +75,33 @@ def task_figures(traj, outdir) -> list[Path]:
     return written
 
 
+REQUIREMENTS_FIGURE = "requirements.png"
+
+
+def requirements_figure(checks: list, t, path) -> list[Path]:
+    """Each requirement's signal against its envelope (`requirements.check`'s dicts), one row each,
+    the steps that break it in red; returns the path."""
+    plt = _plt()
+    fig, axs = plt.subplots(len(checks), 1, figsize=(8, 1.7 * len(checks) + 0.8), sharex=True, squeeze=False)
+    for ax, c in zip(axs[:, 0], checks):
+        v, hi, lo = c["values"], c["upper"], c["lower"]
+        bad = (v > hi) | (v < lo)  # NaN bounds compare false
+        ax.plot(t, v, lw=0.8, label=c["signal"])
+        for b, style in ((hi, "r-"), (lo, "r--")):
+            if np.isfinite(b).any():
+                ax.plot(t, b, style, lw=1.0)
+        ax.plot(t[bad], v[bad], "r.", ms=2)
+        ax.set_ylabel(f"{c['signal']}\n({c['unit']})", fontsize=7)
+        ax.set_title(f"{c['name']} ({c['kind']}): {'met' if c['passed'] else 'BROKEN'}, worst margin "
+                     f"{c['margin']:.4g} {c['unit']} at {c['at']:g} s", fontsize=8)
+        ax.grid(alpha=0.3)
+    axs[-1, 0].set_xlabel("t (s)")
+    fig.tight_layout()
+    written = []
+    _emit(fig, Path(path), written)
+    return written
+
+
 def figures(traj, depth, outdir, zoom: float = 5.0) -> list[Path]:
     """Write fig07..fig14 and overview.png for a `Trajectory` (depth None: `task_figures`); returns the paths."""
     if depth is None:

@@ -43,7 +43,7 @@ def default_driver() -> str:
     return "pallas" if gpu() else "xla"
 
 
-def tune_method(robust: bool, schedule: bool = False, separable: bool = False) -> str:
+def tune_method(robust: bool, schedule: bool = False, separable: bool = False, requirements: bool = False) -> str:
     """`tune --method auto`: for constant gains, CMA-ES on a GPU or with per-sample plants (a
     gradient through them is slow), Adam on a CPU (benchmarks/compare_tuners.py); for a gain
     schedule (64 or more log-gains) Adam on every device: from tuned constants at 512 log-gains
@@ -53,8 +53,12 @@ def tune_method(robust: bool, schedule: bool = False, separable: bool = False) -
     rollouts. On the clock from the paper's gains (benchmarks/schedule_scaling.py, 5 s) Adam on a
     CPU reached the target first from 64 log-gains on; on an H100 CMA-ES did at 64 (measured in
     reverse mode, before the knot gather; not re-run), and neither did at 256 in 75 s
-    (benchmarks/README.md, "Gain schedules"). `separable` asks for CMA-ES."""
-    return "cma" if separable else "adam" if schedule and not robust else "cma" if gpu() or robust else "adam"
+    (benchmarks/README.md, "Gain schedules"). `separable` asks for CMA-ES, and so do `requirements`
+    for constant gains: from gains that break them the plant often chatters on its contact (lost and
+    regained), where a rollout's gradient misses the jumps (on wipe at 3 s, d/d(step) of the penalty
+    had the wrong sign against central differences) and Adam stalled where CMA-ES went on."""
+    return ("cma" if separable else "adam" if schedule and not robust else
+            "cma" if gpu() or robust or requirements else "adam")
 
 
 def tune_grad(driver: str, method: str) -> str:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from coopctl import engine, gainsched, hic, loss, policy, rollout, streams
+from coopctl import engine, gainsched, hic, loss, policy, requirements, rollout, streams
 from coopctl.errors import ConfigError
 
 
@@ -127,7 +127,7 @@ def soft_failure(m: loss.Metrics, limits: tuple, temperature: float):
     """A smooth stand-in (..., S) for "any failure" of each sample: sigmoid(max log(metric /
     limit) / temperature); 1 where the sample diverged."""
     s = loss.excess(m, dict(limits))
-    ok = jnp.isfinite(s)
+    ok = s < jnp.inf  # -inf: no requirement's bound held
     return jnp.where(ok, jax.nn.sigmoid(jnp.where(ok, s, 0.0) / temperature), 1.0)
 
 
@@ -141,8 +141,10 @@ def objective_at(settings: Settings, scenario, keys, weights, theta: Theta, plan
                        window=settings.window if settings.grad == "truncated" else None, plants=plants, skip=settings.skip,
                        forward=forward)
     if settings.objective == "failure":
-        return jnp.mean(soft_failure(m, settings.limits, settings.temperature), -1), m
-    return loss.reduce(m, settings.alpha), m
+        j = jnp.mean(soft_failure(m, settings.limits, settings.temperature), -1)
+    else:
+        j = loss.reduce(m, settings.alpha)
+    return (requirements.penalized(j, m.shortfalls) if scenario.config.requirements else j), m
 
 
 def strict_j(settings: Settings, j, diverged, xp=jnp):

@@ -141,9 +141,10 @@ def load_recipe(path) -> dict:
     from coopctl.scenario import read_toml
 
     doc = read_toml(Path(path), "recipe")
-    extra = [k for k in doc if k != "tune"]
+    extra = [k for k in doc if k not in ("tune", "requirements")]
     if extra or not isinstance(doc.get("tune"), dict):
-        raise ConfigError([(str(path), extra[0] if extra else "tune", "expected a single [tune] table")])
+        raise ConfigError([(str(path), extra[0] if extra else "tune", "expected a [tune] table (and optionally "
+                                                                      "[requirements])")])
     values = check_recipe(doc["tune"], str(path))
     scen = values.get("scenario")
     if scen and not Path(scen).is_absolute() and (Path(path).parent / scen).is_file():

@@ -37,6 +37,7 @@ class Config:
     feedback: str = "measured"
     noise: bool = True
     arm_law: str = "natural"  # backend "arms": "natural" or "sensor" (see `coopctl.arms`)
+    requirements: tuple = ()  # `coopctl.requirements.Requirement`s: their worst margins ride in `loss.Acc`
     # The physics backend is the plant object (`coopctl.plants`), chosen once: its `name` says which.
 
     @property

@@ -17,7 +17,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from coopctl import dynamics, environment, files, grasp, hic, mjcf, noise, plants, quat, rollout, schedule, task, uncertainty
+from coopctl import dynamics, environment, files, grasp, hic, mjcf, noise, plants, quat, requirements, rollout, schedule, task, uncertainty
 from coopctl.errors import ConfigError, Problems
 from coopctl.tomlfile import REQUIRED, check_fields, number, read_toml, vector  # noqa: F401  (read_toml: callers)
 
@@ -306,6 +306,7 @@ def load_scenario(name_or_path) -> Scenario:
         raise ConfigError([(str(name_or_path), "scenario", f"cannot be read: {e}")]) from None
     pb = Problems(str(path))
     perturb = doc.pop("perturb", None) if isinstance(doc, dict) else None
+    reqs = requirements.parse(doc.pop("requirements"), str(path)) if isinstance(doc, dict) and "requirements" in doc else ()
     v = check_fields(pb, doc, SCHEMA, REQUIRED_SECTIONS)
     if pb:
         raise pb.error()
@@ -325,7 +326,7 @@ def load_scenario(name_or_path) -> Scenario:
     nz, env, sch = v["noise"], v["environment"], v["schedule"]
     cfg = rollout.Config(
         dt=sim["dt"], noise_sample_time=nz["sample_time"], environment=env["model"],
-        schedule=sch["kind"], feedback=sim["feedback"], arm_law=sim["arm_law"],
+        schedule=sch["kind"], feedback=sim["feedback"], arm_law=sim["arm_law"], requirements=reqs,
     )
     to_np = lambda x: np.asarray(x, np.float64)
     gains = hic.Gains(*(v["gains"][k] for k in ("M", "D", "K")))

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from coopctl import files, rollout
+from coopctl import files, requirements, rollout
 from coopctl.errors import ConfigError, Problems
 from coopctl.tomlfile import read_toml
 from coopctl.uncertainty import (APPLY, DISTS, PARAMS, Draw, dims, draw, from_normal, invalid,  # noqa: F401  (callers)
@@ -52,6 +52,7 @@ class Study(NamedTuple):
     limits: dict
     draws: tuple
     source: str = ""
+    requirements: tuple = ()  # `coopctl.requirements.Requirement`s the study adds to its scenario's
 
 
 def columns(draws, n_arms: int) -> list[str]:
@@ -181,8 +182,8 @@ def _setting(pb, field, v, kind):
 def parse(doc: dict, n_arms: int, source: str = "study") -> Study:
     """Validate a parsed study TOML for a scene of `n_arms` arms; `ConfigError` lists every problem."""
     pb = Problems(source)
-    for sec in set(doc) - {"study", "limits", "perturb"}:
-        pb.add(sec, "unknown section; expected [study], [limits] and [perturb]")
+    for sec in set(doc) - {"study", "limits", "perturb", "requirements"}:
+        pb.add(sec, "unknown section; expected [study], [limits], [perturb] and [requirements]")
     st = doc.get("study", {})
     if not isinstance(st, dict):
         pb.add("study", "expected a table")
@@ -214,7 +215,8 @@ def parse(doc: dict, n_arms: int, source: str = "study") -> Study:
         raise pb.error()
     order = list(PARAMS)
     draws = tuple(sorted(draws, key=lambda d: order.index(d.name)))
-    return Study(limits=lim, draws=draws, source=source, **vals)
+    reqs = requirements.parse(doc["requirements"], source) if "requirements" in doc else ()
+    return Study(limits=lim, draws=draws, source=source, requirements=reqs, **vals)
 
 
 def steps(st: Study, scenario) -> tuple[int, int]:

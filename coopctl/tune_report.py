@@ -30,9 +30,12 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res=None) -> t
         m = engine.metrics(sc, both, jnp.concatenate(sets), duration=settings["duration"], weights=weights,
                            impl=settings.get("impl"))
         cut = tuple(int(c) for c in np.cumsum([0] + [len(k) for k in sets]))
-        return [(np.asarray(j, np.float64).tolist(), np.asarray(n).tolist()) for j, n in _per_set(m, cut, alpha)]
+        out = _per_set(m, cut, alpha)
+        met.append([np.asarray(p).tolist() for *_, p in out])
+        return [(np.asarray(j, np.float64).tolist(), np.asarray(n).tolist()) for j, n, _ in out]
 
     both = jax.tree.map(lambda a, b: np.stack([a, b]), start, tuned)
+    met = []  # per evaluation, per seed set: seeds meeting each requirement (2, R)
     half = finer(scenario)
     ((train_before, train_after), _), ((fresh_before, fresh_after), _) = ev(scenario, keys, fresh)
     rep = {"train_before": train_before, "train_after": train_after,
@@ -44,6 +47,12 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res=None) -> t
                "kb_margin_after": gainsched.stability(tuned, sel, scenario.config.dt)["kb_margin"]}
               if gainsched.is_schedule(tuned) else {}),
            "margins_before": margins(x0, scenario.config.dt), "margins_after": margins(x, scenario.config.dt)}
+    reqs = scenario.config.requirements
+    if reqs:  # the share of the seeds meeting each requirement, and all of them ("all")
+        rep["requirements"] = {name: {f"{where}_{when}": counts[i][k] / len(seeds)
+                                      for where, counts, seeds in (("train", met[0][0], keys), ("fresh", met[0][1], fresh))
+                                      for i, when in enumerate(("before", "after"))}
+                               for k, name in enumerate([r.name for r in reqs] + ["all"])}
     [((half_before, half_after), div)] = ev(half, fresh)
     h = rep["dt_half"] = {"dt": half.config.dt, "fresh_before": half_before, "fresh_after": half_after,
                           "change_before": half_before / fresh_before - 1, "change": half_after / fresh_after - 1,
@@ -58,21 +67,27 @@ def report(scenario, settings: dict, x0, x, keys, fresh, weights, res=None) -> t
 
 @functools.partial(jax.jit, static_argnames=("cut", "alpha"))
 def _per_set(m: loss.Metrics, cut: tuple, alpha):
-    """(J (B,), diverged seeds (B,)) of each seed set, columns cut[i]:cut[i + 1] of per-sample
+    """(J (B,), diverged seeds (B,), `_meeting` (B, R + 1)) of each seed set, columns cut[i]:cut[i + 1] of per-sample
     metrics (B, S), as `loss.reduce`: one small program (eagerly, each op would compile)."""
     parts = [loss.Metrics(*(x[:, a:b] for x in m)) for a, b in zip(cut, cut[1:])]
-    return [(loss.reduce(p, alpha), jnp.sum(p.diverged, -1)) for p in parts]
+    return [(loss.reduce(p, alpha), jnp.sum(p.diverged, -1), _meeting(p)) for p in parts]
+
+
+def _meeting(m: loss.Metrics):
+    """Seeds (B,) meeting each requirement, and all of them, (B, R + 1), of metrics (B, S)."""
+    ok = (m.margins >= 0) & ~m.diverged[..., None]
+    return jnp.concatenate([jnp.sum(ok, -2), jnp.sum(jnp.all(ok, -1), -1)[..., None]], -1)
 
 
 def robustness(study_path, start: hic.Gains, tuned: hic.Gains, samples: int) -> dict:
     """Monte Carlo failure rates of the start and the tuned gains on the same `samples` draws of
     a study (its own scenario, duration and limits), with Wilson 95 % intervals, and the paired
     counts (failures only one of them has)."""
-    from coopctl import montecarlo as mc, scenario as scn, stats, study
+    from coopctl import montecarlo as mc, requirements, scenario as scn, stats, study
 
     study_path = study.resolve(study_path)
     sc = scn.load_scenario(study.scenario_of(study_path))
-    st = study.load(study_path, sc.n_arms)._replace(samples=samples, chunk=0)
+    sc, st = requirements.in_study(sc, study.load(study_path, sc.n_arms)._replace(samples=samples, chunk=0))
     study.steps(st, sc)
     for g in (start, tuned):  # a schedule must fit the study's own scenario (phases, horizon)
         gainsched.check_set(sc, g, str(study_path), st.duration)

@@ -272,7 +272,7 @@ def test_failures_count_diverged_samples_and_keep_them_out_of_the_statistics():
     from coopctl import loss
 
     m = loss.Metrics(np.array([1.0, 2.0, np.nan, 4.0]), np.array([10.0, 30.0, np.nan, 50.0]),
-                     np.zeros(4), np.zeros(4), np.array([0, 0, loss.NONFINITE, 0]))
+                     np.zeros(4), np.zeros(4), np.array([0, 0, loss.NONFINITE, 0]), np.zeros((4, 0)), np.zeros((4, 0)))
     f = stats.failures(m, {"rms_force": 40.0})
     assert f["diverged"]["count"] == 1 and f["rms_force"]["count"] == 2 and f["any"]["count"] == 2
     s = stats.metric_stats(m)["rms_force"]

@@ -28,7 +28,7 @@ def test_hold_schedule_covers_every_step_once(n):
 
 def test_result_codes_name_each_fault_and_count_it_once():
     r = np.array([loss.OK, loss.NONFINITE, loss.OUT_OF_BOUNDS, loss.INVALID_PLANT, loss.OK])
-    m = loss.Metrics(*(np.zeros(5) for _ in range(4)), r)
+    m = loss.Metrics(*(np.zeros(5) for _ in range(4)), r, np.zeros((5, 0)), np.zeros((5, 0)))
     np.testing.assert_array_equal(m.diverged, [False, True, True, True, False])
     assert loss.faults(m) == {"diverged": 3, "nonfinite": 1, "out_of_bounds": 1, "invalid_plant": 1}
     assert "invalid_plant" not in loss.faults(m._replace(result=np.where(m.invalid_plant, loss.OK, r)))

@@ -21,7 +21,8 @@ LIMITS = {"objective": LEVEL}
 
 def _metrics(j, diverged=None):
     d = np.zeros(j.shape, bool) if diverged is None else diverged
-    return loss.Metrics(j, j, j, j, np.where(d, loss.NONFINITE, loss.OK))
+    none = np.zeros(np.shape(j) + (0,))
+    return loss.Metrics(j, j, j, j, np.where(d, loss.NONFINITE, loss.OK), none, none)
 
 
 _draw = jax.jit(jax.vmap(lambda i, s, mu: mc.shifted_sample((), None, s, i, mu)[::2], in_axes=(0, None, None)))
@@ -248,7 +249,7 @@ def test_an_importance_study_killed_in_its_cross_entropy_search_resumes_to_the_s
 def test_plain_stopping_takes_the_widest_wilson_interval_of_every_gain_set():
     rng = np.random.default_rng(3)
     j = rng.normal(size=(3, 40, 2))  # 3 chunks of 40 samples, 2 gain sets
-    mets = [loss.Metrics(x, x, x, x, np.zeros(x.shape, np.int32)) for x in j]
+    mets = [loss.Metrics(x, x, x, x, np.zeros(x.shape, np.int32), np.zeros(x.shape + (0,)), np.zeros(x.shape + (0,))) for x in j]
     vals = [{} for _ in mets]
     have = np.array([True, True, False])
     k = (j[:2] > LEVEL).reshape(80, 2).sum(0)

@@ -206,8 +206,8 @@ USER_CSV = """t,x,y,z,fx,fy,fz,mx,my,mz,sx,sy,sz,srx,sry,srz,px,py,pz,nx,ny,nz
 @pytest.mark.slow
 def test_a_users_task_file_runs_through_every_command(tmp_path):
     """A 10-waypoint CSV (free motion, pressing, a force-driven segment ending on its plane)
-    through simulate, sweep, tune, montecarlo and falsify, no code for it: each exits 0 and
-    writes its files. (Tune by CMA-ES: the gradient through a task is checked above, and its
+    through simulate, sweep, tune, montecarlo and falsify, no code for it, with requirements on
+    it for simulate, tune, montecarlo and falsify: each exits 0 and writes its files. (Tune by CMA-ES: the gradient through a task is checked above, and its
     compile would double this test's time.)"""
     from click.testing import CliRunner
 
@@ -221,23 +221,33 @@ def test_a_users_task_file_runs_through_every_command(tmp_path):
                                          'noise = true\n[limits]\nrms_force = 4.0\n[perturb]\n'
                                          'mass_scale = { dist = "lognormal", median = 1.0, sigma = 0.1 }\n'
                                          'k_w_scale = { dist = "uniform", low = 0.5, high = 1.5 }\n')
-    sc, out = str(tmp_path / "user.toml"), tmp_path / "runs"
+    (tmp_path / "req.toml").write_text('[requirements.press]\nsignal = "force_error_y"\nupper = [[0.2, 30.0], [0.4, 30.0]]\n'
+                                       'lower = [[0.2, -30.0], [0.4, -30.0]]\n[requirements.grip]\nsignal = "internal_force"\n'
+                                       'peak = 1.0e-3\n')
+    sc, out, req = str(tmp_path / "user.toml"), tmp_path / "runs", str(tmp_path / "req.toml")
     run = lambda *a: CliRunner().invoke(main, list(a), catch_exceptions=False)
-    r = run("simulate", sc, "--duration", "0.5", "--out", str(out / "sim" / "run.npz"))
+    r = run("simulate", sc, "--duration", "0.5", "--out", str(out / "sim" / "run.npz"), "--requirements", req)
     assert r.exit_code == 0, r.output
     assert (out / "sim" / "task_pose.png").is_file() and "rms_position_error" in r.output
-    summary = __import__("json").loads((out / "sim" / "summary.json").read_text())["metrics"]
+    assert (out / "sim" / "requirements.png").is_file() and "BROKEN" in r.output  # the 1 mN grip
+    doc = __import__("json").loads((out / "sim" / "summary.json").read_text())
+    summary = doc["metrics"]
     assert summary["phase_switches"] == 9 and summary["rms_force_error_y"] < 15.0
+    assert [(q["name"], q["passed"]) for q in doc["requirements"]] == [("press", True), ("grip", False)]
     r = run("sweep", sc, "--random", "4", "--seeds", "2", "--duration", "0.5", "--out", str(out / "sweep"))
     assert r.exit_code == 0 and (out / "sweep" / "best_gains.toml").is_file(), r.output
     r = run("tune", sc, "--duration", "0.5", "--seeds", "2", "--eval-seeds", "2", "--robustness", "none", "--steps", "1",
-            "--method", "cma", "--popsize", "4",
+            "--method", "cma", "--popsize", "4", "--requirements", req,
             "--out", str(out / "tune"))
     assert r.exit_code == 0 and (out / "tune" / "gains.toml").is_file(), r.output
-    r = run("montecarlo", "--study", str(tmp_path / "study.toml"), "--out", str(out / "mc"))
+    shares = __import__("json").loads((out / "tune" / "report.json").read_text())["requirements"]
+    assert set(shares) == {"press", "grip", "all"} and shares["grip"]["train_before"] == 0.0
+    r = run("montecarlo", "--study", str(tmp_path / "study.toml"), "--out", str(out / "mc"), "--requirements", req)
     assert r.exit_code == 0 and (out / "mc" / "summary.json").is_file(), r.output
+    fails = __import__("json").loads((out / "mc" / "summary.json").read_text())["failures"]
+    assert fails["requirements"]["count"] == 16  # every sample squeezes past 1 mN
     r = run("falsify", "--study", str(tmp_path / "study.toml"), "--gains", str(out / "tune" / "gains.toml"),
-            "--budget", "16", "--restarts", "2", "--out", str(out / "fz"))
+            "--budget", "16", "--restarts", "2", "--out", str(out / "fz"), "--requirements", req, "--target", "requirements")
     assert r.exit_code == 0 and (out / "fz" / "worst.toml").is_file(), r.output
     assert coopctl.load_scenario(out / "fz" / "worst.toml").config.schedule == "waypoints"  # the task's file found from there
 

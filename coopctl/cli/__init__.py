@@ -72,6 +72,7 @@ def _backend(fn):
 
 DURATION = click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds (default: the scenario's).")
 NO_NOISE = click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
+REQUIREMENTS = click.option("--requirements", type=click.Path(dir_okay=False), help="A [requirements] TOML to add.")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -114,6 +115,7 @@ def main(ctx, x64, debug, max_steps, max_memory, max_disk, no_compile_cache):
 @click.option("--chunk-steps", type=click.IntRange(min=1), default=10_000, show_default=True,
               help="Steps between saved chunks (in .coopctl/ beside --out), for --resume.")
 @click.option("--resume", is_flag=True, help="Go on from the chunks a killed run of this same run left.")
+@REQUIREMENTS
 @_guard
 def simulate(**kw):
     """Run SCENARIO (a TOML path or a bundled name; default: the paper's peel_off, 200 s)."""
@@ -137,8 +139,7 @@ def simulate(**kw):
 @NO_NOISE
 @click.option("--w-motion", type=_Finite(min=0), default=1e3, show_default=True, help="Motion-error weight, N/m.")
 @click.option("--alpha", type=_Finite(min=0, max=1, min_open=True), default=0.1, show_default=True, help="CVaR level.")
-@click.option("--chunk", type=_int32(1), help="Gain sets per batch [65,536 sample runs on a GPU, 1,024 on a CPU, "
-                                              "over --seeds].")
+@click.option("--chunk", type=_int32(1), help="Gain sets per batch [65,536 sample runs on a GPU, 1,024 on a CPU, over --seeds].")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/sweep].")
 @click.option("--resume", is_flag=True, help="Reuse the finished chunks in --out.")
 @_guard
@@ -172,8 +173,7 @@ def sweep(**kw):
 @click.option("--margin", type=_Finite(min=0, min_open=True), help="Keep dt D/M and dt^2 K/M at most this [1].")
 @click.option("--seeds", type=_int32(1), help="Training seeds [16].")
 @click.option("--eval-seeds", type=_int32(1), help="Fresh seeds for choosing a start and for the final check [64].")
-@click.option("--robustness", help="Study whose failure rates the report gives for the start and tuned gains, or 'none' "
-                                   "[peel_off_robustness].")
+@click.option("--robustness", help="Study whose failure rates the report gives for the start and tuned gains, or 'none' [peel_off_robustness].")
 @click.option("--robust-samples", type=_int32(0), help="Its samples [0: 10,000 on a GPU, 1,000 on a CPU].")
 @click.option("--study", "study_file", help="Robust tuning: each training seed runs on a plant drawn from this study's "
               "[perturb] (see --draws); its duration, settle and limits apply [none].")
@@ -192,6 +192,7 @@ def sweep(**kw):
 @click.option("--checkpoint-every", type=click.IntRange(min=1), help="Iterations between checkpoints [5].")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/tune].")
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint in --out.")
+@REQUIREMENTS
 @_guard
 def tune(**kw):
     """Tune M_t, D_t, K_t on the force-tracking objective: multi-start Adam with step control
@@ -222,6 +223,7 @@ def tune(**kw):
 @click.option("--coordinator", help="jax.distributed: host:port of process 0 (with --num-processes, --process-id).")
 @click.option("--num-processes", type=click.IntRange(min=1), help="jax.distributed: number of processes.")
 @click.option("--process-id", type=click.IntRange(min=0), help="jax.distributed: this process's rank.")
+@REQUIREMENTS
 @_guard
 def montecarlo(**kw):
     """Robustness study: run the study's perturbed plants and report metric statistics and failure rates."""
@@ -236,13 +238,14 @@ def montecarlo(**kw):
 @click.option("--mode", type=click.Choice(["probable", "worst"]), default="probable", show_default=True, help="The most "
               "probable failure (FORM's design point, beta, SORM), or the worst case (gradient, Monte Carlo, CMA-ES).")
 @click.option("--target", default="any", show_default=True,
-              help="'any' (the worst limit), or a metric (objective, rms_force, rms_depth, internal_max).")
+              help="'any' (the worst limit), a metric (objective, rms_force, rms_depth, internal_max) or requirements.")
 @click.option("--budget", type=_int32(1), help="Rollouts each search may spend [probable 200, worst 2000].")
 @click.option("--restarts", type=_int32(1), default=8, show_default=True, help="Restarts in one batch (design or gradient).")
 @click.option("--lr", type=_Finite(min=0, min_open=True), help="Worst mode: Adam's step [0.3].")
 @click.option("--methods", help="Worst mode: searches to run, comma-separated [gradient,montecarlo,cma].")
 @click.option("--seed", type=_int32(0), default=0, show_default=True, help="Seed of the starts, draws and noise seeds.")
 @click.option("--out", type=click.Path(file_okay=False), help="Folder [default: runs/SCENARIO/falsify].")
+@REQUIREMENTS
 @_guard
 def falsify(**kw):
     """Search the study's support for the most probable failure (the design point nearest the
@@ -254,10 +257,8 @@ def falsify(**kw):
 @click.argument("result", type=click.Path(exists=True))
 @click.option("--sample", "index", type=click.IntRange(min=0), default=0, show_default=True,
               help="Sample (montecarlo) or gain-set (sweep) index to re-run.")
-@click.option("--rtol", type=_Finite(min=0), default=1e-5, show_default=True,
-              help="Largest relative difference accepted (beyond --atol).")
-@click.option("--atol", type=_Finite(min=0), default=1e-9, show_default=True,
-              help="Absolute difference always accepted (SI units of each quantity).")
+@click.option("--rtol", type=_Finite(min=0), default=1e-5, show_default=True, help="Largest relative difference accepted (beyond --atol).")
+@click.option("--atol", type=_Finite(min=0), default=1e-9, show_default=True, help="Absolute difference always accepted (SI units of each quantity).")
 @_guard
 def reproduce(**kw):
     """Re-run one recorded sample of a montecarlo or sweep folder and check it matches (exit 1 if not)."""

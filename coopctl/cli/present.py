@@ -99,14 +99,14 @@ def table(title: str, columns, rows) -> None:
 
 
 def simulate(res, seed: int, noise: bool) -> None:
-    from coopctl import logsummary
+    from coopctl import logsummary, requirements
 
-    rows = []
-    for k, v in res.summary.items():
-        u, scale = logsummary.unit(k)
-        rows.append((k, f"{v * scale:.4g}" if isinstance(v, float) else str(v), u))
+    rows = [(k, f"{v * scale:.4g}" if isinstance(v, float) else str(v), u)
+            for (u, scale), (k, v) in ((logsummary.unit(k), (k, v)) for k, v in res.summary.items())]
     title = f"{res.name}: {res.steps * res.dt:g} s, seed {seed}, noise {'on' if noise else 'off'}"
     table(title, ("metric", "value", "unit"), rows)
+    if res.requirements:
+        table(*requirements.table(res.requirements))
     say(f"{res.steps:,} steps in {res.seconds:.1f} s; wrote {res.out}"
         + (f" and {len(res.written) - 1} files in {res.plots}/" if res.plots else ""))
 
@@ -127,6 +127,8 @@ def sweep(res, alpha: float) -> None:
 
 
 def tune(res) -> None:
+    from coopctl import requirements
+
     rep, o, h = res.report, res.options, res.report["dt_half"]
     rows = [(name, f"{a:.4g}", f"{b:.4g}", f"{100 * (b - a) / a:+.1f}%") for name, a, b in (
         ("training seeds", rep["train_before"], rep["train_after"]),
@@ -143,6 +145,8 @@ def tune(res) -> None:
               ("failure", "start", "tuned", "only start", "only tuned"),
               [(k, cell(rb["start"][k]), cell(rb["tuned"][k]), str(rb["paired"].get(k, {}).get("only_a", "")),
                 str(rb["paired"].get(k, {}).get("only_b", ""))) for k in rb["start"]])
+    if rep.get("requirements"):
+        table(*requirements.shares_table(rep["requirements"]))
     extra = ", gains.png" if "kb_margin_after" in rep else ""  # a schedule's figure
     say(f"wrote gains.toml, history.csv, report.json, loss.png, force_before_after.png{extra} in {res.out}/")
     if "kb_margin_after" in rep:
@@ -156,12 +160,9 @@ def montecarlo(res) -> None:
     for label in res.study.by:
         study(res.study.per[label], label if len(res.study.by) > 1 else None, res.limits, res.importance)
     for name, d in s.get("paired", {}).items():
-        rows = []
-        for m in ("objective", "rms_force", "rms_depth", "internal_max"):
-            (u, k), x = figs.MC_UNITS[m], d[m]
-            rows.append((u, f"{x['mean'] * k:+.4g}", f"[{x['mean_ci95'][0] * k:+.4g}, {x['mean_ci95'][1] * k:+.4g}]",
-                         f"{x['p_better']:.3f}"))
-        table(f"paired differences {name} (same samples)", ("metric", "mean diff", "95% CI", "fraction better"), rows)
+        table(f"paired differences {name} (same samples)", ("metric", "mean diff", "95% CI", "fraction better"), [
+            (u, f"{x['mean'] * k:+.4g}", f"[{x['mean_ci95'][0] * k:+.4g}, {x['mean_ci95'][1] * k:+.4g}]", f"{x['p_better']:.3f}")
+            for (u, k), x in ((figs.MC_UNITS[m], d[m]) for m in ("objective", "rms_force", "rms_depth", "internal_max"))])
     w = res.written
     say(f"{s['samples']:,} samples in {res.seconds:.1f} s; wrote {', '.join(w[:4])}{' ...' * (len(w) > 4)} in {res.out}/")
 
@@ -169,12 +170,9 @@ def montecarlo(res) -> None:
 def study(per, label, limits, weighted) -> None:
     from coopctl import plots as figs
 
-    rows = []
-    for name, d in per["metrics"].items():
-        u, s = figs.MC_UNITS[name]
-        f = lambda x: f"{x * s:.4g}"
-        rows.append((u, f(d["mean"]), f"[{f(d['mean_ci95'][0])}, {f(d['mean_ci95'][1])}]", f(d["std"]), f(d["q05"]),
-                     f(d["q50"]), f(d["q95"])))
+    f = lambda x, s: f"{x * s:.4g}"
+    rows = [(u, f(d["mean"], s), f"[{f(d['mean_ci95'][0], s)}, {f(d['mean_ci95'][1], s)}]", *(f(d[q], s) for q in ("std", "q05", "q50", "q95")))
+            for (u, s), d in ((figs.MC_UNITS[name], d) for name, d in per["metrics"].items())]
     table(f"metrics{'' if label is None else f' ({label})'}, samples that did not diverge",
           ("metric", "mean", "95% CI of mean", "std", "q05", "q50", "q95"), rows)
     rows = [(kind, f"{limits[kind]:g}" if kind in limits else "-", f"{d['count']}/{d['n']}", f"{d['p']:.4g}",

@@ -31,6 +31,7 @@ class FalsifyRequest:
     methods: str | None = None
     seed: int = 0
     out: str | None = None
+    requirements: str | None = None  # a TOML file's [requirements], added to the study's and the scenario's
 
     def __post_init__(self):
         from coopctl import falsify as fz
@@ -72,13 +73,13 @@ class FalsifyResult:
 
 def _setup(req):
     """(scenario, study, gains, methods, `falsify.setup`) of a request, checked."""
-    from coopctl import falsify as fz, gainsched, study
+    from coopctl import falsify as fz, gainsched, requirements, study
 
     study_file = str(study.resolve(req.study_file))
     sc = common.load(req.scenario or study.scenario_of(study_file))
     if sc.plant.name != "analytic":
         raise ConfigError([(sc.source, "sim.backend", "falsify differentiates the analytic plant; expected \"analytic\"")])
-    st = study.load(study_file, sc.n_arms)
+    sc, st = requirements.in_study(sc, study.load(study_file, sc.n_arms), req.requirements)
     study.steps(st, sc)
     gains = common.gains(req.gains_file, sc, st.duration)
     flags = gainsched.stable(gains, sc.params.plan.selection, sc.config.dt)
@@ -123,18 +124,24 @@ _ended = {"diverged": "stopped: a rollout diverged", "budget": "budget spent", "
           "stalled": "every restart stopped"}
 
 
-def _again(worst, text, st, gains, s, target, staged: Path, progress) -> dict:
-    """The worst case re-run from its scenario text (as `simulate worst.toml` runs it), with its score."""
+def _again(worst, text, st, gains, s, target, staged: Path, progress, reqs=()) -> dict:
+    """The worst case re-run from its scenario text (as `simulate worst.toml` runs it, with the
+    requirements `reqs` in force), with its score."""
+    import dataclasses
+
     from coopctl import falsify as fz, loss, scenario as scn
     from coopctl.jobs._simulate import study_metrics
 
     with open(staged, "w") as f:
         f.write(text)
     try:
-        again = study_metrics(scn.load_scenario(staged), gains, worst.seed, st.duration, st.noise)
+        sc = scn.load_scenario(staged)
+        sc = dataclasses.replace(sc, config=dataclasses.replace(sc.config, requirements=tuple(reqs)))
+        again = study_metrics(sc, gains, worst.seed, st.duration, st.noise)
     finally:
         staged.unlink(missing_ok=True)
-    m_again = loss.from_columns({f: np.asarray([again[f"study_{f}"]]) for f in loss.COLUMNS})
+    m_again = loss.from_columns({f: np.asarray([again[f"study_{f}"]]) for f in loss.COLUMNS}
+                                | ({"margins": np.asarray([again["study_margins"]])} if reqs else {}))
     again["score"] = float(fz.violation(m_again, s.limits, target)[0])
     if (again["score"] >= 0) != (worst.best >= 0):
         progress.note(f"re-run from worst.toml, the score is {again['score']:.4g} against the search's "
@@ -201,7 +208,7 @@ def falsify(req: FalsifyRequest, *, limits: work.Limits | None = None,
         (n * len(chosen) + sorm) * s.n_steps * work.FALSIFY_STEP_COST,
         work.BASE_MEMORY + held * s.n_steps * work.TAPE_STEP, work.TUNE_DISK))
     out = common.out_folder(req.out, sc, "falsify")
-    inputs = runs.scenario_files(sc) | {"study": study_file, "gains": req.gains_file}
+    inputs = runs.scenario_files(sc) | {"study": study_file, "gains": req.gains_file, "requirements": req.requirements}
     ident = runs.identity("falsify", inputs=inputs, arrays={"gains": list(gainsched.knots(gains))},
                           settings={"mode": req.mode, "target": req.target, "budget": n, "restarts": req.restarts,
                                     "methods": chosen, "seed": req.seed, "impl": impl} | common.schedule_settings(gains)
@@ -215,14 +222,15 @@ def falsify(req: FalsifyRequest, *, limits: work.Limits | None = None,
         worst = max(found, key=lambda r: r.best)
         values = fz.values_of(s, worst.z, sc.n_arms)
         cmd = (f"coopctl simulate worst.toml --seed {worst.seed}{'' if st.noise else ' --no-noise'}"
-               + (f" --gains {Path(req.gains_file).resolve()}" if gainsched.is_schedule(gains) else ""))
+               + (f" --gains {Path(req.gains_file).resolve()}" if gainsched.is_schedule(gains) else "")
+               + (f" --requirements {Path(req.requirements).resolve()}" if req.requirements else ""))
         label = (f"the most probable failure (design point, |u| = beta = {design.form.beta:.6g}, score {worst.best:.6g})"
                  if design and np.isfinite(design.form.beta) else
                  f"no failure: the highest score it reached ({worst.best:.6g})" if design else
                  f"the worst case ({worst.method}, score {worst.best:.6g})")
         text = fz.worst_toml(str(Path(sc.source).resolve()), st, gains, values, worst.seed,
                              f"The point that `coopctl falsify` found: {label}.\nRe-run: {cmd}")
-        again = _again(worst, text, st, gains, s, req.target, run.state / "worst.toml", progress)
+        again = _again(worst, text, st, gains, s, req.target, run.state / "worst.toml", progress, sc.config.requirements)
         summary = _summary(req, study_file, sc, st, s, found, worst, values, cmd, again, run, design)
         with files.atomic(out / "worst.toml", "w") as f:
             f.write(text)

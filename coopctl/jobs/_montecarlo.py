@@ -40,6 +40,7 @@ class MonteCarloRequest:
     process_id: int | None = None
     backend: str | None = None
     impl: str = "auto"
+    requirements: str | None = None  # a TOML file's [requirements], added to the study's and the scenario's
 
     def __post_init__(self):
         common.ranges(self, samples=(1, None), chunk=(1, None), worst=(0, None), until_ci=((0.0,), 1.0),
@@ -133,7 +134,7 @@ def _open(req, sc, st, out, sets, impl, n, c, steps):
     from coopctl import gainsched, plots as figs, runs
 
     importance = req.estimator == "importance"
-    inputs = runs.scenario_files(sc) | {"study": req.study_file} | {
+    inputs = runs.scenario_files(sc) | {"study": req.study_file, "requirements": req.requirements} | {
         f"gains {l}": f for (l, _), f in zip(sets, req.gains_files)}
     ident = runs.identity("montecarlo", inputs=inputs, arrays={"gains": [np.stack(gainsched.knots(g)) for _, g in sets]},
                           settings={"backend": sc.plant.name, "impl": impl, "samples": n, "chunk": c, "steps": steps}
@@ -248,10 +249,10 @@ class _Setup:
     """The study, scenario, gain sets and sizes of a request, checked before any work."""
 
     def __init__(self, req, limits, progress):
-        from coopctl import engine, falsify as fz, gainsched, loss, policy, rollout, study
+        from coopctl import engine, falsify as fz, gainsched, loss, policy, requirements, rollout, study
 
         sc = common.load(req.scenario or study.scenario_of(req.study_file), req.backend)
-        st = study.load(req.study_file, sc.n_arms)
+        sc, st = requirements.in_study(sc, study.load(req.study_file, sc.n_arms), req.requirements)
         study.steps(st, sc)
         st = st._replace(samples=req.samples or st.samples,
                          chunk=req.chunk or st.chunk or policy.batch(len(req.gains_files) or 1))

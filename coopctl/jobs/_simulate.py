@@ -30,6 +30,7 @@ class SimulateRequest:
     resume: bool = False
     backend: str | None = None
     impl: str = "auto"
+    requirements: str | None = None  # a TOML file's [requirements], added to the scenario's
 
     def __post_init__(self):
         common.ranges(self, duration=((0.0,), None), seed=(0, None), log_every=(1, None), chunk_steps=(1, None))
@@ -49,19 +50,22 @@ class SimulateResult:
     dt: float
     seconds: float
     estimate: str
+    requirements: list = dataclasses.field(default_factory=list)  # `requirements.check`'s, without the arrays
 
 
 def study_metrics(sc, gains, seed: int, duration: float, noise: bool) -> dict:
     """The study metrics (`loss.Metrics`: J, RMS force and depth errors, largest internal force)
     of one rollout of seed `seed`, with the scenario's [metrics] settle and w_motion, on the engine."""
     import jax
+    import numpy as np
 
     from coopctl import engine, loss
 
     settle, w = sc.metrics
     m = engine.metrics(sc, gains, jax.random.key(seed)[None], duration=duration, weights=w, noise=noise,
                        impl="xla", skip=round(settle / sc.config.dt))
-    return {f"study_{f}": (bool(x[0]) if x.dtype == bool else float(x[0])) for f, x in loss.columns(m).items()}
+    return ({f"study_{f}": (bool(x[0]) if x.dtype == bool else float(x[0])) for f, x in loss.columns(m).items()}
+            | ({"study_margins": np.asarray(m.margins[0], float).tolist()} if sc.config.requirements else {}))
 
 
 def _resume(run, sc, gains, progress):
@@ -126,10 +130,11 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
     """Run `req` and write its files; the result holds the summary written to summary.json."""
     import numpy as np
 
-    from coopctl import files, gainsched, plots as figs, rollout, runs, schedule
+    from coopctl import files, gainsched, plots as figs, requirements, rollout, runs, schedule
 
     limits = limits or work.default_limits()
     sc = common.load(req.scenario, req.backend)
+    sc = requirements.extend(sc, requirements.load(req.requirements), req.requirements) if req.requirements else sc
     common.driver(sc, req.impl, progress, needs="a logged run of one sample")
     gains = common.gains(req.gains_file, sc, req.duration) if req.gains_file else None
     n = rollout.n_steps_of(sc, req.duration)
@@ -139,7 +144,7 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
     plots = None if req.no_plots else Path(req.plots or out.parent)
     row, rows = rollout.row_bytes(sc, req.log_every), n // req.log_every
     est = work.check(limits, "simulate", work.Estimate(n, work.LOG_COPIES * rows * row + work.BASE_MEMORY, rows * row))
-    inputs = runs.scenario_files(sc) | {"gains": req.gains_file}
+    inputs = runs.scenario_files(sc) | {"gains": req.gains_file, "requirements": req.requirements}
     g_used = gains if gains is not None else sc.gains
     ident = runs.identity("simulate", inputs=inputs, arrays={"gains": list(gainsched.knots(g_used))},
                           settings={"backend": sc.plant.name, "seed": req.seed, "steps": n, "noise": not req.no_noise,
@@ -150,7 +155,7 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
         check = gainsched.stability(g_used, sc.params.plan.selection, sc.config.dt)
         if not check["stable"]:
             progress.note(f"warning: the gain schedule breaks its stability condition ({gainsched.unstable_text(check)})", "warning")
-    extra = (figs.SCHEDULE_FIGURE,) if sched else ()
+    extra = (figs.SCHEDULE_FIGURE,) * sched + (figs.REQUIREMENTS_FIGURE,) * bool(sc.config.requirements)
     depth = schedule.depth(sc.config.schedule, sc.params.plan)
     targets = [plots / f for f in (*figs.names(depth), *extra, "summary.json")] if plots else []
     if plots is not None:  # before the run's own checks, which name --out
@@ -166,24 +171,28 @@ def simulate(req: SimulateRequest, *, limits: work.Limits | None = None,
         files.save_npz(out, traj._asdict())
         run.clear()
         summ = _summary(req, sc, traj, g_used, n)
+        checks = requirements.check(sc.config.requirements, traj, traj.t)
+        met = [{k: v for k, v in c.items() if k not in ("values", "upper", "lower")} for c in checks]
         written = [out]
         if plots is not None:
             written += figs.figures(traj, depth, plots)
+            if checks:
+                written += figs.requirements_figure(checks, np.asarray(traj.t), plots / figs.REQUIREMENTS_FIGURE)
             if sched:
                 dt = sc.config.dt * req.log_every
                 applied = gainsched.series(g_used, traj.phase, sc.config.dt, req.log_every)
                 margin = gainsched.kb_series(g_used, applied, sc.params.plan.selection, dt)
-                written += figs.schedule_figure(traj, applied, margin, sc.params.plan.selection, plots / extra[0])
+                written += figs.schedule_figure(traj, applied, margin, sc.params.plan.selection, plots / figs.SCHEDULE_FIGURE)
                 summ |= {f"schedule_{k}": v for k, v in (check | {"kb_margin_run": float(np.min(margin))}).items()}
             files.save_json(plots / "summary.json", {
                 "provenance": files.provenance(sc), "run": {"identity": ident, "inputs": run.inputs},
                 "scenario": str(Path(sc.source).resolve()), "seed": req.seed, "noise": not req.no_noise,
                 "trajectory": {"file": str(out.resolve()), "sha256": files.sha256(out)},
                 "gains": gainsched.record(g_used), "duration": n * sc.config.dt,
-                "metrics": summ})
+                "metrics": summ, "requirements": met})
             written.append(plots / "summary.json")
     if summ["diverged"]:
         why = "non-finite values" if summ["result"] == "nonfinite" else f"the object went past {common.bounds_text()}"
         progress.note(f"warning: the run diverged at t = {summ['diverged_at']:g} s ({why}); its metrics are not "
                       "meaningful", "warning")
-    return SimulateResult(sc.name, summ, traj, out, plots, written, n, sc.config.dt, wall, est)
+    return SimulateResult(sc.name, summ, traj, out, plots, written, n, sc.config.dt, wall, est, met)

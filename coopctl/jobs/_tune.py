@@ -58,6 +58,7 @@ class TuneRequest:
     schedule: str | None = None
     tau: float | None = None
     force: bool = False
+    requirements: str | None = None  # a TOML file's [requirements]: J is minimised subject to them
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +84,8 @@ def options(req: TuneRequest) -> tuple[dict, set]:
     recipe = tn.load_recipe(req.recipe) if req.recipe else {}
     opts.update(recipe)
     given = {f.name: getattr(req, f.name) for f in dataclasses.fields(req)
-             if f.name not in ("recipe", "init_file", "out", "resume", "backend", "impl", "study_file", "force")}
+             if f.name not in ("recipe", "init_file", "out", "resume", "backend", "impl", "study_file", "force",
+                               "requirements")}
     given["study"] = req.study_file
     given = {k: v for k, v in given.items() if v is not None}
     set_here = set(given) | set(recipe)
@@ -96,7 +98,8 @@ def options(req: TuneRequest) -> tuple[dict, set]:
     if opts["objective"] == "auto":
         opts["objective"] = "failure" if robust else "mean"
     if opts["method"] == "auto":
-        opts["method"] = policy.tune_method(robust, _schedule_asked(req, opts), opts["separable"])
+        opts["method"] = policy.tune_method(robust, _schedule_asked(req, opts), opts["separable"],
+                                            bool(_required(common.load(opts["scenario"]), req, opts).config.requirements))
     opts["popsize"] = opts["popsize"] or policy.tune_popsize()
     if opts["method"] == "cma":
         opts["starts"] = 1
@@ -113,6 +116,20 @@ def options(req: TuneRequest) -> tuple[dict, set]:
                                                + ("" if robust else " and no --study"))])
     opts["robust_samples"] = opts["robust_samples"] or policy.robust_samples()
     return opts, set_here
+
+
+def _required(sc, req, opts):
+    """The scenario with the recipe's [requirements] and --requirements' added: J is then minimised
+    subject to every requirement in force (`requirements.penalized`), which lm cannot do."""
+    from coopctl import requirements as rq, tomlfile
+
+    doc = tomlfile.read_toml(Path(req.recipe), "recipe") if req.recipe else {}
+    sc = rq.extend(sc, rq.parse(doc["requirements"], req.recipe) if "requirements" in doc else (), req.recipe)
+    sc = rq.extend(sc, rq.load(req.requirements), req.requirements) if req.requirements else sc
+    if sc.config.requirements and opts["method"] == "lm":
+        raise ConfigError([("tune", "--method", "lm fits J's residuals and cannot keep requirements; expected adam, "
+                                                "cma or hybrid")])
+    return sc
 
 
 def _schedule_asked(req, opts) -> bool:
@@ -143,10 +160,12 @@ def _robustness_study(opts) -> None:
 
 
 def _study(sc, opts, set_here):
-    """The study of robust tuning, checked; its duration, w_motion (unless set) and limits apply."""
-    from coopctl import study
+    """(scenario, study) of robust tuning, checked: the study's requirements join the scenario's
+    and its failure event "requirements" (`requirements.in_study`); its duration, w_motion
+    (unless set) and limits apply."""
+    from coopctl import requirements as rq, study
 
-    st = study.load(opts["study"], sc.n_arms)
+    sc, st = rq.in_study(sc, study.load(opts["study"], sc.n_arms))
     study.steps(st, sc)
     if not st.draws or all(d.dist == "constant" for d in st.draws):
         raise ConfigError([(st.source, "perturb", "robust tuning needs at least one random perturbation")])
@@ -160,7 +179,7 @@ def _study(sc, opts, set_here):
             opts[k] = v
     if "robustness" not in set_here:
         opts["robustness"] = opts["study"]
-    return st
+    return sc, st
 
 
 def _plants(sc, st, opts, keys, held, fresh):
@@ -205,8 +224,8 @@ class Setup:
 
         opts, set_here = options(req)
         _robustness_study(opts)
-        sc = common.load(opts["scenario"], req.backend)
-        st = _study(sc, opts, set_here) if opts["study"] != "none" else None
+        sc = _required(common.load(opts["scenario"], req.backend), req, opts)
+        sc, st = _study(sc, opts, set_here) if opts["study"] != "none" else (sc, None)
         if st is None and opts["objective"] == "failure":
             raise ConfigError([("tune", "--objective", "failure needs a study's [limits]: give --study")])
         start = common.gains(req.init_file, sc, opts["duration"]) if req.init_file else sc.gains
@@ -240,7 +259,8 @@ class Setup:
         sets, draw = _plants(sc, st, opts, keys, held, fresh)
         self.problem = tn.Problem(sc, keys, weights, settings, sets.get("train"), draw)
         self.search = tn.Options(**{f: opts[f] for f in tn.Options._fields if f in opts})
-        self.inputs = runs.scenario_files(sc) | {"init": req.init_file, "recipe": req.recipe} | (
+        self.inputs = runs.scenario_files(sc) | {"init": req.init_file, "recipe": req.recipe,
+                                                 "requirements": req.requirements} | (
             {"study": opts["study"]} if st is not None else {})
         self.identity = runs.identity("tune", inputs=self.inputs, arrays={"start_gains": list(gainsched.knots(start))},
                                       settings={k: v for k, v in opts.items() if k not in (*FREE, "scenario", "schedule", "tau")}
