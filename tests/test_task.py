@@ -286,8 +286,9 @@ def test_bundled_scenes_their_recipes_and_studies(name, force_axes):
     used = np.nonzero((sc.params.plan.segments.selection < 0.5).any(0))[0].tolist()
     assert used == force_axes
     tuning = Path(__file__).parents[1] / "tuning"
-    assert recipe.load_recipe(tuning / f"{name}.toml")["scenario"] == name
+    rec = recipe.load_recipe(tuning / f"{name}.toml")
+    assert rec["scenario"] == name and rec["robustness"] == f"{name}_robustness"  # the report's study is its own
     st = study.load(tuning / f"{name}_robustness.toml", sc.n_arms)
-    assert st.draws and st.limits
+    assert st.draws and st.limits and study.scenario_of(tuning / f"{name}_robustness.toml") == name
     tr = coopctl.simulate(sc, sc.gains, duration=0.3, noise=False)
     assert np.all(np.isfinite(np.asarray(tr.obj_pos)))

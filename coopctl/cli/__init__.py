@@ -72,7 +72,7 @@ def _backend(fn):
 
 DURATION = click.option("--duration", type=_Finite(min=0, min_open=True), help="Seconds (default: the scenario's).")
 NO_NOISE = click.option("--no-noise", is_flag=True, help="Turn every noise source off.")
-REQUIREMENTS = click.option("--requirements", type=click.Path(dir_okay=False), help="A [requirements] TOML to add.")
+REQUIREMENTS = click.option("--requirements", type=click.Path(dir_okay=False), help="A TOML of [requirements] to add (docs/files.md, Requirements).")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
