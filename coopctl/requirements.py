@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 
 import jax.numpy as jnp
 import numpy as np
@@ -72,10 +73,7 @@ def _signals() -> dict:
 
 def _orientation(row):
     """|e_R| with a finite gradient at 0."""
-    e = quat.error(row.tool_quat_c, row.tool_quat_des_c)
-    sq = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    return quat.safe_norm(quat.error(row.tool_quat_c, row.tool_quat_des_c))
 
 
 SIGNALS = _signals()
@@ -100,8 +98,8 @@ class Requirement:
 
 def _piece_value(piece, t):
     t0, t1, v0, v1 = piece
-    slope = (v1 - v0) / (t1 - t0) if math.isfinite(t1) and t1 > t0 else 0.0
-    return v0 + slope * (t - t0) if slope else v0 + 0.0 * t
+    slope = (v1 - v0) / (t1 - t0) if math.isfinite(t1) else 0.0
+    return v0 + slope * (t - t0) if slope else v0
 
 
 def margin(req: Requirement, row, t):
@@ -111,7 +109,8 @@ def margin(req: Requirement, row, t):
     out = None
     for pieces, sign in ((req.upper, 1.0), (req.lower, -1.0)):
         for p in pieces:
-            m = jnp.where((t >= p[0]) & (t <= p[1]), sign * (_piece_value(p, t) - s) / req.scale, jnp.inf)
+            on = (t >= p[0]) & (t <= p[1]) if math.isfinite(p[1]) else t >= p[0]
+            m = jnp.where(on, sign * (_piece_value(p, t) - s) / req.scale, jnp.inf)
             out = m if out is None else jnp.minimum(out, m)
     return out
 
@@ -321,12 +320,10 @@ def extend(scenario, reqs: tuple, source: str):
 
 def rows_of(traj):
     """A `rollout.Trajectory`'s fields in the tuple form of a row, each entry (T,) (NumPy)."""
-    def part(x):
-        x = np.asarray(x, np.float64)
-        return tuple(x[..., i] for i in range(x.shape[-1])) if x.ndim > 1 else x
-    return type("Row", (), {f: part(getattr(traj, f)) for f in
-                            ("wrench_env_c", "wrench_des_c", "tool_pos_c", "tool_pos_des_c", "tool_quat_c",
-                             "tool_quat_des_c", "internal_force", "internal_torque")})
+    fields = ("wrench_env_c", "wrench_des_c", "tool_pos_c", "tool_pos_des_c", "tool_quat_c", "tool_quat_des_c",
+              "internal_force", "internal_torque")
+    arrays = {f: np.asarray(getattr(traj, f), np.float64) for f in fields}
+    return types.SimpleNamespace(**{f: la.split(x, "v" if x.ndim > 1 else "s") for f, x in arrays.items()})
 
 
 def check(reqs: tuple, traj, t) -> list[dict]:
